@@ -1,0 +1,662 @@
+//! The public, versioned JSON file formats `poe-model/1` and `poe-measurements/1`.
+//! Loading is strict: every error names the file, the sample (or joint) index and the field.
+//!
+//! Decoding happens in two stages (validate once, at the boundary): serde reads the raw shapes,
+//! then each value is checked and turned into the validated domain types of [`crate::model`] and
+//! [`crate::measurement`]. Samples are decoded one at a time so that a shape error still names
+//! its sample index.
+
+use crate::lie::Se3;
+use crate::measurement::{MeasurementSet, Sample, Sigma, Target};
+use crate::model::{Joint, JointKind, PoeModel, MAX_JOINTS};
+use nalgebra::{Matrix3, Matrix4, Vector3};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// Format tag of model files.
+pub const MODEL_FORMAT: &str = "poe-model/1";
+/// Format tag of measurement files.
+pub const MEASUREMENTS_FORMAT: &str = "poe-measurements/1";
+/// Largest deviation of `R^T R` from `I` accepted in a file; within it rotations are
+/// re-orthonormalised (polar decomposition), beyond it loading fails.
+pub const ORTHONORMAL_TOLERANCE: f64 = 1e-6;
+
+/// Why a file could not be loaded.
+#[derive(Debug, thiserror::Error)]
+pub enum LoadError {
+    /// The file could not be read or written.
+    #[error("{file}: {source}")]
+    Io {
+        /// The file.
+        file: String,
+        /// The I/O error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// The file is not JSON of the expected shape.
+    #[error("{file}: {field}: {message}")]
+    Syntax {
+        /// The file.
+        file: String,
+        /// Where in the document (`document`, `samples[3]`, ...).
+        field: String,
+        /// The parser's message.
+        message: String,
+    },
+    /// Unknown format or version.
+    #[error("{file}: format: unsupported format {found:?}; this version reads {expected:?}")]
+    Format {
+        /// The file.
+        file: String,
+        /// The `format` value found.
+        found: String,
+        /// The format this loader reads.
+        expected: &'static str,
+    },
+    /// A value is out of its domain.
+    #[error("{file}: {field}: {message}")]
+    Invalid {
+        /// The file.
+        file: String,
+        /// The field path, e.g. `samples[12].pose` or `joints[2].v`.
+        field: String,
+        /// What is wrong with it.
+        message: String,
+    },
+}
+
+impl LoadError {
+    fn invalid(file: &str, field: impl Into<String>, message: impl Into<String>) -> Self {
+        LoadError::Invalid {
+            file: file.to_string(),
+            field: field.into(),
+            message: message.into(),
+        }
+    }
+}
+
+#[derive(Deserialize)]
+struct FormatProbe {
+    format: Option<serde_json::Value>,
+}
+
+fn check_format(text: &str, file: &str, expected: &'static str) -> Result<(), LoadError> {
+    let probe: FormatProbe = serde_json::from_str(text).map_err(|e| LoadError::Syntax {
+        file: file.into(),
+        field: "document".into(),
+        message: e.to_string(),
+    })?;
+    match probe.format {
+        Some(serde_json::Value::String(s)) if s == expected => Ok(()),
+        Some(other) => Err(LoadError::Format {
+            file: file.into(),
+            found: match other {
+                serde_json::Value::String(s) => s,
+                v => v.to_string(),
+            },
+            expected,
+        }),
+        None => Err(LoadError::invalid(
+            file,
+            "format",
+            "missing; expected \"poe-model/1\" or \"poe-measurements/1\"",
+        )),
+    }
+}
+
+fn read(path: &Path) -> Result<String, LoadError> {
+    std::fs::read_to_string(path).map_err(|source| LoadError::Io {
+        file: path.display().to_string(),
+        source,
+    })
+}
+
+/// Writes `text` to `path` atomically (temporary file, fsync, rename).
+pub fn write_atomic(path: &Path, text: &str) -> Result<(), LoadError> {
+    use std::io::Write;
+    let io = |source| LoadError::Io {
+        file: path.display().to_string(),
+        source,
+    };
+    let dir = path.parent().filter(|p| !p.as_os_str().is_empty());
+    let tmp = path.with_extension(format!(
+        "{}.tmp{}",
+        path.extension().and_then(|e| e.to_str()).unwrap_or(""),
+        std::process::id()
+    ));
+    let mut f = std::fs::File::create(&tmp).map_err(io)?;
+    f.write_all(text.as_bytes()).map_err(io)?;
+    f.sync_all().map_err(io)?;
+    std::fs::rename(&tmp, path).map_err(io)?;
+    if let Some(d) = dir {
+        if let Ok(dirf) = std::fs::File::open(d) {
+            let _ = dirf.sync_all();
+        }
+    }
+    Ok(())
+}
+
+fn check_finite(file: &str, field: &str, values: &[f64]) -> Result<(), LoadError> {
+    if let Some((i, x)) = values.iter().enumerate().find(|(_, x)| !x.is_finite()) {
+        return Err(LoadError::invalid(
+            file,
+            format!("{field}[{i}]"),
+            format!("non-finite number {x}"),
+        ));
+    }
+    Ok(())
+}
+
+/// Checks a 4x4 homogeneous matrix and returns it as a rigid transform.
+fn parse_pose(file: &str, field: &str, rows: &[[f64; 4]; 4]) -> Result<Se3, LoadError> {
+    for (r, row) in rows.iter().enumerate() {
+        check_finite(file, &format!("{field}[{r}]"), row)?;
+    }
+    let last = rows[3];
+    if (last[0].abs() > 1e-12)
+        || last[1].abs() > 1e-12
+        || last[2].abs() > 1e-12
+        || (last[3] - 1.0).abs() > 1e-12
+    {
+        return Err(LoadError::invalid(
+            file,
+            format!("{field}[3]"),
+            format!("last row is {last:?}, expected [0, 0, 0, 1]"),
+        ));
+    }
+    let m = Matrix4::from_fn(|r, c| rows[r][c]);
+    let tf = Se3::from_matrix(&m);
+    let err = Se3::orthonormality_error(&tf.rot);
+    if err > ORTHONORMAL_TOLERANCE {
+        return Err(LoadError::invalid(
+            file,
+            field,
+            format!("rotation is not orthonormal: max |R^T R - I| = {err:.3e} > {ORTHONORMAL_TOLERANCE:e}"),
+        ));
+    }
+    if tf.rot.determinant() < 0.0 {
+        return Err(LoadError::invalid(
+            file,
+            field,
+            "rotation has determinant -1 (a reflection)",
+        ));
+    }
+    // Already orthonormal to rounding: keep the file's numbers so that files round-trip exactly.
+    let rot = if err < 1e-14 {
+        tf.rot
+    } else {
+        orthonormalize(&tf.rot)
+    };
+    Ok(Se3::new(rot, tf.trans))
+}
+
+/// The nearest rotation (polar factor `U V^T` of the SVD).
+pub fn orthonormalize(r: &Matrix3<f64>) -> Matrix3<f64> {
+    let svd = r.svd(true, true);
+    let (u, vt) = (svd.u.unwrap(), svd.v_t.unwrap());
+    u * vt
+}
+
+fn pose_rows(tf: &Se3) -> [[f64; 4]; 4] {
+    let m = tf.to_matrix();
+    std::array::from_fn(|r| std::array::from_fn(|c| m[(r, c)]))
+}
+
+// ---------------------------------------------------------------------------------------------
+// poe-model/1
+
+#[derive(Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ModelFile {
+    format: String,
+    name: String,
+    #[serde(default = "default_unit")]
+    length_unit: String,
+    joints: Vec<serde_json::Value>,
+    home: [[f64; 4]; 4],
+}
+
+fn default_unit() -> String {
+    "mm".into()
+}
+
+#[derive(Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct JointFile {
+    kind: JointKind,
+    w: [f64; 3],
+    v: [f64; 3],
+    #[serde(default, skip_serializing_if = "is_zero")]
+    offset: f64,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    limits: Option<[f64; 2]>,
+}
+
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
+}
+
+/// Parses a `poe-model/1` document; `file` names it in errors.
+pub fn parse_model(text: &str, file: &str) -> Result<PoeModel, LoadError> {
+    check_format(text, file, MODEL_FORMAT)?;
+    let raw: ModelFile = serde_json::from_str(text).map_err(|e| LoadError::Syntax {
+        file: file.into(),
+        field: "document".into(),
+        message: e.to_string(),
+    })?;
+    if raw.joints.is_empty() || raw.joints.len() > MAX_JOINTS {
+        return Err(LoadError::invalid(
+            file,
+            "joints",
+            format!(
+                "{} joints; between 1 and {MAX_JOINTS} are supported",
+                raw.joints.len()
+            ),
+        ));
+    }
+    let mut joints = Vec::with_capacity(raw.joints.len());
+    for (i, value) in raw.joints.into_iter().enumerate() {
+        let field = format!("joints[{i}]");
+        let jf: JointFile = serde_json::from_value(value).map_err(|e| LoadError::Syntax {
+            file: file.into(),
+            field: field.clone(),
+            message: e.to_string(),
+        })?;
+        check_finite(file, &format!("{field}.w"), &jf.w)?;
+        check_finite(file, &format!("{field}.v"), &jf.v)?;
+        let default_limits = match jf.kind {
+            JointKind::Prismatic => None,
+            _ => Some([-std::f64::consts::PI, std::f64::consts::PI]),
+        };
+        let limits = jf.limits.or(default_limits).ok_or_else(|| {
+            LoadError::invalid(
+                file,
+                format!("{field}.limits"),
+                "a prismatic joint needs its travel limits [lo, hi]",
+            )
+        })?;
+        let mut joint = Joint {
+            kind: jf.kind,
+            screw: crate::lie::twist(&Vector3::from(jf.w), &Vector3::from(jf.v)),
+            offset: jf.offset,
+            limits,
+        };
+        joint
+            .check()
+            .map_err(|m| LoadError::invalid(file, field.clone(), m))?;
+        joint.project();
+        joints.push(joint);
+    }
+    let home = parse_pose(file, "home", &raw.home)?;
+    PoeModel::new(raw.name, raw.length_unit, joints, home)
+        .map_err(|e| LoadError::invalid(file, "model", e.to_string()))
+}
+
+/// Loads a `poe-model/1` file.
+pub fn load_model(path: &Path) -> Result<PoeModel, LoadError> {
+    parse_model(&read(path)?, &path.display().to_string())
+}
+
+/// Serialises a model as a pretty-printed `poe-model/1` document (numbers round-trip exactly).
+pub fn model_to_json(m: &PoeModel) -> String {
+    let default_limits = [-std::f64::consts::PI, std::f64::consts::PI];
+    let joints = m
+        .joints
+        .iter()
+        .map(|j| {
+            let w = j.w();
+            let v = j.v();
+            serde_json::to_value(JointFile {
+                kind: j.kind,
+                w: [w.x, w.y, w.z],
+                v: [v.x, v.y, v.z],
+                offset: j.offset,
+                limits: (j.limits != default_limits).then_some(j.limits),
+            })
+            .expect("joint serialises")
+        })
+        .collect();
+    let file = ModelFile {
+        format: MODEL_FORMAT.into(),
+        name: m.name.clone(),
+        length_unit: m.length_unit.clone(),
+        joints,
+        home: pose_rows(&m.home),
+    };
+    let mut s = serde_json::to_string_pretty(&file).expect("model serialises");
+    s.push('\n');
+    s
+}
+
+/// Writes a model file atomically.
+pub fn save_model(path: &Path, m: &PoeModel) -> Result<(), LoadError> {
+    write_atomic(path, &model_to_json(m))
+}
+
+// ---------------------------------------------------------------------------------------------
+// poe-measurements/1
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct MeasurementsFile {
+    #[allow(dead_code)]
+    format: String,
+    #[serde(default)]
+    robot: String,
+    #[serde(default)]
+    sigma: Option<Sigma>,
+    samples: Vec<serde_json::Value>,
+}
+
+#[derive(Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct SampleFile {
+    q: Vec<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pose: Option<[[f64; 4]; 4]>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    position: Option<[f64; 3]>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    sigma: Option<Sigma>,
+}
+
+/// Parses a `poe-measurements/1` document. With `expected_joints`, every sample must have that
+/// many joint values; otherwise all samples must agree with the first.
+pub fn parse_measurements(
+    text: &str,
+    file: &str,
+    expected_joints: Option<usize>,
+) -> Result<MeasurementSet, LoadError> {
+    check_format(text, file, MEASUREMENTS_FORMAT)?;
+    let raw: MeasurementsFile = serde_json::from_str(text).map_err(|e| LoadError::Syntax {
+        file: file.into(),
+        field: "document".into(),
+        message: e.to_string(),
+    })?;
+    if let Some(s) = &raw.sigma {
+        s.check()
+            .map_err(|m| LoadError::invalid(file, "sigma", m))?;
+    }
+    let mut n_joints = expected_joints;
+    let mut samples = Vec::with_capacity(raw.samples.len());
+    for (i, value) in raw.samples.into_iter().enumerate() {
+        let field = format!("samples[{i}]");
+        let sf: SampleFile = serde_json::from_value(value).map_err(|e| LoadError::Syntax {
+            file: file.into(),
+            field: field.clone(),
+            message: e.to_string(),
+        })?;
+        let n = *n_joints.get_or_insert(sf.q.len());
+        if sf.q.len() != n {
+            let why = if expected_joints.is_some() {
+                "the model has"
+            } else {
+                "sample 0 has"
+            };
+            return Err(LoadError::invalid(
+                file,
+                format!("{field}.q"),
+                format!("{} joint values, but {why} {n} joints", sf.q.len()),
+            ));
+        }
+        if n == 0 || n > MAX_JOINTS {
+            return Err(LoadError::invalid(
+                file,
+                format!("{field}.q"),
+                format!("{n} joint values; between 1 and {MAX_JOINTS} are supported"),
+            ));
+        }
+        check_finite(file, &format!("{field}.q"), &sf.q)?;
+        let target = match (sf.pose, sf.position) {
+            (Some(p), None) => Target::Pose(parse_pose(file, &format!("{field}.pose"), &p)?),
+            (None, Some(p)) => {
+                check_finite(file, &format!("{field}.position"), &p)?;
+                Target::Position(Vector3::from(p))
+            }
+            (Some(_), Some(_)) => {
+                return Err(LoadError::invalid(
+                    file,
+                    field,
+                    "has both \"pose\" and \"position\"; give one",
+                ))
+            }
+            (None, None) => {
+                return Err(LoadError::invalid(
+                    file,
+                    field,
+                    "has neither \"pose\" nor \"position\"",
+                ))
+            }
+        };
+        if let Some(s) = &sf.sigma {
+            s.check()
+                .map_err(|m| LoadError::invalid(file, format!("{field}.sigma"), m))?;
+        }
+        samples.push(Sample::new(&sf.q, target, sf.sigma));
+    }
+    Ok(MeasurementSet {
+        robot: raw.robot,
+        n_joints: n_joints.unwrap_or(0),
+        sigma: raw.sigma,
+        samples,
+    })
+}
+
+/// Loads a `poe-measurements/1` file (see [`parse_measurements`]).
+pub fn load_measurements(
+    path: &Path,
+    expected_joints: Option<usize>,
+) -> Result<MeasurementSet, LoadError> {
+    parse_measurements(&read(path)?, &path.display().to_string(), expected_joints)
+}
+
+/// Serialises a measurement set as `poe-measurements/1`, one sample per line.
+pub fn measurements_to_json(set: &MeasurementSet) -> String {
+    use std::fmt::Write;
+    let mut out = String::new();
+    let _ = write!(
+        out,
+        "{{\"format\": \"{MEASUREMENTS_FORMAT}\", \"robot\": {}",
+        serde_json::to_string(&set.robot).unwrap()
+    );
+    if let Some(s) = &set.sigma {
+        let _ = write!(out, ", \"sigma\": {}", serde_json::to_string(s).unwrap());
+    }
+    out.push_str(",\n \"samples\": [");
+    for (i, s) in set.samples.iter().enumerate() {
+        let sf = SampleFile {
+            q: s.q[..set.n_joints].to_vec(),
+            pose: match &s.target {
+                Target::Pose(p) => Some(pose_rows(p)),
+                Target::Position(_) => None,
+            },
+            position: match &s.target {
+                Target::Position(p) => Some([p.x, p.y, p.z]),
+                Target::Pose(_) => None,
+            },
+            sigma: s.sigma,
+        };
+        out.push_str(if i == 0 { "\n  " } else { ",\n  " });
+        out.push_str(&serde_json::to_string(&sf).expect("sample serialises"));
+    }
+    out.push_str("\n]}\n");
+    out
+}
+
+/// Writes a measurement file atomically.
+pub fn save_measurements(path: &Path, set: &MeasurementSet) -> Result<(), LoadError> {
+    write_atomic(path, &measurements_to_json(set))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::builtin;
+
+    fn err_text(r: Result<impl std::fmt::Debug, LoadError>) -> String {
+        r.expect_err("should fail").to_string()
+    }
+
+    #[test]
+    fn model_roundtrips_exactly() {
+        for (name, _) in builtin::BUILTINS {
+            let m = builtin::builtin(name).unwrap();
+            let back = parse_model(&model_to_json(&m), "x.json").unwrap();
+            assert_eq!(back.joints.len(), m.joints.len());
+            for (a, b) in back.joints.iter().zip(&m.joints) {
+                assert_eq!(a.kind, b.kind);
+                // Loading re-projects revolute screws onto w . v = 0, which may move the last digit.
+                assert!((a.screw - b.screw).amax() < 1e-14, "{name}");
+                assert_eq!(a.limits, b.limits);
+            }
+            assert_eq!(back.home, m.home, "{name}");
+        }
+    }
+
+    #[test]
+    fn issue_example_model_parses() {
+        let text = r#"{"format": "poe-model/1", "name": "puma560-nominal", "length_unit": "mm",
+            "joints": [{"kind": "revolute", "w": [0, 0, 1], "v": [0, 0, 0]}],
+            "home": [[1, 0, 0, 250], [0, 1, 0, 50], [0, 0, 1, -20], [0, 0, 0, 1]]}"#;
+        let m = parse_model(text, "ex.json").unwrap();
+        assert_eq!(m.home.trans, Vector3::new(250.0, 50.0, -20.0));
+    }
+
+    #[test]
+    fn model_errors_name_file_joint_and_field() {
+        let base = |joint: &str, home: &str| {
+            format!(
+                r#"{{"format": "poe-model/1", "name": "r", "joints": [{joint}], "home": {home}}}"#
+            )
+        };
+        let id = "[[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]";
+        let t = err_text(parse_model(
+            &base(r#"{"kind":"revolute","w":[0,0,1],"v":[0,0,1]}"#, id),
+            "m.json",
+        ));
+        assert!(
+            t.contains("m.json") && t.contains("joints[0]") && t.contains("w . v"),
+            "{t}"
+        );
+        let t = err_text(parse_model(
+            &base(
+                r#"{"kind":"prismatic","w":[0,1,0],"v":[0,0,1],"limits":[0,1]}"#,
+                id,
+            ),
+            "m.json",
+        ));
+        assert!(t.contains("joints[0]") && t.contains("w = 0"), "{t}");
+        let t = err_text(parse_model(
+            &base(r#"{"kind":"revolute","w":[0,0,1],"v":[0,0,0],"wat":1}"#, id),
+            "m.json",
+        ));
+        assert!(t.contains("joints[0]") && t.contains("wat"), "{t}");
+        let t = err_text(parse_model(
+            &base(
+                r#"{"kind":"revolute","w":[0,0,1],"v":[0,0,0]}"#,
+                "[[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,1,1]]",
+            ),
+            "m.json",
+        ));
+        assert!(t.contains("home[3]") && t.contains("0, 0, 0, 1"), "{t}");
+        let t = err_text(parse_model(
+            &base(
+                r#"{"kind":"revolute","w":[0,0,1],"v":[0,0,0]}"#,
+                "[[1,0.1,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]",
+            ),
+            "m.json",
+        ));
+        assert!(t.contains("home") && t.contains("orthonormal"), "{t}");
+        let t = err_text(parse_model(r#"{"format": "poe-model/2"}"#, "m.json"));
+        assert!(
+            t.contains("unsupported format") && t.contains("poe-model/2"),
+            "{t}"
+        );
+    }
+
+    fn meas(samples: &str) -> String {
+        format!(r#"{{"format": "poe-measurements/1", "robot": "r", "samples": [{samples}]}}"#)
+    }
+    const POSE: &str = "[[1,0,0,1],[0,1,0,2],[0,0,1,3],[0,0,0,1]]";
+
+    #[test]
+    fn measurement_errors_name_file_sample_and_field() {
+        let ok = format!(r#"{{"q":[0.1,0.2],"pose":{POSE}}}"#);
+        let text = meas(&format!(r#"{ok}, {{"q":[0.1],"position":[1,2,3]}}"#));
+        let t = err_text(parse_measurements(&text, "d.json", Some(2)));
+        assert!(
+            t.contains("d.json") && t.contains("samples[1].q") && t.contains("2 joints"),
+            "{t}"
+        );
+        let t = err_text(parse_measurements(&meas(&ok), "d.json", Some(3)));
+        assert!(
+            t.contains("samples[0].q") && t.contains("model has 3"),
+            "{t}"
+        );
+        let bad_rot = r#"{"q":[0,0],"pose":[[1,0,0,1],[0,1.001,0,2],[0,0,1,3],[0,0,0,1]]}"#;
+        let t = err_text(parse_measurements(
+            &meas(&format!("{ok},{ok},{bad_rot}")),
+            "d.json",
+            None,
+        ));
+        assert!(
+            t.contains("samples[2].pose") && t.contains("orthonormal"),
+            "{t}"
+        );
+        let bad_last = r#"{"q":[0,0],"pose":[[1,0,0,1],[0,1,0,2],[0,0,1,3],[0,0,0,2]]}"#;
+        let t = err_text(parse_measurements(&meas(bad_last), "d.json", None));
+        assert!(t.contains("samples[0].pose[3]"), "{t}");
+        let t = err_text(parse_measurements(&meas(r#"{"q":[0,0]}"#), "d.json", None));
+        assert!(t.contains("samples[0]") && t.contains("neither"), "{t}");
+        let t = err_text(parse_measurements(
+            &meas(r#"{"q":[0,0],"position":[1,2,3],"sigma":{"position":0,"rotation":1}}"#),
+            "d.json",
+            None,
+        ));
+        assert!(t.contains("samples[0].sigma") && t.contains("> 0"), "{t}");
+        let t = err_text(parse_measurements(
+            &meas(r#"{"q":[0,0],"position":[1,2,1e999]}"#),
+            "d.json",
+            None,
+        ));
+        assert!(t.contains("d.json"), "{t}");
+        let t = err_text(parse_measurements(
+            r#"{"format":"poe-measurements/9","samples":[]}"#,
+            "d.json",
+            None,
+        ));
+        assert!(t.contains("unsupported format"), "{t}");
+        let t = err_text(parse_measurements(
+            &meas(r#"{"q":[0,0],"positon":[1,2,3]}"#),
+            "d.json",
+            None,
+        ));
+        assert!(t.contains("samples[0]") && t.contains("positon"), "{t}");
+    }
+
+    #[test]
+    fn measurements_roundtrip_with_mixed_targets_and_sigmas() {
+        let text = meas(&format!(
+            r#"{{"q":[0.1,0.2],"pose":{POSE}}}, {{"q":[0.3,0.4],"position":[4,5,6],"sigma":{{"position":0.05,"rotation":0.001}}}}"#
+        ));
+        let set = parse_measurements(&text, "d.json", Some(2)).unwrap();
+        assert_eq!(set.samples.len(), 2);
+        assert_eq!(set.samples[0].rows(), 6);
+        assert_eq!(set.samples[1].rows(), 3);
+        let back = parse_measurements(&measurements_to_json(&set), "e.json", Some(2)).unwrap();
+        assert_eq!(back, set);
+    }
+
+    #[test]
+    fn slightly_non_orthonormal_rotation_is_repaired() {
+        let s = 1e-8;
+        let text = meas(&format!(
+            r#"{{"q":[0,0],"pose":[[1,{s},0,1],[0,1,0,2],[0,0,1,3],[0,0,0,1]]}}"#
+        ));
+        let set = parse_measurements(&text, "d.json", None).unwrap();
+        let Target::Pose(p) = set.samples[0].target else {
+            panic!()
+        };
+        assert!(Se3::orthonormality_error(&p.rot) < 1e-15);
+    }
+}

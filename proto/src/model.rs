@@ -1,0 +1,294 @@
+//! The product-of-exponentials robot model and its forward kinematics.
+//! Owns the validated in-memory model that simulator, solver and daemon share.
+//!
+//! `f(x) = e^[A1](x1 + o1) ... e^[An](xn + on) M` (paper eq. 3.2, with optional joint offsets
+//! `o_i`), every screw `A_i = (w_i, v_i)` in the base frame. `|w_i|` is not normalised: it is
+//! the joint's gain.
+
+use crate::lie::{self, Se3, Twist};
+use nalgebra::Vector3;
+use serde::{Deserialize, Serialize};
+
+/// Most joints a model may have; fixed so that wire records have a fixed size.
+pub const MAX_JOINTS: usize = 16;
+
+/// Tolerance on the revolute constraint: `|w . v| <= REVOLUTE_TOLERANCE * |w| * max(|v|, 1)`.
+/// Within it a loaded screw is projected onto the constraint exactly; beyond it loading fails.
+pub const REVOLUTE_TOLERANCE: f64 = 1e-6;
+
+/// What a joint's screw may be.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum JointKind {
+    /// Pure rotation: `w != 0` and `w . v = 0` (5 free parameters).
+    Revolute,
+    /// Pure translation: `w = 0`, `v` the direction of motion times the gain (3 free parameters).
+    Prismatic,
+    /// A general screw `(w, v)` with pitch `w . v / |w|^2` (6 free parameters).
+    Helical,
+}
+
+impl JointKind {
+    /// Lower-case name as used in files.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            JointKind::Revolute => "revolute",
+            JointKind::Prismatic => "prismatic",
+            JointKind::Helical => "helical",
+        }
+    }
+}
+
+/// One joint: its kind, its screw in the base frame, an additive offset and its travel limits.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Joint {
+    /// The constraint class of the screw.
+    pub kind: JointKind,
+    /// The screw `(w, v)` in the base frame, at the model's length unit.
+    pub screw: Twist,
+    /// Joint zero offset added to the commanded value (rad or length unit). Usually 0: with every
+    /// screw and `M` free, offsets are redundant (absorbed by the screws).
+    pub offset: f64,
+    /// Travel limits `[lo, hi]` (rad or length unit); the simulator samples within them.
+    pub limits: [f64; 2],
+}
+
+impl Joint {
+    /// A revolute joint with unit gain about `axis` through `point`: `v = -w x q`.
+    pub fn revolute(axis: Vector3<f64>, point: Vector3<f64>) -> Self {
+        let w = axis;
+        let v = -w.cross(&point);
+        Joint {
+            kind: JointKind::Revolute,
+            screw: lie::twist(&w, &v),
+            offset: 0.0,
+            limits: [-std::f64::consts::PI, std::f64::consts::PI],
+        }
+    }
+
+    /// A revolute joint from raw screw coordinates.
+    pub fn revolute_screw(w: [f64; 3], v: [f64; 3]) -> Self {
+        Joint {
+            kind: JointKind::Revolute,
+            screw: lie::twist(&Vector3::from(w), &Vector3::from(v)),
+            offset: 0.0,
+            limits: [-std::f64::consts::PI, std::f64::consts::PI],
+        }
+    }
+
+    /// A prismatic joint moving along `v` (its norm is the gain) within `limits`.
+    pub fn prismatic(v: [f64; 3], limits: [f64; 2]) -> Self {
+        Joint {
+            kind: JointKind::Prismatic,
+            screw: lie::twist(&Vector3::zeros(), &Vector3::from(v)),
+            offset: 0.0,
+            limits,
+        }
+    }
+
+    /// Angular part `w`.
+    pub fn w(&self) -> Vector3<f64> {
+        lie::angular(&self.screw)
+    }
+
+    /// Linear part `v`.
+    pub fn v(&self) -> Vector3<f64> {
+        lie::linear(&self.screw)
+    }
+
+    /// Re-imposes the kind's constraint exactly: revolute `v <- v - (w.v / w.w) w`, prismatic
+    /// `w <- 0`. Called after every solver step (paper eq. 3.21, linearised).
+    pub fn project(&mut self) {
+        match self.kind {
+            JointKind::Revolute => {
+                let w = self.w();
+                let ww = w.norm_squared();
+                if ww > 0.0 {
+                    let v = self.v() - w * (w.dot(&self.v()) / ww);
+                    self.screw = lie::twist(&w, &v);
+                }
+            }
+            JointKind::Prismatic => {
+                let v = self.v();
+                self.screw = lie::twist(&Vector3::zeros(), &v);
+            }
+            JointKind::Helical => {}
+        }
+    }
+
+    /// Checks the kind's constraint; returns a description of the violation.
+    pub fn check(&self) -> Result<(), String> {
+        if !self.screw.iter().all(|x| x.is_finite()) {
+            return Err("screw has a non-finite component".into());
+        }
+        if !self.offset.is_finite() {
+            return Err("offset is not finite".into());
+        }
+        let [lo, hi] = self.limits;
+        if !(lo.is_finite() && hi.is_finite() && lo < hi) {
+            return Err(format!(
+                "limits [{lo}, {hi}] are not a finite interval lo < hi"
+            ));
+        }
+        let (w, v) = (self.w(), self.v());
+        match self.kind {
+            JointKind::Revolute => {
+                if w.norm() < 1e-9 {
+                    return Err("revolute joint has w = 0 (no rotation axis)".into());
+                }
+                let dot = w.dot(&v);
+                if dot.abs() > REVOLUTE_TOLERANCE * w.norm() * v.norm().max(1.0) {
+                    return Err(format!(
+                        "revolute joint violates w . v = 0 (w . v = {dot:e}); use kind \"helical\" for a screw with pitch"
+                    ));
+                }
+            }
+            JointKind::Prismatic => {
+                if w.norm() != 0.0 {
+                    return Err(format!(
+                        "prismatic joint must have w = 0, got |w| = {:e}",
+                        w.norm()
+                    ));
+                }
+                if v.norm() < 1e-12 {
+                    return Err("prismatic joint has v = 0 (no direction of motion)".into());
+                }
+            }
+            JointKind::Helical => {
+                if w.norm() < 1e-9 {
+                    return Err("helical joint has w = 0; use kind \"prismatic\"".into());
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Errors that make a model unusable.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum ModelError {
+    /// Zero joints or more than [`MAX_JOINTS`].
+    #[error("model has {0} joints; between 1 and {MAX_JOINTS} are supported")]
+    JointCount(usize),
+    /// A joint's screw breaks its kind's constraint.
+    #[error("joints[{index}]: {message}")]
+    Joint {
+        /// Index of the joint.
+        index: usize,
+        /// What is wrong.
+        message: String,
+    },
+    /// The home pose is not a rigid transform.
+    #[error("home: {0}")]
+    Home(String),
+}
+
+/// A robot's POE model: joints and the tool pose at zero, `M = base_from_tool(0)`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PoeModel {
+    /// Human-readable robot or model name.
+    pub name: String,
+    /// The length unit of every translation (`"mm"` by convention).
+    pub length_unit: String,
+    /// The joints, base to tip.
+    pub joints: Vec<Joint>,
+    /// `M`: the tool pose at zero joint values.
+    pub home: Se3,
+}
+
+impl PoeModel {
+    /// Builds and validates a model.
+    pub fn new(
+        name: impl Into<String>,
+        length_unit: impl Into<String>,
+        joints: Vec<Joint>,
+        home: Se3,
+    ) -> Result<Self, ModelError> {
+        let m = PoeModel {
+            name: name.into(),
+            length_unit: length_unit.into(),
+            joints,
+            home,
+        };
+        m.validate()?;
+        Ok(m)
+    }
+
+    /// Number of joints.
+    pub fn dof(&self) -> usize {
+        self.joints.len()
+    }
+
+    /// Checks joint count, every joint's constraint, and that `M` is rigid.
+    pub fn validate(&self) -> Result<(), ModelError> {
+        if self.joints.is_empty() || self.joints.len() > MAX_JOINTS {
+            return Err(ModelError::JointCount(self.joints.len()));
+        }
+        for (index, j) in self.joints.iter().enumerate() {
+            j.check()
+                .map_err(|message| ModelError::Joint { index, message })?;
+        }
+        if !(self.home.rot.iter().chain(self.home.trans.iter())).all(|x| x.is_finite()) {
+            return Err(ModelError::Home("non-finite entry".into()));
+        }
+        let e = Se3::orthonormality_error(&self.home.rot);
+        if e > 1e-6 || self.home.rot.determinant() < 0.0 {
+            return Err(ModelError::Home(format!(
+                "rotation is not orthonormal with det +1 (|R^T R - I| = {e:e})"
+            )));
+        }
+        Ok(())
+    }
+
+    /// Projects every joint onto its constraint (see [`Joint::project`]).
+    pub fn project(&mut self) {
+        for j in &mut self.joints {
+            j.project();
+        }
+    }
+
+    /// Forward kinematics `base_from_tool(q) = e^[A1](q1+o1) ... e^[An](qn+on) M`.
+    ///
+    /// # Panics
+    /// If `q` is shorter than the number of joints.
+    pub fn forward(&self, q: &[f64]) -> Se3 {
+        assert!(q.len() >= self.joints.len(), "q has too few joint values");
+        let mut tf = Se3::IDENTITY;
+        for (j, &x) in self.joints.iter().zip(q) {
+            tf = tf.compose(&lie::se3_exp(&(j.screw * (x + j.offset))));
+        }
+        tf.compose(&self.home)
+    }
+
+    /// `Gamma = log(M)`, the paper's exponential coordinates of the home pose.
+    pub fn home_twist(&self) -> Twist {
+        lie::se3_log(&self.home)
+    }
+
+    /// The paper's zero-pose distance (eq. 4.2) between this model and another.
+    pub fn zero_pose_distance(&self, other: &PoeModel) -> f64 {
+        let zeros = [0.0; MAX_JOINTS];
+        lie::pose_distance(&other.forward(&zeros), &self.forward(&zeros))
+    }
+
+    /// The largest tool-position difference between two models over the given configurations.
+    pub fn max_position_difference<'a>(
+        &self,
+        other: &PoeModel,
+        configurations: impl IntoIterator<Item = &'a [f64]>,
+    ) -> f64 {
+        configurations
+            .into_iter()
+            .map(|q| (self.forward(q).trans - other.forward(q).trans).norm())
+            .fold(0.0, f64::max)
+    }
+
+    /// `true` when every number in the model is finite.
+    pub fn is_finite(&self) -> bool {
+        self.joints
+            .iter()
+            .all(|j| j.screw.iter().all(|x| x.is_finite()) && j.offset.is_finite())
+            && self.home.rot.iter().all(|x| x.is_finite())
+            && self.home.trans.iter().all(|x| x.is_finite())
+    }
+}
