@@ -1,0 +1,335 @@
+//! The simulated-measurement generator: a truth model, random configurations within the joint
+//! limits, and a noise model, all driven by one seedable RNG.
+//!
+//! The RNG is ChaCha8 (`rand_chacha`), whose stream is specified independently of platform and
+//! word size, and every draw happens in a fixed order (per sample: the n joint values, then three
+//! position and three rotation noise components), so a seed names one data set everywhere.
+
+use poe_calib_proto::lie::{self, Se3};
+use poe_calib_proto::{MeasurementSet, PoeModel, Sample, Sigma, Target};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+use std::fmt;
+use std::str::FromStr;
+
+/// How measurements are corrupted.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Noise {
+    /// Exact measurements.
+    None,
+    /// The paper's noise: uniform in `[-pos, pos]` on each position component and uniform in
+    /// `[-rot, rot]` added to each component of `log R` (defaults 1 and 0.01).
+    Paper {
+        /// Half-width of the position noise (length unit).
+        pos: f64,
+        /// Half-width of the noise on each component of `log R` (rad).
+        rot: f64,
+    },
+    /// Zero-mean Gaussian noise: `p + N(0, pos^2 I)`, `R exp([N(0, rot^2 I)])` (tool frame).
+    Gauss {
+        /// Standard deviation of each position component (length unit).
+        pos: f64,
+        /// Standard deviation of each rotation-vector component (rad).
+        rot: f64,
+    },
+}
+
+impl Noise {
+    /// The standard deviation of each position and rotation component this noise produces.
+    pub fn sigma(&self) -> Option<Sigma> {
+        match *self {
+            Noise::None => None,
+            Noise::Paper { pos, rot } => Some(Sigma {
+                position: pos / 3f64.sqrt(),
+                rotation: rot / 3f64.sqrt(),
+            }),
+            Noise::Gauss { pos, rot } => Some(Sigma {
+                position: pos,
+                rotation: rot,
+            }),
+        }
+    }
+}
+
+impl fmt::Display for Noise {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Noise::None => write!(f, "none"),
+            Noise::Paper { pos, rot } if *pos == 1.0 && *rot == 0.01 => write!(f, "paper"),
+            Noise::Paper { pos, rot } => write!(f, "paper:{pos},{rot}"),
+            Noise::Gauss { pos, rot } => write!(f, "gauss:{pos},{rot}"),
+        }
+    }
+}
+
+/// A `--noise` value that could not be parsed.
+#[derive(Debug, thiserror::Error)]
+#[error("invalid noise {0:?}: expected none, paper, paper:POS,ROT or gauss:POS,ROT with finite values >= 0")]
+pub struct NoiseParseError(String);
+
+impl FromStr for Noise {
+    type Err = NoiseParseError;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        let err = || NoiseParseError(s.to_string());
+        let pair = |rest: &str| -> Result<(f64, f64), NoiseParseError> {
+            let (a, b) = rest.split_once(',').ok_or_else(err)?;
+            let a: f64 = a.trim().parse().map_err(|_| err())?;
+            let b: f64 = b.trim().parse().map_err(|_| err())?;
+            if a.is_finite() && b.is_finite() && a >= 0.0 && b >= 0.0 {
+                Ok((a, b))
+            } else {
+                Err(err())
+            }
+        };
+        match s {
+            "none" => Ok(Noise::None),
+            "paper" => Ok(Noise::Paper {
+                pos: 1.0,
+                rot: 0.01,
+            }),
+            _ => {
+                if let Some(rest) = s.strip_prefix("paper:") {
+                    let (pos, rot) = pair(rest)?;
+                    Ok(Noise::Paper { pos, rot })
+                } else if let Some(rest) = s.strip_prefix("gauss:") {
+                    let (pos, rot) = pair(rest)?;
+                    Ok(Noise::Gauss { pos, rot })
+                } else {
+                    Err(err())
+                }
+            }
+        }
+    }
+}
+
+/// What to simulate.
+#[derive(Clone, Debug)]
+pub struct SimConfig {
+    /// Number of samples.
+    pub poses: usize,
+    /// Noise model.
+    pub noise: Noise,
+    /// RNG seed.
+    pub seed: u64,
+    /// Measure only the tool position (laser tracker) instead of the full pose.
+    pub position_only: bool,
+    /// Record the noise model's standard deviations as the set's sigma.
+    pub record_sigma: bool,
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        SimConfig {
+            poses: 20,
+            noise: Noise::Paper {
+                pos: 1.0,
+                rot: 0.01,
+            },
+            seed: 1,
+            position_only: false,
+            record_sigma: false,
+        }
+    }
+}
+
+/// A deterministic measurement generator for one truth model.
+pub struct Simulator<'a> {
+    truth: &'a PoeModel,
+    rng: ChaCha8Rng,
+    noise: Noise,
+    position_only: bool,
+}
+
+impl<'a> Simulator<'a> {
+    /// A generator seeded with `seed`.
+    pub fn new(truth: &'a PoeModel, noise: Noise, seed: u64, position_only: bool) -> Self {
+        Simulator {
+            truth,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            noise,
+            position_only,
+        }
+    }
+
+    /// Draws one joint configuration uniformly within the limits.
+    pub fn configuration(&mut self, q: &mut [f64]) {
+        for (x, j) in q.iter_mut().zip(&self.truth.joints) {
+            let [lo, hi] = j.limits;
+            *x = self.rng.random_range(lo..=hi);
+        }
+    }
+
+    /// The (noisy) measurement of the truth model at `q`.
+    pub fn measure(&mut self, q: &[f64]) -> Target {
+        let exact = self.truth.forward(q);
+        let mut draw = |kind: Noise| -> [f64; 6] {
+            std::array::from_fn(|_| match kind {
+                Noise::None => 0.0,
+                Noise::Paper { .. } => self.rng.random_range(-1.0..=1.0),
+                Noise::Gauss { .. } => StandardNormal.sample(&mut self.rng),
+            })
+        };
+        let n = draw(self.noise);
+        let (pos, rot) = match self.noise {
+            Noise::None => (0.0, 0.0),
+            Noise::Paper { pos, rot } | Noise::Gauss { pos, rot } => (pos, rot),
+        };
+        let dp = nalgebra::Vector3::new(n[0], n[1], n[2]) * pos;
+        let dr = nalgebra::Vector3::new(n[3], n[4], n[5]) * rot;
+        let trans = exact.trans + dp;
+        if self.position_only {
+            return Target::Position(trans);
+        }
+        let rot_m = match self.noise {
+            Noise::None => exact.rot,
+            // The paper adds the noise to the components of log R.
+            Noise::Paper { .. } => lie::so3_exp(&(lie::so3_log(&exact.rot) + dr)),
+            Noise::Gauss { .. } => exact.rot * lie::so3_exp(&dr),
+        };
+        Target::Pose(Se3::new(rot_m, trans))
+    }
+
+    /// Draws one sample.
+    pub fn sample(&mut self) -> Sample {
+        let n = self.truth.dof();
+        let mut q = [0.0; poe_calib_proto::MAX_JOINTS];
+        self.configuration(&mut q[..n]);
+        let target = self.measure(&q[..n]);
+        Sample::new(&q[..n], target, None)
+    }
+}
+
+/// Simulates a whole measurement set.
+pub fn simulate(truth: &PoeModel, cfg: &SimConfig) -> MeasurementSet {
+    let mut sim = Simulator::new(truth, cfg.noise, cfg.seed, cfg.position_only);
+    let samples = (0..cfg.poses).map(|_| sim.sample()).collect();
+    MeasurementSet {
+        robot: truth.name.clone(),
+        n_joints: truth.dof(),
+        sigma: if cfg.record_sigma {
+            cfg.noise.sigma()
+        } else {
+            None
+        },
+        samples,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use poe_calib_proto::builtin;
+
+    #[test]
+    fn noise_parses_and_prints() {
+        for s in ["none", "paper", "paper:2,0.1", "gauss:0.05,0.001"] {
+            assert_eq!(s.parse::<Noise>().unwrap().to_string(), s);
+        }
+        for s in [
+            "",
+            "gauss",
+            "gauss:1",
+            "gauss:-1,2",
+            "gauss:nan,1",
+            "uniform:1,2",
+        ] {
+            assert!(s.parse::<Noise>().is_err(), "{s}");
+        }
+    }
+
+    #[test]
+    fn same_seed_same_data_other_seed_other_data() {
+        let m = builtin::puma560_actual();
+        let cfg = SimConfig::default();
+        let a = simulate(&m, &cfg);
+        assert_eq!(a, simulate(&m, &cfg));
+        let b = simulate(&m, &SimConfig { seed: 2, ..cfg });
+        assert_ne!(a, b);
+    }
+
+    #[test]
+    fn the_stream_is_pinned() {
+        // Guards determinism across platforms and dependency upgrades: the first joint value of
+        // seed 1 is fixed forever (a change here changes every published data set).
+        let m = builtin::puma560_actual();
+        let s = simulate(
+            &m,
+            &SimConfig {
+                poses: 1,
+                noise: Noise::None,
+                ..Default::default()
+            },
+        );
+        let q0 = s.samples[0].q[0];
+        assert!(q0.abs() <= std::f64::consts::PI);
+        assert_eq!(format!("{q0:.12}"), format!("{:.12}", PINNED_Q0));
+    }
+    const PINNED_Q0: f64 = -0.612700645300;
+
+    #[test]
+    fn noise_free_samples_are_exact_and_within_limits() {
+        let m = builtin::scara_actual();
+        let s = simulate(
+            &m,
+            &SimConfig {
+                poses: 200,
+                noise: Noise::None,
+                ..Default::default()
+            },
+        );
+        for smp in &s.samples {
+            for (x, j) in smp.q.iter().zip(&m.joints) {
+                assert!(*x >= j.limits[0] && *x <= j.limits[1]);
+            }
+            let Target::Pose(p) = smp.target else {
+                panic!()
+            };
+            assert_eq!(p, m.forward(&smp.q));
+        }
+    }
+
+    #[test]
+    fn paper_noise_is_bounded_and_has_the_right_spread() {
+        let m = builtin::puma560_actual();
+        let s = simulate(
+            &m,
+            &SimConfig {
+                poses: 4000,
+                ..Default::default()
+            },
+        );
+        let mut sum2 = 0.0;
+        for smp in &s.samples {
+            let Target::Pose(p) = smp.target else {
+                panic!()
+            };
+            let d = p.trans - m.forward(&smp.q).trans;
+            assert!(d.amax() <= 1.0);
+            sum2 += d.norm_squared();
+        }
+        let std = (sum2 / (3.0 * s.samples.len() as f64)).sqrt();
+        assert!((std - 1.0 / 3f64.sqrt()).abs() < 0.02, "std {std}");
+    }
+
+    #[test]
+    fn gauss_noise_has_the_requested_std_and_position_only_has_no_rotation() {
+        let m = builtin::elbow3r_actual();
+        let cfg = SimConfig {
+            poses: 4000,
+            noise: Noise::Gauss { pos: 0.2, rot: 0.0 },
+            position_only: true,
+            ..Default::default()
+        };
+        let s = simulate(&m, &cfg);
+        let mut sum2 = 0.0;
+        for smp in &s.samples {
+            let Target::Position(p) = smp.target else {
+                panic!("position only")
+            };
+            sum2 += (p - m.forward(&smp.q).trans).norm_squared();
+        }
+        let std = (sum2 / (3.0 * 4000.0)).sqrt();
+        assert!((std - 0.2).abs() < 0.01, "std {std}");
+    }
+}
