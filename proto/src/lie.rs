@@ -385,6 +385,25 @@ pub fn se3_left_jacobian_inv(xi: &Twist) -> Matrix6<f64> {
     out
 }
 
+/// `se3_exp(xi)` and `se3_left_jacobian(xi)` together, sharing the coefficient evaluation (the
+/// identification Jacobian needs both at every joint of every sample).
+pub fn se3_exp_with_left_jacobian(xi: &Twist) -> (Se3, Matrix6<f64>) {
+    let w = angular(xi);
+    let v = linear(xi);
+    let t = w.norm();
+    let (a, b, c) = so3_coefficients(t);
+    let k = hat(&w);
+    let k2 = k * k;
+    let rot = Matrix3::identity() + k * a + k2 * b;
+    let j = Matrix3::identity() + k * b + k2 * c;
+    let q = se3_q_block(&w, &v);
+    let mut out = Matrix6::zeros();
+    out.fixed_view_mut::<3, 3>(0, 0).copy_from(&j);
+    out.fixed_view_mut::<3, 3>(3, 3).copy_from(&j);
+    out.fixed_view_mut::<3, 3>(3, 0).copy_from(&q);
+    (Se3 { rot, trans: j * v }, out)
+}
+
 /// The SE(3) right Jacobian, `J_r(xi) = J_l(-xi)`.
 pub fn se3_right_jacobian_inv(xi: &Twist) -> Matrix6<f64> {
     se3_left_jacobian_inv(&(-xi))
@@ -554,6 +573,19 @@ mod tests {
             let col = jl.column(k);
             let rel = (fd - col).norm() / col.norm().max(1.0);
             assert!(rel < 1e-8, "column {k}: rel {rel:e}");
+        }
+    }
+
+    #[test]
+    fn fused_exp_and_jacobian_agree_with_separate_ones() {
+        for t in [0.0, 1e-8, 0.1, 0.3, 2.0, 3.1] {
+            let xi = twist(
+                &(Vector3::new(0.2, -0.5, 0.9).normalize() * t),
+                &Vector3::new(3.0, 1.0, -2.0),
+            );
+            let (e, j) = se3_exp_with_left_jacobian(&xi);
+            assert_eq!(e, se3_exp(&xi));
+            assert_eq!(j, se3_left_jacobian(&xi));
         }
     }
 

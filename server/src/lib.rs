@@ -1,1 +1,4 @@
-//! placeholder
+//! poe-calib's server side: the calibration engine, usable as a library without the daemon.
+#![warn(missing_docs)]
+
+pub mod engine;

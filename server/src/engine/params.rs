@@ -1,0 +1,256 @@
+//! The parameter layout of a calibration: which physical parameters exist, which are estimated,
+//! and the reduced (constraint-free) coordinates the solver actually moves.
+//!
+//! Physical parameters are those of paper eq. 3.8: per joint the screw `(w, v)` (6), the home
+//! pose's exponential coordinates `Gamma = log M` (6), and optionally one offset per joint.
+//! The solver works in reduced coordinates: a revolute screw moves in the 5-dimensional null space
+//! of its linearised constraint `v . dw + w . dv = 0` (paper eq. 3.21-3.22, per joint), a
+//! prismatic screw only in `v` (3), a helical screw and `Gamma` freely (6), an offset freely (1).
+//! After each step the revolute constraint is re-imposed exactly by projection.
+
+use nalgebra::Matrix6;
+use poe_calib_proto::lie::{self, Twist};
+use poe_calib_proto::{JointKind, PoeModel};
+
+/// A block of reduced coordinates and the physical parameters it moves.
+#[derive(Clone, Debug)]
+pub(crate) enum Block {
+    /// Joint `joint`'s screw: 6 physical parameters moved by `dim` reduced coordinates through
+    /// the orthonormal basis `basis` (its first `dim` columns).
+    Screw {
+        joint: usize,
+        dim: usize,
+        basis: Matrix6<f64>,
+    },
+    /// `Gamma = log M`: 6 physical, 6 reduced.
+    Home,
+    /// Joint `joint`'s offset: 1 physical, 1 reduced.
+    Offset { joint: usize },
+}
+
+impl Block {
+    pub(crate) fn dim(&self) -> usize {
+        match self {
+            Block::Screw { dim, .. } => *dim,
+            Block::Home => 6,
+            Block::Offset { .. } => 1,
+        }
+    }
+}
+
+/// Orthonormal basis of the complement of `c` in R^6 (columns 1..6 of the Householder reflector
+/// that maps `c` onto the first axis). `c` must be non-zero.
+fn complement_basis(c: &Twist) -> Matrix6<f64> {
+    let n = c.norm();
+    let mut u = *c / n;
+    // Reflect u onto -sign(u0) e0 for stability.
+    let s = if u[0] >= 0.0 { 1.0 } else { -1.0 };
+    u[0] += s;
+    let h = Matrix6::identity() - u * u.transpose() * (2.0 / u.norm_squared());
+    // Column 0 of h is parallel to c; move it to the end so columns 0..5 span c's complement.
+    let mut out = Matrix6::zeros();
+    for k in 0..5 {
+        out.set_column(k, &h.column(k + 1));
+    }
+    out.set_column(5, &h.column(0));
+    out
+}
+
+/// The layout for one model and one choice of estimated parameters.
+#[derive(Clone, Debug)]
+pub(crate) struct Layout {
+    pub blocks: Vec<Block>,
+    /// Offset of each block's first reduced coordinate.
+    pub starts: Vec<usize>,
+    /// Total reduced dimension.
+    pub dim: usize,
+    /// Number of physical parameters (`6n + 6`, plus `n` with offsets).
+    pub physical: usize,
+    /// Number of scalar constraints (one per revolute joint, three per prismatic).
+    pub constraints: usize,
+}
+
+impl Layout {
+    /// Builds the layout at the current model (revolute bases depend on the current screw).
+    pub fn new(model: &PoeModel, offsets: bool) -> Self {
+        let mut blocks = Vec::with_capacity(2 * model.dof() + 1);
+        let mut constraints = 0;
+        for (joint, j) in model.joints.iter().enumerate() {
+            let (dim, basis) = match j.kind {
+                JointKind::Revolute => {
+                    constraints += 1;
+                    // Gradient of w . v with respect to (w, v) is (v, w).
+                    let c = lie::twist(&j.v(), &j.w());
+                    (5, complement_basis(&c))
+                }
+                JointKind::Prismatic => {
+                    constraints += 3;
+                    let mut b = Matrix6::zeros();
+                    for k in 0..3 {
+                        b[(3 + k, k)] = 1.0;
+                    }
+                    (3, b)
+                }
+                JointKind::Helical => (6, Matrix6::identity()),
+            };
+            blocks.push(Block::Screw { joint, dim, basis });
+        }
+        blocks.push(Block::Home);
+        if offsets {
+            for joint in 0..model.dof() {
+                blocks.push(Block::Offset { joint });
+            }
+        }
+        let mut starts = Vec::with_capacity(blocks.len());
+        let mut dim = 0;
+        for b in &blocks {
+            starts.push(dim);
+            dim += b.dim();
+        }
+        let physical = 6 * model.dof() + 6 + if offsets { model.dof() } else { 0 };
+        Layout {
+            blocks,
+            starts,
+            dim,
+            physical,
+            constraints,
+        }
+    }
+
+    /// Refreshes the revolute null-space bases at the current model.
+    pub fn refresh(&mut self, model: &PoeModel) {
+        for b in &mut self.blocks {
+            if let Block::Screw { joint, basis, .. } = b {
+                let j = &model.joints[*joint];
+                if j.kind == JointKind::Revolute {
+                    *basis = complement_basis(&lie::twist(&j.v(), &j.w()));
+                }
+            }
+        }
+    }
+
+    /// Applies a reduced step to a model: screws move through their bases and are re-projected,
+    /// `Gamma` is updated additively and re-canonicalised, offsets are added.
+    pub fn apply(&self, model: &mut PoeModel, step: &[f64]) {
+        for (b, &s) in self.blocks.iter().zip(&self.starts) {
+            match b {
+                Block::Screw { joint, dim, basis } => {
+                    let mut d = Twist::zeros();
+                    for k in 0..*dim {
+                        d += basis.column(k) * step[s + k];
+                    }
+                    let j = &mut model.joints[*joint];
+                    j.screw += d;
+                    j.project();
+                }
+                Block::Home => {
+                    let mut g = model.home_twist();
+                    for k in 0..6 {
+                        g[k] += step[s + k];
+                    }
+                    model.home = lie::se3_exp(&g);
+                }
+                Block::Offset { joint } => model.joints[*joint].offset += step[s],
+            }
+        }
+    }
+
+    /// The physical parameter vector of a model, in layout order (screws, Gamma, offsets).
+    pub fn physical_values(&self, model: &PoeModel) -> Vec<f64> {
+        let mut out = Vec::with_capacity(self.physical);
+        for j in &model.joints {
+            out.extend(j.screw.iter());
+        }
+        out.extend(model.home_twist().iter());
+        if self.physical > 6 * model.dof() + 6 {
+            out.extend(model.joints.iter().map(|j| j.offset));
+        }
+        out
+    }
+
+    /// Names of the physical parameters, in [`Self::physical_values`] order.
+    pub fn physical_names(&self, model: &PoeModel) -> Vec<String> {
+        let mut out = Vec::with_capacity(self.physical);
+        let comp = ["w.x", "w.y", "w.z", "v.x", "v.y", "v.z"];
+        for i in 0..model.dof() {
+            out.extend(comp.iter().map(|c| format!("joint{}.{c}", i + 1)));
+        }
+        out.extend(comp.iter().map(|c| format!("home.{c}")));
+        if self.physical > 6 * model.dof() + 6 {
+            out.extend((0..model.dof()).map(|i| format!("joint{}.offset", i + 1)));
+        }
+        out
+    }
+
+    /// The linear map from reduced to physical coordinates, as a dense `physical x dim` matrix
+    /// (row-major `Vec`), used for covariance propagation.
+    pub fn reduced_to_physical(&self, n_joints: usize) -> nalgebra::DMatrix<f64> {
+        let mut t = nalgebra::DMatrix::zeros(self.physical, self.dim);
+        for (b, &s) in self.blocks.iter().zip(&self.starts) {
+            match b {
+                Block::Screw { joint, dim, basis } => {
+                    for k in 0..*dim {
+                        for r in 0..6 {
+                            t[(6 * joint + r, s + k)] = basis[(r, k)];
+                        }
+                    }
+                }
+                Block::Home => {
+                    for r in 0..6 {
+                        t[(6 * n_joints + r, s + r)] = 1.0;
+                    }
+                }
+                Block::Offset { joint } => t[(6 * n_joints + 6 + joint, s)] = 1.0,
+            }
+        }
+        t
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use poe_calib_proto::builtin;
+
+    #[test]
+    fn complement_basis_is_orthonormal_and_orthogonal_to_c() {
+        for c in [
+            Twist::new(1.0, 0.0, 0.0, 0.0, 0.0, 0.0),
+            Twist::new(-3.0, 0.5, 2.0, 100.0, -4.0, 0.1),
+            Twist::new(0.0, 0.0, 0.0, 0.0, 0.0, -1.0),
+        ] {
+            let b = complement_basis(&c);
+            let first5 = b.fixed_columns::<5>(0);
+            let gram = first5.transpose() * first5;
+            assert!((gram - nalgebra::Matrix5::identity()).amax() < 1e-14);
+            assert!((first5.transpose() * c).amax() < 1e-12 * c.norm());
+        }
+    }
+
+    #[test]
+    fn puma_layout_counts() {
+        let m = builtin::puma560_nominal();
+        let l = Layout::new(&m, false);
+        assert_eq!((l.physical, l.constraints, l.dim), (42, 6, 36));
+        let l = Layout::new(&m, true);
+        assert_eq!((l.physical, l.dim), (48, 42));
+        let s = Layout::new(&builtin::scara_nominal(), false);
+        // 3 revolute x 5 + prismatic 3 + home 6
+        assert_eq!((s.physical, s.constraints, s.dim), (30, 6, 24));
+    }
+
+    #[test]
+    fn steps_keep_revolute_constraints() {
+        let mut m = builtin::puma560_actual();
+        let l = Layout::new(&m, true);
+        let step: Vec<f64> = (0..l.dim)
+            .map(|k| 0.01 * ((k as f64) * 0.7).sin())
+            .collect();
+        l.apply(&mut m, &step);
+        for j in &m.joints {
+            assert!(j.w().dot(&j.v()).abs() < 1e-12);
+        }
+        assert!(m.validate().is_ok());
+        assert_eq!(l.physical_values(&m).len(), l.physical_names(&m).len());
+    }
+}
