@@ -1,0 +1,208 @@
+//! The report every solve produces: convergence, fit before and after, identifiability, the
+//! uncertainty of each parameter, variance factors, outliers and held-out validation.
+//! It serialises to JSON as the `--json` output and the daemon's result payload.
+
+use serde::{Deserialize, Serialize};
+
+/// Which algorithm ran.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Method {
+    /// Levenberg-Marquardt with Nielsen's damping update (the default).
+    Lm,
+    /// Undamped Gauss-Newton, the paper's iteration (eq. 3.18-3.19).
+    Gn,
+}
+
+/// Why the iteration stopped.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Termination {
+    /// A convergence criterion held (see [`SolveReport::criterion`]) and every parameter
+    /// direction was identifiable.
+    Converged,
+    /// The iteration limit was reached first.
+    MaxIterations,
+    /// The cost became non-finite or grew without bound; the best model seen is returned.
+    Diverged,
+    /// Some parameter directions cannot be identified from these samples (see
+    /// [`SolveReport::unidentifiable`]); they were held at their initial values.
+    RankDeficient,
+}
+
+/// One iteration of the solver.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct IterationRecord {
+    /// 1-based iteration number (each linear solve counts).
+    pub iteration: usize,
+    /// Weighted cost `sum (r / sigma)^2` at the trial point.
+    pub cost: f64,
+    /// Whether the step was taken.
+    pub accepted: bool,
+    /// LM damping used for this step (0 for Gauss-Newton).
+    pub lambda: f64,
+    /// Norm of the step in scaled coordinates (change of the predicted residual, in sigmas).
+    pub step: f64,
+    /// Numerical rank of the scaled Jacobian at the linearisation point.
+    pub rank: usize,
+}
+
+/// Position and rotation errors over a set of samples (physical units, unweighted).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct ErrorStats {
+    /// Samples counted.
+    pub samples: usize,
+    /// RMS of the tool position error `|p_meas - p_model|` (length unit).
+    pub position_rms: f64,
+    /// Largest tool position error (length unit).
+    pub position_max: f64,
+    /// Mean tool position error (length unit), ISO 9283 style accuracy.
+    pub position_mean: f64,
+    /// RMS of the rotation error `|log(R_model^T R_meas)|` over full-pose samples (rad).
+    pub rotation_rms: f64,
+    /// Largest rotation error (rad).
+    pub rotation_max: f64,
+}
+
+/// The weights the solve used.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct WeightsUsed {
+    /// Position sigma of samples without their own (length unit).
+    pub sigma_position: f64,
+    /// Rotation sigma of samples without their own (rad).
+    pub sigma_rotation: f64,
+    /// `"default"` (none given: 1 length unit, 0.01 rad), `"given"`, or `"mixed"`.
+    pub source: String,
+}
+
+/// Sizes of the estimation problem.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ProblemSize {
+    /// Samples used.
+    pub samples: usize,
+    /// Full-pose samples (6 rows each).
+    pub pose_samples: usize,
+    /// Position-only samples (3 rows each).
+    pub position_samples: usize,
+    /// Residual rows.
+    pub rows: usize,
+    /// Physical parameters (paper eq. 3.8: 6 per screw, 6 for `M`, plus offsets).
+    pub parameters: usize,
+    /// Scalar constraints (1 per revolute joint, 3 per prismatic).
+    pub constraints: usize,
+    /// Free directions: `parameters - constraints`.
+    pub free: usize,
+    /// Numerical rank of the scaled Jacobian at the solution (out of `parameters`; at most `free`).
+    pub rank: usize,
+}
+
+/// Identifiability diagnostics at the solution.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Identifiability {
+    /// Relative threshold: a direction is identifiable when its scaled singular value exceeds
+    /// this fraction of the largest.
+    pub rank_threshold: f64,
+    /// Singular values of the noise-weighted, column-scaled Jacobian, descending.
+    pub singular_values: Vec<f64>,
+    /// `sigma_max / sigma_min` over the identifiable directions (column-scaled).
+    pub condition_number: f64,
+    /// The same for the noise-weighted Jacobian without column scaling (physical units).
+    pub condition_number_unscaled: f64,
+    /// Borm and Menq's observability index `O1 = (sigma_1 ... sigma_r)^(1/r) / sqrt(m)` of the
+    /// noise-weighted, unscaled Jacobian: larger means better-conditioned, more informative poses.
+    pub observability_index: f64,
+}
+
+/// One physical parameter's estimate.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ParameterEstimate {
+    /// `joint3.v.x`, `home.w.z` (a component of `Gamma = log M`), `joint2.offset`, ...
+    pub name: String,
+    /// Initial value.
+    pub initial: f64,
+    /// Estimated value.
+    pub value: f64,
+    /// Standard deviation from the covariance of the constrained problem; `null` when the
+    /// parameter moves along an unidentifiable direction.
+    pub std: Option<f64>,
+}
+
+/// Variance factors per row group, estimated from the residuals
+/// (`s^2 = r_g^T r_g / redundancy_g`, the redundancy computed from the hat matrix).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct VarianceFactors {
+    /// Factor of the position rows (1 when the position sigma is right); `null` without redundancy.
+    pub position: Option<f64>,
+    /// Factor of the rotation rows; `null` without rotation rows or redundancy.
+    pub rotation: Option<f64>,
+    /// Whether the covariance was scaled by these factors (it is when no sigma was given).
+    pub applied: bool,
+}
+
+/// A sample whose residual exceeds the outlier threshold.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Outlier {
+    /// Index of the sample in its set.
+    pub sample: usize,
+    /// Position error over its sigma.
+    pub position_sigmas: f64,
+    /// Rotation error over its sigma (0 for position-only samples).
+    pub rotation_sigmas: f64,
+}
+
+/// Held-out validation: nominal (initial) against calibrated model on samples not used to fit.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Validation {
+    /// Errors of the initial model.
+    pub initial: ErrorStats,
+    /// Errors of the calibrated model.
+    pub calibrated: ErrorStats,
+}
+
+/// The full report of one solve.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SolveReport {
+    /// Algorithm.
+    pub method: Method,
+    /// Residual of full-pose samples.
+    pub residual: super::ResidualKind,
+    /// Why it stopped.
+    pub termination: Termination,
+    /// The convergence criterion that held, if any (`step`, `cost`, `gradient`, `exact_fit`,
+    /// `no_further_reduction`).
+    pub criterion: Option<String>,
+    /// A sentence for people.
+    pub message: String,
+    /// Linear solves performed.
+    pub iterations: usize,
+    /// Cost at the start.
+    pub initial_cost: f64,
+    /// Cost at the solution.
+    pub final_cost: f64,
+    /// Every iteration.
+    pub history: Vec<IterationRecord>,
+    /// Problem size and rank.
+    pub problem: ProblemSize,
+    /// Weights used.
+    pub weights: WeightsUsed,
+    /// Fit of the initial model to the samples.
+    pub before: ErrorStats,
+    /// Fit of the calibrated model to the samples.
+    pub after: ErrorStats,
+    /// Rank, singular values, conditioning, observability.
+    pub identifiability: Identifiability,
+    /// Parameter directions that could not be identified, each named by its largest components.
+    pub unidentifiable: Vec<String>,
+    /// Physical parameters with their standard deviations.
+    pub parameters: Vec<ParameterEstimate>,
+    /// Standard deviation of the tool position at zero joints (x, y, z; length unit).
+    pub tool_position_std: Option<[f64; 3]>,
+    /// Variance factors.
+    pub variance_factors: VarianceFactors,
+    /// Outlier threshold in sigmas.
+    pub outlier_threshold: f64,
+    /// Samples beyond the threshold.
+    pub outliers: Vec<Outlier>,
+    /// Held-out validation, when requested.
+    pub validation: Option<Validation>,
+}

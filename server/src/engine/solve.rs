@@ -1,0 +1,749 @@
+//! The calibration solve: constrained, column-scaled Gauss-Newton or Levenberg-Marquardt over
+//! the reduced coordinates of [`Layout`], and the diagnostics of its report.
+//!
+//! Each iteration accumulates the scaled normal equations `A = D^-1 J^T J D^-1`, `g = D^-1 J^T r`
+//! (`D` the column norms, kept at their running maximum as in MINPACK), decides the rank by
+//! diagonally pivoted Cholesky with pivots above `rank_threshold^2` (equivalent to QR with column
+//! pivoting at relative threshold `rank_threshold`), and solves `(A_SS + lambda I) s = -g_S` on
+//! the identifiable columns `S` only: unidentifiable directions are held where they are, so no
+//! singular matrix is ever inverted. Cost and step are in units of the measurement sigma.
+
+use super::jacobian::{
+    eval_sample, row_group, Accumulator, Group, ModelCache, ResidualKind, Rows, Weights, MAX_DIM,
+};
+use super::linalg::{cholesky_in_place, cholesky_solve, pivoted_cholesky};
+use super::params::Layout;
+use super::report::*;
+use nalgebra::{DMatrix, SymmetricEigen};
+use poe_calib_proto::lie;
+use poe_calib_proto::{MeasurementSet, ModelError, PoeModel, Sample, Sigma, Target};
+
+/// Options of a solve. Every tolerance is stated here and in the report.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SolveOptions {
+    /// Levenberg-Marquardt (default) or Gauss-Newton.
+    pub method: Method,
+    /// Residual of full-pose samples (tool frame by default).
+    pub residual: ResidualKind,
+    /// Sigma for samples that have none of their own and whose set has none.
+    pub sigma: Option<Sigma>,
+    /// Also estimate one zero offset per joint (redundant when every screw is free: the report
+    /// then names the offsets as unidentifiable).
+    pub estimate_offsets: bool,
+    /// Most linear solves.
+    pub max_iterations: usize,
+    /// Converged when an accepted step's scaled norm is below `step_tolerance * (1 + |r|)`.
+    pub step_tolerance: f64,
+    /// Converged when an accepted step reduces the cost by less than this fraction.
+    pub cost_tolerance: f64,
+    /// Converged when every scaled gradient component is below this fraction of `|r|`.
+    pub gradient_tolerance: f64,
+    /// Relative singular-value threshold of the rank decision.
+    pub rank_threshold: f64,
+    /// A sample is an outlier when its position or rotation error exceeds this many sigmas.
+    pub outlier_threshold: f64,
+}
+
+impl Default for SolveOptions {
+    fn default() -> Self {
+        SolveOptions {
+            method: Method::Lm,
+            residual: ResidualKind::Tool,
+            sigma: None,
+            estimate_offsets: false,
+            max_iterations: 100,
+            step_tolerance: 1e-10,
+            cost_tolerance: 1e-12,
+            gradient_tolerance: 1e-10,
+            rank_threshold: 1e-6,
+            outlier_threshold: 5.0,
+        }
+    }
+}
+
+/// Why a solve could not start.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum SolveError {
+    /// The set is empty.
+    #[error("no samples to calibrate from")]
+    NoSamples,
+    /// The samples have another joint count than the model.
+    #[error("the model has {model} joints but the samples have {data}")]
+    JointCount {
+        /// Joints of the model.
+        model: usize,
+        /// Joint values per sample.
+        data: usize,
+    },
+    /// The initial model is invalid.
+    #[error("initial model: {0}")]
+    Model(#[from] ModelError),
+    /// A sample's residual is not finite at the initial model (absurd values).
+    #[error("samples[{sample}]: the residual at the initial model overflows (non-finite); are its values in the model's length unit?")]
+    NonFinite {
+        /// Index of the first such sample.
+        sample: usize,
+    },
+}
+
+/// A calibrated model and the report of the solve that produced it.
+#[derive(Clone, Debug)]
+pub struct Calibration {
+    /// The estimated model (constraints satisfied exactly).
+    pub model: PoeModel,
+    /// Diagnostics.
+    pub report: SolveReport,
+}
+
+/// Calibrates `initial` against `data`.
+pub fn calibrate(
+    initial: &PoeModel,
+    data: &MeasurementSet,
+    opts: &SolveOptions,
+) -> Result<Calibration, SolveError> {
+    calibrate_with_progress(initial, data, opts, &mut |_| {})
+}
+
+fn resolve_weights(
+    data: &MeasurementSet,
+    opts: &SolveOptions,
+) -> (Vec<Weights>, WeightsUsed, bool) {
+    let fallback = data.sigma.or(opts.sigma);
+    let set_sigma = fallback.unwrap_or_default();
+    let mut given = 0;
+    let weights = data
+        .samples
+        .iter()
+        .map(|s| {
+            let sg = s.sigma.or(fallback);
+            if sg.is_some() {
+                given += 1;
+            }
+            let sg = sg.unwrap_or_default();
+            Weights {
+                rot: 1.0 / sg.rotation,
+                pos: 1.0 / sg.position,
+            }
+        })
+        .collect();
+    let source = if given == 0 {
+        "default"
+    } else if given == data.samples.len() {
+        "given"
+    } else {
+        "mixed"
+    };
+    let used = WeightsUsed {
+        sigma_position: set_sigma.position,
+        sigma_rotation: set_sigma.rotation,
+        source: source.into(),
+    };
+    (weights, used, given == 0)
+}
+
+/// Accumulates the normal equations over every sample; returns the cost and, if a sample's
+/// residual is not finite, its index.
+fn evaluate(
+    model: &PoeModel,
+    layout: &Layout,
+    data: &MeasurementSet,
+    weights: &[Weights],
+    kind: ResidualKind,
+    acc: &mut Accumulator,
+) -> (f64, Option<usize>) {
+    acc.reset();
+    let cache = ModelCache::new(model);
+    let mut rows: Rows = [[0.0; MAX_DIM + 1]; 6];
+    let mut bad = None;
+    for (i, (s, &w)) in data.samples.iter().zip(weights).enumerate() {
+        let nr = eval_sample(&cache, layout, s, w, kind, true, &mut rows);
+        let sq: f64 = rows
+            .iter()
+            .take(nr)
+            .map(|row| row[layout.dim] * row[layout.dim])
+            .sum();
+        if bad.is_none() && !sq.is_finite() {
+            bad = Some(i);
+        }
+        for row in rows.iter().take(nr) {
+            acc.push(row);
+        }
+    }
+    acc.flush();
+    (acc.cost(), bad)
+}
+
+/// Physical (unweighted) position and rotation error of one sample.
+fn sample_errors(model: &PoeModel, q: &[f64], s: &Sample) -> (f64, Option<f64>) {
+    let t = model.forward(q);
+    match &s.target {
+        Target::Pose(tm) => (
+            (tm.trans - t.trans).norm(),
+            Some(lie::so3_log(&(t.rot.transpose() * tm.rot)).norm()),
+        ),
+        Target::Position(p) => ((p - t.trans).norm(), None),
+    }
+}
+
+/// Position and rotation errors of `model` over `data` (unweighted, physical units).
+pub fn error_stats(model: &PoeModel, data: &MeasurementSet) -> ErrorStats {
+    let mut st = ErrorStats::default();
+    let (mut p2, mut psum, mut r2, mut nr) = (0.0, 0.0, 0.0, 0usize);
+    for (i, s) in data.samples.iter().enumerate() {
+        let (ep, er) = sample_errors(model, data.q(i), s);
+        p2 += ep * ep;
+        psum += ep;
+        st.position_max = st.position_max.max(ep);
+        if let Some(er) = er {
+            r2 += er * er;
+            nr += 1;
+            st.rotation_max = st.rotation_max.max(er);
+        }
+    }
+    st.samples = data.samples.len();
+    if st.samples > 0 {
+        st.position_rms = (p2 / st.samples as f64).sqrt();
+        st.position_mean = psum / st.samples as f64;
+    }
+    if nr > 0 {
+        st.rotation_rms = (r2 / nr as f64).sqrt();
+    }
+    st
+}
+
+/// Held-out validation of a calibration.
+pub fn validate(
+    initial: &PoeModel,
+    calibrated: &PoeModel,
+    held_out: &MeasurementSet,
+) -> Validation {
+    Validation {
+        initial: error_stats(initial, held_out),
+        calibrated: error_stats(calibrated, held_out),
+    }
+}
+
+/// Column scales `d_j = max(d_j, sqrt(A_jj))` (zero columns get 1) and the scaled system.
+fn scale(acc: &Accumulator, n: usize, d: &mut [f64], a_s: &mut [f64], g_s: &mut [f64]) {
+    for j in 0..n {
+        let c = acc.a(j, j).max(0.0).sqrt();
+        d[j] = d[j].max(c);
+        if d[j] == 0.0 {
+            d[j] = 1.0;
+        }
+    }
+    for j in 0..n {
+        for i in 0..n {
+            a_s[j * n + i] = acc.a(i, j) / (d[i] * d[j]);
+        }
+        g_s[j] = acc.g(j) / d[j];
+    }
+}
+
+/// [`calibrate`], calling `progress` after every iteration.
+pub fn calibrate_with_progress(
+    initial: &PoeModel,
+    data: &MeasurementSet,
+    opts: &SolveOptions,
+    progress: &mut dyn FnMut(&IterationRecord),
+) -> Result<Calibration, SolveError> {
+    initial.validate()?;
+    if data.samples.is_empty() {
+        return Err(SolveError::NoSamples);
+    }
+    if data.n_joints != initial.dof() {
+        return Err(SolveError::JointCount {
+            model: initial.dof(),
+            data: data.n_joints,
+        });
+    }
+    let kind = opts.residual;
+    let (weights, weights_used, defaulted) = resolve_weights(data, opts);
+    let mut model = initial.clone();
+    model.project();
+    let mut layout = Layout::new(&model, opts.estimate_offsets);
+    let mut trial_layout = layout.clone();
+    let n = layout.dim;
+
+    let mut acc = Accumulator::new(n);
+    let mut trial_acc = Accumulator::new(n);
+    let (mut cost, bad) = evaluate(&model, &layout, data, &weights, kind, &mut acc);
+    if let Some(sample) = bad {
+        return Err(SolveError::NonFinite { sample });
+    }
+    let initial_cost = cost;
+
+    let mut d = vec![0.0; n];
+    let mut a_s = vec![0.0; n * n];
+    let mut g_s = vec![0.0; n];
+    let mut chol = vec![0.0; n * n];
+    let mut sub = vec![0.0; n * n];
+    let mut perm = vec![0usize; n];
+    let mut y = vec![0.0; n];
+    let mut step_s = vec![0.0; n];
+    let mut step = vec![0.0; n];
+
+    let rank_tol = opts.rank_threshold * opts.rank_threshold;
+    let mut lambda = 1e-3; // times max diag of the scaled A, which is <= 1
+    let mut nu = 2.0;
+    let mut history = Vec::new();
+    let mut criterion: Option<&'static str> = None;
+    let mut diverged = false;
+    let mut best = (cost, model.clone());
+    let mut increases = 0;
+    let mut iteration = 0;
+
+    loop {
+        scale(&acc, n, &mut d, &mut a_s, &mut g_s);
+        let rnorm = cost.sqrt();
+        if cost == 0.0 {
+            criterion = Some("exact_fit");
+            break;
+        }
+        let gmax = g_s.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+        if gmax <= opts.gradient_tolerance * rnorm {
+            criterion = Some("gradient");
+            break;
+        }
+        if iteration >= opts.max_iterations {
+            break;
+        }
+        let rank = pivoted_cholesky(&a_s, n, rank_tol, &mut chol, &mut perm);
+        let lam = match opts.method {
+            Method::Gn => 0.0,
+            Method::Lm => lambda,
+        };
+        for k in 0..rank {
+            y[k] = -g_s[perm[k]];
+        }
+        if lam == 0.0 {
+            cholesky_solve(&chol, n, rank, &mut y);
+        } else {
+            for c in 0..rank {
+                for r in 0..rank {
+                    sub[c * rank + r] = a_s[perm[c] * n + perm[r]] + if r == c { lam } else { 0.0 };
+                }
+            }
+            // Positive definite by construction (pivots above the threshold plus lambda).
+            if !cholesky_in_place(&mut sub[..rank * rank], rank) {
+                cholesky_solve(&chol, n, rank, &mut y);
+            } else {
+                cholesky_solve(&sub, rank, rank, &mut y);
+            }
+        }
+        step_s.iter_mut().for_each(|x| *x = 0.0);
+        for k in 0..rank {
+            step_s[perm[k]] = y[k];
+        }
+        let step_norm = step_s.iter().map(|x| x * x).sum::<f64>().sqrt();
+        // Predicted cost reduction of the linear model: -(2 s.g + s^T A s).
+        let mut sas = 0.0;
+        for j in 0..n {
+            let mut t = 0.0;
+            for i in 0..n {
+                t += a_s[j * n + i] * step_s[i];
+            }
+            sas += step_s[j] * t;
+        }
+        let sg: f64 = step_s.iter().zip(&g_s).map(|(s, g)| s * g).sum();
+        let predicted = -(2.0 * sg + sas);
+        for j in 0..n {
+            step[j] = step_s[j] / d[j];
+        }
+        iteration += 1;
+
+        let mut trial = model.clone();
+        layout.apply(&mut trial, &step);
+        trial_layout.clone_from(&layout);
+        trial_layout.refresh(&trial);
+        let (trial_cost, _) = evaluate(&trial, &trial_layout, data, &weights, kind, &mut trial_acc);
+        let finite = trial_cost.is_finite() && trial.is_finite();
+        let accepted = finite
+            && match opts.method {
+                Method::Gn => true,
+                Method::Lm => trial_cost < cost,
+            };
+        let record = IterationRecord {
+            iteration,
+            cost: trial_cost,
+            accepted,
+            lambda: lam,
+            step: step_norm,
+            rank,
+        };
+        progress(&record);
+        history.push(record);
+
+        if accepted {
+            let reduction = (cost - trial_cost) / cost;
+            if opts.method == Method::Lm && predicted > 0.0 {
+                let rho = (cost - trial_cost) / predicted;
+                // Nielsen's update, with Marquardt's factor 10 as the largest decrease: the
+                // scaled problem is badly conditioned, so damping must fall fast to reach GN speed.
+                lambda *= (1.0 - (2.0 * rho - 1.0).powi(3)).max(0.1);
+                lambda = lambda.max(1e-12);
+                nu = 2.0;
+            }
+            increases = if trial_cost > cost { increases + 1 } else { 0 };
+            std::mem::swap(&mut acc, &mut trial_acc);
+            std::mem::swap(&mut layout, &mut trial_layout);
+            model = trial;
+            cost = trial_cost;
+            if cost < best.0 {
+                best = (cost, model.clone());
+            }
+            if step_norm <= opts.step_tolerance * (1.0 + cost.sqrt()) {
+                criterion = Some("step");
+                break;
+            }
+            if (0.0..=opts.cost_tolerance).contains(&reduction) {
+                criterion = Some("cost");
+                break;
+            }
+            if opts.method == Method::Gn
+                && (cost > 1e6 * initial_cost.max(1e-300) || increases >= 5)
+            {
+                diverged = true;
+                break;
+            }
+        } else if finite
+            && (step_norm <= opts.step_tolerance * (1.0 + cost.sqrt())
+                || trial_cost - cost <= opts.cost_tolerance * cost)
+        {
+            // The step is below the tolerance, or changes the cost only by rounding: a minimum.
+            criterion = Some(if trial_cost - cost <= opts.cost_tolerance * cost {
+                "cost"
+            } else {
+                "step"
+            });
+            break;
+        } else if opts.method == Method::Lm {
+            lambda *= nu;
+            nu *= 2.0;
+            if lambda > 1e16 {
+                // No step of any length reduces the cost: a minimum to rounding.
+                criterion = Some("no_further_reduction");
+                break;
+            }
+        } else {
+            diverged = true;
+            break;
+        }
+    }
+    if diverged {
+        model = best.1;
+        layout = Layout::new(&model, opts.estimate_offsets);
+    }
+    let report = diagnose(Diagnosis {
+        initial,
+        model: &model,
+        layout: &layout,
+        data,
+        weights: &weights,
+        weights_used,
+        defaulted,
+        opts,
+        history,
+        criterion,
+        diverged,
+        initial_cost,
+    });
+    Ok(Calibration { model, report })
+}
+
+struct Diagnosis<'a> {
+    initial: &'a PoeModel,
+    model: &'a PoeModel,
+    layout: &'a Layout,
+    data: &'a MeasurementSet,
+    weights: &'a [Weights],
+    weights_used: WeightsUsed,
+    defaulted: bool,
+    opts: &'a SolveOptions,
+    history: Vec<IterationRecord>,
+    criterion: Option<&'static str>,
+    diverged: bool,
+    initial_cost: f64,
+}
+
+/// Pseudo-inverse on the eigen-subspace with eigenvalues above `tol * max`.
+fn pinv(e: &SymmetricEigen<f64, nalgebra::Dyn>, tol: f64) -> DMatrix<f64> {
+    let n = e.eigenvalues.len();
+    let lmax = e.eigenvalues.iter().fold(0.0f64, |m, &x| m.max(x));
+    let mut out = DMatrix::zeros(n, n);
+    for k in 0..n {
+        let l = e.eigenvalues[k];
+        if l > tol * lmax {
+            let u = e.eigenvectors.column(k);
+            out += u * u.transpose() / l;
+        }
+    }
+    out
+}
+
+fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
+    let Diagnosis {
+        initial,
+        model,
+        layout,
+        data,
+        weights,
+        weights_used,
+        defaulted,
+        opts,
+        history,
+        criterion,
+        diverged,
+        initial_cost,
+    } = dg;
+    let n = layout.dim;
+    let m = data.samples.len();
+    let kind = opts.residual;
+
+    // Final pass, rows split by group for the variance factors.
+    let cache = ModelCache::new(model);
+    let mut acc_pos = Accumulator::new(n);
+    let mut acc_rot = Accumulator::new(n);
+    let mut rows: Rows = [[0.0; MAX_DIM + 1]; 6];
+    let (mut n_pos, mut n_rot) = (0usize, 0usize);
+    for (s, &w) in data.samples.iter().zip(weights) {
+        let nr = eval_sample(&cache, layout, s, w, kind, true, &mut rows);
+        for (k, row) in rows.iter().enumerate().take(nr) {
+            match row_group(nr, k) {
+                Group::Position => {
+                    n_pos += 1;
+                    acc_pos.push(row)
+                }
+                Group::Rotation => {
+                    n_rot += 1;
+                    acc_rot.push(row)
+                }
+            }
+        }
+    }
+    acc_pos.flush();
+    acc_rot.flush();
+    let final_cost = acc_pos.cost() + acc_rot.cost();
+    let a = DMatrix::from_fn(n, n, |i, j| acc_pos.a(i, j) + acc_rot.a(i, j));
+    let dsc: Vec<f64> = (0..n)
+        .map(|j| {
+            let c = a[(j, j)].max(0.0).sqrt();
+            if c > 0.0 {
+                c
+            } else {
+                1.0
+            }
+        })
+        .collect();
+    let scaled =
+        |mat: &DMatrix<f64>| DMatrix::from_fn(n, n, |i, j| mat[(i, j)] / (dsc[i] * dsc[j]));
+    let a_s = scaled(&a);
+    let eig = SymmetricEigen::new(a_s.clone());
+    let mut sv: Vec<f64> = eig.eigenvalues.iter().map(|l| l.max(0.0).sqrt()).collect();
+    sv.sort_by(|x, y| y.total_cmp(x));
+    let smax = sv.first().copied().unwrap_or(0.0);
+    let thr = opts.rank_threshold * smax;
+    let rank = sv.iter().filter(|&&s| s > thr).count();
+    let eig_tol = opts.rank_threshold * opts.rank_threshold;
+    let condition_number = if rank > 0 {
+        smax / sv[rank - 1]
+    } else {
+        f64::INFINITY
+    };
+
+    // Unscaled, noise-weighted singular values: conditioning in physical units, observability.
+    let eig_u = SymmetricEigen::new(a.clone());
+    let mut svu: Vec<f64> = eig_u
+        .eigenvalues
+        .iter()
+        .map(|l| l.max(0.0).sqrt())
+        .collect();
+    svu.sort_by(|x, y| y.total_cmp(x));
+    let top = &svu[..rank.max(1).min(svu.len())];
+    let condition_number_unscaled = top[0] / top[top.len() - 1];
+    let observability_index =
+        (top.iter().map(|s| s.max(1e-300).ln()).sum::<f64>() / top.len() as f64).exp()
+            / (m as f64).sqrt();
+
+    // Covariance (scaled), redundancies and variance factors.
+    let c0 = pinv(&eig, eig_tol);
+    let a_pos = scaled(&DMatrix::from_fn(n, n, |i, j| acc_pos.a(i, j)));
+    let a_rot = scaled(&DMatrix::from_fn(n, n, |i, j| acc_rot.a(i, j)));
+    let factor = |rows: usize, cost: f64, a_g: &DMatrix<f64>| -> Option<f64> {
+        let redundancy = rows as f64 - (&c0 * a_g).trace();
+        (rows > 0 && redundancy > 0.5).then(|| cost / redundancy)
+    };
+    let f_pos = factor(n_pos, acc_pos.cost(), &a_pos);
+    let f_rot = factor(n_rot, acc_rot.cost(), &a_rot);
+    let c_scaled = if defaulted && (f_pos.is_some() || f_rot.is_some()) {
+        let fp = f_pos.unwrap_or(1.0).max(1e-300);
+        let fr = f_rot.unwrap_or(1.0).max(1e-300);
+        pinv(&SymmetricEigen::new(&a_pos / fp + &a_rot / fr), eig_tol)
+    } else {
+        c0
+    };
+    let c_red = DMatrix::from_fn(n, n, |i, j| c_scaled[(i, j)] / (dsc[i] * dsc[j]));
+
+    // Unidentifiable directions (in physical coordinates).
+    let t = layout.reduced_to_physical(model.dof());
+    let names = layout.physical_names(model);
+    let lmax = eig.eigenvalues.iter().fold(0.0f64, |x, &l| x.max(l));
+    let mut null_dirs = Vec::new();
+    for k in 0..n {
+        if eig.eigenvalues[k] <= eig_tol * lmax {
+            let u = eig.eigenvectors.column(k);
+            let red = DMatrix::from_fn(n, 1, |i, _| u[i] / dsc[i]);
+            let phys = &t * red;
+            let norm = phys.norm();
+            if norm > 0.0 {
+                null_dirs.push(phys / norm);
+            }
+        }
+    }
+    let unidentifiable = null_dirs
+        .iter()
+        .map(|dir| {
+            let mut idx: Vec<usize> = (0..dir.len()).collect();
+            idx.sort_by(|&a, &b| dir[b].abs().total_cmp(&dir[a].abs()));
+            let big = dir[idx[0]].abs();
+            idx.iter()
+                .take(4)
+                .filter(|&&i| dir[i].abs() >= 0.3 * big)
+                .map(|&i| format!("{} ({:+.2})", names[i], dir[i]))
+                .collect::<Vec<_>>()
+                .join(", ")
+        })
+        .collect();
+
+    let cov_phys = &t * &c_red * t.transpose();
+    let init_vals = layout.physical_values(initial);
+    let vals = layout.physical_values(model);
+    let parameters = (0..layout.physical)
+        .map(|i| {
+            let free = null_dirs.iter().all(|d| d[i].abs() < 1e-6);
+            ParameterEstimate {
+                name: names[i].clone(),
+                initial: init_vals[i],
+                value: vals[i],
+                std: free.then(|| cov_phys[(i, i)].max(0.0).sqrt()),
+            }
+        })
+        .collect();
+
+    // Tool position at zero: its rows are those of a position sample at q = 0.
+    let zero = Sample::new(
+        &vec![0.0; model.dof()],
+        Target::Position(model.forward(&vec![0.0; model.dof()]).trans),
+        None,
+    );
+    let nr = eval_sample(
+        &cache,
+        layout,
+        &zero,
+        Weights { rot: 1.0, pos: 1.0 },
+        kind,
+        true,
+        &mut rows,
+    );
+    let jp = DMatrix::from_fn(nr, n, |r, c| rows[r][c]);
+    let moves_zero = null_dirs.iter().any(|dir| {
+        // Map the physical null direction back to reduced coordinates (T has orthonormal columns).
+        let red = t.transpose() * dir;
+        (&jp * red).norm() > 1e-9 * jp.norm()
+    });
+    let cov_p = &jp * &c_red * jp.transpose();
+    let tool_position_std = (!moves_zero).then(|| [0, 1, 2].map(|k| cov_p[(k, k)].max(0.0).sqrt()));
+
+    // Outliers at the solution, against the effective sigma.
+    let (sp_scale, sr_scale) = if defaulted {
+        (f_pos.unwrap_or(1.0).sqrt(), f_rot.unwrap_or(1.0).sqrt())
+    } else {
+        (1.0, 1.0)
+    };
+    let mut outliers = Vec::new();
+    for (i, (s, w)) in data.samples.iter().zip(weights).enumerate() {
+        let (ep, er) = sample_errors(model, data.q(i), s);
+        let ps = ep * w.pos / sp_scale;
+        let rs = er.map_or(0.0, |e| e * w.rot / sr_scale);
+        if ps > opts.outlier_threshold || rs > opts.outlier_threshold {
+            outliers.push(Outlier {
+                sample: i,
+                position_sigmas: ps,
+                rotation_sigmas: rs,
+            });
+        }
+    }
+
+    let free = layout.physical - layout.constraints;
+    let termination = if diverged {
+        Termination::Diverged
+    } else if rank < n {
+        Termination::RankDeficient
+    } else if criterion.is_some() {
+        Termination::Converged
+    } else {
+        Termination::MaxIterations
+    };
+    let iterations = history.len();
+    let message = match termination {
+        Termination::Converged => format!(
+            "converged ({}) after {iterations} iterations; rank {rank} of {} parameters ({} constraints)",
+            criterion.unwrap_or("?"),
+            layout.physical,
+            layout.constraints
+        ),
+        Termination::MaxIterations => format!("stopped at the iteration limit ({})", opts.max_iterations),
+        Termination::Diverged => "diverged; the lowest-cost model seen is returned".to_string(),
+        Termination::RankDeficient => format!(
+            "rank deficient: rank {rank} of {} free directions ({} parameters, {} constraints) from {m} samples; \
+             {} directions cannot be identified and were held at their initial values",
+            free,
+            layout.physical,
+            layout.constraints,
+            n - rank
+        ),
+    };
+    let pose_samples = data.samples.iter().filter(|s| s.rows() == 6).count();
+    SolveReport {
+        method: opts.method,
+        residual: kind,
+        termination,
+        criterion: criterion.map(str::to_string),
+        message,
+        iterations,
+        initial_cost,
+        final_cost,
+        history,
+        problem: ProblemSize {
+            samples: m,
+            pose_samples,
+            position_samples: m - pose_samples,
+            rows: n_pos + n_rot,
+            parameters: layout.physical,
+            constraints: layout.constraints,
+            free,
+            rank,
+        },
+        weights: weights_used,
+        before: error_stats(initial, data),
+        after: error_stats(model, data),
+        identifiability: Identifiability {
+            rank_threshold: opts.rank_threshold,
+            singular_values: sv,
+            condition_number,
+            condition_number_unscaled,
+            observability_index,
+        },
+        unidentifiable,
+        parameters,
+        tool_position_std,
+        variance_factors: VarianceFactors {
+            position: f_pos,
+            rotation: f_rot,
+            applied: defaulted,
+        },
+        outlier_threshold: opts.outlier_threshold,
+        outliers,
+        validation: None,
+    }
+}

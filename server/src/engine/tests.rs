@@ -1,0 +1,452 @@
+//! Solver acceptance: exact recovery from noise-free data, the paper's noise experiment, rank
+//! reports, variance factors, outliers and validation.
+
+use super::*;
+use poe_calib_client::{simulate, Noise, SimConfig};
+use poe_calib_proto::builtin;
+use poe_calib_proto::{MeasurementSet, PoeModel, Sigma, Target};
+
+fn sim(
+    truth: &PoeModel,
+    poses: usize,
+    noise: Noise,
+    seed: u64,
+    position_only: bool,
+) -> MeasurementSet {
+    simulate(
+        truth,
+        &SimConfig {
+            poses,
+            noise,
+            seed,
+            position_only,
+            record_sigma: false,
+        },
+    )
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    }
+}
+
+#[test]
+fn puma_noise_free_recovery_in_at_most_10_iterations() {
+    let truth = builtin::puma560_actual();
+    let nominal = builtin::puma560_nominal();
+    for method in [Method::Lm, Method::Gn] {
+        for seed in 1..=5 {
+            let data = sim(&truth, 20, Noise::None, seed, false);
+            let opts = SolveOptions {
+                method,
+                ..Default::default()
+            };
+            let cal = calibrate(&nominal, &data, &opts).unwrap();
+            let d = cal.model.zero_pose_distance(&truth);
+            let r = &cal.report;
+            assert!(
+                d < 1e-9,
+                "{method:?} seed {seed}: distance {d:e}; {}",
+                r.message
+            );
+            assert!(
+                r.iterations <= 10,
+                "{method:?} seed {seed}: {} iterations",
+                r.iterations
+            );
+            assert_eq!(r.termination, Termination::Converged, "{}", r.message);
+            assert_eq!(
+                (r.problem.rank, r.problem.parameters, r.problem.constraints),
+                (36, 42, 6)
+            );
+            for j in &cal.model.joints {
+                assert!(j.w().dot(&j.v()).abs() < 1e-12);
+            }
+        }
+    }
+}
+
+#[test]
+fn spatial_residual_also_recovers_noise_free_data() {
+    let truth = builtin::puma560_actual();
+    let data = sim(&truth, 20, Noise::None, 7, false);
+    let opts = SolveOptions {
+        residual: ResidualKind::Spatial,
+        ..Default::default()
+    };
+    let cal = calibrate(&builtin::puma560_nominal(), &data, &opts).unwrap();
+    assert!(
+        cal.model.zero_pose_distance(&truth) < 1e-9,
+        "{}",
+        cal.report.message
+    );
+}
+
+#[test]
+fn elbow_and_scara_noise_free_recovery() {
+    for (nominal, truth) in [
+        (builtin::elbow3r_nominal(), builtin::elbow3r_actual()),
+        (builtin::scara_nominal(), builtin::scara_actual()),
+    ] {
+        let data = sim(&truth, 20, Noise::None, 3, false);
+        let cal = calibrate(&nominal, &data, &SolveOptions::default()).unwrap();
+        let d = cal.model.zero_pose_distance(&truth);
+        assert!(d < 1e-9, "{}: {d:e} {}", truth.name, cal.report.message);
+        assert!(
+            cal.report.iterations <= 10,
+            "{}: {}",
+            truth.name,
+            cal.report.iterations
+        );
+        assert_eq!(
+            cal.report.termination,
+            Termination::Converged,
+            "{}",
+            cal.report.message
+        );
+        // The prismatic joint kept w = 0 and found its gain.
+        for (a, b) in cal.model.joints.iter().zip(&truth.joints) {
+            assert!((a.screw - b.screw).amax() < 1e-9, "{}", truth.name);
+        }
+    }
+}
+
+#[test]
+fn position_only_recovers_every_identifiable_parameter() {
+    // A tool point cannot reveal the tool's orientation: exactly the 3 rotation directions of M
+    // are unidentifiable, everything else (and so every predicted position) is recovered.
+    let truth = builtin::puma560_actual();
+    let data = sim(&truth, 30, Noise::None, 5, true);
+    let cal = calibrate(&builtin::puma560_nominal(), &data, &SolveOptions::default()).unwrap();
+    let r = &cal.report;
+    assert_eq!(r.problem.rank, 33, "{}", r.message);
+    assert_eq!(r.termination, Termination::RankDeficient);
+    assert_eq!(r.unidentifiable.len(), 3);
+    assert!(
+        r.unidentifiable.iter().all(|u| u.contains("home.")),
+        "{:?}",
+        r.unidentifiable
+    );
+    let check = sim(&truth, 200, Noise::None, 99, true);
+    let worst = (0..200)
+        .map(|i| (cal.model.forward(check.q(i)).trans - truth.forward(check.q(i)).trans).norm())
+        .fold(0.0, f64::max);
+    assert!(worst < 1e-9, "worst position error {worst:e}");
+    for (a, b) in cal.model.joints.iter().zip(&truth.joints) {
+        assert!((a.screw - b.screw).amax() < 1e-9);
+    }
+}
+
+#[test]
+fn mixed_pose_and_position_samples_recover_everything() {
+    let truth = builtin::puma560_actual();
+    let mut data = sim(&truth, 12, Noise::None, 8, true);
+    data.samples
+        .extend(sim(&truth, 3, Noise::None, 9, false).samples);
+    let cal = calibrate(&builtin::puma560_nominal(), &data, &SolveOptions::default()).unwrap();
+    assert_eq!(cal.report.problem.rank, 36, "{}", cal.report.message);
+    assert_eq!(cal.report.problem.rows, 12 * 3 + 3 * 6);
+    assert!(cal.model.zero_pose_distance(&truth) < 1e-9);
+}
+
+#[test]
+fn paper_noise_m20_median_zero_pose_distance_is_below_0_6() {
+    let truth = builtin::puma560_actual();
+    let nominal = builtin::puma560_nominal();
+    let d: Vec<f64> = (1..=40)
+        .map(|seed| {
+            let data = sim(
+                &truth,
+                20,
+                Noise::Paper {
+                    pos: 1.0,
+                    rot: 0.01,
+                },
+                seed,
+                false,
+            );
+            let cal = calibrate(&nominal, &data, &SolveOptions::default()).unwrap();
+            assert_eq!(
+                cal.report.termination,
+                Termination::Converged,
+                "{}",
+                cal.report.message
+            );
+            assert!(cal.report.iterations <= 10);
+            cal.model.zero_pose_distance(&truth)
+        })
+        .collect();
+    let med = median(d);
+    assert!(med < 0.6, "median {med}");
+    // And clearly better than uncalibrated (7.27): the solver does something.
+    assert!(
+        med > 0.2,
+        "median {med} is suspiciously good for this noise"
+    );
+}
+
+#[test]
+fn under_determined_set_is_reported_as_such() {
+    let truth = builtin::puma560_actual();
+    let data = sim(
+        &truth,
+        3,
+        Noise::Paper {
+            pos: 1.0,
+            rot: 0.01,
+        },
+        1,
+        false,
+    );
+    let cal = calibrate(&builtin::puma560_nominal(), &data, &SolveOptions::default()).unwrap();
+    let r = &cal.report;
+    assert_eq!(r.termination, Termination::RankDeficient);
+    assert!(r.problem.rank <= 18, "rank {}", r.problem.rank);
+    assert!(r.message.contains("cannot be identified"), "{}", r.message);
+    assert_eq!(r.unidentifiable.len(), 36 - r.problem.rank);
+    assert!(cal.model.is_finite());
+    assert!(r.parameters.iter().any(|p| p.std.is_none()));
+}
+
+#[test]
+fn repeated_poses_are_rank_deficient_and_finite() {
+    let truth = builtin::puma560_actual();
+    let one = sim(&truth, 1, Noise::None, 4, false);
+    let mut data = one.clone();
+    for _ in 0..19 {
+        data.samples.push(one.samples[0]);
+    }
+    let cal = calibrate(&builtin::puma560_nominal(), &data, &SolveOptions::default()).unwrap();
+    assert_eq!(cal.report.termination, Termination::RankDeficient);
+    assert!(cal.report.problem.rank <= 6);
+    assert!(cal.model.is_finite());
+}
+
+#[test]
+fn joint_offsets_are_reported_redundant() {
+    let truth = builtin::puma560_actual();
+    let data = sim(&truth, 20, Noise::None, 2, false);
+    let opts = SolveOptions {
+        estimate_offsets: true,
+        ..Default::default()
+    };
+    let cal = calibrate(&builtin::puma560_nominal(), &data, &opts).unwrap();
+    let r = &cal.report;
+    assert_eq!((r.problem.parameters, r.problem.rank), (48, 36));
+    assert_eq!(r.unidentifiable.len(), 6);
+    // Redundant, not harmful: the fit is still exact.
+    let check = sim(&truth, 50, Noise::None, 77, false);
+    let worst = (0..50)
+        .map(|i| {
+            poe_calib_proto::lie::pose_distance(
+                &cal.model.forward(check.q(i)),
+                &truth.forward(check.q(i)),
+            )
+        })
+        .fold(0.0, f64::max);
+    assert!(worst < 1e-8, "{worst:e}");
+}
+
+#[test]
+fn variance_factors_detect_wrong_sigmas() {
+    let truth = builtin::puma560_actual();
+    let nominal = builtin::puma560_nominal();
+    let mut data = sim(
+        &truth,
+        400,
+        Noise::Gauss {
+            pos: 0.2,
+            rot: 0.002,
+        },
+        11,
+        false,
+    );
+    // Sigmas given 2x too large: both factors come out near 1/4.
+    data.sigma = Some(Sigma {
+        position: 0.4,
+        rotation: 0.004,
+    });
+    let r = calibrate(&nominal, &data, &SolveOptions::default())
+        .unwrap()
+        .report;
+    let (fp, fr) = (
+        r.variance_factors.position.unwrap(),
+        r.variance_factors.rotation.unwrap(),
+    );
+    assert!(
+        (fp - 0.25).abs() < 0.04 && (fr - 0.25).abs() < 0.04,
+        "{fp} {fr}"
+    );
+    assert!(!r.variance_factors.applied);
+    assert_eq!(r.weights.source, "given");
+    // Right sigmas: factors near 1.
+    data.sigma = Some(Sigma {
+        position: 0.2,
+        rotation: 0.002,
+    });
+    let r = calibrate(&nominal, &data, &SolveOptions::default())
+        .unwrap()
+        .report;
+    let (fp, fr) = (
+        r.variance_factors.position.unwrap(),
+        r.variance_factors.rotation.unwrap(),
+    );
+    assert!(
+        (fp - 1.0).abs() < 0.15 && (fr - 1.0).abs() < 0.15,
+        "{fp} {fr}"
+    );
+}
+
+#[test]
+fn covariance_is_honest_when_no_sigma_is_given() {
+    // Noise 2x smaller than the defaults in position and 3x in rotation; the variance factors
+    // rescale the covariance, so ~95% of 1.96-sigma intervals of the zero-pose tool position hold.
+    let truth = builtin::puma560_actual();
+    let nominal = builtin::puma560_nominal();
+    let p_true = truth.forward(&[0.0; 6]).trans;
+    let (mut inside, mut total) = (0, 0);
+    for seed in 0..60 {
+        let data = sim(
+            &truth,
+            50,
+            Noise::Gauss {
+                pos: 0.5,
+                rot: 0.0033,
+            },
+            1000 + seed,
+            false,
+        );
+        let cal = calibrate(&nominal, &data, &SolveOptions::default()).unwrap();
+        assert!(cal.report.variance_factors.applied);
+        let std = cal.report.tool_position_std.unwrap();
+        let p = cal.model.forward(&[0.0; 6]).trans;
+        for k in 0..3 {
+            total += 1;
+            if (p[k] - p_true[k]).abs() <= 1.96 * std[k] {
+                inside += 1;
+            }
+        }
+    }
+    let coverage = inside as f64 / total as f64;
+    assert!((0.88..=0.99).contains(&coverage), "coverage {coverage}");
+}
+
+#[test]
+fn gross_outliers_are_flagged() {
+    let truth = builtin::puma560_actual();
+    // Least squares spreads a gross error over its neighbours in proportion to their leverage;
+    // with 200 samples a 30-sigma error stays where it is.
+    let mut data = sim(
+        &truth,
+        200,
+        Noise::Gauss {
+            pos: 0.1,
+            rot: 0.001,
+        },
+        21,
+        false,
+    );
+    data.sigma = Some(Sigma {
+        position: 0.1,
+        rotation: 0.001,
+    });
+    if let Target::Pose(p) = &mut data.samples[17].target {
+        p.trans.x += 3.0;
+    }
+    let r = calibrate(&builtin::puma560_nominal(), &data, &SolveOptions::default())
+        .unwrap()
+        .report;
+    assert!(
+        r.outliers.iter().any(|o| o.sample == 17),
+        "{:?}",
+        r.outliers
+    );
+    assert!(r.outliers.len() <= 2, "{:?}", r.outliers);
+}
+
+#[test]
+fn validation_on_held_out_samples_improves() {
+    let truth = builtin::puma560_actual();
+    let nominal = builtin::puma560_nominal();
+    let data = sim(
+        &truth,
+        30,
+        Noise::Paper {
+            pos: 1.0,
+            rot: 0.01,
+        },
+        31,
+        false,
+    );
+    let held = sim(
+        &truth,
+        30,
+        Noise::Paper {
+            pos: 1.0,
+            rot: 0.01,
+        },
+        32,
+        false,
+    );
+    let cal = calibrate(&nominal, &data, &SolveOptions::default()).unwrap();
+    let v = validate(&nominal, &cal.model, &held);
+    assert!(
+        v.calibrated.position_rms < 0.3 * v.initial.position_rms,
+        "{v:?}"
+    );
+    assert!(cal.report.after.position_rms < cal.report.before.position_rms);
+}
+
+#[test]
+fn bad_calls_are_errors_not_panics() {
+    let nominal = builtin::puma560_nominal();
+    let empty = MeasurementSet {
+        n_joints: 6,
+        ..Default::default()
+    };
+    assert_eq!(
+        calibrate(&nominal, &empty, &SolveOptions::default()).unwrap_err(),
+        SolveError::NoSamples
+    );
+    let elbow = sim(&builtin::elbow3r_actual(), 5, Noise::None, 1, false);
+    assert!(matches!(
+        calibrate(&nominal, &elbow, &SolveOptions::default()).unwrap_err(),
+        SolveError::JointCount { model: 6, data: 3 }
+    ));
+    let mut huge = sim(&builtin::puma560_actual(), 10, Noise::None, 1, false);
+    if let Target::Pose(p) = &mut huge.samples[4].target {
+        p.trans.y = 1e300;
+    }
+    let e = calibrate(&nominal, &huge, &SolveOptions::default()).unwrap_err();
+    assert_eq!(e, SolveError::NonFinite { sample: 4 });
+}
+
+#[test]
+fn progress_sees_every_iteration() {
+    let truth = builtin::puma560_actual();
+    let data = sim(
+        &truth,
+        20,
+        Noise::Paper {
+            pos: 1.0,
+            rot: 0.01,
+        },
+        3,
+        false,
+    );
+    let mut seen = Vec::new();
+    let cal = calibrate_with_progress(
+        &builtin::puma560_nominal(),
+        &data,
+        &SolveOptions::default(),
+        &mut |r| seen.push(r.clone()),
+    )
+    .unwrap();
+    assert_eq!(seen, cal.report.history);
+    assert!(cal.report.final_cost < cal.report.initial_cost);
+}
