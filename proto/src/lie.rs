@@ -190,10 +190,14 @@ fn so3_coefficients(t: f64) -> (f64, f64, f64) {
             ),
         )
     } else {
-        let s = t.sin();
-        // 1 - cos t = 2 sin^2(t/2) keeps full relative precision.
-        let h = (0.5 * t).sin();
-        (s / t, 2.0 * h * h / t2, (t - s) / (t2 * t))
+        let (s, co) = t.sin_cos();
+        // 1 - cos t without cancellation: sin^2 t / (1 + cos t) where cos t > 0.
+        let one_minus_cos = if co > 0.0 {
+            s * s / (1.0 + co)
+        } else {
+            1.0 - co
+        };
+        (s / t, one_minus_cos / t2, (t - s) / (t2 * t))
     }
 }
 
@@ -301,23 +305,19 @@ pub fn se3_log(tf: &Se3) -> Twist {
     twist(&w, &v)
 }
 
-/// The coupling block `Q(w, v)` of the SE(3) left Jacobian (Barfoot's closed form, reordered for
-/// angular-first twists).
-fn se3_q_block(w: &Vector3<f64>, v: &Vector3<f64>) -> Matrix3<f64> {
-    let t = w.norm();
+/// The SE(3) coefficient functions of angle `t`: `(a, b, c, c2, c3)` with the SO(3) ones
+/// `a = sin t / t`, `b = (1 - cos t) / t^2`, `c = (t - sin t) / t^3` and Barfoot's
+/// `c2 = (t^2 + 2 cos t - 2) / (2 t^4)`, `c3 = (2 t - 3 sin t + t cos t) / (2 t^5)`,
+/// from one `sin_cos`.
+#[inline]
+fn se3_coefficients(t: f64) -> [f64; 5] {
     let t2 = t * t;
-    let (c1, c2, c3) = if t < SERIES_THRESHOLD {
-        (
-            series(
-                t2,
-                &[
-                    1.0 / 6.0,
-                    -1.0 / 120.0,
-                    1.0 / 5040.0,
-                    -1.0 / 362880.0,
-                    1.0 / 39916800.0,
-                ],
-            ),
+    if t < SERIES_THRESHOLD {
+        let (a, b, c) = so3_coefficients(t);
+        return [
+            a,
+            b,
+            c,
             series(
                 t2,
                 &[
@@ -338,23 +338,56 @@ fn se3_q_block(w: &Vector3<f64>, v: &Vector3<f64>) -> Matrix3<f64> {
                     5.0 / 6227020800.0,
                 ],
             ),
-        )
+        ];
+    }
+    let (s, co) = t.sin_cos();
+    // 1 - cos t without cancellation: sin^2 t / (1 + cos t) where cos t > 0.
+    let one_minus_cos = if co > 0.0 {
+        s * s / (1.0 + co)
     } else {
-        let (s, c) = t.sin_cos();
-        let t4 = t2 * t2;
-        (
-            (t - s) / (t2 * t),
-            (t2 + 2.0 * c - 2.0) / (2.0 * t4),
-            (2.0 * t - 3.0 * s + t * c) / (2.0 * t4 * t),
-        )
+        1.0 - co
     };
-    let p = hat(w);
-    let r = hat(v);
-    let pr = p * r;
-    let rp = r * p;
-    let prp = pr * p;
-    let pp = p * p;
-    r * 0.5 + (pr + rp + prp) * c1 + (pp * r + rp * p - prp * 3.0) * c2 + (prp * p + p * prp) * c3
+    let t4 = t2 * t2;
+    [
+        s / t,
+        one_minus_cos / t2,
+        (t - s) / (t2 * t),
+        (t2 - 2.0 * one_minus_cos) / (2.0 * t4),
+        (2.0 * t - 3.0 * s + t * co) / (2.0 * t4 * t),
+    ]
+}
+
+/// The coupling block `Q(w, v)` of the SE(3) left Jacobian: Barfoot's
+/// `Q = [v]/2 + c1 ([w][v] + [v][w] + [w][v][w]) + c2 ([w]^2[v] + [v][w]^2 - 3[w][v][w])
+///  + c3 ([w][v][w]^2 + [w]^2[v][w])`, reordered for angular-first twists and reduced with
+/// `[a][b] = b a^T - (a.b) I` to outer products of `w`, `v` and `u = w x v`:
+/// `Q = [v]/2 + c1 (v w^T + w v^T - 2s I - s[w]) + c2 ([u x w] - 2 t^2 [v] + 3 s [w])
+///  - 2 c3 s (w w^T - t^2 I)`, `s = w . v`.
+#[inline]
+fn se3_q_from(
+    w: &Vector3<f64>,
+    v: &Vector3<f64>,
+    t2: f64,
+    c1: f64,
+    c2: f64,
+    c3: f64,
+) -> Matrix3<f64> {
+    let s = w.dot(v);
+    let u = w.cross(v);
+    let vw = v * w.transpose();
+    let ww = w * w.transpose();
+    let hv = hat(v);
+    let hw = hat(w);
+    let hu = hat(&u.cross(w));
+    hv * (0.5 - 2.0 * c2 * t2) + (vw + vw.transpose()) * c1 + hw * (3.0 * c2 * s - c1 * s) + hu * c2
+        - ww * (2.0 * c3 * s)
+        + Matrix3::from_diagonal_element(2.0 * c3 * s * t2 - 2.0 * c1 * s)
+}
+
+fn se3_q_block(w: &Vector3<f64>, v: &Vector3<f64>) -> Matrix3<f64> {
+    let t = w.norm();
+    let [_, _, c1, c2, c3] = se3_coefficients(t);
+    se3_q_from(w, v, t * t, c1, c2, c3)
 }
 
 /// The SE(3) left Jacobian `J_l(xi) = int_0^1 Ad(exp(s [xi])) ds = [[J, 0], [Q, J]]`, closed form,
@@ -391,12 +424,12 @@ pub fn se3_exp_with_left_jacobian(xi: &Twist) -> (Se3, Matrix6<f64>) {
     let w = angular(xi);
     let v = linear(xi);
     let t = w.norm();
-    let (a, b, c) = so3_coefficients(t);
+    let [a, b, c, c2, c3] = se3_coefficients(t);
     let k = hat(&w);
     let k2 = k * k;
     let rot = Matrix3::identity() + k * a + k2 * b;
     let j = Matrix3::identity() + k * b + k2 * c;
-    let q = se3_q_block(&w, &v);
+    let q = se3_q_from(&w, &v, t * t, c, c2, c3);
     let mut out = Matrix6::zeros();
     out.fixed_view_mut::<3, 3>(0, 0).copy_from(&j);
     out.fixed_view_mut::<3, 3>(3, 3).copy_from(&j);
@@ -584,8 +617,8 @@ mod tests {
                 &Vector3::new(3.0, 1.0, -2.0),
             );
             let (e, j) = se3_exp_with_left_jacobian(&xi);
-            assert_eq!(e, se3_exp(&xi));
-            assert_eq!(j, se3_left_jacobian(&xi));
+            assert!((e.to_matrix() - se3_exp(&xi).to_matrix()).amax() < 1e-14);
+            assert!((j - se3_left_jacobian(&xi)).amax() < 1e-14);
         }
     }
 

@@ -84,12 +84,55 @@ impl ModelCache {
 }
 
 /// One sample's weighted rows: up to 6 rows of `dim` Jacobian entries plus the weighted residual
-/// in column `dim`. Lives on the stack; nothing is allocated per sample.
+/// in column `dim`. Row-major, so that the column loops below vectorise.
 pub(crate) type Rows = [[f64; MAX_DIM + 1]; 6];
+
+/// Per-solve scratch of [`eval_sample`], allocated once so that nothing is allocated or cleared
+/// per sample.
+pub(crate) struct Scratch {
+    prev: [Se3; MAX_JOINTS + 1],
+    y: Rows,
+    z: Rows,
+}
+
+impl Scratch {
+    pub fn new() -> Box<Self> {
+        Box::new(Scratch {
+            prev: [Se3::IDENTITY; MAX_JOINTS + 1],
+            y: [[0.0; MAX_DIM + 1]; 6],
+            z: [[0.0; MAX_DIM + 1]; 6],
+        })
+    }
+}
+
+/// `z[.., c] = Ad(s) y[.., c]` for columns `c0..c1`: `z_w = R y_w`, `z_v = p x z_w + R y_v`.
+#[inline(always)]
+fn adjoint_columns(s: &Se3, y: &Rows, z: &mut Rows, c0: usize, c1: usize) {
+    let r = &s.rot;
+    let p = &s.trans;
+    for k in 0..3 {
+        let (a0, a1, a2) = (r[(k, 0)], r[(k, 1)], r[(k, 2)]);
+        for c in c0..c1 {
+            z[k][c] = a0 * y[0][c] + a1 * y[1][c] + a2 * y[2][c];
+            z[3 + k][c] = a0 * y[3][c] + a1 * y[4][c] + a2 * y[5][c];
+        }
+    }
+    for c in c0..c1 {
+        z[3][c] += p.y * z[2][c] - p.z * z[1][c];
+        z[4][c] += p.z * z[0][c] - p.x * z[2][c];
+        z[5][c] += p.x * z[1][c] - p.y * z[0][c];
+    }
+}
 
 /// Evaluates one sample at the cached model. Writes the weighted residual into column
 /// `layout.dim` of `out` and, with `jacobian`, the reduced Jacobian rows into columns
 /// `0..layout.dim`. Returns the number of rows (6 for a pose, 3 for a position).
+///
+/// The Jacobian is assembled frame by frame: each block's columns are first formed in the frame
+/// of its joint (`x_i J_l(x_i A_i) N_i`, the offset column `A_i`, `J_l(Gamma)` for `M`), moved to
+/// the residual's frame with one cheap adjoint application (`Ad(T^-1 P_{i-1})` for the tool
+/// residual, `Ad(P_{i-1})` otherwise), and finally mapped by the residual's own 6x6 derivative.
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn eval_sample(
     cache: &ModelCache,
     layout: &Layout,
@@ -97,118 +140,143 @@ pub(crate) fn eval_sample(
     w: Weights,
     kind: ResidualKind,
     jacobian: bool,
+    scratch: &mut Scratch,
     out: &mut Rows,
 ) -> usize {
     let n = cache.n;
-    let mut ads = [Matrix6::<f64>::zeros(); MAX_JOINTS + 1];
-    let mut ks = [Matrix6::<f64>::zeros(); MAX_JOINTS];
+    let dim = layout.dim;
     let mut p = Se3::IDENTITY;
     for i in 0..n {
         let x = sample.q[i] + cache.offsets[i];
         let xi = cache.screws[i] * x;
-        if jacobian {
-            let (e, jl) = lie::se3_exp_with_left_jacobian(&xi);
-            ads[i] = p.adjoint();
-            ks[i] = jl * x;
-            p = p.compose(&e);
-        } else {
+        if !jacobian {
             p = p.compose(&lie::se3_exp(&xi));
+            continue;
         }
-    }
-    if jacobian {
-        ads[n] = p.adjoint();
+        let (e, jl) = lie::se3_exp_with_left_jacobian(&xi);
+        scratch.prev[i] = p;
+        p = p.compose(&e);
+        // Columns in the joint's frame: x [[J Bw], [Q Bw + J Bv]] for the basis [Bw; Bv].
+        let Block::Screw { dim: bd, basis, .. } = &layout.blocks[i] else {
+            unreachable!("blocks 0..n are the joints' screw blocks")
+        };
+        let (c0, off) = layout.joint_cols[i];
+        for c in 0..*bd {
+            let b = basis.column(c);
+            for k in 0..3 {
+                let (j0, j1, j2) = (jl[(k, 0)], jl[(k, 1)], jl[(k, 2)]);
+                let (q0, q1, q2) = (jl[(3 + k, 0)], jl[(3 + k, 1)], jl[(3 + k, 2)]);
+                scratch.y[k][c0 + c] = x * (j0 * b[0] + j1 * b[1] + j2 * b[2]);
+                scratch.y[3 + k][c0 + c] =
+                    x * (q0 * b[0] + q1 * b[1] + q2 * b[2] + j0 * b[3] + j1 * b[4] + j2 * b[5]);
+            }
+        }
+        if let Some(oc) = off {
+            // d/dx of e^[A]x is A itself (J_l(xA) A = A).
+            for k in 0..6 {
+                scratch.y[k][oc] = cache.screws[i][k];
+            }
+        }
     }
     let t = p.compose(&cache.home);
 
-    // Residual r and the row map l with dr = l d (d the spatial perturbation), both weighted.
+    // Residual r (weighted) and the residual's own derivative map, applied below.
     let mut r = Vector6::zeros();
-    let mut l = Matrix6::zeros();
-    let rows = match &sample.target {
+    let tinv = t.inverse();
+    let (rows, map) = match &sample.target {
         Target::Pose(tm) => {
-            let wv = Vector6::new(w.rot, w.rot, w.rot, w.pos, w.pos, w.pos);
             let (res, map) = match kind {
                 ResidualKind::Tool => {
-                    let tinv = t.inverse();
                     let res = lie::se3_log(&tinv.compose(tm));
-                    let map = if jacobian {
-                        -(lie::se3_left_jacobian_inv(&res) * tinv.adjoint())
-                    } else {
-                        Matrix6::zeros()
-                    };
-                    (res, map)
+                    (res, jacobian.then(|| lie::se3_left_jacobian_inv(&res)))
                 }
                 ResidualKind::Spatial => {
-                    let res = lie::se3_log(&tm.compose(&t.inverse()));
-                    let map = if jacobian {
-                        -lie::se3_right_jacobian_inv(&res)
-                    } else {
-                        Matrix6::zeros()
-                    };
-                    (res, map)
+                    let res = lie::se3_log(&tm.compose(&tinv));
+                    (res, jacobian.then(|| lie::se3_right_jacobian_inv(&res)))
                 }
             };
-            r = res.component_mul(&wv);
-            if jacobian {
-                for k in 0..6 {
-                    for c in 0..6 {
-                        l[(k, c)] = map[(k, c)] * wv[k];
-                    }
-                }
+            for k in 0..3 {
+                r[k] = res[k] * w.rot;
+                r[3 + k] = res[3 + k] * w.pos;
             }
-            6
+            (6, map)
         }
         Target::Position(pm) => {
             let d = pm - t.trans;
             for k in 0..3 {
                 r[k] = d[k] * w.pos;
             }
-            if jacobian {
-                // dp = w x p + v = [-[p], I] d; dr = -dp.
-                let ph = lie::hat(&t.trans);
-                for k in 0..3 {
-                    for c in 0..3 {
-                        l[(k, c)] = ph[(k, c)] * w.pos;
-                    }
-                    l[(k, 3 + k)] = -w.pos;
-                }
-            }
-            3
+            (3, None)
         }
     };
-    let dim = layout.dim;
     for k in 0..rows {
         out[k][dim] = r[k];
     }
     if !jacobian {
         return rows;
     }
-    let mut gs = [Matrix6::<f64>::zeros(); MAX_JOINTS + 1];
-    for i in 0..=n {
-        gs[i] = l * ads[i];
+
+    // Home block in the frame after all joints.
+    scratch.prev[n] = p;
+    let hc = layout.home_col;
+    for k in 0..6 {
+        for c in 0..6 {
+            scratch.y[k][hc + c] = cache.home_jl[(k, c)];
+        }
     }
-    for (b, &s) in layout.blocks.iter().zip(&layout.starts) {
-        match b {
-            Block::Screw { joint, dim, basis } => {
-                let c = gs[*joint] * ks[*joint] * basis;
-                for k in 0..rows {
-                    for col in 0..*dim {
-                        out[k][s + col] = c[(k, col)];
-                    }
+    // Move every block to the residual's frame.
+    let frame = |s: &Se3| match (&sample.target, kind) {
+        (Target::Pose(_), ResidualKind::Tool) => tinv.compose(s),
+        _ => *s,
+    };
+    for i in 0..n {
+        let s = frame(&scratch.prev[i]);
+        let (c0, off) = layout.joint_cols[i];
+        let bd = layout.blocks[i].dim();
+        adjoint_columns(&s, &scratch.y, &mut scratch.z, c0, c0 + bd);
+        if let Some(oc) = off {
+            adjoint_columns(&s, &scratch.y, &mut scratch.z, oc, oc + 1);
+        }
+    }
+    let s = frame(&scratch.prev[n]);
+    adjoint_columns(&s, &scratch.y, &mut scratch.z, hc, hc + 6);
+
+    // The residual's derivative, weighted: dr = -W map d.
+    let z = &scratch.z;
+    match map {
+        Some(m) => {
+            // m = [[A, 0], [B, A]]
+            for k in 0..3 {
+                let (a0, a1, a2) = (-w.rot * m[(k, 0)], -w.rot * m[(k, 1)], -w.rot * m[(k, 2)]);
+                let (b0, b1, b2) = (
+                    -w.pos * m[(3 + k, 0)],
+                    -w.pos * m[(3 + k, 1)],
+                    -w.pos * m[(3 + k, 2)],
+                );
+                let (d0, d1, d2) = (
+                    -w.pos * m[(3 + k, 3)],
+                    -w.pos * m[(3 + k, 4)],
+                    -w.pos * m[(3 + k, 5)],
+                );
+                for c in 0..dim {
+                    out[k][c] = a0 * z[0][c] + a1 * z[1][c] + a2 * z[2][c];
+                    out[3 + k][c] = b0 * z[0][c]
+                        + b1 * z[1][c]
+                        + b2 * z[2][c]
+                        + d0 * z[3][c]
+                        + d1 * z[4][c]
+                        + d2 * z[5][c];
                 }
             }
-            Block::Home => {
-                let c = gs[n] * cache.home_jl;
-                for k in 0..rows {
-                    for col in 0..6 {
-                        out[k][s + col] = c[(k, col)];
-                    }
-                }
-            }
-            Block::Offset { joint } => {
-                let c = gs[*joint] * cache.screws[*joint];
-                for k in 0..rows {
-                    out[k][s] = c[k];
-                }
+        }
+        None => {
+            // dp = z_v + z_w x p; dr = -w dp.
+            let pt = t.trans;
+            let wp = -w.pos;
+            for c in 0..dim {
+                out[0][c] = wp * (z[3][c] + z[1][c] * pt.z - z[2][c] * pt.y);
+                out[1][c] = wp * (z[4][c] + z[2][c] * pt.x - z[0][c] * pt.z);
+                out[2][c] = wp * (z[5][c] + z[0][c] * pt.y - z[1][c] * pt.x);
             }
         }
     }
@@ -230,11 +298,13 @@ pub(crate) struct Accumulator {
 }
 
 impl Accumulator {
-    pub fn new(dim: usize) -> Self {
+    /// An accumulator for `dim` unknowns; `max_rows` (the most rows it will see) only bounds
+    /// the chunk so that small problems do not allocate a full one.
+    pub fn new(dim: usize, max_rows: usize) -> Self {
         let cols = dim + 1;
         Accumulator {
             cols,
-            chunk: vec![0.0; CHUNK_ROWS * cols],
+            chunk: vec![0.0; CHUNK_ROWS.min(max_rows.max(1)) * cols],
             used: 0,
             gram: vec![0.0; cols * cols],
         }
@@ -247,13 +317,11 @@ impl Accumulator {
 
     #[inline]
     pub fn push(&mut self, row: &[f64]) {
-        if self.used == CHUNK_ROWS {
+        if self.used * self.cols == self.chunk.len() {
             self.flush();
         }
-        let u = self.used;
-        for (c, &x) in row[..self.cols].iter().enumerate() {
-            self.chunk[c * CHUNK_ROWS + u] = x;
-        }
+        let u = self.used * self.cols;
+        self.chunk[u..u + self.cols].copy_from_slice(&row[..self.cols]);
         self.used += 1;
     }
 
@@ -262,7 +330,10 @@ impl Accumulator {
             return;
         }
         let c = self.cols;
-        // gram += X^T X, X = chunk[..used, ..] (column-major, leading dimension CHUNK_ROWS).
+        // gram += X^T X, X = chunk[..used, ..] (row-major, `cols` per row). matrixmultiply
+        // takes arbitrary strides, so X^T is X with its strides swapped.
+        // SAFETY: both operands lie within `chunk` (used * c elements, row stride c) and the
+        // c x c output within `gram`; the output does not alias the inputs.
         unsafe {
             matrixmultiply::dgemm(
                 c,
@@ -270,11 +341,11 @@ impl Accumulator {
                 c,
                 1.0,
                 self.chunk.as_ptr(),
-                CHUNK_ROWS as isize,
                 1,
+                c as isize,
                 self.chunk.as_ptr(),
+                c as isize,
                 1,
-                CHUNK_ROWS as isize,
                 1.0,
                 self.gram.as_mut_ptr(),
                 1,
@@ -284,7 +355,7 @@ impl Accumulator {
         self.used = 0;
     }
 
-    /// `J^T J` entry.
+    /// `J^T J` entry (`gram` is symmetric, so its storage order does not matter).
     #[inline]
     pub fn a(&self, i: usize, j: usize) -> f64 {
         self.gram[j * self.cols + i]
@@ -318,7 +389,8 @@ mod tests {
     ) -> (Vec<f64>, DMatrix<f64>) {
         let cache = ModelCache::new(model);
         let mut rows = [[0.0; MAX_DIM + 1]; 6];
-        let nr = eval_sample(&cache, layout, s, w, kind, true, &mut rows);
+        let mut scratch = Scratch::new();
+        let nr = eval_sample(&cache, layout, s, w, kind, true, &mut scratch, &mut rows);
         let j = DMatrix::from_fn(nr, layout.dim, |r, c| rows[r][c]);
         ((0..nr).map(|r| rows[r][layout.dim]).collect(), j)
     }
@@ -450,9 +522,10 @@ mod tests {
         let layout = Layout::new(&m, false);
         let cache = ModelCache::new(&m);
         let truth = builtin::puma560_actual();
-        let mut acc = Accumulator::new(layout.dim);
+        let mut acc = Accumulator::new(layout.dim, 1000);
         let mut all = Vec::new();
         let mut rows = [[0.0; MAX_DIM + 1]; 6];
+        let mut scratch = Scratch::new();
         // 150 samples: crosses the chunk boundary twice, mixing pose and position samples.
         for k in 0..150 {
             let q: Vec<f64> = (0..6).map(|i| ((k * 13 + i) as f64).sin() * 3.0).collect();
@@ -473,6 +546,7 @@ mod tests {
                 },
                 ResidualKind::Tool,
                 true,
+                &mut scratch,
                 &mut rows,
             );
             for row in rows.iter().take(nr) {

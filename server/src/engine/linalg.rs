@@ -32,7 +32,8 @@ pub(crate) fn pivoted_cholesky(
                 best_val = work[at(j, j)];
             }
         }
-        if !(best_val > tol) {
+        // NaN pivots stop the factorisation too.
+        if best_val <= tol || best_val.is_nan() {
             return k;
         }
         if best != k {
@@ -82,7 +83,7 @@ pub(crate) fn cholesky_in_place(a: &mut [f64], n: usize) -> bool {
         for s in 0..k {
             d -= a[at(k, s)] * a[at(k, s)];
         }
-        if !(d > 0.0) {
+        if d <= 0.0 || d.is_nan() {
             return false;
         }
         let d = d.sqrt();

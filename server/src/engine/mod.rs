@@ -13,6 +13,9 @@
 //! assert!(cal.model.zero_pose_distance(&truth) < 1e-9);
 //! ```
 
+// Numeric kernels index several arrays in step; iterator chains would hide that.
+#![allow(clippy::needless_range_loop)]
+
 mod jacobian;
 mod linalg;
 mod params;

@@ -13,6 +13,8 @@ use poe_calib_proto::lie::{self, Twist};
 use poe_calib_proto::{JointKind, PoeModel};
 
 /// A block of reduced coordinates and the physical parameters it moves.
+// The screw variant carries its 6x6 basis inline: blocks are few and read in the hot loop.
+#[allow(clippy::large_enum_variant)]
 #[derive(Clone, Debug)]
 pub(crate) enum Block {
     /// Joint `joint`'s screw: 6 physical parameters moved by `dim` reduced coordinates through
@@ -68,6 +70,10 @@ pub(crate) struct Layout {
     pub physical: usize,
     /// Number of scalar constraints (one per revolute joint, three per prismatic).
     pub constraints: usize,
+    /// Per joint: first column of its screw block, and its offset column if offsets are estimated.
+    pub joint_cols: Vec<(usize, Option<usize>)>,
+    /// First column of the home block.
+    pub home_col: usize,
 }
 
 impl Layout {
@@ -108,7 +114,18 @@ impl Layout {
             dim += b.dim();
         }
         let physical = 6 * model.dof() + 6 + if offsets { model.dof() } else { 0 };
+        let mut joint_cols = vec![(0, None); model.dof()];
+        let mut home_col = 0;
+        for (b, &s) in blocks.iter().zip(&starts) {
+            match b {
+                Block::Screw { joint, .. } => joint_cols[*joint].0 = s,
+                Block::Offset { joint } => joint_cols[*joint].1 = Some(s),
+                Block::Home => home_col = s,
+            }
+        }
         Layout {
+            joint_cols,
+            home_col,
             blocks,
             starts,
             dim,

@@ -9,7 +9,8 @@
 //! singular matrix is ever inverted. Cost and step are in units of the measurement sigma.
 
 use super::jacobian::{
-    eval_sample, row_group, Accumulator, Group, ModelCache, ResidualKind, Rows, Weights, MAX_DIM,
+    eval_sample, row_group, Accumulator, Group, ModelCache, ResidualKind, Rows, Scratch, Weights,
+    MAX_DIM,
 };
 use super::linalg::{cholesky_in_place, cholesky_solve, pivoted_cholesky};
 use super::params::Layout;
@@ -141,22 +142,61 @@ fn resolve_weights(
     (weights, used, given == 0)
 }
 
+/// The normal equations of one evaluation, split by row group (position rows, rotation rows)
+/// so that the variance factors need no extra pass.
+pub(crate) struct Normal {
+    pos: Accumulator,
+    rot: Accumulator,
+    n_pos: usize,
+    n_rot: usize,
+}
+
+impl Normal {
+    fn new(dim: usize, data: &MeasurementSet) -> Self {
+        let rows: usize = data.samples.iter().map(Sample::rows).sum();
+        Normal {
+            pos: Accumulator::new(dim, rows),
+            rot: Accumulator::new(dim, rows),
+            n_pos: 0,
+            n_rot: 0,
+        }
+    }
+
+    #[inline]
+    fn a(&self, i: usize, j: usize) -> f64 {
+        self.pos.a(i, j) + self.rot.a(i, j)
+    }
+
+    #[inline]
+    fn g(&self, i: usize) -> f64 {
+        self.pos.g(i) + self.rot.g(i)
+    }
+
+    fn cost(&self) -> f64 {
+        self.pos.cost() + self.rot.cost()
+    }
+}
+
 /// Accumulates the normal equations over every sample; returns the cost and, if a sample's
-/// residual is not finite, its index.
+/// residual overflows, its index.
 fn evaluate(
     model: &PoeModel,
     layout: &Layout,
     data: &MeasurementSet,
     weights: &[Weights],
     kind: ResidualKind,
-    acc: &mut Accumulator,
+    normal: &mut Normal,
+    scratch: &mut Scratch,
 ) -> (f64, Option<usize>) {
-    acc.reset();
+    normal.pos.reset();
+    normal.rot.reset();
+    normal.n_pos = 0;
+    normal.n_rot = 0;
     let cache = ModelCache::new(model);
     let mut rows: Rows = [[0.0; MAX_DIM + 1]; 6];
     let mut bad = None;
     for (i, (s, &w)) in data.samples.iter().zip(weights).enumerate() {
-        let nr = eval_sample(&cache, layout, s, w, kind, true, &mut rows);
+        let nr = eval_sample(&cache, layout, s, w, kind, true, scratch, &mut rows);
         let sq: f64 = rows
             .iter()
             .take(nr)
@@ -165,12 +205,22 @@ fn evaluate(
         if bad.is_none() && !sq.is_finite() {
             bad = Some(i);
         }
-        for row in rows.iter().take(nr) {
-            acc.push(row);
+        for (k, row) in rows.iter().enumerate().take(nr) {
+            match row_group(nr, k) {
+                Group::Position => {
+                    normal.n_pos += 1;
+                    normal.pos.push(row)
+                }
+                Group::Rotation => {
+                    normal.n_rot += 1;
+                    normal.rot.push(row)
+                }
+            }
         }
     }
-    acc.flush();
-    (acc.cost(), bad)
+    normal.pos.flush();
+    normal.rot.flush();
+    (normal.cost(), bad)
 }
 
 /// Physical (unweighted) position and rotation error of one sample.
@@ -224,7 +274,7 @@ pub fn validate(
 }
 
 /// Column scales `d_j = max(d_j, sqrt(A_jj))` (zero columns get 1) and the scaled system.
-fn scale(acc: &Accumulator, n: usize, d: &mut [f64], a_s: &mut [f64], g_s: &mut [f64]) {
+fn scale(acc: &Normal, n: usize, d: &mut [f64], a_s: &mut [f64], g_s: &mut [f64]) {
     for j in 0..n {
         let c = acc.a(j, j).max(0.0).sqrt();
         d[j] = d[j].max(c);
@@ -265,9 +315,18 @@ pub fn calibrate_with_progress(
     let mut trial_layout = layout.clone();
     let n = layout.dim;
 
-    let mut acc = Accumulator::new(n);
-    let mut trial_acc = Accumulator::new(n);
-    let (mut cost, bad) = evaluate(&model, &layout, data, &weights, kind, &mut acc);
+    let mut acc = Normal::new(n, data);
+    let mut trial_acc = Normal::new(n, data);
+    let mut scratch = Scratch::new();
+    let (mut cost, bad) = evaluate(
+        &model,
+        &layout,
+        data,
+        &weights,
+        kind,
+        &mut acc,
+        &mut scratch,
+    );
     if let Some(sample) = bad {
         return Err(SolveError::NonFinite { sample });
     }
@@ -356,7 +415,15 @@ pub fn calibrate_with_progress(
         layout.apply(&mut trial, &step);
         trial_layout.clone_from(&layout);
         trial_layout.refresh(&trial);
-        let (trial_cost, _) = evaluate(&trial, &trial_layout, data, &weights, kind, &mut trial_acc);
+        let (trial_cost, _) = evaluate(
+            &trial,
+            &trial_layout,
+            data,
+            &weights,
+            kind,
+            &mut trial_acc,
+            &mut scratch,
+        );
         let finite = trial_cost.is_finite() && trial.is_finite();
         let accepted = finite
             && match opts.method {
@@ -433,8 +500,19 @@ pub fn calibrate_with_progress(
     if diverged {
         model = best.1;
         layout = Layout::new(&model, opts.estimate_offsets);
+        evaluate(
+            &model,
+            &layout,
+            data,
+            &weights,
+            kind,
+            &mut acc,
+            &mut scratch,
+        );
     }
     let report = diagnose(Diagnosis {
+        normal: &acc,
+        scratch: &mut scratch,
         initial,
         model: &model,
         layout: &layout,
@@ -452,6 +530,8 @@ pub fn calibrate_with_progress(
 }
 
 struct Diagnosis<'a> {
+    normal: &'a Normal,
+    scratch: &'a mut Scratch,
     initial: &'a PoeModel,
     model: &'a PoeModel,
     layout: &'a Layout,
@@ -468,21 +548,31 @@ struct Diagnosis<'a> {
 
 /// Pseudo-inverse on the eigen-subspace with eigenvalues above `tol * max`.
 fn pinv(e: &SymmetricEigen<f64, nalgebra::Dyn>, tol: f64) -> DMatrix<f64> {
-    let n = e.eigenvalues.len();
     let lmax = e.eigenvalues.iter().fold(0.0f64, |m, &x| m.max(x));
-    let mut out = DMatrix::zeros(n, n);
-    for k in 0..n {
-        let l = e.eigenvalues[k];
-        if l > tol * lmax {
-            let u = e.eigenvectors.column(k);
-            out += u * u.transpose() / l;
-        }
+    let mut vs = e.eigenvectors.clone();
+    for (k, &l) in e.eigenvalues.iter().enumerate() {
+        let f = if l > tol * lmax { 1.0 / l } else { 0.0 };
+        vs.column_mut(k).scale_mut(f);
     }
-    out
+    vs * e.eigenvectors.transpose()
+}
+
+/// Singular values `sqrt(eig(A))` of `J` from its normal matrix `A = J^T J`, descending.
+fn singular_values(a: &DMatrix<f64>) -> Vec<f64> {
+    let mut sv: Vec<f64> = a
+        .clone()
+        .symmetric_eigenvalues()
+        .iter()
+        .map(|l| l.max(0.0).sqrt())
+        .collect();
+    sv.sort_by(|x, y| y.total_cmp(x));
+    sv
 }
 
 fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
     let Diagnosis {
+        normal,
+        scratch,
         initial,
         model,
         layout,
@@ -500,31 +590,11 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
     let m = data.samples.len();
     let kind = opts.residual;
 
-    // Final pass, rows split by group for the variance factors.
     let cache = ModelCache::new(model);
-    let mut acc_pos = Accumulator::new(n);
-    let mut acc_rot = Accumulator::new(n);
     let mut rows: Rows = [[0.0; MAX_DIM + 1]; 6];
-    let (mut n_pos, mut n_rot) = (0usize, 0usize);
-    for (s, &w) in data.samples.iter().zip(weights) {
-        let nr = eval_sample(&cache, layout, s, w, kind, true, &mut rows);
-        for (k, row) in rows.iter().enumerate().take(nr) {
-            match row_group(nr, k) {
-                Group::Position => {
-                    n_pos += 1;
-                    acc_pos.push(row)
-                }
-                Group::Rotation => {
-                    n_rot += 1;
-                    acc_rot.push(row)
-                }
-            }
-        }
-    }
-    acc_pos.flush();
-    acc_rot.flush();
-    let final_cost = acc_pos.cost() + acc_rot.cost();
-    let a = DMatrix::from_fn(n, n, |i, j| acc_pos.a(i, j) + acc_rot.a(i, j));
+    let (acc_pos, acc_rot, n_pos, n_rot) = (&normal.pos, &normal.rot, normal.n_pos, normal.n_rot);
+    let final_cost = normal.cost();
+    let a = DMatrix::from_fn(n, n, |i, j| normal.a(i, j));
     let dsc: Vec<f64> = (0..n)
         .map(|j| {
             let c = a[(j, j)].max(0.0).sqrt();
@@ -538,27 +608,32 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
     let scaled =
         |mat: &DMatrix<f64>| DMatrix::from_fn(n, n, |i, j| mat[(i, j)] / (dsc[i] * dsc[j]));
     let a_s = scaled(&a);
-    let eig = SymmetricEigen::new(a_s.clone());
-    let mut sv: Vec<f64> = eig.eigenvalues.iter().map(|l| l.max(0.0).sqrt()).collect();
-    sv.sort_by(|x, y| y.total_cmp(x));
-    let smax = sv.first().copied().unwrap_or(0.0);
-    let thr = opts.rank_threshold * smax;
-    let rank = sv.iter().filter(|&&s| s > thr).count();
     let eig_tol = opts.rank_threshold * opts.rank_threshold;
+    let sv = singular_values(&a_s);
+    let smax = sv.first().copied().unwrap_or(0.0);
+    let rank = sv
+        .iter()
+        .filter(|&&s| s > opts.rank_threshold * smax)
+        .count();
     let condition_number = if rank > 0 {
         smax / sv[rank - 1]
     } else {
         f64::INFINITY
     };
+    // Eigenvectors are needed only to name unidentifiable directions; a full-rank problem
+    // inverts its (then well-posed) scaled matrix by Cholesky instead.
+    let eig = (rank < n).then(|| SymmetricEigen::new(a_s.clone()));
+    let inverse = |mat: DMatrix<f64>| -> DMatrix<f64> {
+        if rank == n {
+            if let Some(ch) = mat.clone().cholesky() {
+                return ch.inverse();
+            }
+        }
+        pinv(&SymmetricEigen::new(mat), eig_tol)
+    };
 
     // Unscaled, noise-weighted singular values: conditioning in physical units, observability.
-    let eig_u = SymmetricEigen::new(a.clone());
-    let mut svu: Vec<f64> = eig_u
-        .eigenvalues
-        .iter()
-        .map(|l| l.max(0.0).sqrt())
-        .collect();
-    svu.sort_by(|x, y| y.total_cmp(x));
+    let svu = singular_values(&a);
     let top = &svu[..rank.max(1).min(svu.len())];
     let condition_number_unscaled = top[0] / top[top.len() - 1];
     let observability_index =
@@ -566,11 +641,15 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
             / (m as f64).sqrt();
 
     // Covariance (scaled), redundancies and variance factors.
-    let c0 = pinv(&eig, eig_tol);
+    let c0 = match &eig {
+        Some(e) => pinv(e, eig_tol),
+        None => inverse(a_s.clone()),
+    };
     let a_pos = scaled(&DMatrix::from_fn(n, n, |i, j| acc_pos.a(i, j)));
     let a_rot = scaled(&DMatrix::from_fn(n, n, |i, j| acc_rot.a(i, j)));
     let factor = |rows: usize, cost: f64, a_g: &DMatrix<f64>| -> Option<f64> {
-        let redundancy = rows as f64 - (&c0 * a_g).trace();
+        // trace(C A_g), C and A_g symmetric.
+        let redundancy = rows as f64 - c0.component_mul(a_g).sum();
         (rows > 0 && redundancy > 0.5).then(|| cost / redundancy)
     };
     let f_pos = factor(n_pos, acc_pos.cost(), &a_pos);
@@ -578,7 +657,7 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
     let c_scaled = if defaulted && (f_pos.is_some() || f_rot.is_some()) {
         let fp = f_pos.unwrap_or(1.0).max(1e-300);
         let fr = f_rot.unwrap_or(1.0).max(1e-300);
-        pinv(&SymmetricEigen::new(&a_pos / fp + &a_rot / fr), eig_tol)
+        inverse(&a_pos / fp + &a_rot / fr)
     } else {
         c0
     };
@@ -587,16 +666,18 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
     // Unidentifiable directions (in physical coordinates).
     let t = layout.reduced_to_physical(model.dof());
     let names = layout.physical_names(model);
-    let lmax = eig.eigenvalues.iter().fold(0.0f64, |x, &l| x.max(l));
     let mut null_dirs = Vec::new();
-    for k in 0..n {
-        if eig.eigenvalues[k] <= eig_tol * lmax {
-            let u = eig.eigenvectors.column(k);
-            let red = DMatrix::from_fn(n, 1, |i, _| u[i] / dsc[i]);
-            let phys = &t * red;
-            let norm = phys.norm();
-            if norm > 0.0 {
-                null_dirs.push(phys / norm);
+    if let Some(eig) = &eig {
+        let lmax = eig.eigenvalues.iter().fold(0.0f64, |x, &l| x.max(l));
+        for k in 0..n {
+            if eig.eigenvalues[k] <= eig_tol * lmax {
+                let u = eig.eigenvectors.column(k);
+                let red = DMatrix::from_fn(n, 1, |i, _| u[i] / dsc[i]);
+                let phys = &t * red;
+                let norm = phys.norm();
+                if norm > 0.0 {
+                    null_dirs.push(phys / norm);
+                }
             }
         }
     }
@@ -615,7 +696,10 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
         })
         .collect();
 
-    let cov_phys = &t * &c_red * t.transpose();
+    let tc = &t * &c_red;
+    let cov_diag: Vec<f64> = (0..layout.physical)
+        .map(|i| tc.row(i).dot(&t.row(i)))
+        .collect();
     let init_vals = layout.physical_values(initial);
     let vals = layout.physical_values(model);
     let parameters = (0..layout.physical)
@@ -625,7 +709,7 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
                 name: names[i].clone(),
                 initial: init_vals[i],
                 value: vals[i],
-                std: free.then(|| cov_phys[(i, i)].max(0.0).sqrt()),
+                std: free.then(|| cov_diag[i].max(0.0).sqrt()),
             }
         })
         .collect();
@@ -643,6 +727,7 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
         Weights { rot: 1.0, pos: 1.0 },
         kind,
         true,
+        scratch,
         &mut rows,
     );
     let jp = DMatrix::from_fn(nr, n, |r, c| rows[r][c]);
