@@ -1,1 +1,29 @@
-fn main() {}
+//! `poe-calib`: kinematic calibration of robot arms with the product-of-exponentials model.
+//! This binary only parses arguments, sets up tracing and dispatches to a verb in `cli/`.
+
+mod alloc_count;
+mod cli;
+
+#[global_allocator]
+static ALLOCATOR: alloc_count::Counting = alloc_count::Counting;
+
+use clap::Parser;
+use std::process::ExitCode;
+
+fn main() -> ExitCode {
+    let args = cli::Cli::parse();
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_env("POE_CALIB_LOG")
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    match cli::run(args) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("poe-calib: error: {e:#}");
+            ExitCode::from(1)
+        }
+    }
+}

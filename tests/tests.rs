@@ -1,1 +1,4 @@
+//! End-to-end tests of the `poe-calib` binary: one test binary, a module per area.
 
+mod cli;
+mod util;

@@ -1,0 +1,140 @@
+//! `poe-calib bench`: the solver's speed per problem size, timed in-process on one thread.
+//!
+//! For each m it simulates the Puma with paper noise (seed 1), runs one warm-up solve, then
+//! repeats the full solve (iterations and the whole report) until `--min-time` has passed and at
+//! least `--min-reps` solves were timed. It reports the median and p99 wall time, iterations,
+//! evaluation passes, the time per sample per pass, and the allocations one solve makes, counted
+//! by the binary's allocator: a count that does not grow with m shows that nothing is allocated
+//! per sample.
+
+use crate::alloc_count::allocations;
+use anyhow::{bail, Result};
+use poe_calib_client::{simulate, Noise, SimConfig};
+use poe_calib_proto::builtin;
+use poe_calib_server::engine::{calibrate, SolveOptions};
+use serde::Serialize;
+use std::time::{Duration, Instant};
+
+/// Arguments of `bench`.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Problem sizes (samples per solve).
+    #[arg(long, value_delimiter = ',', default_value = "20,100,1000,10000")]
+    sizes: Vec<usize>,
+    /// Time each size for at least this many seconds.
+    #[arg(long, default_value_t = 2.0)]
+    min_time: f64,
+    /// And at least this many solves.
+    #[arg(long, default_value_t = 15)]
+    min_reps: usize,
+    /// Print the results as JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+/// One size's figures.
+#[derive(Serialize, Debug)]
+struct SolverRow {
+    m: usize,
+    reps: usize,
+    median_us: f64,
+    p99_us: f64,
+    iterations: usize,
+    passes: usize,
+    ns_per_sample_pass: f64,
+    allocations_per_solve: u64,
+}
+
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    let idx = ((sorted.len() as f64 - 1.0) * q).round() as usize;
+    sorted[idx.min(sorted.len() - 1)]
+}
+
+pub fn run(a: Args) -> Result<()> {
+    if !(a.min_time.is_finite() && a.min_time >= 0.0) {
+        bail!("--min-time must be a non-negative number of seconds");
+    }
+    if cfg!(debug_assertions) {
+        eprintln!(
+            "warning: this is a debug build; run `cargo run --release -- bench` for real figures"
+        );
+    }
+    let truth = builtin::puma560_actual();
+    let nominal = builtin::puma560_nominal();
+    let opts = SolveOptions::default();
+    let mut rows = Vec::new();
+    for &m in &a.sizes {
+        if m == 0 {
+            bail!("--sizes: 0 is not a problem size");
+        }
+        let data = simulate(
+            &truth,
+            &SimConfig {
+                poses: m,
+                noise: Noise::Paper {
+                    pos: 1.0,
+                    rot: 0.01,
+                },
+                seed: 1,
+                ..Default::default()
+            },
+        );
+        let warm = calibrate(&nominal, &data, &opts)?;
+        let iterations = warm.report.iterations;
+        let before = allocations();
+        let _ = calibrate(&nominal, &data, &opts)?;
+        let allocations_per_solve = allocations() - before;
+        let mut times = Vec::new();
+        let start = Instant::now();
+        let min_time = Duration::from_secs_f64(a.min_time);
+        while times.len() < a.min_reps || start.elapsed() < min_time {
+            let t = Instant::now();
+            let cal = calibrate(&nominal, &data, &opts)?;
+            times.push(t.elapsed().as_secs_f64() * 1e6);
+            std::hint::black_box(cal);
+        }
+        times.sort_by(f64::total_cmp);
+        let median_us = percentile(&times, 0.5);
+        // One pass per trial step plus the initial evaluation.
+        let passes = iterations + 1;
+        rows.push(SolverRow {
+            m,
+            reps: times.len(),
+            median_us,
+            p99_us: percentile(&times, 0.99),
+            iterations,
+            passes,
+            ns_per_sample_pass: median_us * 1e3 / (m * passes) as f64,
+            allocations_per_solve,
+        });
+        if !a.json {
+            eprintln!("bench: m = {m} done ({} solves)", times.len());
+        }
+    }
+    if a.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&serde_json::json!({"solver": rows}))?
+        );
+        return Ok(());
+    }
+    println!("solve (Puma 560 from nominal, paper noise, LM, tool-frame residual, full report), one thread");
+    println!(
+        "{:>6} {:>6} {:>12} {:>12} {:>6} {:>7} {:>18} {:>12}",
+        "m", "reps", "median us", "p99 us", "iters", "passes", "ns/sample/pass", "allocs/solve"
+    );
+    for r in &rows {
+        println!(
+            "{:>6} {:>6} {:>12.1} {:>12.1} {:>6} {:>7} {:>18.0} {:>12}",
+            r.m,
+            r.reps,
+            r.median_us,
+            r.p99_us,
+            r.iterations,
+            r.passes,
+            r.ns_per_sample_pass,
+            r.allocations_per_solve
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,68 @@
+//! The command line: one module per verb, each owning its arguments and its handler.
+
+mod bench;
+mod builtin;
+mod reproduce;
+mod simulate;
+mod solve;
+
+use anyhow::{bail, Context, Result};
+use clap::{Parser, Subcommand};
+use poe_calib_proto::{builtin as models, formats, PoeModel};
+use std::path::Path;
+
+/// Kinematic calibration of robot arms with the product-of-exponentials (POE) model.
+///
+/// MODEL arguments take a poe-model/1 JSON file or a built-in name (see `poe-calib builtin`).
+#[derive(Parser, Debug)]
+#[command(name = "poe-calib", version, about, long_about = None, propagate_version = true)]
+pub struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// List the built-in robot models, or write one as a poe-model/1 file.
+    Builtin(builtin::Args),
+    /// Simulate measurements of a truth model (random poses within the joint limits, noise).
+    Simulate(simulate::Args),
+    /// Calibrate a model against measurements and report the fit, rank and uncertainties.
+    Solve(solve::Args),
+    /// Reproduce an experiment of the paper (`fig4`).
+    Reproduce(reproduce::Args),
+    /// Measure the solver's speed and allocations (release build recommended).
+    Bench(bench::Args),
+}
+
+/// Runs the parsed command.
+pub fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Builtin(a) => builtin::run(a),
+        Command::Simulate(a) => simulate::run(a),
+        Command::Solve(a) => solve::run(a),
+        Command::Reproduce(a) => reproduce::run(a),
+        Command::Bench(a) => bench::run(a),
+    }
+}
+
+/// Resolves a MODEL argument: an existing file is loaded, otherwise a built-in name is looked up.
+pub fn load_model(arg: &str) -> Result<PoeModel> {
+    let path = Path::new(arg);
+    if path.exists() {
+        return Ok(formats::load_model(path)?);
+    }
+    if let Some(m) = models::builtin(arg) {
+        return Ok(m);
+    }
+    let names: Vec<&str> = models::BUILTINS.iter().map(|(n, _)| *n).collect();
+    bail!(
+        "{arg}: no such file, and not a built-in model (built-ins: {})",
+        names.join(", ")
+    )
+}
+
+/// Writes `text` to `path` atomically, with the path in any error.
+pub fn write_file(path: &Path, text: &str) -> Result<()> {
+    formats::write_atomic(path, text).with_context(|| format!("writing {}", path.display()))
+}

@@ -1,0 +1,60 @@
+//! `poe-calib simulate`: simulated measurements of a truth model.
+
+use anyhow::Result;
+use poe_calib_client::{simulate, Noise, SimConfig};
+use poe_calib_proto::formats;
+use std::path::PathBuf;
+
+/// Arguments of `simulate`.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// The truth model (file or built-in name), e.g. puma560-actual.
+    #[arg(long)]
+    truth: String,
+    /// Number of poses to draw, uniform within the joint limits.
+    #[arg(long)]
+    poses: usize,
+    /// Noise: none, paper (uniform +-1 length unit, +-0.01 rad on log R), paper:POS,ROT or
+    /// gauss:POS,ROT (standard deviations).
+    #[arg(long, default_value = "paper")]
+    noise: Noise,
+    /// RNG seed (ChaCha8: the same seed gives the same data on every platform).
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Measure the tool position only (laser tracker) instead of the full pose.
+    #[arg(long)]
+    position_only: bool,
+    /// Record the noise's standard deviations as the file's sigma.
+    #[arg(long)]
+    record_sigma: bool,
+    /// Output poe-measurements/1 file.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+pub fn run(a: Args) -> Result<()> {
+    let truth = super::load_model(&a.truth)?;
+    let cfg = SimConfig {
+        poses: a.poses,
+        noise: a.noise,
+        seed: a.seed,
+        position_only: a.position_only,
+        record_sigma: a.record_sigma,
+    };
+    let set = simulate(&truth, &cfg);
+    super::write_file(&a.out, &formats::measurements_to_json(&set))?;
+    eprintln!(
+        "wrote {} {} samples of {} (noise {}, seed {}) to {}",
+        set.samples.len(),
+        if a.position_only {
+            "position-only"
+        } else {
+            "full-pose"
+        },
+        truth.name,
+        a.noise,
+        a.seed,
+        a.out.display()
+    );
+    Ok(())
+}

@@ -1,0 +1,297 @@
+//! `poe-calib solve`: calibrate a model against a measurement file.
+
+use anyhow::{bail, Result};
+use poe_calib_proto::{formats, Sigma};
+use poe_calib_server::engine::{
+    calibrate_with_progress, validate, Method, ResidualKind, SolveOptions, SolveReport,
+};
+use std::path::PathBuf;
+
+/// Solver choice on the command line.
+#[derive(clap::ValueEnum, Clone, Copy, Debug)]
+enum MethodArg {
+    /// Levenberg-Marquardt (default).
+    Lm,
+    /// Gauss-Newton, the paper's iteration.
+    Gn,
+}
+
+/// Residual choice on the command line.
+#[derive(clap::ValueEnum, Clone, Copy, Debug)]
+enum ResidualArg {
+    /// log(T_model^-1 T_meas), noise-weighted (default).
+    Tool,
+    /// log(T_meas T_model^-1), the paper's base-frame residual.
+    Spatial,
+}
+
+/// Arguments of `solve`.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Initial (nominal) model: file or built-in name.
+    #[arg(long)]
+    model: String,
+    /// poe-measurements/1 file to calibrate from.
+    #[arg(long)]
+    data: PathBuf,
+    /// Where to write the calibrated poe-model/1 file.
+    #[arg(long)]
+    out: PathBuf,
+    /// Also write the full report as JSON here.
+    #[arg(long)]
+    report: Option<PathBuf>,
+    /// Solver.
+    #[arg(long, value_enum, default_value = "lm")]
+    method: MethodArg,
+    /// Residual of full-pose samples.
+    #[arg(long, value_enum, default_value = "tool")]
+    residual: ResidualArg,
+    /// Position sigma (length unit) for samples and files that give none.
+    #[arg(long, requires = "sigma_rot")]
+    sigma_pos: Option<f64>,
+    /// Rotation sigma (rad) for samples and files that give none.
+    #[arg(long, requires = "sigma_pos")]
+    sigma_rot: Option<f64>,
+    /// Held-out poe-measurements/1 file: report initial against calibrated errors on it.
+    #[arg(long)]
+    validate: Option<PathBuf>,
+    /// Also estimate joint zero offsets (redundant with free screws; reported as such).
+    #[arg(long)]
+    offsets: bool,
+    /// Most solver iterations.
+    #[arg(long, default_value_t = 100)]
+    max_iterations: usize,
+    /// Truth model (simulations): also report the paper's zero-pose distance (eq. 4.2) to it.
+    #[arg(long)]
+    truth: Option<String>,
+    /// Print the report as JSON on stdout instead of the summary.
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run(a: Args) -> Result<()> {
+    let initial = super::load_model(&a.model)?;
+    let data = formats::load_measurements(&a.data, Some(initial.dof()))?;
+    let held_out = a
+        .validate
+        .as_ref()
+        .map(|p| formats::load_measurements(p, Some(initial.dof())))
+        .transpose()?;
+    let sigma = match (a.sigma_pos, a.sigma_rot) {
+        (Some(position), Some(rotation)) => {
+            let s = Sigma { position, rotation };
+            if let Err(e) = s.check() {
+                bail!("--sigma-pos/--sigma-rot: {e}");
+            }
+            Some(s)
+        }
+        _ => None,
+    };
+    let opts = SolveOptions {
+        method: match a.method {
+            MethodArg::Lm => Method::Lm,
+            MethodArg::Gn => Method::Gn,
+        },
+        residual: match a.residual {
+            ResidualArg::Tool => ResidualKind::Tool,
+            ResidualArg::Spatial => ResidualKind::Spatial,
+        },
+        sigma,
+        estimate_offsets: a.offsets,
+        max_iterations: a.max_iterations,
+        ..Default::default()
+    };
+    let truth = a.truth.as_deref().map(super::load_model).transpose()?;
+    let mut cal = calibrate_with_progress(&initial, &data, &opts, &mut |r| {
+        tracing::info!(
+            iteration = r.iteration,
+            cost = r.cost,
+            accepted = r.accepted,
+            "solver iteration"
+        );
+    })
+    .map_err(|e| anyhow::anyhow!("{}: {e}", a.data.display()))?;
+    if let Some(h) = &held_out {
+        cal.report.validation = Some(validate(&initial, &cal.model, h));
+    }
+    if !cal.model.name.ends_with("-calibrated") {
+        cal.model.name = format!("{}-calibrated", initial.name);
+    }
+    super::write_file(&a.out, &formats::model_to_json(&cal.model))?;
+    let report_json = serde_json::to_string_pretty(&cal.report)?;
+    if let Some(p) = &a.report {
+        super::write_file(p, &(report_json.clone() + "\n"))?;
+    }
+    let distances = truth.as_ref().map(|t| {
+        (
+            initial.zero_pose_distance(t),
+            cal.model.zero_pose_distance(t),
+        )
+    });
+    if a.json {
+        match distances {
+            Some((before, after)) => {
+                let mut v = serde_json::to_value(&cal.report)?;
+                v["zero_pose_distance"] =
+                    serde_json::json!({"initial": before, "calibrated": after});
+                println!("{}", serde_json::to_string_pretty(&v)?);
+            }
+            None => println!("{report_json}"),
+        }
+    } else {
+        print!("{}", summary(&cal.report, &initial.length_unit, distances));
+        println!("wrote {}", a.out.display());
+        if let Some(p) = &a.report {
+            println!("wrote {}", p.display());
+        }
+    }
+    Ok(())
+}
+
+fn fmt_opt(x: Option<f64>) -> String {
+    x.map_or("n/a".into(), |v| format!("{v:.3}"))
+}
+
+/// The human-readable summary of a report.
+pub fn summary(r: &SolveReport, unit: &str, distances: Option<(f64, f64)>) -> String {
+    use std::fmt::Write;
+    let mut s = String::new();
+    let p = &r.problem;
+    let _ = writeln!(
+        s,
+        "samples     {} ({} full-pose, {} position-only; {} rows)",
+        p.samples, p.pose_samples, p.position_samples, p.rows
+    );
+    let _ = writeln!(
+        s,
+        "solver      {}, {} residual, weights sigma {} {unit} / {} rad ({})",
+        format!("{:?}", r.method).to_lowercase(),
+        format!("{:?}", r.residual).to_lowercase(),
+        r.weights.sigma_position,
+        r.weights.sigma_rotation,
+        r.weights.source
+    );
+    let _ = writeln!(s, "result      {}", r.message);
+    let id = &r.identifiability;
+    let _ = writeln!(
+        s,
+        "rank        {} of {} parameters ({} constraints); condition {:.3e} scaled, {:.3e} unscaled; observability O1 {:.4e}",
+        p.rank, p.parameters, p.constraints, id.condition_number, id.condition_number_unscaled, id.observability_index
+    );
+    let _ = writeln!(
+        s,
+        "cost        {:.6e} -> {:.6e}",
+        r.initial_cost, r.final_cost
+    );
+    let _ = writeln!(s, "                         before        after");
+    let row = |s: &mut String, name: &str, b: f64, a: f64, u: &str| {
+        let _ = writeln!(s, "  {name:<18} {b:>12.4} {a:>12.4}  {u}");
+    };
+    row(
+        &mut s,
+        "position rms",
+        r.before.position_rms,
+        r.after.position_rms,
+        unit,
+    );
+    row(
+        &mut s,
+        "position max",
+        r.before.position_max,
+        r.after.position_max,
+        unit,
+    );
+    if p.pose_samples > 0 {
+        row(
+            &mut s,
+            "rotation rms",
+            r.before.rotation_rms,
+            r.after.rotation_rms,
+            "rad",
+        );
+        row(
+            &mut s,
+            "rotation max",
+            r.before.rotation_max,
+            r.after.rotation_max,
+            "rad",
+        );
+    }
+    if let Some((b, a)) = distances {
+        row(&mut s, "zero-pose distance", b, a, "(paper eq. 4.2)");
+    }
+    if let Some(v) = &r.validation {
+        let _ = writeln!(s, "validation  {} held-out samples", v.calibrated.samples);
+        row(
+            &mut s,
+            "position mean",
+            v.initial.position_mean,
+            v.calibrated.position_mean,
+            unit,
+        );
+        row(
+            &mut s,
+            "position rms",
+            v.initial.position_rms,
+            v.calibrated.position_rms,
+            unit,
+        );
+        row(
+            &mut s,
+            "position max",
+            v.initial.position_max,
+            v.calibrated.position_max,
+            unit,
+        );
+        if v.calibrated.rotation_rms > 0.0 {
+            row(
+                &mut s,
+                "rotation rms",
+                v.initial.rotation_rms,
+                v.calibrated.rotation_rms,
+                "rad",
+            );
+        }
+    }
+    let vf = &r.variance_factors;
+    let _ = writeln!(
+        s,
+        "variance    factors position {}, rotation {} ({})",
+        fmt_opt(vf.position),
+        fmt_opt(vf.rotation),
+        if vf.applied {
+            "applied to the covariance: no sigma was given"
+        } else {
+            "sigmas given: covariance not rescaled"
+        }
+    );
+    if let Some(t) = r.tool_position_std {
+        let _ = writeln!(
+            s,
+            "tool at 0   position std ({:.4}, {:.4}, {:.4}) {unit}",
+            t[0], t[1], t[2]
+        );
+    }
+    for u in &r.unidentifiable {
+        let _ = writeln!(s, "unidentifiable  {u}");
+    }
+    if r.outliers.is_empty() {
+        let _ = writeln!(s, "outliers    none beyond {} sigma", r.outlier_threshold);
+    } else {
+        let list: Vec<String> = r
+            .outliers
+            .iter()
+            .take(10)
+            .map(|o| o.sample.to_string())
+            .collect();
+        let _ = writeln!(
+            s,
+            "outliers    {} beyond {} sigma: samples {}{}",
+            r.outliers.len(),
+            r.outlier_threshold,
+            list.join(", "),
+            if r.outliers.len() > 10 { ", ..." } else { "" }
+        );
+    }
+    s
+}

@@ -1,0 +1,325 @@
+//! The offline command line, end to end: built-ins, simulate, solve, reproduce, bench, errors.
+
+use crate::util::{read_json, TestEnv};
+
+#[test]
+fn every_verb_has_help() {
+    let env = TestEnv::new("help");
+    for verb in ["builtin", "simulate", "solve", "reproduce", "bench"] {
+        let out = env.ok(&[verb, "--help"]);
+        assert!(out.contains("Usage: poe-calib"), "{verb}: {out}");
+    }
+    assert!(env.ok(&["--help"]).contains("solve"));
+}
+
+#[test]
+fn builtin_lists_and_writes_models() {
+    let env = TestEnv::new("builtin");
+    let list = env.ok(&["builtin"]);
+    for name in [
+        "puma560-nominal",
+        "puma560-actual",
+        "elbow3r-nominal",
+        "scara-actual",
+    ] {
+        assert!(list.contains(name), "{list}");
+    }
+    let json: serde_json::Value = serde_json::from_str(&env.ok(&["builtin", "--json"])).unwrap();
+    assert_eq!(json.as_array().unwrap().len(), 6);
+    let out = env.path("puma.json");
+    env.ok(&["builtin", "puma560-actual", "--out", out.to_str().unwrap()]);
+    let m = read_json(&out);
+    assert_eq!(m["format"], "poe-model/1");
+    assert_eq!(m["joints"].as_array().unwrap().len(), 6);
+    let err = env.fails(&["builtin", "puma999"]);
+    assert!(err.contains("puma999") && err.contains("built-in"), "{err}");
+}
+
+#[test]
+fn simulate_then_solve_recovers_the_truth_from_noise_free_data() {
+    let env = TestEnv::new("recover");
+    let data = env.path("data.json");
+    let data = data.to_str().unwrap();
+    env.ok(&[
+        "simulate",
+        "--truth",
+        "puma560-actual",
+        "--poses",
+        "20",
+        "--noise",
+        "none",
+        "--seed",
+        "3",
+        "--out",
+        data,
+    ]);
+    let out = env.path("cal.json");
+    let report = env.path("report.json");
+    let stdout = env.ok(&[
+        "solve",
+        "--model",
+        "puma560-nominal",
+        "--data",
+        data,
+        "--out",
+        out.to_str().unwrap(),
+        "--report",
+        report.to_str().unwrap(),
+        "--truth",
+        "puma560-actual",
+        "--json",
+    ]);
+    let r: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    assert_eq!(r["termination"], "converged");
+    assert_eq!(r["problem"]["rank"], 36);
+    assert_eq!(r["problem"]["parameters"], 42);
+    assert!(r["iterations"].as_u64().unwrap() <= 10);
+    assert!(
+        r["zero_pose_distance"]["calibrated"].as_f64().unwrap() < 1e-9,
+        "{r}"
+    );
+    assert!((r["zero_pose_distance"]["initial"].as_f64().unwrap() - 7.27).abs() < 0.01);
+    // The written model is the calibrated one and loads again.
+    let second = env.ok(&[
+        "solve",
+        "--model",
+        out.to_str().unwrap(),
+        "--data",
+        data,
+        "--out",
+        env.path("again.json").to_str().unwrap(),
+        "--truth",
+        "puma560-actual",
+        "--json",
+    ]);
+    let r2: serde_json::Value = serde_json::from_str(&second).unwrap();
+    assert!(r2["zero_pose_distance"]["initial"].as_f64().unwrap() < 1e-9);
+    assert_eq!(read_json(&report)["problem"]["rank"], 36);
+}
+
+#[test]
+fn solve_prints_a_readable_summary_with_validation() {
+    let env = TestEnv::new("summary");
+    let (d, v) = (env.path("d.json"), env.path("v.json"));
+    env.ok(&[
+        "simulate",
+        "--truth",
+        "puma560-actual",
+        "--poses",
+        "30",
+        "--seed",
+        "1",
+        "--out",
+        d.to_str().unwrap(),
+    ]);
+    env.ok(&[
+        "simulate",
+        "--truth",
+        "puma560-actual",
+        "--poses",
+        "30",
+        "--seed",
+        "2",
+        "--out",
+        v.to_str().unwrap(),
+    ]);
+    let s = env.ok(&[
+        "solve",
+        "--model",
+        "puma560-nominal",
+        "--data",
+        d.to_str().unwrap(),
+        "--out",
+        env.path("c.json").to_str().unwrap(),
+        "--validate",
+        v.to_str().unwrap(),
+        "--method",
+        "gn",
+    ]);
+    for needle in [
+        "before",
+        "after",
+        "position rms",
+        "rank        36 of 42",
+        "validation  30 held-out",
+        "variance",
+        "converged",
+    ] {
+        assert!(s.contains(needle), "missing {needle:?} in\n{s}");
+    }
+}
+
+#[test]
+fn position_only_and_spatial_residual_options_work() {
+    let env = TestEnv::new("options");
+    let d = env.path("d.json");
+    env.ok(&[
+        "simulate",
+        "--truth",
+        "scara-actual",
+        "--poses",
+        "40",
+        "--noise",
+        "none",
+        "--position-only",
+        "--out",
+        d.to_str().unwrap(),
+    ]);
+    let r: serde_json::Value = serde_json::from_str(&env.ok(&[
+        "solve",
+        "--model",
+        "scara-nominal",
+        "--data",
+        d.to_str().unwrap(),
+        "--out",
+        env.path("c.json").to_str().unwrap(),
+        "--json",
+        "--residual",
+        "spatial",
+    ]))
+    .unwrap();
+    assert_eq!(r["problem"]["position_samples"], 40);
+    // Positions cannot reveal the tool's orientation: three directions stay unidentifiable.
+    assert_eq!(r["termination"], "rank_deficient");
+    assert!(
+        r["after"]["position_max"].as_f64().unwrap() < 1e-9,
+        "{}",
+        r["after"]
+    );
+}
+
+#[test]
+fn bad_input_names_file_sample_and_field() {
+    let env = TestEnv::new("bad");
+    let pose = "[[1,0,0,1],[0,1,0,2],[0,0,1,3],[0,0,0,1]]";
+    let bad = env.write(
+        "bad.json",
+        &format!(r#"{{"format":"poe-measurements/1","samples":[{{"q":[0,0,0,0,0,0],"pose":{pose}}},{{"q":[0,0,0,0,0,0],"pose":[[1,0,0,1],[0,2,0,2],[0,0,1,3],[0,0,0,1]]}}]}}"#),
+    );
+    let err = env.fails(&[
+        "solve",
+        "--model",
+        "puma560-nominal",
+        "--data",
+        &bad,
+        "--out",
+        "x.json",
+    ]);
+    assert!(
+        err.contains("bad.json") && err.contains("samples[1].pose") && err.contains("orthonormal"),
+        "{err}"
+    );
+    let short = env.write(
+        "short.json",
+        &format!(r#"{{"format":"poe-measurements/1","samples":[{{"q":[0,0],"pose":{pose}}}]}}"#),
+    );
+    let err = env.fails(&[
+        "solve",
+        "--model",
+        "puma560-nominal",
+        "--data",
+        &short,
+        "--out",
+        "x.json",
+    ]);
+    assert!(
+        err.contains("samples[0].q") && err.contains("6 joints"),
+        "{err}"
+    );
+    let v2 = env.write("v2.json", r#"{"format":"poe-model/2","name":"x"}"#);
+    let err = env.fails(&["solve", "--model", &v2, "--data", &short, "--out", "x.json"]);
+    assert!(
+        err.contains("v2.json") && err.contains("unsupported format"),
+        "{err}"
+    );
+    let err = env.fails(&[
+        "simulate",
+        "--truth",
+        "puma560-actual",
+        "--poses",
+        "3",
+        "--noise",
+        "gauss:1",
+        "--out",
+        "x.json",
+    ]);
+    assert!(err.contains("invalid noise"), "{err}");
+    assert!(!env.path("x.json").exists(), "nothing is written on error");
+}
+
+#[test]
+fn under_determined_data_is_reported_not_crashed() {
+    let env = TestEnv::new("under");
+    let d = env.path("d.json");
+    env.ok(&[
+        "simulate",
+        "--truth",
+        "puma560-actual",
+        "--poses",
+        "3",
+        "--out",
+        d.to_str().unwrap(),
+    ]);
+    let r: serde_json::Value = serde_json::from_str(&env.ok(&[
+        "solve",
+        "--model",
+        "puma560-nominal",
+        "--data",
+        d.to_str().unwrap(),
+        "--out",
+        env.path("c.json").to_str().unwrap(),
+        "--json",
+    ]))
+    .unwrap();
+    assert_eq!(r["termination"], "rank_deficient");
+    assert!(r["problem"]["rank"].as_u64().unwrap() <= 18);
+    assert!(r["message"]
+        .as_str()
+        .unwrap()
+        .contains("cannot be identified"));
+}
+
+#[test]
+fn reproduce_fig4_prints_the_table_and_draws_the_svg() {
+    let env = TestEnv::new("fig4");
+    let svg = env.path("fig4.svg");
+    let out = env.ok(&[
+        "reproduce",
+        "fig4",
+        "--seeds",
+        "3",
+        "--max-m",
+        "20",
+        "--json",
+        "--out",
+        svg.to_str().unwrap(),
+    ]);
+    let t: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let rows = t["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 20);
+    let last = &rows[19];
+    assert_eq!(last["m"], 20);
+    assert!(last["tool_weighted"].as_f64().unwrap() < last["uncalibrated"].as_f64().unwrap());
+    let text = std::fs::read_to_string(&svg).unwrap();
+    assert!(text.starts_with("<svg") && text.contains("polyline"));
+}
+
+#[test]
+fn bench_reports_json() {
+    let env = TestEnv::new("bench");
+    let out = env.ok(&[
+        "bench",
+        "--sizes",
+        "20,50",
+        "--min-time",
+        "0",
+        "--min-reps",
+        "2",
+        "--json",
+    ]);
+    let b: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let rows = b["solver"].as_array().unwrap();
+    assert_eq!(rows.len(), 2);
+    assert!(rows[0]["median_us"].as_f64().unwrap() > 0.0);
+    assert!(rows[1]["allocations_per_solve"].as_u64().unwrap() > 0);
+}
