@@ -287,13 +287,13 @@ pub(crate) fn eval_sample(
 const CHUNK_ROWS: usize = 384;
 
 /// Accumulates `[J r]^T [J r]` over samples: a chunk of rows is gathered, then folded in with one
-/// matrix product (`matrixmultiply::dgemm`), which runs near the machine's peak where per-row
-/// rank-1 updates would not. Allocated once per solve.
+/// symmetric rank-k update (blocked four rows at a time), which runs far faster than per-row
+/// rank-1 updates. Allocated once per solve; nothing is allocated per sample.
 pub(crate) struct Accumulator {
     cols: usize,
     chunk: Vec<f64>,
     used: usize,
-    /// Column-major `(dim+1) x (dim+1)`: `[[J^T J, J^T r], [r^T J, r^T r]]`.
+    /// Lower triangle, row-major, of the `(dim+1) x (dim+1)` `[[J^T J, J^T r], [r^T J, r^T r]]`.
     pub gram: Vec<f64>,
 }
 
@@ -329,39 +329,18 @@ impl Accumulator {
         if self.used == 0 {
             return;
         }
-        let c = self.cols;
-        // gram += X^T X, X = chunk[..used, ..] (row-major, `cols` per row). matrixmultiply
-        // takes arbitrary strides, so X^T is X with its strides swapped.
-        // SAFETY: both operands lie within `chunk` (used * c elements, row stride c) and the
-        // c x c output within `gram`; the output does not alias the inputs.
-        unsafe {
-            matrixmultiply::dgemm(
-                c,
-                self.used,
-                c,
-                1.0,
-                self.chunk.as_ptr(),
-                1,
-                c as isize,
-                self.chunk.as_ptr(),
-                c as isize,
-                1,
-                1.0,
-                self.gram.as_mut_ptr(),
-                1,
-                c as isize,
-            );
-        }
+        super::linalg::syrk_lower(&self.chunk, self.used, self.cols, &mut self.gram);
         self.used = 0;
     }
 
-    /// `J^T J` entry (`gram` is symmetric, so its storage order does not matter).
+    /// `J^T J` entry (only the lower triangle of `gram` is accumulated).
     #[inline]
     pub fn a(&self, i: usize, j: usize) -> f64 {
-        self.gram[j * self.cols + i]
+        let (hi, lo) = if i >= j { (i, j) } else { (j, i) };
+        self.gram[hi * self.cols + lo]
     }
 
-    /// `J^T r` entry.
+    /// `J^T r` entry: row `dim` of the lower triangle.
     #[inline]
     pub fn g(&self, i: usize) -> f64 {
         self.gram[(self.cols - 1) * self.cols + i]
@@ -559,7 +538,7 @@ mod tests {
         let g = x.transpose() * &x;
         for i in 0..=layout.dim {
             for j in 0..=layout.dim {
-                let e = (g[(i, j)] - acc.gram[j * (layout.dim + 1) + i]).abs();
+                let e = (g[(i, j)] - acc.a(i, j)).abs();
                 assert!(e <= 1e-9 * g[(i, j)].abs().max(1.0), "({i},{j})");
             }
         }

@@ -119,6 +119,61 @@ pub(crate) fn cholesky_solve(l: &[f64], ld: usize, n: usize, b: &mut [f64]) {
     }
 }
 
+/// `gram += X^T X` on the lower triangle (row-major `gram[i * c + j]`, `j <= i`), for the
+/// row-major `rows x c` matrix `x`. A symmetric rank-k update: half the work of a general
+/// product, no packing buffers and so no allocation. Four rows are folded per sweep so each
+/// `gram` entry is loaded and stored once per four rows; the inner loop runs over contiguous
+/// `j` and vectorises. Compiled twice, and the AVX2+FMA copy is chosen at run time where the
+/// processor has it.
+pub(crate) fn syrk_lower(x: &[f64], rows: usize, c: usize, gram: &mut [f64]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            // SAFETY: the features it was compiled for were just detected.
+            unsafe { syrk_lower_avx2(x, rows, c, gram) };
+            return;
+        }
+    }
+    syrk_lower_generic(x, rows, c, gram)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn syrk_lower_avx2(x: &[f64], rows: usize, c: usize, gram: &mut [f64]) {
+    syrk_lower_generic(x, rows, c, gram)
+}
+
+#[inline(always)]
+fn syrk_lower_generic(x: &[f64], rows: usize, c: usize, gram: &mut [f64]) {
+    assert!(x.len() >= rows * c && gram.len() >= c * c);
+    let mut r = 0;
+    while r + 4 <= rows {
+        let x0 = &x[r * c..(r + 1) * c];
+        let x1 = &x[(r + 1) * c..(r + 2) * c];
+        let x2 = &x[(r + 2) * c..(r + 3) * c];
+        let x3 = &x[(r + 3) * c..(r + 4) * c];
+        for i in 0..c {
+            let (a0, a1, a2, a3) = (x0[i], x1[i], x2[i], x3[i]);
+            let g = &mut gram[i * c..i * c + i + 1];
+            for (j, gj) in g.iter_mut().enumerate() {
+                *gj += a0 * x0[j] + a1 * x1[j] + a2 * x2[j] + a3 * x3[j];
+            }
+        }
+        r += 4;
+    }
+    while r < rows {
+        let x0 = &x[r * c..(r + 1) * c];
+        for i in 0..c {
+            let a0 = x0[i];
+            let g = &mut gram[i * c..i * c + i + 1];
+            for (j, gj) in g.iter_mut().enumerate() {
+                *gj += a0 * x0[j];
+            }
+        }
+        r += 1;
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -138,6 +193,23 @@ mod tests {
         let pa = DMatrix::from_fn(n, n, |i, j| a[(perm[i], perm[j])]);
         let e = (&l * l.transpose() - pa).amax();
         assert!(e < 1e-12, "{e}");
+    }
+
+    #[test]
+    fn syrk_matches_a_dense_product() {
+        for rows in [0, 1, 3, 4, 7, 13] {
+            let c = 9;
+            let x = DMatrix::from_fn(rows, c, |i, j| ((i * 31 + j * 7) as f64 * 0.37).sin());
+            let xr: Vec<f64> = (0..rows).flat_map(|i| (0..c).map(move |j| (i, j))).map(|(i, j)| x[(i, j)]).collect();
+            let mut g = vec![1.0; c * c];
+            syrk_lower(&xr, rows, c, &mut g);
+            let want = x.transpose() * &x;
+            for i in 0..c {
+                for j in 0..=i {
+                    assert!((g[i * c + j] - 1.0 - want[(i, j)]).abs() < 1e-12, "rows {rows} ({i},{j})");
+                }
+            }
+        }
     }
 
     #[test]
