@@ -75,28 +75,68 @@ fn swap_symmetric(w: &mut [f64], n: usize, p: usize, q: usize) {
 }
 
 /// Factors the `n x n` symmetric positive-definite `a` (lower triangle, column-major) in place
-/// as `L L^T`. Returns `false` if a pivot is not positive.
+/// as `L L^T` (right-looking, so every inner loop runs down a contiguous column). Returns
+/// `false` if a pivot is not positive.
 pub(crate) fn cholesky_in_place(a: &mut [f64], n: usize) -> bool {
-    let at = |i: usize, j: usize| j * n + i;
     for k in 0..n {
-        let mut d = a[at(k, k)];
-        for s in 0..k {
-            d -= a[at(k, s)] * a[at(k, s)];
-        }
+        let d = a[k * n + k];
         if d <= 0.0 || d.is_nan() {
             return false;
         }
         let d = d.sqrt();
-        a[at(k, k)] = d;
+        a[k * n + k] = d;
         for i in k + 1..n {
-            let mut x = a[at(i, k)];
-            for s in 0..k {
-                x -= a[at(i, s)] * a[at(k, s)];
+            a[k * n + i] /= d;
+        }
+        for j in k + 1..n {
+            let ljk = a[k * n + j];
+            if ljk == 0.0 {
+                continue;
             }
-            a[at(i, k)] = x / d;
+            let (head, tail) = a.split_at_mut(j * n);
+            let col_k = &head[k * n..k * n + n];
+            for (x, &l) in tail[j..n].iter_mut().zip(&col_k[j..n]) {
+                *x -= l * ljk;
+            }
         }
     }
     true
+}
+
+/// The inverse of a symmetric positive-definite matrix (column-major, `n x n`) by Cholesky:
+/// `A^-1 = L^-T L^-1`. Returns `None` if `a` is not positive definite.
+pub(crate) fn spd_inverse(a: &[f64], n: usize) -> Option<Vec<f64>> {
+    let mut l = a[..n * n].to_vec();
+    if !cholesky_in_place(&mut l, n) {
+        return None;
+    }
+    // Columns of L^-1 by forward substitution (lower triangular, column-major).
+    let mut li = vec![0.0; n * n];
+    for c in 0..n {
+        let col = &mut li[c * n..c * n + n];
+        col[c] = 1.0 / l[c * n + c];
+        for k in c..n {
+            let xk = col[k];
+            if k > c {
+                col[k] = xk / l[k * n + k];
+            }
+            let xk = col[k];
+            for i in k + 1..n {
+                col[i] -= l[k * n + i] * xk;
+            }
+        }
+    }
+    // A^-1 = (L^-1)^T L^-1: entry (i, j) is the dot of columns i and j of L^-1.
+    let mut inv = vec![0.0; n * n];
+    for j in 0..n {
+        for i in j..n {
+            let (ci, cj) = (&li[i * n..i * n + n], &li[j * n..j * n + n]);
+            let v: f64 = ci[i..].iter().zip(&cj[i..]).map(|(x, y)| x * y).sum();
+            inv[j * n + i] = v;
+            inv[i * n + j] = v;
+        }
+    }
+    Some(inv)
 }
 
 /// Solves `L L^T x = b` in place, `L` the lower triangle of `l` (column-major, leading dimension
@@ -119,6 +159,132 @@ pub(crate) fn cholesky_solve(l: &[f64], ld: usize, n: usize, b: &mut [f64]) {
     }
 }
 
+/// Eigenvalues of the symmetric `n x n` matrix `a` (column-major; the lower triangle is read),
+/// unsorted: Householder reduction to tridiagonal form, then the implicit QL iteration with
+/// Wilkinson-type shifts (the classical `tred2` / `tqli` pair, eigenvalues only). About a quarter
+/// of the cost of a decomposition with eigenvectors. Returns `None` if QL does not converge in
+/// 60 sweeps for some eigenvalue (not seen in practice; the caller falls back).
+pub(crate) fn symmetric_eigenvalues(a: &[f64], n: usize) -> Option<Vec<f64>> {
+    // w[i][k] = a(i, k) for k <= i, row-major copy of the lower triangle.
+    let mut w = vec![0.0; n * n];
+    for i in 0..n {
+        for k in 0..=i {
+            w[i * n + k] = a[k * n + i];
+        }
+    }
+    let mut d = vec![0.0; n];
+    let mut e = vec![0.0; n];
+    for i in (1..n).rev() {
+        let l = i - 1;
+        let mut h = 0.0;
+        if l > 0 {
+            let scale: f64 = (0..=l).map(|k| w[i * n + k].abs()).sum();
+            if scale == 0.0 {
+                e[i] = w[i * n + l];
+            } else {
+                for k in 0..=l {
+                    w[i * n + k] /= scale;
+                    h += w[i * n + k] * w[i * n + k];
+                }
+                let f = w[i * n + l];
+                let g = if f >= 0.0 { -h.sqrt() } else { h.sqrt() };
+                e[i] = scale * g;
+                h -= f * g;
+                w[i * n + l] = f - g;
+                let mut f = 0.0;
+                let (head, row_i) = w.split_at_mut(i * n);
+                let row_i = &row_i[..=l];
+                for j in 0..=l {
+                    let row_j = &head[j * n..j * n + j + 1];
+                    let mut g: f64 = row_j.iter().zip(&row_i[..=j]).map(|(x, y)| x * y).sum();
+                    for k in j + 1..=l {
+                        g += head[k * n + j] * row_i[k];
+                    }
+                    e[j] = g / h;
+                    f += e[j] * row_i[j];
+                }
+                let hh = f / (h + h);
+                for j in 0..=l {
+                    let f = row_i[j];
+                    let g = e[j] - hh * f;
+                    e[j] = g;
+                    let row_j = &mut head[j * n..j * n + j + 1];
+                    for ((x, &ek), &wik) in row_j.iter_mut().zip(&e[..=j]).zip(&row_i[..=j]) {
+                        *x -= f * ek + g * wik;
+                    }
+                }
+            }
+        } else {
+            e[i] = w[i * n + l];
+        }
+        d[i] = h;
+    }
+    for i in 0..n {
+        d[i] = w[i * n + i];
+    }
+    // QL on the tridiagonal (d, e); e shifted so that e[i] couples d[i] and d[i + 1].
+    for i in 1..n {
+        e[i - 1] = e[i];
+    }
+    if n > 0 {
+        e[n - 1] = 0.0;
+    }
+    for l in 0..n {
+        let mut iter = 0;
+        loop {
+            let mut m = l;
+            while m + 1 < n {
+                let dd = d[m].abs() + d[m + 1].abs();
+                if e[m].abs() <= f64::EPSILON * dd {
+                    break;
+                }
+                m += 1;
+            }
+            if m == l {
+                break;
+            }
+            iter += 1;
+            if iter > 60 {
+                return None;
+            }
+            let mut g = (d[l + 1] - d[l]) / (2.0 * e[l]);
+            let mut r = (g * g + 1.0).sqrt();
+            g = d[m] - d[l] + e[l] / (g + r.copysign(g));
+            let (mut s, mut c, mut p) = (1.0, 1.0, 0.0);
+            let mut i = m as isize - 1;
+            let mut early = false;
+            while i >= l as isize {
+                let iu = i as usize;
+                let f = s * e[iu];
+                let b = c * e[iu];
+                r = (f * f + g * g).sqrt();
+                e[iu + 1] = r;
+                if r == 0.0 {
+                    d[iu + 1] -= p;
+                    e[m] = 0.0;
+                    early = true;
+                    break;
+                }
+                s = f / r;
+                c = g / r;
+                g = d[iu + 1] - p;
+                r = (d[iu] - g) * s + 2.0 * c * b;
+                p = s * r;
+                d[iu + 1] = g + p;
+                g = c * r - b;
+                i -= 1;
+            }
+            if early {
+                continue;
+            }
+            d[l] -= p;
+            e[l] = g;
+            e[m] = 0.0;
+        }
+    }
+    Some(d)
+}
+
 /// `gram += X^T X` on the lower triangle (row-major `gram[i * c + j]`, `j <= i`), for the
 /// row-major `rows x c` matrix `x`. A symmetric rank-k update: half the work of a general
 /// product, no packing buffers and so no allocation. Four rows are folded per sweep so each
@@ -128,7 +294,8 @@ pub(crate) fn cholesky_solve(l: &[f64], ld: usize, n: usize, b: &mut [f64]) {
 pub(crate) fn syrk_lower(x: &[f64], rows: usize, c: usize, gram: &mut [f64]) {
     #[cfg(target_arch = "x86_64")]
     {
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
             // SAFETY: the features it was compiled for were just detected.
             unsafe { syrk_lower_avx2(x, rows, c, gram) };
             return;
@@ -140,39 +307,52 @@ pub(crate) fn syrk_lower(x: &[f64], rows: usize, c: usize, gram: &mut [f64]) {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn syrk_lower_avx2(x: &[f64], rows: usize, c: usize, gram: &mut [f64]) {
-    syrk_lower_generic(x, rows, c, gram)
+    // With FMA the update is fused explicitly (Rust never fuses `a * b + c` on its own).
+    syrk_body!(x, rows, c, gram, |g: f64, a: f64, y: f64| a.mul_add(y, g))
 }
 
-#[inline(always)]
 fn syrk_lower_generic(x: &[f64], rows: usize, c: usize, gram: &mut [f64]) {
-    assert!(x.len() >= rows * c && gram.len() >= c * c);
-    let mut r = 0;
-    while r + 4 <= rows {
-        let x0 = &x[r * c..(r + 1) * c];
-        let x1 = &x[(r + 1) * c..(r + 2) * c];
-        let x2 = &x[(r + 2) * c..(r + 3) * c];
-        let x3 = &x[(r + 3) * c..(r + 4) * c];
-        for i in 0..c {
-            let (a0, a1, a2, a3) = (x0[i], x1[i], x2[i], x3[i]);
-            let g = &mut gram[i * c..i * c + i + 1];
-            for (j, gj) in g.iter_mut().enumerate() {
-                *gj += a0 * x0[j] + a1 * x1[j] + a2 * x2[j] + a3 * x3[j];
-            }
-        }
-        r += 4;
-    }
-    while r < rows {
-        let x0 = &x[r * c..(r + 1) * c];
-        for i in 0..c {
-            let a0 = x0[i];
-            let g = &mut gram[i * c..i * c + i + 1];
-            for (j, gj) in g.iter_mut().enumerate() {
-                *gj += a0 * x0[j];
-            }
-        }
-        r += 1;
-    }
+    syrk_body!(x, rows, c, gram, |g: f64, a: f64, y: f64| g + a * y)
 }
+
+/// The body of the rank-k update, with `madd(g, a, y) = g + a y` supplied by the caller so that
+/// the FMA copy fuses and the portable copy does not call a software `fma`.
+macro_rules! syrk_body {
+    ($x:expr, $rows:expr, $c:expr, $gram:expr, $madd:expr) => {{
+        let (x, rows, c, gram) = ($x, $rows, $c, $gram);
+        let madd = $madd;
+        assert!(x.len() >= rows * c && gram.len() >= c * c);
+        let mut r = 0;
+        while r + 4 <= rows {
+            let x0 = &x[r * c..(r + 1) * c];
+            let x1 = &x[(r + 1) * c..(r + 2) * c];
+            let x2 = &x[(r + 2) * c..(r + 3) * c];
+            let x3 = &x[(r + 3) * c..(r + 4) * c];
+            for i in 0..c {
+                let (a0, a1, a2, a3) = (x0[i], x1[i], x2[i], x3[i]);
+                let g = &mut gram[i * c..i * c + i + 1];
+                // Equal-length slices and zips: no bounds checks, so the loop vectorises.
+                let (b0, b1, b2, b3) = (&x0[..=i], &x1[..=i], &x2[..=i], &x3[..=i]);
+                for ((((gj, &y0), &y1), &y2), &y3) in g.iter_mut().zip(b0).zip(b1).zip(b2).zip(b3) {
+                    *gj = madd(madd(madd(madd(*gj, a0, y0), a1, y1), a2, y2), a3, y3);
+                }
+            }
+            r += 4;
+        }
+        while r < rows {
+            let x0 = &x[r * c..(r + 1) * c];
+            for i in 0..c {
+                let a0 = x0[i];
+                let g = &mut gram[i * c..i * c + i + 1];
+                for (gj, &y0) in g.iter_mut().zip(&x0[..=i]) {
+                    *gj = madd(*gj, a0, y0);
+                }
+            }
+            r += 1;
+        }
+    }};
+}
+use syrk_body;
 
 #[cfg(test)]
 mod tests {
@@ -196,17 +376,41 @@ mod tests {
     }
 
     #[test]
+    fn eigenvalues_match_nalgebra_on_full_and_deficient_matrices() {
+        for (rows, n) in [(40, 12), (8, 12), (120, 36), (1, 5), (3, 1)] {
+            let b = DMatrix::from_fn(rows, n, |i, j| {
+                ((i * i * 13 + j * j * 7 + i * j) as f64).sin() * (1.0 + j as f64)
+            });
+            let a = b.transpose() * &b;
+            let mut got = symmetric_eigenvalues(a.as_slice(), n).unwrap();
+            let mut want: Vec<f64> = a.clone().symmetric_eigenvalues().iter().copied().collect();
+            got.sort_by(f64::total_cmp);
+            want.sort_by(f64::total_cmp);
+            let scale = want.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+            for (g, w) in got.iter().zip(&want) {
+                assert!((g - w).abs() <= 1e-12 * scale, "{rows}x{n}: {g} vs {w}");
+            }
+        }
+    }
+
+    #[test]
     fn syrk_matches_a_dense_product() {
         for rows in [0, 1, 3, 4, 7, 13] {
             let c = 9;
             let x = DMatrix::from_fn(rows, c, |i, j| ((i * 31 + j * 7) as f64 * 0.37).sin());
-            let xr: Vec<f64> = (0..rows).flat_map(|i| (0..c).map(move |j| (i, j))).map(|(i, j)| x[(i, j)]).collect();
+            let xr: Vec<f64> = (0..rows)
+                .flat_map(|i| (0..c).map(move |j| (i, j)))
+                .map(|(i, j)| x[(i, j)])
+                .collect();
             let mut g = vec![1.0; c * c];
             syrk_lower(&xr, rows, c, &mut g);
             let want = x.transpose() * &x;
             for i in 0..c {
                 for j in 0..=i {
-                    assert!((g[i * c + j] - 1.0 - want[(i, j)]).abs() < 1e-12, "rows {rows} ({i},{j})");
+                    assert!(
+                        (g[i * c + j] - 1.0 - want[(i, j)]).abs() < 1e-12,
+                        "rows {rows} ({i},{j})"
+                    );
                 }
             }
         }
@@ -227,5 +431,9 @@ mod tests {
         }
         let mut singular = vec![1.0, 1.0, 1.0, 1.0];
         assert!(!cholesky_in_place(&mut singular, 2));
+        let inv = spd_inverse(a.as_slice(), 6).unwrap();
+        let prod = &a * DMatrix::from_column_slice(6, 6, &inv);
+        assert!((prod - DMatrix::identity(6, 6)).amax() < 1e-12);
+        assert!(spd_inverse(&[1.0, 2.0, 2.0, 1.0], 2).is_none());
     }
 }

@@ -12,7 +12,9 @@ use super::jacobian::{
     eval_sample, row_group, Accumulator, Group, ModelCache, ResidualKind, Rows, Scratch, Weights,
     MAX_DIM,
 };
-use super::linalg::{cholesky_in_place, cholesky_solve, pivoted_cholesky};
+use super::linalg::{
+    cholesky_in_place, cholesky_solve, pivoted_cholesky, spd_inverse, symmetric_eigenvalues,
+};
 use super::params::Layout;
 use super::report::*;
 use nalgebra::{DMatrix, SymmetricEigen};
@@ -343,7 +345,9 @@ pub fn calibrate_with_progress(
     let mut step = vec![0.0; n];
 
     let rank_tol = opts.rank_threshold * opts.rank_threshold;
-    let mut lambda = 1e-3; // times max diag of the scaled A, which is <= 1
+    // Initial damping tau * max diag(A) with tau = 1e-6 (Nielsen's choice for a good start: the
+    // nominal model is close to the truth); the scaled A has max diag <= 1.
+    let mut lambda = 1e-6;
     let mut nu = 2.0;
     let mut history = Vec::new();
     let mut criterion: Option<&'static str> = None;
@@ -559,12 +563,10 @@ fn pinv(e: &SymmetricEigen<f64, nalgebra::Dyn>, tol: f64) -> DMatrix<f64> {
 
 /// Singular values `sqrt(eig(A))` of `J` from its normal matrix `A = J^T J`, descending.
 fn singular_values(a: &DMatrix<f64>) -> Vec<f64> {
-    let mut sv: Vec<f64> = a
-        .clone()
-        .symmetric_eigenvalues()
-        .iter()
-        .map(|l| l.max(0.0).sqrt())
-        .collect();
+    let n = a.nrows();
+    let eig = symmetric_eigenvalues(a.as_slice(), n)
+        .unwrap_or_else(|| a.clone().symmetric_eigenvalues().iter().copied().collect());
+    let mut sv: Vec<f64> = eig.iter().map(|l| l.max(0.0).sqrt()).collect();
     sv.sort_by(|x, y| y.total_cmp(x));
     sv
 }
@@ -625,8 +627,8 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
     let eig = (rank < n).then(|| SymmetricEigen::new(a_s.clone()));
     let inverse = |mat: DMatrix<f64>| -> DMatrix<f64> {
         if rank == n {
-            if let Some(ch) = mat.clone().cholesky() {
-                return ch.inverse();
+            if let Some(inv) = spd_inverse(mat.as_slice(), n) {
+                return DMatrix::from_vec(n, n, inv);
             }
         }
         pinv(&SymmetricEigen::new(mat), eig_tol)
