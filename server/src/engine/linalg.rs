@@ -194,13 +194,21 @@ pub(crate) fn symmetric_eigenvalues(a: &[f64], n: usize) -> Option<Vec<f64>> {
                 let mut f = 0.0;
                 let (head, row_i) = w.split_at_mut(i * n);
                 let row_i = &row_i[..=l];
+                // e = A u / h with A the leading block, stored as its lower triangle: a
+                // symmetric matrix-vector product that reads rows only.
+                e[..=l].iter_mut().for_each(|x| *x = 0.0);
                 for j in 0..=l {
                     let row_j = &head[j * n..j * n + j + 1];
-                    let mut g: f64 = row_j.iter().zip(&row_i[..=j]).map(|(x, y)| x * y).sum();
-                    for k in j + 1..=l {
-                        g += head[k * n + j] * row_i[k];
+                    let uj = row_i[j];
+                    let mut acc = 0.0;
+                    for ((&ajk, &uk), ek) in row_j[..j].iter().zip(&row_i[..j]).zip(&mut e[..j]) {
+                        acc += ajk * uk;
+                        *ek += ajk * uj;
                     }
-                    e[j] = g / h;
+                    e[j] += acc + row_j[j] * uj;
+                }
+                for j in 0..=l {
+                    e[j] /= h;
                     f += e[j] * row_i[j];
                 }
                 let hh = f / (h + h);
