@@ -410,6 +410,12 @@ pub fn calibrate_with_progress(
         }
         let sg: f64 = step_s.iter().zip(&g_s).map(|(s, g)| s * g).sum();
         let predicted = -(2.0 * sg + sas);
+        if lam <= 1e-6 && predicted <= opts.cost_tolerance * cost {
+            // The (nearly undamped) step cannot lower the cost by more than the tolerance even
+            // in the linear model: converged, without spending an evaluation to confirm it.
+            criterion = Some("cost");
+            break;
+        }
         for j in 0..n {
             step[j] = step_s[j] / d[j];
         }
