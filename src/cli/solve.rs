@@ -175,8 +175,8 @@ pub fn summary(r: &SolveReport, unit: &str, distances: Option<(f64, f64)>) -> St
     let id = &r.identifiability;
     let _ = writeln!(
         s,
-        "rank        {} of {} parameters ({} constraints); condition {:.3e} scaled, {:.3e} unscaled; observability O1 {:.4e}",
-        p.rank, p.parameters, p.constraints, id.condition_number, id.condition_number_unscaled, id.observability_index
+        "rank        {} of {} parameters ({} constraints); condition {:.3e} (column-scaled); observability O1 {:.4e}",
+        p.rank, p.parameters, p.constraints, id.condition_number, id.observability_index
     );
     let _ = writeln!(
         s,

@@ -45,14 +45,16 @@ pub(crate) fn pivoted_cholesky(
         for i in k + 1..n {
             work[at(i, k)] /= d;
         }
-        // Schur complement update of the trailing lower triangle.
+        // Schur complement update of the trailing lower triangle, column by column.
         for j in k + 1..n {
             let ljk = work[at(j, k)];
             if ljk == 0.0 {
                 continue;
             }
-            for i in j..n {
-                work[at(i, j)] -= work[at(i, k)] * ljk;
+            let (head, tail) = work.split_at_mut(j * n);
+            let col_k = &head[k * n + j..k * n + n];
+            for (x, &l) in tail[j..n].iter_mut().zip(col_k) {
+                *x -= l * ljk;
             }
         }
     }

@@ -106,8 +106,6 @@ pub struct Identifiability {
     pub singular_values: Vec<f64>,
     /// `sigma_max / sigma_min` over the identifiable directions (column-scaled).
     pub condition_number: f64,
-    /// The same for the noise-weighted Jacobian without column scaling (physical units).
-    pub condition_number_unscaled: f64,
     /// Borm and Menq's observability index `O1 = (sigma_1 ... sigma_r)^(1/r) / sqrt(m)` of the
     /// noise-weighted, unscaled Jacobian: larger means better-conditioned, more informative poses.
     pub observability_index: f64,

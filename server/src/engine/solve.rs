@@ -56,7 +56,7 @@ impl Default for SolveOptions {
             estimate_offsets: false,
             max_iterations: 100,
             step_tolerance: 1e-10,
-            cost_tolerance: 1e-12,
+            cost_tolerance: 1e-8,
             gradient_tolerance: 1e-10,
             rank_threshold: 1e-6,
             outlier_threshold: 5.0,
@@ -345,6 +345,7 @@ pub fn calibrate_with_progress(
     let mut step = vec![0.0; n];
 
     let rank_tol = opts.rank_threshold * opts.rank_threshold;
+    let mut rank = n;
     // Initial damping tau * max diag(A) with tau = 1e-6 (Nielsen's choice for a good start: the
     // nominal model is close to the truth); the scaled A has max diag <= 1.
     let mut lambda = 1e-6;
@@ -371,27 +372,51 @@ pub fn calibrate_with_progress(
         if iteration >= opts.max_iterations {
             break;
         }
-        let rank = pivoted_cholesky(&a_s, n, rank_tol, &mut chol, &mut perm);
         let lam = match opts.method {
             Method::Gn => 0.0,
             Method::Lm => lambda,
         };
+        // The identifiable set S (rank and pivot order) comes from the pivoted factorisation of
+        // A. Gauss-Newton needs that factor itself every iteration; LM, once S is known to be
+        // everything, re-uses it and factors only A + lambda I (positive definite), deciding S
+        // again only if that fails. The report's spectrum decides the final rank either way.
+        let need_pivoting = lam == 0.0 || rank < n || iteration == 0;
+        if need_pivoting {
+            rank = pivoted_cholesky(&a_s, n, rank_tol, &mut chol, &mut perm);
+        }
         for k in 0..rank {
             y[k] = -g_s[perm[k]];
         }
         if lam == 0.0 {
             cholesky_solve(&chol, n, rank, &mut y);
         } else {
-            for c in 0..rank {
-                for r in 0..rank {
-                    sub[c * rank + r] = a_s[perm[c] * n + perm[r]] + if r == c { lam } else { 0.0 };
+            let mut factored = false;
+            for attempt in 0..2 {
+                if attempt == 1 {
+                    if need_pivoting {
+                        break;
+                    }
+                    rank = pivoted_cholesky(&a_s, n, rank_tol, &mut chol, &mut perm);
+                    for k in 0..rank {
+                        y[k] = -g_s[perm[k]];
+                    }
+                }
+                for c in 0..rank {
+                    for r in 0..rank {
+                        sub[c * rank + r] =
+                            a_s[perm[c] * n + perm[r]] + if r == c { lam } else { 0.0 };
+                    }
+                }
+                if cholesky_in_place(&mut sub[..rank * rank], rank) {
+                    factored = true;
+                    break;
                 }
             }
-            // Positive definite by construction (pivots above the threshold plus lambda).
-            if !cholesky_in_place(&mut sub[..rank * rank], rank) {
-                cholesky_solve(&chol, n, rank, &mut y);
-            } else {
+            if factored {
                 cholesky_solve(&sub, rank, rank, &mut y);
+            } else {
+                // Pivots above the threshold plus lambda are positive: only rounding gets here.
+                cholesky_solve(&chol, n, rank, &mut y);
             }
         }
         step_s.iter_mut().for_each(|x| *x = 0.0);
@@ -640,13 +665,18 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
         pinv(&SymmetricEigen::new(mat), eig_tol)
     };
 
-    // Unscaled, noise-weighted singular values: conditioning in physical units, observability.
-    let svu = singular_values(&a);
-    let top = &svu[..rank.max(1).min(svu.len())];
-    let condition_number_unscaled = top[0] / top[top.len() - 1];
-    let observability_index =
-        (top.iter().map(|s| s.max(1e-300).ln()).sum::<f64>() / top.len() as f64).exp()
-            / (m as f64).sqrt();
+    // Observability O1 of the noise-weighted, unscaled Jacobian. With full rank its singular
+    // values' product is exact without a second spectrum: det A = (prod d_j)^2 det A_s.
+    let log_product = if rank == n {
+        dsc.iter().map(|d| d.ln()).sum::<f64>() + sv.iter().map(|s| s.max(1e-300).ln()).sum::<f64>()
+    } else {
+        let svu = singular_values(&a);
+        svu[..rank.max(1)]
+            .iter()
+            .map(|s| s.max(1e-300).ln())
+            .sum::<f64>()
+    };
+    let observability_index = (log_product / rank.max(1) as f64).exp() / (m as f64).sqrt();
 
     // Covariance (scaled), redundancies and variance factors.
     let c0 = match &eig {
@@ -824,7 +854,6 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
             rank_threshold: opts.rank_threshold,
             singular_values: sv,
             condition_number,
-            condition_number_unscaled,
             observability_index,
         },
         unidentifiable,
