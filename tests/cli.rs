@@ -189,6 +189,59 @@ fn position_only_and_spatial_residual_options_work() {
 }
 
 #[test]
+fn three_tracker_targets_recover_the_full_model_from_positions() {
+    let env = TestEnv::new("targets");
+    let d = env.path("d.json");
+    env.ok(&[
+        "simulate",
+        "--truth",
+        "puma560-actual",
+        "--poses",
+        "15",
+        "--noise",
+        "none",
+        "--position-only",
+        "--tool-points",
+        "0,0,0;80,0,0;0,60,20",
+        "--out",
+        d.to_str().unwrap(),
+    ]);
+    let r: serde_json::Value = serde_json::from_str(&env.ok(&[
+        "solve",
+        "--model",
+        "puma560-nominal",
+        "--data",
+        d.to_str().unwrap(),
+        "--out",
+        env.path("c.json").to_str().unwrap(),
+        "--truth",
+        "puma560-actual",
+        "--json",
+    ]))
+    .unwrap();
+    assert_eq!(r["problem"]["position_samples"], 45);
+    assert_eq!(r["termination"], "converged");
+    assert!(
+        r["zero_pose_distance"]["calibrated"].as_f64().unwrap() < 1e-9,
+        "{}",
+        r["zero_pose_distance"]
+    );
+    let err = env.fails(&[
+        "simulate",
+        "--truth",
+        "puma560-actual",
+        "--poses",
+        "2",
+        "--position-only",
+        "--tool-points",
+        "1,2",
+        "--out",
+        "x.json",
+    ]);
+    assert!(err.contains("three finite numbers"), "{err}");
+}
+
+#[test]
 fn bad_input_names_file_sample_and_field() {
     let env = TestEnv::new("bad");
     let pose = "[[1,0,0,1],[0,1,0,2],[0,0,1,3],[0,0,0,1]]";

@@ -116,6 +116,10 @@ pub struct SimConfig {
     pub position_only: bool,
     /// Record the noise model's standard deviations as the set's sigma.
     pub record_sigma: bool,
+    /// With `position_only`: the targets measured at every configuration, in the tool frame
+    /// (one sample each). Empty means the tool origin only. Three non-collinear points make the
+    /// tool's orientation identifiable.
+    pub tool_points: Vec<nalgebra::Vector3<f64>>,
 }
 
 impl Default for SimConfig {
@@ -129,6 +133,7 @@ impl Default for SimConfig {
             seed: 1,
             position_only: false,
             record_sigma: false,
+            tool_points: Vec::new(),
         }
     }
 }
@@ -160,8 +165,9 @@ impl<'a> Simulator<'a> {
         }
     }
 
-    /// The (noisy) measurement of the truth model at `q`.
-    pub fn measure(&mut self, q: &[f64]) -> Target {
+    /// The (noisy) measurement of the truth model at `q`; in position mode, of the target at
+    /// `point` in the tool frame.
+    pub fn measure(&mut self, q: &[f64], point: &nalgebra::Vector3<f64>) -> Target {
         let exact = self.truth.forward(q);
         let mut draw = |kind: Noise| -> [f64; 6] {
             std::array::from_fn(|_| match kind {
@@ -177,10 +183,13 @@ impl<'a> Simulator<'a> {
         };
         let dp = nalgebra::Vector3::new(n[0], n[1], n[2]) * pos;
         let dr = nalgebra::Vector3::new(n[3], n[4], n[5]) * rot;
-        let trans = exact.trans + dp;
         if self.position_only {
-            return Target::Position(trans);
+            return Target::Position {
+                position: exact.transform_point(point) + dp,
+                point: *point,
+            };
         }
+        let trans = exact.trans + dp;
         let rot_m = match self.noise {
             Noise::None => exact.rot,
             // The paper adds the noise to the components of log R.
@@ -195,7 +204,7 @@ impl<'a> Simulator<'a> {
         let n = self.truth.dof();
         let mut q = [0.0; poe_calib_proto::MAX_JOINTS];
         self.configuration(&mut q[..n]);
-        let target = self.measure(&q[..n]);
+        let target = self.measure(&q[..n], &nalgebra::Vector3::zeros());
         Sample::new(&q[..n], target, None)
     }
 }
@@ -203,7 +212,21 @@ impl<'a> Simulator<'a> {
 /// Simulates a whole measurement set.
 pub fn simulate(truth: &PoeModel, cfg: &SimConfig) -> MeasurementSet {
     let mut sim = Simulator::new(truth, cfg.noise, cfg.seed, cfg.position_only);
-    let samples = (0..cfg.poses).map(|_| sim.sample()).collect();
+    let points = if cfg.position_only && !cfg.tool_points.is_empty() {
+        cfg.tool_points.clone()
+    } else {
+        vec![nalgebra::Vector3::zeros()]
+    };
+    let n = truth.dof();
+    let mut samples = Vec::with_capacity(cfg.poses * points.len());
+    let mut q = [0.0; poe_calib_proto::MAX_JOINTS];
+    for _ in 0..cfg.poses {
+        sim.configuration(&mut q[..n]);
+        for p in &points {
+            let target = sim.measure(&q[..n], p);
+            samples.push(Sample::new(&q[..n], target, None));
+        }
+    }
     MeasurementSet {
         robot: truth.name.clone(),
         n_joints: truth.dof(),
@@ -324,7 +347,7 @@ mod tests {
         let s = simulate(&m, &cfg);
         let mut sum2 = 0.0;
         for smp in &s.samples {
-            let Target::Position(p) = smp.target else {
+            let Target::Position { position: p, .. } = smp.target else {
                 panic!("position only")
             };
             sum2 += (p - m.forward(&smp.q).trans).norm_squared();

@@ -357,6 +357,8 @@ struct SampleFile {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     position: Option<[f64; 3]>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    point: Option<[f64; 3]>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     sigma: Option<Sigma>,
 }
 
@@ -407,11 +409,23 @@ pub fn parse_measurements(
             ));
         }
         check_finite(file, &format!("{field}.q"), &sf.q)?;
+        if sf.point.is_some() && sf.position.is_none() {
+            return Err(LoadError::invalid(
+                file,
+                format!("{field}.point"),
+                "\"point\" (the target's place in the tool frame) only goes with \"position\"",
+            ));
+        }
         let target = match (sf.pose, sf.position) {
             (Some(p), None) => Target::Pose(parse_pose(file, &format!("{field}.pose"), &p)?),
             (None, Some(p)) => {
                 check_finite(file, &format!("{field}.position"), &p)?;
-                Target::Position(Vector3::from(p))
+                let point = sf.point.unwrap_or([0.0; 3]);
+                check_finite(file, &format!("{field}.point"), &point)?;
+                Target::Position {
+                    position: Vector3::from(p),
+                    point: Vector3::from(point),
+                }
             }
             (Some(_), Some(_)) => {
                 return Err(LoadError::invalid(
@@ -468,11 +482,17 @@ pub fn measurements_to_json(set: &MeasurementSet) -> String {
             q: s.q[..set.n_joints].to_vec(),
             pose: match &s.target {
                 Target::Pose(p) => Some(pose_rows(p)),
-                Target::Position(_) => None,
+                Target::Position { .. } => None,
             },
             position: match &s.target {
-                Target::Position(p) => Some([p.x, p.y, p.z]),
+                Target::Position { position: p, .. } => Some([p.x, p.y, p.z]),
                 Target::Pose(_) => None,
+            },
+            point: match &s.target {
+                Target::Position { point, .. } if *point != Vector3::zeros() => {
+                    Some([point.x, point.y, point.z])
+                }
+                _ => None,
             },
             sigma: s.sigma,
         };
@@ -632,15 +652,24 @@ mod tests {
             None,
         ));
         assert!(t.contains("samples[0]") && t.contains("positon"), "{t}");
+        let t = err_text(parse_measurements(
+            &meas(&format!(r#"{{"q":[0,0],"pose":{POSE},"point":[1,2,3]}}"#)),
+            "d.json",
+            None,
+        ));
+        assert!(
+            t.contains("samples[0].point") && t.contains("only goes with"),
+            "{t}"
+        );
     }
 
     #[test]
     fn measurements_roundtrip_with_mixed_targets_and_sigmas() {
         let text = meas(&format!(
-            r#"{{"q":[0.1,0.2],"pose":{POSE}}}, {{"q":[0.3,0.4],"position":[4,5,6],"sigma":{{"position":0.05,"rotation":0.001}}}}"#
+            r#"{{"q":[0.1,0.2],"pose":{POSE}}}, {{"q":[0.3,0.4],"position":[4,5,6],"sigma":{{"position":0.05,"rotation":0.001}}}}, {{"q":[0.3,0.4],"position":[4,5,7],"point":[0,50,0]}}"#
         ));
         let set = parse_measurements(&text, "d.json", Some(2)).unwrap();
-        assert_eq!(set.samples.len(), 2);
+        assert_eq!(set.samples.len(), 3);
         assert_eq!(set.samples[0].rows(), 6);
         assert_eq!(set.samples[1].rows(), 3);
         let back = parse_measurements(&measurements_to_json(&set), "e.json", Some(2)).unwrap();

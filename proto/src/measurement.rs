@@ -48,8 +48,15 @@ impl Sigma {
 pub enum Target {
     /// The full tool pose `base_from_tool` (optical CMM, 6 rows in the solver).
     Pose(Se3),
-    /// The tool point's position only (laser tracker, 3 rows in the solver).
-    Position(Vector3<f64>),
+    /// A point's position only (laser tracker, 3 rows in the solver): `position` is measured in
+    /// the base frame, `point` is where the target (e.g. a retro-reflector nest) sits in the tool
+    /// frame. A single point cannot reveal the tool's orientation; three non-collinear ones can.
+    Position {
+        /// Measured position in the base frame (length unit).
+        position: Vector3<f64>,
+        /// The target's coordinates in the tool frame (zero: the tool origin).
+        point: Vector3<f64>,
+    },
 }
 
 /// One measurement: joint values and the measured target, with an optional own sigma.
@@ -80,7 +87,7 @@ impl Sample {
     pub fn rows(&self) -> usize {
         match self.target {
             Target::Pose(_) => 6,
-            Target::Position(_) => 3,
+            Target::Position { .. } => 3,
         }
     }
 }

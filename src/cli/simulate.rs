@@ -24,6 +24,11 @@ pub struct Args {
     /// Measure the tool position only (laser tracker) instead of the full pose.
     #[arg(long)]
     position_only: bool,
+    /// With --position-only: targets on the tool, in the tool frame, measured at every pose
+    /// (one sample each), as "x,y,z;x,y,z;...". Three non-collinear targets make the tool's
+    /// orientation identifiable. Default: the tool origin.
+    #[arg(long, requires = "position_only", value_parser = parse_points)]
+    tool_points: Option<Points>,
     /// Record the noise's standard deviations as the file's sigma.
     #[arg(long)]
     record_sigma: bool,
@@ -40,6 +45,7 @@ pub fn run(a: Args) -> Result<()> {
         seed: a.seed,
         position_only: a.position_only,
         record_sigma: a.record_sigma,
+        tool_points: a.tool_points.map(|p| p.0).unwrap_or_default(),
     };
     let set = simulate(&truth, &cfg);
     super::write_file(&a.out, &formats::measurements_to_json(&set))?;
@@ -57,4 +63,31 @@ pub fn run(a: Args) -> Result<()> {
         a.out.display()
     );
     Ok(())
+}
+
+/// Parsed `--tool-points`.
+#[derive(Clone, Debug)]
+struct Points(Vec<nalgebra::Vector3<f64>>);
+
+fn parse_points(s: &str) -> Result<Points, String> {
+    let points = s
+        .split(';')
+        .filter(|p| !p.trim().is_empty())
+        .map(|p| {
+            let v: Vec<f64> = p
+                .split(',')
+                .map(|x| x.trim().parse::<f64>().map_err(|e| format!("{x:?}: {e}")))
+                .collect::<Result<_, _>>()?;
+            match v.as_slice() {
+                [x, y, z] if v.iter().all(|c| c.is_finite()) => {
+                    Ok(nalgebra::Vector3::new(*x, *y, *z))
+                }
+                _ => Err(format!("{p:?}: expected three finite numbers x,y,z")),
+            }
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    if points.is_empty() {
+        return Err("no points given".into());
+    }
+    Ok(Points(points))
 }

@@ -183,6 +183,8 @@ pub(crate) fn eval_sample(
     // Residual r (weighted) and the residual's own derivative map, applied below.
     let mut r = Vector6::zeros();
     let tinv = t.inverse();
+    // The measured point in the base frame (position samples only).
+    let mut pw = t.trans;
     let (rows, map) = match &sample.target {
         Target::Pose(tm) => {
             let (res, map) = match kind {
@@ -201,8 +203,12 @@ pub(crate) fn eval_sample(
             }
             (6, map)
         }
-        Target::Position(pm) => {
-            let d = pm - t.trans;
+        Target::Position {
+            position: pm,
+            point,
+        } => {
+            pw = t.transform_point(point);
+            let d = pm - pw;
             for k in 0..3 {
                 r[k] = d[k] * w.pos;
             }
@@ -270,8 +276,8 @@ pub(crate) fn eval_sample(
             }
         }
         None => {
-            // dp = z_v + z_w x p; dr = -w dp.
-            let pt = t.trans;
+            // dp = z_v + z_w x p (p the measured point in the base frame); dr = -w dp.
+            let pt = pw;
             let wp = -w.pos;
             for c in 0..dim {
                 out[0][c] = wp * (z[3][c] + z[1][c] * pt.z - z[2][c] * pt.y);
@@ -468,7 +474,18 @@ mod tests {
     fn position_jacobian_matches_central_differences() {
         for (name, _) in builtin::BUILTINS {
             let m = builtin::builtin(name).unwrap();
-            check(&m, false, |t| Target::Position(t.trans), ResidualKind::Tool);
+            check(
+                &m,
+                false,
+                |t| {
+                    let point = nalgebra::Vector3::new(30.0, -20.0, 45.0);
+                    Target::Position {
+                        position: t.transform_point(&point),
+                        point,
+                    }
+                },
+                ResidualKind::Tool,
+            );
         }
     }
 
@@ -482,7 +499,10 @@ mod tests {
         check(
             &m,
             true,
-            |t| Target::Position(t.trans),
+            |t| Target::Position {
+                position: t.trans,
+                point: nalgebra::Vector3::zeros(),
+            },
             ResidualKind::Spatial,
         );
     }
@@ -510,7 +530,10 @@ mod tests {
             let q: Vec<f64> = (0..6).map(|i| ((k * 13 + i) as f64).sin() * 3.0).collect();
             let t = truth.forward(&q);
             let target = if k % 3 == 0 {
-                Target::Position(t.trans)
+                Target::Position {
+                    position: t.trans,
+                    point: nalgebra::Vector3::zeros(),
+                }
             } else {
                 Target::Pose(t)
             };

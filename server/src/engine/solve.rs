@@ -233,7 +233,9 @@ fn sample_errors(model: &PoeModel, q: &[f64], s: &Sample) -> (f64, Option<f64>) 
             (tm.trans - t.trans).norm(),
             Some(lie::so3_log(&(t.rot.transpose() * tm.rot)).norm()),
         ),
-        Target::Position(p) => ((p - t.trans).norm(), None),
+        Target::Position { position, point } => {
+            ((position - t.transform_point(point)).norm(), None)
+        }
     }
 }
 
@@ -755,7 +757,10 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
     // Tool position at zero: its rows are those of a position sample at q = 0.
     let zero = Sample::new(
         &vec![0.0; model.dof()],
-        Target::Position(model.forward(&vec![0.0; model.dof()]).trans),
+        Target::Position {
+            position: model.forward(&vec![0.0; model.dof()]).trans,
+            point: nalgebra::Vector3::zeros(),
+        },
         None,
     );
     let nr = eval_sample(

@@ -20,7 +20,7 @@ fn sim(
             noise,
             seed,
             position_only,
-            record_sigma: false,
+            ..Default::default()
         },
     )
 }
@@ -140,6 +140,34 @@ fn position_only_recovers_every_identifiable_parameter() {
     for (a, b) in cal.model.joints.iter().zip(&truth.joints) {
         assert!((a.screw - b.screw).amax() < 1e-9);
     }
+}
+
+#[test]
+fn three_tracker_targets_recover_everything_including_the_tool_orientation() {
+    // Three non-collinear retro-reflector nests on the tool: position-only data then determines
+    // M's orientation too, and the zero-pose distance comes back to rounding.
+    let truth = builtin::puma560_actual();
+    let cfg = SimConfig {
+        poses: 15,
+        noise: Noise::None,
+        seed: 6,
+        position_only: true,
+        tool_points: vec![
+            nalgebra::Vector3::zeros(),
+            nalgebra::Vector3::new(80.0, 0.0, 0.0),
+            nalgebra::Vector3::new(0.0, 60.0, 20.0),
+        ],
+        ..Default::default()
+    };
+    let data = simulate(&truth, &cfg);
+    assert_eq!(data.samples.len(), 45);
+    let cal = calibrate(&builtin::puma560_nominal(), &data, &SolveOptions::default()).unwrap();
+    let r = &cal.report;
+    assert_eq!(r.problem.rank, 36, "{}", r.message);
+    assert_eq!(r.termination, Termination::Converged, "{}", r.message);
+    let d = cal.model.zero_pose_distance(&truth);
+    assert!(d < 1e-9, "zero-pose distance {d:e}");
+    assert!(r.iterations <= 10);
 }
 
 #[test]
