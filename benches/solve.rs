@@ -2,28 +2,16 @@
 //! `poe-calib bench` reports the same workload with medians, p99 and allocation counts.
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
-use poe_calib_client::{simulate, Noise, SimConfig};
+use poe_calib_client::paper_dataset;
 use poe_calib_proto::builtin;
 use poe_calib_server::engine::{calibrate, SolveOptions};
 
 fn solve(c: &mut Criterion) {
-    let truth = builtin::puma560_actual();
     let nominal = builtin::puma560_nominal();
     let mut group = c.benchmark_group("solve_puma560");
     group.sample_size(20);
     for m in [20usize, 100, 1000] {
-        let data = simulate(
-            &truth,
-            &SimConfig {
-                poses: m,
-                noise: Noise::Paper {
-                    pos: 1.0,
-                    rot: 0.01,
-                },
-                seed: 1,
-                ..Default::default()
-            },
-        );
+        let data = paper_dataset(m, 1);
         group.bench_with_input(BenchmarkId::from_parameter(m), &data, |b, data| {
             b.iter(|| calibrate(&nominal, data, &SolveOptions::default()).unwrap())
         });

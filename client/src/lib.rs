@@ -4,4 +4,4 @@
 
 pub mod sim;
 
-pub use sim::{simulate, Noise, SimConfig, Simulator};
+pub use sim::{paper_dataset, simulate, Noise, SimConfig, Simulator};

@@ -239,6 +239,22 @@ pub fn simulate(truth: &PoeModel, cfg: &SimConfig) -> MeasurementSet {
     }
 }
 
+/// The paper's experiment (section 4): the Puma 560 as built (Fig. 3) measured at `poses`
+/// configurations uniform in [-pi, pi] with the paper's noise. The workload of `reproduce fig4`,
+/// `bench` and the criterion benchmark.
+pub fn paper_dataset(poses: usize, seed: u64) -> MeasurementSet {
+    let cfg = SimConfig {
+        poses,
+        noise: Noise::Paper {
+            pos: 1.0,
+            rot: 0.01,
+        },
+        seed,
+        ..Default::default()
+    };
+    simulate(&poe_calib_proto::builtin::puma560_actual(), &cfg)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -9,7 +9,7 @@
 
 use crate::alloc_count::allocations;
 use anyhow::{bail, Result};
-use poe_calib_client::{simulate, Noise, SimConfig};
+use poe_calib_client::paper_dataset;
 use poe_calib_proto::builtin;
 use poe_calib_server::engine::{calibrate, SolveOptions};
 use serde::Serialize;
@@ -59,7 +59,6 @@ pub fn run(a: Args) -> Result<()> {
             "warning: this is a debug build; run `cargo run --release -- bench` for real figures"
         );
     }
-    let truth = builtin::puma560_actual();
     let nominal = builtin::puma560_nominal();
     let opts = SolveOptions::default();
     let mut rows = Vec::new();
@@ -67,18 +66,7 @@ pub fn run(a: Args) -> Result<()> {
         if m == 0 {
             bail!("--sizes: 0 is not a problem size");
         }
-        let data = simulate(
-            &truth,
-            &SimConfig {
-                poses: m,
-                noise: Noise::Paper {
-                    pos: 1.0,
-                    rot: 0.01,
-                },
-                seed: 1,
-                ..Default::default()
-            },
-        );
+        let data = paper_dataset(m, 1);
         let warm = calibrate(&nominal, &data, &opts)?;
         let iterations = warm.report.iterations;
         let before = allocations();

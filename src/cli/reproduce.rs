@@ -14,7 +14,7 @@
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use plotters::prelude::*;
-use poe_calib_client::{simulate, Noise, SimConfig};
+use poe_calib_client::paper_dataset;
 use poe_calib_proto::{builtin, Sigma};
 use poe_calib_server::engine::{calibrate, ResidualKind, SolveOptions};
 use serde::Serialize;
@@ -96,16 +96,7 @@ pub fn run(a: Args) -> Result<()> {
     bar.set_prefix("fig4");
     let max_m = *ms.last().unwrap_or(&1);
     for seed in 1..=a.seeds {
-        let cfg = SimConfig {
-            poses: max_m,
-            noise: Noise::Paper {
-                pos: 1.0,
-                rot: 0.01,
-            },
-            seed,
-            ..Default::default()
-        };
-        let all = simulate(&truth, &cfg);
+        let all = paper_dataset(max_m, seed);
         for (i, &m) in ms.iter().enumerate() {
             let data = all.prefix(m);
             for (k, opts) in variants.iter().enumerate() {

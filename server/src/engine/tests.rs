@@ -294,36 +294,26 @@ fn variance_factors_detect_wrong_sigmas() {
         11,
         false,
     );
+    let mut factors = |position: f64, rotation: f64| {
+        data.sigma = Some(Sigma { position, rotation });
+        let r = calibrate(&nominal, &data, &SolveOptions::default())
+            .unwrap()
+            .report;
+        assert!(!r.variance_factors.applied);
+        assert_eq!(r.weights.source, "given");
+        (
+            r.variance_factors.position.unwrap(),
+            r.variance_factors.rotation.unwrap(),
+        )
+    };
     // Sigmas given 2x too large: both factors come out near 1/4.
-    data.sigma = Some(Sigma {
-        position: 0.4,
-        rotation: 0.004,
-    });
-    let r = calibrate(&nominal, &data, &SolveOptions::default())
-        .unwrap()
-        .report;
-    let (fp, fr) = (
-        r.variance_factors.position.unwrap(),
-        r.variance_factors.rotation.unwrap(),
-    );
+    let (fp, fr) = factors(0.4, 0.004);
     assert!(
         (fp - 0.25).abs() < 0.04 && (fr - 0.25).abs() < 0.04,
         "{fp} {fr}"
     );
-    assert!(!r.variance_factors.applied);
-    assert_eq!(r.weights.source, "given");
     // Right sigmas: factors near 1.
-    data.sigma = Some(Sigma {
-        position: 0.2,
-        rotation: 0.002,
-    });
-    let r = calibrate(&nominal, &data, &SolveOptions::default())
-        .unwrap()
-        .report;
-    let (fp, fr) = (
-        r.variance_factors.position.unwrap(),
-        r.variance_factors.rotation.unwrap(),
-    );
+    let (fp, fr) = factors(0.2, 0.002);
     assert!(
         (fp - 1.0).abs() < 0.15 && (fr - 1.0).abs() < 0.15,
         "{fp} {fr}"
