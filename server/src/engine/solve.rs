@@ -512,9 +512,11 @@ pub fn calibrate_with_progress(
             }
         } else if finite
             && (step_norm <= opts.step_tolerance * (1.0 + cost.sqrt())
-                || trial_cost - cost <= opts.cost_tolerance * cost)
+                || (trial_cost - cost <= opts.cost_tolerance * cost
+                    && predicted <= opts.cost_tolerance.sqrt() * cost))
         {
-            // The step is below the tolerance, or changes the cost only by rounding: a minimum.
+            // The step is below the tolerance, or the linear model promised little and the cost
+            // moved only within the tolerance: a minimum, not a bad step to damp.
             criterion = Some(if trial_cost - cost <= opts.cost_tolerance * cost {
                 "cost"
             } else {
