@@ -26,8 +26,12 @@ pub enum Termination {
     /// The cost became non-finite or grew without bound; the best model seen is returned.
     Diverged,
     /// Some parameter directions cannot be identified from these samples (see
-    /// [`SolveReport::unidentifiable`]); they were held at their initial values.
+    /// [`SolveReport::unidentifiable`]); the steps were restricted to the identifiable ones.
+    /// [`SolveReport::criterion`] tells whether the iteration converged as well.
     RankDeficient,
+    /// No step reduces the cost although the gradient is not small; the best model seen is
+    /// returned.
+    Stalled,
 }
 
 /// One iteration of the solver.

@@ -356,7 +356,8 @@ pub fn calibrate_with_progress(
     let mut criterion: Option<&'static str> = None;
     let mut diverged = false;
     let mut best = (cost, model.clone());
-    let mut increases = 0;
+    let mut since_best = 0;
+    let mut stalled = false;
     let mut iteration = 0;
 
     loop {
@@ -383,8 +384,10 @@ pub fn calibrate_with_progress(
         // everything, re-uses it and factors only A + lambda I (positive definite), deciding S
         // again only if that fails. The report's spectrum decides the final rank either way.
         let need_pivoting = lam == 0.0 || rank < n || iteration == 0;
+        // Pivots are squared singular-value scales: threshold them relative to the largest.
+        let pivot_tol = rank_tol * (0..n).fold(0.0f64, |m, j| m.max(a_s[j * n + j]));
         if need_pivoting {
-            rank = pivoted_cholesky(&a_s, n, rank_tol, &mut chol, &mut perm);
+            rank = pivoted_cholesky(&a_s, n, pivot_tol, &mut chol, &mut perm);
         }
         for k in 0..rank {
             y[k] = -g_s[perm[k]];
@@ -398,7 +401,7 @@ pub fn calibrate_with_progress(
                     if need_pivoting {
                         break;
                     }
-                    rank = pivoted_cholesky(&a_s, n, rank_tol, &mut chol, &mut perm);
+                    rank = pivoted_cholesky(&a_s, n, pivot_tol, &mut chol, &mut perm);
                     for k in 0..rank {
                         y[k] = -g_s[perm[k]];
                     }
@@ -488,13 +491,15 @@ pub fn calibrate_with_progress(
                 lambda = lambda.max(1e-12);
                 nu = 2.0;
             }
-            increases = if trial_cost > cost { increases + 1 } else { 0 };
             std::mem::swap(&mut acc, &mut trial_acc);
             std::mem::swap(&mut layout, &mut trial_layout);
             model = trial;
             cost = trial_cost;
             if cost < best.0 {
                 best = (cost, model.clone());
+                since_best = 0;
+            } else {
+                since_best += 1;
             }
             if step_norm <= opts.step_tolerance * (1.0 + cost.sqrt()) {
                 criterion = Some("step");
@@ -504,9 +509,9 @@ pub fn calibrate_with_progress(
                 criterion = Some("cost");
                 break;
             }
-            if opts.method == Method::Gn
-                && (cost > 1e6 * initial_cost.max(1e-300) || increases >= 5)
-            {
+            // Undamped Gauss-Newton can wander: it has diverged when the cost grows past ten times
+            // the initial one or has not beaten its best for five iterations.
+            if opts.method == Method::Gn && (cost > 10.0 * initial_cost || since_best >= 5) {
                 diverged = true;
                 break;
             }
@@ -527,8 +532,14 @@ pub fn calibrate_with_progress(
             lambda *= nu;
             nu *= 2.0;
             if lambda > 1e16 {
-                // No step of any length reduces the cost: a minimum to rounding.
-                criterion = Some("no_further_reduction");
+                // No step of any length reduces the cost. With a small gradient that is a minimum
+                // to rounding; otherwise the solve is stuck.
+                let gmax = g_s.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+                if gmax <= 1e-6 * cost.sqrt() {
+                    criterion = Some("no_further_reduction");
+                } else {
+                    stalled = true;
+                }
                 break;
             }
         } else {
@@ -536,7 +547,9 @@ pub fn calibrate_with_progress(
             break;
         }
     }
-    if diverged {
+    // Any stop short of convergence returns the best model seen (Gauss-Newton's last iterate
+    // need not be its best).
+    if criterion.is_none() && best.0 < cost {
         model = best.1;
         layout = Layout::new(&model, opts.estimate_offsets);
         evaluate(
@@ -563,6 +576,7 @@ pub fn calibrate_with_progress(
         history,
         criterion,
         diverged,
+        stalled,
         initial_cost,
     });
     Ok(Calibration { model, report })
@@ -582,15 +596,27 @@ struct Diagnosis<'a> {
     history: Vec<IterationRecord>,
     criterion: Option<&'static str>,
     diverged: bool,
+    stalled: bool,
     initial_cost: f64,
 }
 
-/// Pseudo-inverse on the eigen-subspace with eigenvalues above `tol * max`.
-fn pinv(e: &SymmetricEigen<f64, nalgebra::Dyn>, tol: f64) -> DMatrix<f64> {
-    let lmax = e.eigenvalues.iter().fold(0.0f64, |m, &x| m.max(x));
+/// A symmetric eigen-decomposition with eigenvalues sorted descending (vectors alike).
+fn sorted_eigen(a: DMatrix<f64>) -> SymmetricEigen<f64, nalgebra::Dyn> {
+    let e = SymmetricEigen::new(a);
+    let n = e.eigenvalues.len();
+    let mut idx: Vec<usize> = (0..n).collect();
+    idx.sort_by(|&i, &j| e.eigenvalues[j].total_cmp(&e.eigenvalues[i]));
+    SymmetricEigen {
+        eigenvalues: nalgebra::DVector::from_fn(n, |k, _| e.eigenvalues[idx[k]]),
+        eigenvectors: DMatrix::from_fn(n, n, |r, k| e.eigenvectors[(r, idx[k])]),
+    }
+}
+
+/// Pseudo-inverse on the `rank` strongest eigen-directions of a sorted decomposition.
+fn pinv(e: &SymmetricEigen<f64, nalgebra::Dyn>, rank: usize) -> DMatrix<f64> {
     let mut vs = e.eigenvectors.clone();
     for (k, &l) in e.eigenvalues.iter().enumerate() {
-        let f = if l > tol * lmax { 1.0 / l } else { 0.0 };
+        let f = if k < rank && l > 0.0 { 1.0 / l } else { 0.0 };
         vs.column_mut(k).scale_mut(f);
     }
     vs * e.eigenvectors.transpose()
@@ -621,6 +647,7 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
         history,
         criterion,
         diverged,
+        stalled,
         initial_cost,
     } = dg;
     let n = layout.dim;
@@ -648,10 +675,15 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
     let eig_tol = opts.rank_threshold * opts.rank_threshold;
     let sv = singular_values(&a_s);
     let smax = sv.first().copied().unwrap_or(0.0);
-    let rank = sv
-        .iter()
-        .filter(|&&s| s > opts.rank_threshold * smax)
-        .count();
+    // The rank is decided exactly as the solver decides it (diagonally pivoted Cholesky of the
+    // scaled normal matrix, pivots above rank_threshold^2 of the largest), so that report and
+    // steps agree; the spectrum is reported beside it.
+    let rank = {
+        let mut work = vec![0.0; n * n];
+        let mut perm = vec![0usize; n];
+        let maxdiag = (0..n).fold(0.0f64, |m, j| m.max(a_s[(j, j)]));
+        pivoted_cholesky(a_s.as_slice(), n, eig_tol * maxdiag, &mut work, &mut perm)
+    };
     let condition_number = if rank > 0 {
         smax / sv[rank - 1]
     } else {
@@ -659,14 +691,14 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
     };
     // Eigenvectors are needed only to name unidentifiable directions; a full-rank problem
     // inverts its (then well-posed) scaled matrix by Cholesky instead.
-    let eig = (rank < n).then(|| SymmetricEigen::new(a_s.clone()));
+    let eig = (rank < n).then(|| sorted_eigen(a_s.clone()));
     let inverse = |mat: DMatrix<f64>| -> DMatrix<f64> {
         if rank == n {
             if let Some(inv) = spd_inverse(mat.as_slice(), n) {
                 return DMatrix::from_vec(n, n, inv);
             }
         }
-        pinv(&SymmetricEigen::new(mat), eig_tol)
+        pinv(&sorted_eigen(mat), rank)
     };
 
     // Observability O1 of the noise-weighted, unscaled Jacobian. With full rank its singular
@@ -684,7 +716,7 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
 
     // Covariance (scaled), redundancies and variance factors.
     let c0 = match &eig {
-        Some(e) => pinv(e, eig_tol),
+        Some(e) => pinv(e, rank),
         None => inverse(a_s.clone()),
     };
     let a_pos = scaled(&DMatrix::from_fn(n, n, |i, j| acc_pos.a(i, j)));
@@ -710,21 +742,23 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
     let names = layout.physical_names(model);
     let mut null_dirs = Vec::new();
     if let Some(eig) = &eig {
-        let lmax = eig.eigenvalues.iter().fold(0.0f64, |x, &l| x.max(l));
-        for k in 0..n {
-            if eig.eigenvalues[k] <= eig_tol * lmax {
-                let u = eig.eigenvectors.column(k);
-                let red = DMatrix::from_fn(n, 1, |i, _| u[i] / dsc[i]);
-                let phys = &t * red;
-                let norm = phys.norm();
-                if norm > 0.0 {
-                    null_dirs.push(phys / norm);
-                }
+        // The n - rank weakest directions (eigenvalues sorted descending).
+        for k in rank..n {
+            let u = eig.eigenvectors.column(k);
+            let red = DMatrix::from_fn(n, 1, |i, _| u[i] / dsc[i]);
+            let phys = &t * red;
+            let norm = phys.norm();
+            if norm > 0.0 {
+                null_dirs.push(phys / norm);
             }
         }
     }
-    let unidentifiable = null_dirs
+    // Name at most six directions, weakest first; past that the data is simply too thin.
+    const NAMED: usize = 6;
+    let mut unidentifiable: Vec<String> = null_dirs
         .iter()
+        .rev()
+        .take(NAMED)
         .map(|dir| {
             let mut idx: Vec<usize> = (0..dir.len()).collect();
             idx.sort_by(|&a, &b| dir[b].abs().total_cmp(&dir[a].abs()));
@@ -737,6 +771,12 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
                 .join(", ")
         })
         .collect();
+    if null_dirs.len() > NAMED {
+        unidentifiable.push(format!(
+            "... and {} more directions (too few independent samples)",
+            null_dirs.len() - NAMED
+        ));
+    }
 
     let tc = &t * &c_red;
     let cov_diag: Vec<f64> = (0..layout.physical)
@@ -807,6 +847,8 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
     let free = layout.physical - layout.constraints;
     let termination = if diverged {
         Termination::Diverged
+    } else if stalled {
+        Termination::Stalled
     } else if rank < n {
         Termination::RankDeficient
     } else if criterion.is_some() {
@@ -815,6 +857,11 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
         Termination::MaxIterations
     };
     let iterations = history.len();
+    let limit_note = if criterion.is_none() && !diverged && !stalled {
+        format!("; stopped at the iteration limit ({})", opts.max_iterations)
+    } else {
+        String::new()
+    };
     let message = match termination {
         Termination::Converged => format!(
             "converged ({}) after {iterations} iterations; rank {rank} of {} parameters ({} constraints)",
@@ -822,12 +869,20 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
             layout.physical,
             layout.constraints
         ),
-        Termination::MaxIterations => format!("stopped at the iteration limit ({})", opts.max_iterations),
-        Termination::Diverged => "diverged; the lowest-cost model seen is returned".to_string(),
+        Termination::MaxIterations => format!(
+            "stopped at the iteration limit ({}); the lowest-cost model seen is returned",
+            opts.max_iterations
+        ),
+        Termination::Diverged => {
+            "diverged (the cost grew or stopped improving); the lowest-cost model seen is returned"
+                .to_string()
+        }
+        Termination::Stalled => "stalled: no step reduces the cost although the gradient is not small \
+             (inconsistent data or model?); the lowest-cost model seen is returned"
+            .to_string(),
         Termination::RankDeficient => format!(
-            "rank deficient: rank {rank} of {} free directions ({} parameters, {} constraints) from {m} samples; \
-             {} directions cannot be identified and were held at their initial values",
-            free,
+            "rank deficient: rank {rank} of {free} free directions ({} parameters, {} constraints) from {m} samples; \
+             {} directions cannot be identified, and the solver's steps were restricted to the identifiable ones{limit_note}",
             layout.physical,
             layout.constraints,
             n - rank

@@ -219,6 +219,50 @@ fn paper_noise_m20_median_zero_pose_distance_is_below_0_6() {
 }
 
 #[test]
+fn gauss_newton_returns_its_best_iterate() {
+    // The paper's own algorithm (undamped GN on the unweighted base-frame residual) wanders at
+    // m = 20; whatever it does, the model returned is the lowest-cost one it saw.
+    let truth = builtin::puma560_actual();
+    let opts = SolveOptions {
+        method: Method::Gn,
+        residual: ResidualKind::Spatial,
+        sigma: Some(Sigma {
+            position: 1.0,
+            rotation: 1.0,
+        }),
+        ..Default::default()
+    };
+    for seed in 1..=3 {
+        let data = sim(
+            &truth,
+            20,
+            Noise::Paper {
+                pos: 1.0,
+                rot: 0.01,
+            },
+            seed,
+            false,
+        );
+        let r = calibrate(&builtin::puma560_nominal(), &data, &opts)
+            .unwrap()
+            .report;
+        let best = r
+            .history
+            .iter()
+            .map(|h| h.cost)
+            .fold(r.initial_cost, f64::min);
+        assert!(
+            r.final_cost <= best * (1.0 + 1e-9),
+            "seed {seed}: final {} best {best}",
+            r.final_cost
+        );
+        if r.termination != Termination::Converged {
+            assert!(r.message.contains("lowest-cost"), "{}", r.message);
+        }
+    }
+}
+
+#[test]
 fn under_determined_set_is_reported_as_such() {
     let truth = builtin::puma560_actual();
     let data = sim(
@@ -236,7 +280,13 @@ fn under_determined_set_is_reported_as_such() {
     assert_eq!(r.termination, Termination::RankDeficient);
     assert!(r.problem.rank <= 18, "rank {}", r.problem.rank);
     assert!(r.message.contains("cannot be identified"), "{}", r.message);
-    assert_eq!(r.unidentifiable.len(), 36 - r.problem.rank);
+    // Six named directions, then a count of the rest.
+    assert_eq!(r.unidentifiable.len(), 7);
+    assert!(
+        r.unidentifiable[6].contains(&format!("{} more", 36 - r.problem.rank - 6)),
+        "{:?}",
+        r.unidentifiable
+    );
     assert!(cal.model.is_finite());
     assert!(r.parameters.iter().any(|p| p.std.is_none()));
 }
