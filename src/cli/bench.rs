@@ -25,8 +25,8 @@ pub struct Args {
     #[arg(long, default_value_t = 2.0)]
     min_time: f64,
     /// And at least this many solves.
-    #[arg(long, default_value_t = 15)]
-    min_reps: usize,
+    #[arg(long, default_value_t = 15, value_parser = clap::value_parser!(u64).range(1..))]
+    min_reps: u64,
     /// Print the results as JSON.
     #[arg(long)]
     json: bool,
@@ -75,7 +75,7 @@ pub fn run(a: Args) -> Result<()> {
         let mut times = Vec::new();
         let start = Instant::now();
         let min_time = Duration::from_secs_f64(a.min_time);
-        while times.len() < a.min_reps || start.elapsed() < min_time {
+        while (times.len() as u64) < a.min_reps || start.elapsed() < min_time {
             let t = Instant::now();
             let cal = calibrate(&nominal, &data, &opts)?;
             times.push(t.elapsed().as_secs_f64() * 1e6);

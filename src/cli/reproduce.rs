@@ -27,14 +27,14 @@ pub struct Args {
     #[arg(value_parser = ["fig4"])]
     experiment: String,
     /// Number of seeds (independent data sets) to take medians over.
-    #[arg(long, default_value_t = 20)]
+    #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u64).range(1..))]
     seeds: u64,
     /// Write the curves as an SVG here.
     #[arg(long)]
     out: Option<PathBuf>,
     /// Largest m to include (the table goes 1..20, 50, 100, 1000).
-    #[arg(long, default_value_t = 1000)]
-    max_m: usize,
+    #[arg(long, default_value_t = 1000, value_parser = clap::value_parser!(u64).range(1..))]
+    max_m: u64,
     /// Print the table as JSON.
     #[arg(long)]
     json: bool,
@@ -67,7 +67,7 @@ pub fn run(a: Args) -> Result<()> {
     let nominal = builtin::puma560_nominal();
     let ms: Vec<usize> = (1..=20)
         .chain([50, 100, 1000])
-        .filter(|&m| m <= a.max_m)
+        .filter(|&m| m as u64 <= a.max_m)
         .collect();
     let unweighted = Some(Sigma {
         position: 1.0,
@@ -88,6 +88,8 @@ pub fn run(a: Args) -> Result<()> {
     ];
     let uncal = nominal.zero_pose_distance(&truth);
     let mut dist = vec![vec![Vec::new(); variants.len()]; ms.len()];
+    // Solves that met no convergence criterion (iteration limit, divergence, stall), per variant.
+    let mut unconverged = [0usize; 3];
     let bar = ProgressBar::new(a.seeds * (ms.len() * variants.len()) as u64);
     bar.set_style(
         ProgressStyle::with_template("{prefix} {bar:40} {pos}/{len} solves {elapsed} (eta {eta})")
@@ -101,6 +103,9 @@ pub fn run(a: Args) -> Result<()> {
             let data = all.prefix(m);
             for (k, opts) in variants.iter().enumerate() {
                 let cal = calibrate(&nominal, &data, opts).context("fig4 solve")?;
+                if cal.report.criterion.is_none() {
+                    unconverged[k] += 1;
+                }
                 dist[i][k].push(cal.model.zero_pose_distance(&truth));
                 bar.inc(1);
             }
@@ -124,9 +129,17 @@ pub fn run(a: Args) -> Result<()> {
     if a.json {
         println!(
             "{}",
-            serde_json::to_string_pretty(
-                &serde_json::json!({"experiment": "fig4", "seeds": a.seeds, "rows": rows})
-            )?
+            serde_json::to_string_pretty(&serde_json::json!({
+                "experiment": "fig4",
+                "seeds": a.seeds,
+                "rows": rows,
+                "unconverged": {
+                    "paper": unconverged[0],
+                    "tool_unweighted": unconverged[1],
+                    "tool_weighted": unconverged[2],
+                },
+                "solves_per_column": a.seeds as usize * ms.len(),
+            }))?
         );
     } else {
         println!(
@@ -143,6 +156,13 @@ pub fn run(a: Args) -> Result<()> {
                 r.m, r.uncalibrated, r.paper, r.tool_unweighted, r.tool_weighted
             );
         }
+        println!(
+            "solves that met no convergence criterion (of {} per column): paper {}, tool unweighted {}, tool weighted {}",
+            a.seeds as usize * ms.len(),
+            unconverged[0],
+            unconverged[1],
+            unconverged[2]
+        );
     }
     if let Some(p) = &a.out {
         draw(p, &rows, a.seeds)?;
@@ -164,6 +184,8 @@ fn draw(path: &std::path::Path, rows: &[Row], seeds: u64) -> Result<()> {
             .fold(f64::INFINITY, f64::min)
             .max(1e-3)
             * 0.7;
+        // No finite point at all (cannot happen with m >= 1 and seeds >= 1): draw an empty axis.
+        let ymin = if ymin.is_finite() { ymin } else { 1e-3 };
         let ymax = rows
             .iter()
             .flat_map(|r| [r.paper, r.tool_unweighted, r.tool_weighted, r.uncalibrated])
