@@ -376,3 +376,27 @@ fn bench_reports_json() {
     assert!(rows[0]["median_us"].as_f64().unwrap() > 0.0);
     assert!(rows[1]["allocations_per_solve"].as_u64().unwrap() > 0);
 }
+
+#[test]
+fn a_solve_allocates_the_same_whatever_the_sample_count() {
+    // "Nothing is allocated per sample": 20x the samples, (almost) the same allocation count.
+    let env = TestEnv::new("allocs");
+    let out = env.ok(&[
+        "bench",
+        "--sizes",
+        "100,2000",
+        "--min-time",
+        "0",
+        "--min-reps",
+        "1",
+        "--json",
+    ]);
+    let b: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let a: Vec<i64> = b["solver"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["allocations_per_solve"].as_i64().unwrap())
+        .collect();
+    assert!((a[0] - a[1]).abs() <= 20, "allocations {a:?}");
+}

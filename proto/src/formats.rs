@@ -81,11 +81,7 @@ struct FormatProbe {
 }
 
 fn check_format(text: &str, file: &str, expected: &'static str) -> Result<(), LoadError> {
-    let probe: FormatProbe = serde_json::from_str(text).map_err(|e| LoadError::Syntax {
-        file: file.into(),
-        field: "document".into(),
-        message: e.to_string(),
-    })?;
+    let probe: FormatProbe = serde_json::from_str(text).map_err(|e| syntax(file, e))?;
     match probe.format {
         Some(serde_json::Value::String(s)) if s == expected => Ok(()),
         Some(other) => Err(LoadError::Format {
@@ -202,18 +198,99 @@ fn pose_rows(tf: &Se3) -> [[f64; 4]; 4] {
     std::array::from_fn(|r| std::array::from_fn(|c| m[(r, c)]))
 }
 
+/// A JSON array decoded element by element, so that an error names its element
+/// (`samples[12]: unknown field ...`). Decoding straight into the element type (rather than
+/// through `serde_json::Value`) also rejects duplicate keys.
+struct Indexed<T>(Vec<T>);
+
+/// The array's name in error messages.
+trait Named {
+    const NAME: &'static str;
+}
+
+impl<'de, T: Deserialize<'de> + Named> Deserialize<'de> for Indexed<T> {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct Elements<T>(std::marker::PhantomData<T>);
+        impl<'de, T: Deserialize<'de> + Named> serde::de::Visitor<'de> for Elements<T> {
+            type Value = Indexed<T>;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                write!(f, "an array of {}", T::NAME)
+            }
+            fn visit_seq<A: serde::de::SeqAccess<'de>>(
+                self,
+                mut seq: A,
+            ) -> Result<Self::Value, A::Error> {
+                // The hint comes from the input: cap it so that a hostile one cannot reserve much.
+                let mut items = Vec::with_capacity(seq.size_hint().unwrap_or(0).min(4096));
+                loop {
+                    match seq.next_element::<T>() {
+                        Ok(Some(x)) => items.push(x),
+                        Ok(None) => return Ok(Indexed(items)),
+                        Err(e) => {
+                            // serde_json appends the position again to the outer error.
+                            let inner = e.to_string();
+                            let inner = inner.split(" at line ").next().unwrap_or(&inner);
+                            return Err(serde::de::Error::custom(format_args!(
+                                "{}[{}]: {inner}",
+                                T::NAME,
+                                items.len()
+                            )));
+                        }
+                    }
+                }
+            }
+        }
+        d.deserialize_seq(Elements(std::marker::PhantomData))
+    }
+}
+
+/// Maps a serde error to [`LoadError::Syntax`], taking the element (`samples[3]`) out of the
+/// message when [`Indexed`] put it there.
+fn syntax(file: &str, e: serde_json::Error) -> LoadError {
+    let text = e.to_string();
+    let (field, message) = match text.split_once("]: ") {
+        Some((head, rest)) if head.starts_with("samples[") || head.starts_with("joints[") => {
+            (format!("{head}]"), rest.to_string())
+        }
+        _ => ("document".to_string(), text),
+    };
+    LoadError::Syntax {
+        file: file.into(),
+        field,
+        message,
+    }
+}
+
 // ---------------------------------------------------------------------------------------------
 // poe-model/1
 
-#[derive(Serialize, Deserialize)]
+#[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
-struct ModelFile {
+struct ModelFileIn {
+    #[allow(dead_code)]
     format: String,
     name: String,
     #[serde(default = "default_unit")]
     length_unit: String,
-    joints: Vec<serde_json::Value>,
+    joints: Indexed<JointFile>,
     home: [[f64; 4]; 4],
+}
+
+#[derive(Serialize)]
+struct ModelFileOut {
+    format: &'static str,
+    name: String,
+    length_unit: String,
+    joints: Vec<JointFile>,
+    home: [[f64; 4]; 4],
+}
+
+impl Named for JointFile {
+    const NAME: &'static str = "joints";
+}
+
+impl Named for SampleFile {
+    const NAME: &'static str = "samples";
 }
 
 fn default_unit() -> String {
@@ -239,29 +316,21 @@ fn is_zero(x: &f64) -> bool {
 /// Parses a `poe-model/1` document; `file` names it in errors.
 pub fn parse_model(text: &str, file: &str) -> Result<PoeModel, LoadError> {
     check_format(text, file, MODEL_FORMAT)?;
-    let raw: ModelFile = serde_json::from_str(text).map_err(|e| LoadError::Syntax {
-        file: file.into(),
-        field: "document".into(),
-        message: e.to_string(),
-    })?;
-    if raw.joints.is_empty() || raw.joints.len() > MAX_JOINTS {
+    let raw: ModelFileIn = serde_json::from_str(text).map_err(|e| syntax(file, e))?;
+    let raw_joints = raw.joints.0;
+    if raw_joints.is_empty() || raw_joints.len() > MAX_JOINTS {
         return Err(LoadError::invalid(
             file,
             "joints",
             format!(
                 "{} joints; between 1 and {MAX_JOINTS} are supported",
-                raw.joints.len()
+                raw_joints.len()
             ),
         ));
     }
-    let mut joints = Vec::with_capacity(raw.joints.len());
-    for (i, value) in raw.joints.into_iter().enumerate() {
+    let mut joints = Vec::with_capacity(raw_joints.len());
+    for (i, jf) in raw_joints.into_iter().enumerate() {
         let field = format!("joints[{i}]");
-        let jf: JointFile = serde_json::from_value(value).map_err(|e| LoadError::Syntax {
-            file: file.into(),
-            field: field.clone(),
-            message: e.to_string(),
-        })?;
         check_finite(file, &format!("{field}.w"), &jf.w)?;
         check_finite(file, &format!("{field}.v"), &jf.v)?;
         let default_limits = match jf.kind {
@@ -306,18 +375,17 @@ pub fn model_to_json(m: &PoeModel) -> String {
         .map(|j| {
             let w = j.w();
             let v = j.v();
-            serde_json::to_value(JointFile {
+            JointFile {
                 kind: j.kind,
                 w: [w.x, w.y, w.z],
                 v: [v.x, v.y, v.z],
                 offset: j.offset,
                 limits: (j.limits != default_limits).then_some(j.limits),
-            })
-            .expect("joint serialises")
+            }
         })
         .collect();
-    let file = ModelFile {
-        format: MODEL_FORMAT.into(),
+    let file = ModelFileOut {
+        format: MODEL_FORMAT,
         name: m.name.clone(),
         length_unit: m.length_unit.clone(),
         joints,
@@ -345,7 +413,7 @@ struct MeasurementsFile {
     robot: String,
     #[serde(default)]
     sigma: Option<Sigma>,
-    samples: Vec<serde_json::Value>,
+    samples: Indexed<SampleFile>,
 }
 
 #[derive(Serialize, Deserialize)]
@@ -370,24 +438,15 @@ pub fn parse_measurements(
     expected_joints: Option<usize>,
 ) -> Result<MeasurementSet, LoadError> {
     check_format(text, file, MEASUREMENTS_FORMAT)?;
-    let raw: MeasurementsFile = serde_json::from_str(text).map_err(|e| LoadError::Syntax {
-        file: file.into(),
-        field: "document".into(),
-        message: e.to_string(),
-    })?;
+    let raw: MeasurementsFile = serde_json::from_str(text).map_err(|e| syntax(file, e))?;
     if let Some(s) = &raw.sigma {
         s.check()
             .map_err(|m| LoadError::invalid(file, "sigma", m))?;
     }
     let mut n_joints = expected_joints;
-    let mut samples = Vec::with_capacity(raw.samples.len());
-    for (i, value) in raw.samples.into_iter().enumerate() {
+    let mut samples = Vec::with_capacity(raw.samples.0.len());
+    for (i, sf) in raw.samples.0.into_iter().enumerate() {
         let field = format!("samples[{i}]");
-        let sf: SampleFile = serde_json::from_value(value).map_err(|e| LoadError::Syntax {
-            file: file.into(),
-            field: field.clone(),
-            message: e.to_string(),
-        })?;
         let n = *n_joints.get_or_insert(sf.q.len());
         if sf.q.len() != n {
             let why = if expected_joints.is_some() {
@@ -587,6 +646,14 @@ mod tests {
             "m.json",
         ));
         assert!(t.contains("home") && t.contains("orthonormal"), "{t}");
+        let t = err_text(parse_model(
+            &base(
+                r#"{"kind":"revolute","w":[0,0,1],"v":[0,0,0],"limits":[-1e200,1e200]}"#,
+                id,
+            ),
+            "m.json",
+        ));
+        assert!(t.contains("joints[0]") && t.contains("limits"), "{t}");
         let t = err_text(parse_model(r#"{"format": "poe-model/2"}"#, "m.json"));
         assert!(
             t.contains("unsupported format") && t.contains("poe-model/2"),
@@ -634,12 +701,41 @@ mod tests {
             None,
         ));
         assert!(t.contains("samples[0].sigma") && t.contains("> 0"), "{t}");
+        // JSON has no NaN or infinity: an overflowing literal is caught by the parser, and the
+        // message names the sample and the position in the file.
+        let ok = r#"{"q":[0,0],"position":[1,2,3]}"#;
         let t = err_text(parse_measurements(
-            &meas(r#"{"q":[0,0],"position":[1,2,1e999]}"#),
+            &meas(&format!(
+                r#"{ok},{ok},{{"q":[0,0],"position":[1,2,1e999]}}"#
+            )),
             "d.json",
             None,
         ));
-        assert!(t.contains("d.json"), "{t}");
+        assert!(
+            t.starts_with("d.json: samples[2]: ")
+                && t.contains("out of range")
+                && t.contains("column"),
+            "{t}"
+        );
+        let t = err_text(parse_measurements(
+            &meas(&format!(
+                r#"{ok},{{"q":[0,0],"q":[1,1],"position":[1,2,3]}}"#
+            )),
+            "d.json",
+            None,
+        ));
+        assert!(
+            t.starts_with("d.json: samples[1]: ") && t.contains("duplicate field `q`"),
+            "{t}"
+        );
+        let t = err_text(parse_model(
+            r#"{"format":"poe-model/1","name":"r","joints":[{"kind":"revolute","w":[0,0,1],"v":[0,0,0]},{"kind":"rotary","w":[0,0,1],"v":[0,0,0]}],"home":[[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]}"#,
+            "m.json",
+        ));
+        assert!(
+            t.starts_with("m.json: joints[1]: ") && t.contains("rotary"),
+            "{t}"
+        );
         let t = err_text(parse_measurements(
             r#"{"format":"poe-measurements/9","samples":[]}"#,
             "d.json",

@@ -12,7 +12,9 @@ use nalgebra::{Matrix3, Matrix4, Matrix6, Vector3, Vector6};
 pub type Twist = Vector6<f64>;
 
 /// Below this rotation angle (rad) the `sin`/`cos` coefficient functions use Taylor series
-/// (kept to the theta^8 term, so the truncation error is below 1e-16 here).
+/// (kept to the theta^10 term: the truncation error is below 1e-16 relative here). Just above
+/// it the closed forms of the higher coefficients lose a few digits to cancellation (about 2e-12
+/// relative for `c3`), which the small `theta` multiplying them makes negligible in absolute terms.
 pub const SERIES_THRESHOLD: f64 = 0.25;
 
 /// A rigid transform `x_target = rot * x_source + trans`, stored as rotation and translation.
@@ -166,7 +168,14 @@ fn so3_coefficients(t: f64) -> (f64, f64, f64) {
         (
             series(
                 t2,
-                &[1.0, -1.0 / 6.0, 1.0 / 120.0, -1.0 / 5040.0, 1.0 / 362880.0],
+                &[
+                    1.0,
+                    -1.0 / 6.0,
+                    1.0 / 120.0,
+                    -1.0 / 5040.0,
+                    1.0 / 362880.0,
+                    -1.0 / 39916800.0,
+                ],
             ),
             series(
                 t2,
@@ -176,6 +185,7 @@ fn so3_coefficients(t: f64) -> (f64, f64, f64) {
                     1.0 / 720.0,
                     -1.0 / 40320.0,
                     1.0 / 3628800.0,
+                    -1.0 / 479001600.0,
                 ],
             ),
             series(
@@ -186,6 +196,7 @@ fn so3_coefficients(t: f64) -> (f64, f64, f64) {
                     1.0 / 5040.0,
                     -1.0 / 362880.0,
                     1.0 / 39916800.0,
+                    -1.0 / 6227020800.0,
                 ],
             ),
         )
@@ -265,6 +276,7 @@ fn so3_inv_coefficient(t: f64) -> f64 {
                 1.0 / 30240.0,
                 1.0 / 1209600.0,
                 1.0 / 47900160.0,
+                691.0 / 1307674368000.0,
             ],
         )
     } else {
@@ -326,6 +338,7 @@ fn se3_coefficients(t: f64) -> [f64; 5] {
                     1.0 / 40320.0,
                     -1.0 / 3628800.0,
                     1.0 / 479001600.0,
+                    -1.0 / 87178291200.0,
                 ],
             ),
             series(
@@ -336,6 +349,7 @@ fn se3_coefficients(t: f64) -> [f64; 5] {
                     1.0 / 120960.0,
                     -4.0 / 39916800.0,
                     5.0 / 6227020800.0,
+                    -6.0 / 1307674368000.0,
                 ],
             ),
         ];
@@ -506,6 +520,39 @@ mod tests {
     fn assert_close_m3(a: &Matrix3<f64>, b: &Matrix3<f64>, tol: f64, ctx: &str) {
         let e = (a - b).amax();
         assert!(e <= tol, "{ctx}: error {e:e} > {tol:e}\n{a}\n{b}");
+    }
+
+    #[test]
+    fn series_branches_match_the_closed_forms_at_the_threshold() {
+        // Just below the switch the series must agree with the (there still accurate) closed
+        // forms of sin t / t and (1 - cos t) / t^2 to rounding, and with the cancelling ones
+        // to their own precision.
+        for t in [0.2, 0.24, SERIES_THRESHOLD * (1.0 - 1e-12)] {
+            let (a, b, c) = so3_coefficients(t);
+            let [_, _, _, c2, c3] = se3_coefficients(t);
+            let (s, co) = t.sin_cos();
+            let t2 = t * t;
+            assert!((a - s / t).abs() <= 2e-16, "a at {t}");
+            assert!(
+                (b - 2.0 * (0.5 * t).sin().powi(2) / t2).abs() <= 2e-16,
+                "b at {t}"
+            );
+            assert!((c - (t - s) / (t2 * t)).abs() <= 1e-13 * c, "c at {t}");
+            assert!(
+                (c2 - (t2 + 2.0 * co - 2.0) / (2.0 * t2 * t2)).abs() <= 1e-10 * c2,
+                "c2 at {t}"
+            );
+            assert!(
+                (c3 - (2.0 * t - 3.0 * s + t * co) / (2.0 * t2 * t2 * t)).abs() <= 1e-8 * c3,
+                "c3 at {t}"
+            );
+            let d = so3_inv_coefficient(t);
+            let h = 0.5 * t;
+            assert!(
+                (d - (1.0 - h * h.cos() / h.sin()) / t2).abs() <= 1e-13 * d,
+                "d at {t}"
+            );
+        }
     }
 
     #[test]

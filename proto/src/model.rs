@@ -12,6 +12,12 @@ use serde::{Deserialize, Serialize};
 /// Most joints a model may have; fixed so that wire records have a fixed size.
 pub const MAX_JOINTS: usize = 16;
 
+/// Largest joint travel accepted, in rad for rotating joints: a thousand turns is already
+/// absurd, and beyond ~1e150 the exponentials overflow.
+pub const MAX_ROTATION_LIMIT: f64 = 2000.0 * std::f64::consts::PI;
+/// Largest joint travel accepted for prismatic joints (length unit).
+pub const MAX_TRANSLATION_LIMIT: f64 = 1e9;
+
 /// Tolerance on the revolute constraint: `|w . v| <= REVOLUTE_TOLERANCE * |w| * max(|v|, 1)`.
 /// Within it a loaded screw is projected onto the constraint exactly; beyond it loading fails.
 pub const REVOLUTE_TOLERANCE: f64 = 1e-6;
@@ -129,6 +135,13 @@ impl Joint {
             return Err(format!(
                 "limits [{lo}, {hi}] are not a finite interval lo < hi"
             ));
+        }
+        let bound = match self.kind {
+            JointKind::Prismatic => MAX_TRANSLATION_LIMIT,
+            _ => MAX_ROTATION_LIMIT,
+        };
+        if lo.abs() > bound || hi.abs() > bound {
+            return Err(format!("limits [{lo}, {hi}] exceed +-{bound:e}"));
         }
         let (w, v) = (self.w(), self.v());
         match self.kind {

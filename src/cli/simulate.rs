@@ -48,6 +48,18 @@ pub fn run(a: Args) -> Result<()> {
         tool_points: a.tool_points.map(|p| p.0).unwrap_or_default(),
     };
     let set = simulate(&truth, &cfg);
+    // Valid models keep every pose finite; check anyway rather than write a file the loader
+    // would reject.
+    if let Some(i) = set.samples.iter().position(|s| match &s.target {
+        poe_calib_proto::Target::Pose(p) => {
+            !(p.rot.iter().chain(p.trans.iter())).all(|x| x.is_finite())
+        }
+        poe_calib_proto::Target::Position { position, .. } => {
+            !position.iter().all(|x| x.is_finite())
+        }
+    }) {
+        anyhow::bail!("{}: sample {i} is not finite; nothing written", truth.name);
+    }
     super::write_file(&a.out, &formats::measurements_to_json(&set))?;
     eprintln!(
         "wrote {} {} samples of {} (noise {}, seed {}) to {}",
