@@ -289,8 +289,8 @@ pub(crate) fn eval_sample(
     rows
 }
 
-/// Rows per accumulation chunk (64 full-pose samples).
-const CHUNK_ROWS: usize = 384;
+/// Rows per accumulation chunk: small enough to stay in L1 with the Gram matrix.
+const CHUNK_ROWS: usize = 64;
 
 /// Accumulates `[J r]^T [J r]` over samples: a chunk of rows is gathered, then folded in with one
 /// symmetric rank-k update (blocked four rows at a time), which runs far faster than per-row
