@@ -124,9 +124,19 @@ fn adjoint_columns(s: &Se3, y: &Rows, z: &mut Rows, c0: usize, c1: usize) {
     }
 }
 
+/// What [`eval_sample`] tells besides the rows it writes.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(crate) struct Evaluated {
+    /// Rows written: 6 for a pose, 3 for a position.
+    pub rows: usize,
+    /// The sample's physical errors at this model: `|p_meas - p|` and, for a pose,
+    /// `|log(R^T R_meas)|` (the angle of the rotation residual, whichever frame it is in).
+    pub errors: (f64, Option<f64>),
+}
+
 /// Evaluates one sample at the cached model. Writes the weighted residual into column
 /// `layout.dim` of `out` and, with `jacobian`, the reduced Jacobian rows into columns
-/// `0..layout.dim`. Returns the number of rows (6 for a pose, 3 for a position).
+/// `0..layout.dim`.
 ///
 /// The Jacobian is assembled frame by frame: each block's columns are first formed in the frame
 /// of its joint (`x_i J_l(x_i A_i) N_i`, the offset column `A_i`, `J_l(Gamma)` for `M`), moved to
@@ -142,7 +152,7 @@ pub(crate) fn eval_sample(
     jacobian: bool,
     scratch: &mut Scratch,
     out: &mut Rows,
-) -> usize {
+) -> Evaluated {
     let n = cache.n;
     let dim = layout.dim;
     let mut p = Se3::IDENTITY;
@@ -185,7 +195,7 @@ pub(crate) fn eval_sample(
     let tinv = t.inverse();
     // The measured point in the base frame (position samples only).
     let mut pw = t.trans;
-    let (rows, map) = match &sample.target {
+    let (rows, map, errors) = match &sample.target {
         Target::Pose(tm) => {
             let (res, map) = match kind {
                 ResidualKind::Tool => {
@@ -201,7 +211,8 @@ pub(crate) fn eval_sample(
                 r[k] = res[k] * w.rot;
                 r[3 + k] = res[3 + k] * w.pos;
             }
-            (6, map)
+            let angle = (res[0] * res[0] + res[1] * res[1] + res[2] * res[2]).sqrt();
+            (6, map, ((tm.trans - t.trans).norm(), Some(angle)))
         }
         Target::Position {
             position: pm,
@@ -212,14 +223,15 @@ pub(crate) fn eval_sample(
             for k in 0..3 {
                 r[k] = d[k] * w.pos;
             }
-            (3, None)
+            (3, None, (d.norm(), None))
         }
     };
     for k in 0..rows {
         out[k][dim] = r[k];
     }
+    let done = Evaluated { rows, errors };
     if !jacobian {
-        return rows;
+        return done;
     }
 
     // Home block in the frame after all joints.
@@ -286,7 +298,7 @@ pub(crate) fn eval_sample(
             }
         }
     }
-    rows
+    done
 }
 
 /// Rows per accumulation chunk: small enough to stay in L1 with the Gram matrix.
@@ -375,7 +387,7 @@ mod tests {
         let cache = ModelCache::new(model);
         let mut rows = [[0.0; MAX_DIM + 1]; 6];
         let mut scratch = Scratch::new();
-        let nr = eval_sample(&cache, layout, s, w, kind, true, &mut scratch, &mut rows);
+        let nr = eval_sample(&cache, layout, s, w, kind, true, &mut scratch, &mut rows).rows;
         let j = DMatrix::from_fn(nr, layout.dim, |r, c| rows[r][c]);
         ((0..nr).map(|r| rows[r][layout.dim]).collect(), j)
     }
@@ -550,7 +562,8 @@ mod tests {
                 true,
                 &mut scratch,
                 &mut rows,
-            );
+            )
+            .rows;
             for row in rows.iter().take(nr) {
                 acc.push(row);
                 all.push(row[..=layout.dim].to_vec());

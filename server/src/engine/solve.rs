@@ -151,6 +151,9 @@ pub(crate) struct Normal {
     rot: Accumulator,
     n_pos: usize,
     n_rot: usize,
+    /// Each sample's physical errors at the evaluated model (for the report's statistics and
+    /// outliers, so that they need no pass of their own).
+    errors: Vec<(f64, Option<f64>)>,
 }
 
 impl Normal {
@@ -161,6 +164,7 @@ impl Normal {
             rot: Accumulator::new(dim, rows),
             n_pos: 0,
             n_rot: 0,
+            errors: vec![(0.0, None); data.samples.len()],
         }
     }
 
@@ -198,7 +202,9 @@ fn evaluate(
     let mut rows: Rows = [[0.0; MAX_DIM + 1]; 6];
     let mut bad = None;
     for (i, (s, &w)) in data.samples.iter().zip(weights).enumerate() {
-        let nr = eval_sample(&cache, layout, s, w, kind, true, scratch, &mut rows);
+        let ev = eval_sample(&cache, layout, s, w, kind, true, scratch, &mut rows);
+        let nr = ev.rows;
+        normal.errors[i] = ev.errors;
         let sq: f64 = rows
             .iter()
             .take(nr)
@@ -241,10 +247,20 @@ fn sample_errors(model: &PoeModel, q: &[f64], s: &Sample) -> (f64, Option<f64>) 
 
 /// Position and rotation errors of `model` over `data` (unweighted, physical units).
 pub fn error_stats(model: &PoeModel, data: &MeasurementSet) -> ErrorStats {
+    stats_of(
+        data.samples
+            .iter()
+            .enumerate()
+            .map(|(i, s)| sample_errors(model, data.q(i), s)),
+    )
+}
+
+/// Summary statistics of per-sample `(position, rotation)` errors.
+fn stats_of(errors: impl Iterator<Item = (f64, Option<f64>)>) -> ErrorStats {
     let mut st = ErrorStats::default();
     let (mut p2, mut psum, mut r2, mut nr) = (0.0, 0.0, 0.0, 0usize);
-    for (i, s) in data.samples.iter().enumerate() {
-        let (ep, er) = sample_errors(model, data.q(i), s);
+    for (ep, er) in errors {
+        st.samples += 1;
         p2 += ep * ep;
         psum += ep;
         st.position_max = st.position_max.max(ep);
@@ -254,7 +270,6 @@ pub fn error_stats(model: &PoeModel, data: &MeasurementSet) -> ErrorStats {
             st.rotation_max = st.rotation_max.max(er);
         }
     }
-    st.samples = data.samples.len();
     if st.samples > 0 {
         st.position_rms = (p2 / st.samples as f64).sqrt();
         st.position_mean = psum / st.samples as f64;
@@ -335,6 +350,7 @@ pub fn calibrate_with_progress(
         return Err(SolveError::NonFinite { sample });
     }
     let initial_cost = cost;
+    let before = stats_of(acc.errors.iter().copied());
 
     let mut d = vec![0.0; n];
     let mut a_s = vec![0.0; n * n];
@@ -578,6 +594,7 @@ pub fn calibrate_with_progress(
         diverged,
         stalled,
         initial_cost,
+        before,
     });
     Ok(Calibration { model, report })
 }
@@ -598,6 +615,7 @@ struct Diagnosis<'a> {
     diverged: bool,
     stalled: bool,
     initial_cost: f64,
+    before: ErrorStats,
 }
 
 /// A symmetric eigen-decomposition with eigenvalues sorted descending (vectors alike).
@@ -649,6 +667,7 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
         diverged,
         stalled,
         initial_cost,
+        before,
     } = dg;
     let n = layout.dim;
     let m = data.samples.len();
@@ -814,7 +833,8 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
         true,
         scratch,
         &mut rows,
-    );
+    )
+    .rows;
     let jp = DMatrix::from_fn(nr, n, |r, c| rows[r][c]);
     let moves_zero = null_dirs.iter().any(|dir| {
         // Map the physical null direction back to reduced coordinates (T has orthonormal columns).
@@ -831,8 +851,7 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
         (1.0, 1.0)
     };
     let mut outliers = Vec::new();
-    for (i, (s, w)) in data.samples.iter().zip(weights).enumerate() {
-        let (ep, er) = sample_errors(model, data.q(i), s);
+    for (i, (&(ep, er), w)) in normal.errors.iter().zip(weights).enumerate() {
         let ps = ep * w.pos / sp_scale;
         let rs = er.map_or(0.0, |e| e * w.rot / sr_scale);
         if ps > opts.outlier_threshold || rs > opts.outlier_threshold {
@@ -910,8 +929,8 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
             rank,
         },
         weights: weights_used,
-        before: error_stats(initial, data),
-        after: error_stats(model, data),
+        before,
+        after: stats_of(normal.errors.iter().copied()),
         identifiability: Identifiability {
             rank_threshold: opts.rank_threshold,
             singular_values: sv,

@@ -468,6 +468,24 @@ fn validation_on_held_out_samples_improves() {
         "{v:?}"
     );
     assert!(cal.report.after.position_rms < cal.report.before.position_rms);
+    // The report's before/after figures come from the solver's own passes; they must equal an
+    // independent forward-kinematics evaluation.
+    for (got, model) in [
+        (&cal.report.before, &nominal),
+        (&cal.report.after, &cal.model),
+    ] {
+        let want = error_stats(model, &data);
+        assert_eq!(got.samples, want.samples);
+        for (g, w) in [
+            (got.position_rms, want.position_rms),
+            (got.position_max, want.position_max),
+            (got.position_mean, want.position_mean),
+            (got.rotation_rms, want.rotation_rms),
+            (got.rotation_max, want.rotation_max),
+        ] {
+            assert!((g - w).abs() <= 1e-12 * w.max(1.0), "{got:?} vs {want:?}");
+        }
+    }
 }
 
 #[test]
