@@ -301,11 +301,17 @@ fn scale(acc: &Normal, n: usize, d: &mut [f64], a_s: &mut [f64], g_s: &mut [f64]
             d[j] = 1.0;
         }
     }
-    for j in 0..n {
-        for i in 0..n {
-            a_s[j * n + i] = acc.a(i, j) / (d[i] * d[j]);
+    // Walk the accumulators' lower triangles (row-major, `n + 1` wide) once, mirroring.
+    let c = n + 1;
+    let (gp, gr) = (&acc.pos.gram, &acc.rot.gram);
+    for i in 0..n {
+        let (rp, rr) = (&gp[i * c..i * c + i + 1], &gr[i * c..i * c + i + 1]);
+        for j in 0..=i {
+            let v = (rp[j] + rr[j]) / (d[i] * d[j]);
+            a_s[j * n + i] = v;
+            a_s[i * n + j] = v;
         }
-        g_s[j] = acc.g(j) / d[j];
+        g_s[i] = acc.g(i) / d[i];
     }
 }
 
