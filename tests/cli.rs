@@ -38,38 +38,23 @@ fn builtin_lists_and_writes_models() {
 #[test]
 fn simulate_then_solve_recovers_the_truth_from_noise_free_data() {
     let env = TestEnv::new("recover");
-    let data = env.path("data.json");
-    let data = data.to_str().unwrap();
-    env.ok(&[
-        "simulate",
-        "--truth",
+    let data = env.simulate(
+        "data.json",
         "puma560-actual",
-        "--poses",
-        "20",
-        "--noise",
-        "none",
-        "--seed",
-        "3",
-        "--out",
-        data,
-    ]);
-    let out = env.path("cal.json");
+        20,
+        &["--noise", "none", "--seed", "3"],
+    );
     let report = env.path("report.json");
-    let stdout = env.ok(&[
-        "solve",
-        "--model",
+    let r = env.solve_json(
         "puma560-nominal",
-        "--data",
-        data,
-        "--out",
-        out.to_str().unwrap(),
-        "--report",
-        report.to_str().unwrap(),
-        "--truth",
-        "puma560-actual",
-        "--json",
-    ]);
-    let r: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+        &data,
+        &[
+            "--report",
+            report.to_str().unwrap(),
+            "--truth",
+            "puma560-actual",
+        ],
+    );
     assert_eq!(r["termination"], "converged");
     assert_eq!(r["problem"]["rank"], 36);
     assert_eq!(r["problem"]["parameters"], 42);
@@ -79,60 +64,30 @@ fn simulate_then_solve_recovers_the_truth_from_noise_free_data() {
         "{r}"
     );
     assert!((r["zero_pose_distance"]["initial"].as_f64().unwrap() - 7.27).abs() < 0.01);
-    // The written model is the calibrated one and loads again.
-    let second = env.ok(&[
-        "solve",
-        "--model",
-        out.to_str().unwrap(),
-        "--data",
-        data,
-        "--out",
-        env.path("again.json").to_str().unwrap(),
-        "--truth",
-        "puma560-actual",
-        "--json",
-    ]);
-    let r2: serde_json::Value = serde_json::from_str(&second).unwrap();
-    assert!(r2["zero_pose_distance"]["initial"].as_f64().unwrap() < 1e-9);
     assert_eq!(read_json(&report)["problem"]["rank"], 36);
+    // The written model is the calibrated one and loads again.
+    let cal = env.path("cal.json");
+    std::fs::rename(env.path("calibrated.json"), &cal).unwrap();
+    let r2 = env.solve_json(cal.to_str().unwrap(), &data, &["--truth", "puma560-actual"]);
+    assert!(r2["zero_pose_distance"]["initial"].as_f64().unwrap() < 1e-9);
 }
 
 #[test]
 fn solve_prints_a_readable_summary_with_validation() {
     let env = TestEnv::new("summary");
-    let (d, v) = (env.path("d.json"), env.path("v.json"));
-    env.ok(&[
-        "simulate",
-        "--truth",
-        "puma560-actual",
-        "--poses",
-        "30",
-        "--seed",
-        "1",
-        "--out",
-        d.to_str().unwrap(),
-    ]);
-    env.ok(&[
-        "simulate",
-        "--truth",
-        "puma560-actual",
-        "--poses",
-        "30",
-        "--seed",
-        "2",
-        "--out",
-        v.to_str().unwrap(),
-    ]);
+    let d = env.simulate("d.json", "puma560-actual", 30, &["--seed", "1"]);
+    let v = env.simulate("v.json", "puma560-actual", 30, &["--seed", "2"]);
+    let c = env.path("c.json");
     let s = env.ok(&[
         "solve",
         "--model",
         "puma560-nominal",
         "--data",
-        d.to_str().unwrap(),
+        &d,
         "--out",
-        env.path("c.json").to_str().unwrap(),
+        c.to_str().unwrap(),
         "--validate",
-        v.to_str().unwrap(),
+        &v,
         "--method",
         "gn",
     ]);
@@ -152,32 +107,13 @@ fn solve_prints_a_readable_summary_with_validation() {
 #[test]
 fn position_only_and_spatial_residual_options_work() {
     let env = TestEnv::new("options");
-    let d = env.path("d.json");
-    env.ok(&[
-        "simulate",
-        "--truth",
+    let d = env.simulate(
+        "d.json",
         "scara-actual",
-        "--poses",
-        "40",
-        "--noise",
-        "none",
-        "--position-only",
-        "--out",
-        d.to_str().unwrap(),
-    ]);
-    let r: serde_json::Value = serde_json::from_str(&env.ok(&[
-        "solve",
-        "--model",
-        "scara-nominal",
-        "--data",
-        d.to_str().unwrap(),
-        "--out",
-        env.path("c.json").to_str().unwrap(),
-        "--json",
-        "--residual",
-        "spatial",
-    ]))
-    .unwrap();
+        40,
+        &["--noise", "none", "--position-only"],
+    );
+    let r = env.solve_json("scara-nominal", &d, &["--residual", "spatial"]);
     assert_eq!(r["problem"]["position_samples"], 40);
     // Positions cannot reveal the tool's orientation: three directions stay unidentifiable.
     assert_eq!(r["termination"], "rank_deficient");
@@ -191,41 +127,23 @@ fn position_only_and_spatial_residual_options_work() {
 #[test]
 fn three_tracker_targets_recover_the_full_model_from_positions() {
     let env = TestEnv::new("targets");
-    let d = env.path("d.json");
-    env.ok(&[
-        "simulate",
-        "--truth",
+    let d = env.simulate(
+        "d.json",
         "puma560-actual",
-        "--poses",
-        "15",
-        "--noise",
-        "none",
-        "--position-only",
-        "--tool-points",
-        "0,0,0;80,0,0;0,60,20",
-        "--out",
-        d.to_str().unwrap(),
-    ]);
-    let r: serde_json::Value = serde_json::from_str(&env.ok(&[
-        "solve",
-        "--model",
-        "puma560-nominal",
-        "--data",
-        d.to_str().unwrap(),
-        "--out",
-        env.path("c.json").to_str().unwrap(),
-        "--truth",
-        "puma560-actual",
-        "--json",
-    ]))
-    .unwrap();
+        15,
+        &[
+            "--noise",
+            "none",
+            "--position-only",
+            "--tool-points",
+            "0,0,0;80,0,0;0,60,20",
+        ],
+    );
+    let r = env.solve_json("puma560-nominal", &d, &["--truth", "puma560-actual"]);
     assert_eq!(r["problem"]["position_samples"], 45);
     assert_eq!(r["termination"], "converged");
-    assert!(
-        r["zero_pose_distance"]["calibrated"].as_f64().unwrap() < 1e-9,
-        "{}",
-        r["zero_pose_distance"]
-    );
+    let d = &r["zero_pose_distance"];
+    assert!(d["calibrated"].as_f64().unwrap() < 1e-9, "{d}");
     let err = env.fails(&[
         "simulate",
         "--truth",
@@ -245,9 +163,12 @@ fn three_tracker_targets_recover_the_full_model_from_positions() {
 fn bad_input_names_file_sample_and_field() {
     let env = TestEnv::new("bad");
     let pose = "[[1,0,0,1],[0,1,0,2],[0,0,1,3],[0,0,0,1]]";
+    let skewed = "[[1,0,0,1],[0,2,0,2],[0,0,1,3],[0,0,0,1]]";
     let bad = env.write(
         "bad.json",
-        &format!(r#"{{"format":"poe-measurements/1","samples":[{{"q":[0,0,0,0,0,0],"pose":{pose}}},{{"q":[0,0,0,0,0,0],"pose":[[1,0,0,1],[0,2,0,2],[0,0,1,3],[0,0,0,1]]}}]}}"#),
+        &format!(
+            r#"{{"format":"poe-measurements/1","samples":[{{"q":[0,0,0,0,0,0],"pose":{pose}}},{{"q":[0,0,0,0,0,0],"pose":{skewed}}}]}}"#
+        ),
     );
     let err = env.fails(&[
         "solve",
@@ -303,27 +224,8 @@ fn bad_input_names_file_sample_and_field() {
 #[test]
 fn under_determined_data_is_reported_not_crashed() {
     let env = TestEnv::new("under");
-    let d = env.path("d.json");
-    env.ok(&[
-        "simulate",
-        "--truth",
-        "puma560-actual",
-        "--poses",
-        "3",
-        "--out",
-        d.to_str().unwrap(),
-    ]);
-    let r: serde_json::Value = serde_json::from_str(&env.ok(&[
-        "solve",
-        "--model",
-        "puma560-nominal",
-        "--data",
-        d.to_str().unwrap(),
-        "--out",
-        env.path("c.json").to_str().unwrap(),
-        "--json",
-    ]))
-    .unwrap();
+    let d = env.simulate("d.json", "puma560-actual", 3, &[]);
+    let r = env.solve_json("puma560-nominal", &d, &[]);
     assert_eq!(r["termination"], "rank_deficient");
     assert!(r["problem"]["rank"].as_u64().unwrap() <= 18);
     assert!(r["message"]
@@ -353,8 +255,13 @@ fn reproduce_fig4_prints_the_table_and_draws_the_svg() {
     let last = &rows[19];
     assert_eq!(last["m"], 20);
     assert!(last["tool_weighted"].as_f64().unwrap() < last["uncalibrated"].as_f64().unwrap());
+    assert_eq!(t["unconverged"]["tool_weighted"], 0);
     let text = std::fs::read_to_string(&svg).unwrap();
     assert!(text.starts_with("<svg") && text.contains("polyline"));
+    for bad in [["--seeds", "0"], ["--max-m", "0"]] {
+        let err = env.fails(&["reproduce", "fig4", bad[0], bad[1]]);
+        assert!(err.contains(bad[0]), "{err}");
+    }
 }
 
 #[test]
@@ -375,6 +282,8 @@ fn bench_reports_json() {
     assert_eq!(rows.len(), 2);
     assert!(rows[0]["median_us"].as_f64().unwrap() > 0.0);
     assert!(rows[1]["allocations_per_solve"].as_u64().unwrap() > 0);
+    let err = env.fails(&["bench", "--min-reps", "0"]);
+    assert!(err.contains("--min-reps"), "{err}");
 }
 
 #[test]

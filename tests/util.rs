@@ -61,6 +61,32 @@ impl TestEnv {
     }
 }
 
+impl TestEnv {
+    /// `poe-calib simulate --truth TRUTH --poses N EXTRA.. --out FILE` in the environment;
+    /// returns the file's path.
+    pub fn simulate(&self, file: &str, truth: &str, poses: usize, extra: &[&str]) -> String {
+        let out = self.path(file).display().to_string();
+        let poses = poses.to_string();
+        let mut args = vec![
+            "simulate", "--truth", truth, "--poses", &poses, "--out", &out,
+        ];
+        args.extend_from_slice(extra);
+        self.ok(&args);
+        out
+    }
+
+    /// `poe-calib solve --model MODEL --data DATA --out calibrated.json --json EXTRA..`;
+    /// returns the report (with `zero_pose_distance` when EXTRA has `--truth`).
+    pub fn solve_json(&self, model: &str, data: &str, extra: &[&str]) -> serde_json::Value {
+        let out = self.path("calibrated.json").display().to_string();
+        let mut args = vec![
+            "solve", "--model", model, "--data", data, "--out", &out, "--json",
+        ];
+        args.extend_from_slice(extra);
+        serde_json::from_str(&self.ok(&args)).expect("solve --json prints JSON")
+    }
+}
+
 /// Reads a JSON file.
 pub fn read_json(p: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(p).expect("read")).expect("json")
