@@ -29,6 +29,9 @@ pub struct Args {
     /// Number of seeds (independent data sets) to take medians over.
     #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u64).range(1..))]
     seeds: u64,
+    /// First seed (seeds run from here on): another range is an independent data stream.
+    #[arg(long, default_value_t = 1)]
+    first_seed: u64,
     /// Write the curves as an SVG here.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -97,7 +100,7 @@ pub fn run(a: Args) -> Result<()> {
     );
     bar.set_prefix("fig4");
     let max_m = *ms.last().unwrap_or(&1);
-    for seed in 1..=a.seeds {
+    for seed in a.first_seed..a.first_seed.saturating_add(a.seeds) {
         let all = paper_dataset(max_m, seed);
         for (i, &m) in ms.iter().enumerate() {
             let data = all.prefix(m);
