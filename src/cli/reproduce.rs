@@ -201,12 +201,15 @@ fn draw(path: &std::path::Path, rows: &[Row], seeds: u64) -> Result<()> {
                 ("sans-serif", 18),
             )
             .margin(12)
+            .margin_right(28)
             .x_label_area_size(40)
             .y_label_area_size(60)
             .build_cartesian_2d((1f64..max_m.max(2.0)).log_scale(), (ymin..ymax).log_scale())?;
         chart
             .configure_mesh()
             .x_desc("number of measurements m")
+            .x_label_formatter(&|x| format!("{x:.0}"))
+            .y_label_formatter(&|y| format!("{y}"))
             .y_desc("zero-pose distance (mm, rad)")
             .draw()?;
         let series = [
