@@ -198,15 +198,6 @@ impl<'a> Simulator<'a> {
         };
         Target::Pose(Se3::new(rot_m, trans))
     }
-
-    /// Draws one sample.
-    pub fn sample(&mut self) -> Sample {
-        let n = self.truth.dof();
-        let mut q = [0.0; poe_calib_proto::MAX_JOINTS];
-        self.configuration(&mut q[..n]);
-        let target = self.measure(&q[..n], &nalgebra::Vector3::zeros());
-        Sample::new(&q[..n], target, None)
-    }
 }
 
 /// Simulates a whole measurement set.

@@ -396,11 +396,6 @@ pub fn model_to_json(m: &PoeModel) -> String {
     s
 }
 
-/// Writes a model file atomically.
-pub fn save_model(path: &Path, m: &PoeModel) -> Result<(), LoadError> {
-    write_atomic(path, &model_to_json(m))
-}
-
 // ---------------------------------------------------------------------------------------------
 // poe-measurements/1
 
@@ -560,11 +555,6 @@ pub fn measurements_to_json(set: &MeasurementSet) -> String {
     }
     out.push_str("\n]}\n");
     out
-}
-
-/// Writes a measurement file atomically.
-pub fn save_measurements(path: &Path, set: &MeasurementSet) -> Result<(), LoadError> {
-    write_atomic(path, &measurements_to_json(set))
 }
 
 #[cfg(test)]

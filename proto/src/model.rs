@@ -34,17 +34,6 @@ pub enum JointKind {
     Helical,
 }
 
-impl JointKind {
-    /// Lower-case name as used in files.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            JointKind::Revolute => "revolute",
-            JointKind::Prismatic => "prismatic",
-            JointKind::Helical => "helical",
-        }
-    }
-}
-
 /// One joint: its kind, its screw in the base frame, an additive offset and its travel limits.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Joint {
@@ -282,18 +271,6 @@ impl PoeModel {
     pub fn zero_pose_distance(&self, other: &PoeModel) -> f64 {
         let zeros = [0.0; MAX_JOINTS];
         lie::pose_distance(&other.forward(&zeros), &self.forward(&zeros))
-    }
-
-    /// The largest tool-position difference between two models over the given configurations.
-    pub fn max_position_difference<'a>(
-        &self,
-        other: &PoeModel,
-        configurations: impl IntoIterator<Item = &'a [f64]>,
-    ) -> f64 {
-        configurations
-            .into_iter()
-            .map(|q| (self.forward(q).trans - other.forward(q).trans).norm())
-            .fold(0.0, f64::max)
     }
 
     /// `true` when every number in the model is finite.
