@@ -81,7 +81,11 @@ struct FormatProbe {
 }
 
 fn check_format(text: &str, file: &str, expected: &'static str) -> Result<(), LoadError> {
-    let probe: FormatProbe = serde_json::from_str(text).map_err(|e| syntax(file, e))?;
+    // A document that does not even parse is left to the full decoder, whose error names the
+    // element (`samples[3]: ...`) the syntax error sits in.
+    let Ok(probe) = serde_json::from_str::<FormatProbe>(text) else {
+        return Ok(());
+    };
     match probe.format {
         Some(serde_json::Value::String(s)) if s == expected => Ok(()),
         Some(other) => Err(LoadError::Format {
@@ -229,7 +233,9 @@ impl<'de, T: Deserialize<'de> + Named> Deserialize<'de> for Indexed<T> {
                         Err(e) => {
                             // serde_json appends the position again to the outer error.
                             let inner = e.to_string();
-                            let inner = inner.split(" at line ").next().unwrap_or(&inner);
+                            let inner = inner
+                                .rsplit_once(" at line ")
+                                .map_or(inner.as_str(), |(m, _)| m);
                             return Err(serde::de::Error::custom(format_args!(
                                 "{}[{}]: {inner}",
                                 T::NAME,
@@ -716,6 +722,26 @@ mod tests {
         ));
         assert!(
             t.starts_with("d.json: samples[1]: ") && t.contains("duplicate field `q`"),
+            "{t}"
+        );
+        // A plain syntax error names its sample too, and a key that looks like a position does
+        // not garble the message.
+        let t = err_text(parse_measurements(
+            &meas(&format!(r#"{ok},{{"q":[0,0],,"position":[1,2,3]}}"#)),
+            "d.json",
+            None,
+        ));
+        assert!(
+            t.starts_with("d.json: samples[1]: ") && t.contains("line 1"),
+            "{t}"
+        );
+        let t = err_text(parse_measurements(
+            &meas(&format!(r#"{ok},{{"q":[0,0],"x at line 9":1}}"#)),
+            "d.json",
+            None,
+        ));
+        assert!(
+            t.contains("x at line 9") && t.contains("expected one of"),
             "{t}"
         );
         let t = err_text(parse_model(

@@ -522,6 +522,44 @@ mod tests {
         assert!(e <= tol, "{ctx}: error {e:e} > {tol:e}\n{a}\n{b}");
     }
 
+    /// `sum_k term(k) t^(2k)` over 14 terms, far past where the production series stop, as an
+    /// independent reference for their truncation.
+    fn long_series(t: f64, term: impl Fn(u32) -> f64) -> f64 {
+        (0..14).map(|k| term(k) * t.powi(2 * k as i32)).sum()
+    }
+
+    fn factorial(n: u32) -> f64 {
+        (1..=n).map(f64::from).product()
+    }
+
+    #[test]
+    fn series_branches_match_long_reference_series() {
+        // Catches a missing or wrong term: at t = 0.25 the theta^10 terms are still ~1e-15
+        // relative, so each coefficient must agree with a 14-term series to ~1e-16.
+        let sign = |k: u32| if k % 2 == 0 { 1.0 } else { -1.0 };
+        for t in [0.1, 0.2, SERIES_THRESHOLD * (1.0 - 1e-12)] {
+            let (a, b, c) = so3_coefficients(t);
+            let [_, _, _, c2, c3] = se3_coefficients(t);
+            let refs = [
+                (a, long_series(t, |k| sign(k) / factorial(2 * k + 1)), "a"),
+                (b, long_series(t, |k| sign(k) / factorial(2 * k + 2)), "b"),
+                (c, long_series(t, |k| sign(k) / factorial(2 * k + 3)), "c"),
+                (c2, long_series(t, |k| sign(k) / factorial(2 * k + 4)), "c2"),
+                (
+                    c3,
+                    long_series(t, |k| sign(k) * (k + 1) as f64 / factorial(2 * k + 5)),
+                    "c3",
+                ),
+            ];
+            for (got, want, name) in refs {
+                assert!(
+                    (got - want).abs() <= 2e-16 * want.abs(),
+                    "{name} at {t}: {got:e} vs {want:e}"
+                );
+            }
+        }
+    }
+
     #[test]
     fn series_branches_match_the_closed_forms_at_the_threshold() {
         // Just below the switch the series must agree with the (there still accurate) closed

@@ -100,7 +100,14 @@ pub fn run(a: Args) -> Result<()> {
     );
     bar.set_prefix("fig4");
     let max_m = *ms.last().unwrap_or(&1);
-    for seed in a.first_seed..a.first_seed.saturating_add(a.seeds) {
+    let Some(end) = a.first_seed.checked_add(a.seeds) else {
+        anyhow::bail!(
+            "--first-seed {} + --seeds {} overflows",
+            a.first_seed,
+            a.seeds
+        );
+    };
+    for seed in a.first_seed..end {
         let all = paper_dataset(max_m, seed);
         for (i, &m) in ms.iter().enumerate() {
             let data = all.prefix(m);

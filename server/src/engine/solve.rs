@@ -37,7 +37,10 @@ pub struct SolveOptions {
     pub max_iterations: usize,
     /// Converged when an accepted step's scaled norm is below `step_tolerance * (1 + |r|)`.
     pub step_tolerance: f64,
-    /// Converged when an accepted step reduces the cost by less than this fraction.
+    /// Converged when an accepted step reduces the cost by less than this fraction, or the
+    /// linear model predicts less; a rejected step also ends the solve as converged when it
+    /// moved the cost by less than this fraction while the model predicted less than its
+    /// square root (a minimum to rounding, not a step to damp).
     pub cost_tolerance: f64,
     /// Converged when every scaled gradient component is below this fraction of `|r|`.
     pub gradient_tolerance: f64,
@@ -369,7 +372,7 @@ pub fn calibrate_with_progress(
     let mut step = vec![0.0; n];
 
     let rank_tol = opts.rank_threshold * opts.rank_threshold;
-    let mut rank = n;
+    let mut rank;
     // Initial damping tau * max diag(A) with tau = 1e-6 (Nielsen's choice for a good start: the
     // nominal model is close to the truth); the scaled A has max diag <= 1.
     let mut lambda = 1e-6;
@@ -402,44 +405,22 @@ pub fn calibrate_with_progress(
             Method::Lm => lambda,
         };
         // The identifiable set S (rank and pivot order) comes from the pivoted factorisation of
-        // A. Gauss-Newton needs that factor itself every iteration; LM, once S is known to be
-        // everything, re-uses it and factors only A + lambda I (positive definite), deciding S
-        // again only if that fails. The report's spectrum decides the final rank either way.
-        let need_pivoting = lam == 0.0 || rank < n || iteration == 0;
+        // A at every iteration; Gauss-Newton solves with that factor, LM factors A_SS + lambda I.
         // Pivots are squared singular-value scales: threshold them relative to the largest.
         let pivot_tol = rank_tol * (0..n).fold(0.0f64, |m, j| m.max(a_s[j * n + j]));
-        if need_pivoting {
-            rank = pivoted_cholesky(&a_s, n, pivot_tol, &mut chol, &mut perm);
-        }
+        rank = pivoted_cholesky(&a_s, n, pivot_tol, &mut chol, &mut perm);
         for k in 0..rank {
             y[k] = -g_s[perm[k]];
         }
         if lam == 0.0 {
             cholesky_solve(&chol, n, rank, &mut y);
         } else {
-            let mut factored = false;
-            for attempt in 0..2 {
-                if attempt == 1 {
-                    if need_pivoting {
-                        break;
-                    }
-                    rank = pivoted_cholesky(&a_s, n, pivot_tol, &mut chol, &mut perm);
-                    for k in 0..rank {
-                        y[k] = -g_s[perm[k]];
-                    }
-                }
-                for c in 0..rank {
-                    for r in 0..rank {
-                        sub[c * rank + r] =
-                            a_s[perm[c] * n + perm[r]] + if r == c { lam } else { 0.0 };
-                    }
-                }
-                if cholesky_in_place(&mut sub[..rank * rank], rank) {
-                    factored = true;
-                    break;
+            for c in 0..rank {
+                for r in 0..rank {
+                    sub[c * rank + r] = a_s[perm[c] * n + perm[r]] + if r == c { lam } else { 0.0 };
                 }
             }
-            if factored {
+            if cholesky_in_place(&mut sub[..rank * rank], rank) {
                 cholesky_solve(&sub, rank, rank, &mut y);
             } else {
                 // Pivots above the threshold plus lambda are positive: only rounding gets here.
@@ -569,9 +550,9 @@ pub fn calibrate_with_progress(
             break;
         }
     }
-    // Any stop short of convergence returns the best model seen (Gauss-Newton's last iterate
-    // need not be its best).
-    if criterion.is_none() && best.0 < cost {
+    // Every stop returns the best model seen: LM's iterates only improve, but Gauss-Newton's
+    // last one need not be its best.
+    if best.0 < cost {
         model = best.1;
         layout = Layout::new(&model, opts.estimate_offsets);
         evaluate(
@@ -883,7 +864,10 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
     };
     let iterations = history.len();
     let limit_note = if criterion.is_none() && !diverged && !stalled {
-        format!("; stopped at the iteration limit ({})", opts.max_iterations)
+        format!(
+            "; stopped at the iteration limit ({}) and the lowest-cost model seen is returned",
+            opts.max_iterations
+        )
     } else {
         String::new()
     };
@@ -907,10 +891,11 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
             .to_string(),
         Termination::RankDeficient => format!(
             "rank deficient: rank {rank} of {free} free directions ({} parameters, {} constraints) from {m} samples; \
-             {} directions cannot be identified, and the solver's steps were restricted to the identifiable ones{limit_note}",
+             {} directions cannot be identified at the solution; the last step moved {} of the {n} directions{limit_note}",
             layout.physical,
             layout.constraints,
-            n - rank
+            n - rank,
+            history.last().map_or(0, |h| h.rank)
         ),
     };
     let pose_samples = data.samples.iter().filter(|s| s.rows() == 6).count();

@@ -25,6 +25,29 @@ fn sim(
     )
 }
 
+/// The report's before/after figures come from the solver's own passes; they must equal an
+/// independent forward-kinematics evaluation.
+fn assert_stats_match(
+    r: &SolveReport,
+    initial: &PoeModel,
+    calibrated: &PoeModel,
+    data: &MeasurementSet,
+) {
+    for (got, model) in [(&r.before, initial), (&r.after, calibrated)] {
+        let want = error_stats(model, data);
+        assert_eq!(got.samples, want.samples);
+        for (g, w) in [
+            (got.position_rms, want.position_rms),
+            (got.position_max, want.position_max),
+            (got.position_mean, want.position_mean),
+            (got.rotation_rms, want.rotation_rms),
+            (got.rotation_max, want.rotation_max),
+        ] {
+            assert!((g - w).abs() <= 1e-12 * w.max(1.0), "{got:?} vs {want:?}");
+        }
+    }
+}
+
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
     let n = v.len();
@@ -80,6 +103,7 @@ fn spatial_residual_also_recovers_noise_free_data() {
         ..Default::default()
     };
     let cal = calibrate(&builtin::puma560_nominal(), &data, &opts).unwrap();
+    assert_stats_match(&cal.report, &builtin::puma560_nominal(), &cal.model, &data);
     assert!(
         cal.model.zero_pose_distance(&truth) < 1e-9,
         "{}",
@@ -167,6 +191,7 @@ fn three_tracker_targets_recover_everything_including_the_tool_orientation() {
     assert_eq!(r.termination, Termination::Converged, "{}", r.message);
     let d = cal.model.zero_pose_distance(&truth);
     assert!(d < 1e-9, "zero-pose distance {d:e}");
+    assert_stats_match(r, &builtin::puma560_nominal(), &cal.model, &data);
     assert!(r.iterations <= 10);
 }
 
@@ -468,24 +493,7 @@ fn validation_on_held_out_samples_improves() {
         "{v:?}"
     );
     assert!(cal.report.after.position_rms < cal.report.before.position_rms);
-    // The report's before/after figures come from the solver's own passes; they must equal an
-    // independent forward-kinematics evaluation.
-    for (got, model) in [
-        (&cal.report.before, &nominal),
-        (&cal.report.after, &cal.model),
-    ] {
-        let want = error_stats(model, &data);
-        assert_eq!(got.samples, want.samples);
-        for (g, w) in [
-            (got.position_rms, want.position_rms),
-            (got.position_max, want.position_max),
-            (got.position_mean, want.position_mean),
-            (got.rotation_rms, want.rotation_rms),
-            (got.rotation_max, want.rotation_max),
-        ] {
-            assert!((g - w).abs() <= 1e-12 * w.max(1.0), "{got:?} vs {want:?}");
-        }
-    }
+    assert_stats_match(&cal.report, &nominal, &cal.model, &data);
 }
 
 #[test]
