@@ -61,6 +61,9 @@ pub struct Args {
     /// Most solver iterations.
     #[arg(long, default_value_t = 100)]
     max_iterations: usize,
+    /// Converged when the relative cost change (or the linear model's prediction) falls below this.
+    #[arg(long, default_value_t = SolveOptions::default().cost_tolerance)]
+    cost_tolerance: f64,
     /// Truth model (simulations): also report the paper's zero-pose distance (eq. 4.2) to it.
     #[arg(long)]
     truth: Option<String>,
@@ -77,6 +80,12 @@ pub fn run(a: Args) -> Result<()> {
         .as_ref()
         .map(|p| formats::load_measurements(p, Some(initial.dof())))
         .transpose()?;
+    if !(a.cost_tolerance.is_finite() && a.cost_tolerance > 0.0 && a.cost_tolerance < 1.0) {
+        bail!(
+            "--cost-tolerance must be in (0, 1), got {}",
+            a.cost_tolerance
+        );
+    }
     let sigma = match (a.sigma_pos, a.sigma_rot) {
         (Some(position), Some(rotation)) => {
             let s = Sigma { position, rotation };
@@ -99,6 +108,7 @@ pub fn run(a: Args) -> Result<()> {
         sigma,
         estimate_offsets: a.offsets,
         max_iterations: a.max_iterations,
+        cost_tolerance: a.cost_tolerance,
         ..Default::default()
     };
     let truth = a.truth.as_deref().map(super::load_model).transpose()?;
