@@ -331,6 +331,41 @@ fn repeated_poses_are_rank_deficient_and_finite() {
 }
 
 #[test]
+fn a_degenerate_pose_set_names_what_it_cannot_identify() {
+    // Only joint 1 moves: the other joints' screws cannot be separated from M, so the set is
+    // rank deficient; the report names the weak directions and the model stays finite.
+    let truth = builtin::puma560_actual();
+    let mut data = sim(&truth, 30, Noise::None, 12, false);
+    for s in &mut data.samples {
+        for x in &mut s.q[1..6] {
+            *x = 0.0;
+        }
+        s.target = Target::Pose(truth.forward(&s.q));
+    }
+    let cal = calibrate(&builtin::puma560_nominal(), &data, &SolveOptions::default()).unwrap();
+    let r = &cal.report;
+    assert_eq!(r.termination, Termination::RankDeficient, "{}", r.message);
+    assert!(
+        r.problem.rank < 36 && !r.unidentifiable.is_empty(),
+        "{}",
+        r.message
+    );
+    assert!(r
+        .unidentifiable
+        .iter()
+        .any(|u| u.contains("joint") || u.contains("home")));
+    assert!(cal.model.is_finite());
+    // What the data does determine is fitted: every measured pose is reproduced.
+    for (i, s) in data.samples.iter().enumerate() {
+        let Target::Pose(p) = s.target else {
+            unreachable!()
+        };
+        let d = poe_calib_proto::lie::pose_distance(&cal.model.forward(data.q(i)), &p);
+        assert!(d < 1e-8, "sample {i}: {d:e}");
+    }
+}
+
+#[test]
 fn joint_offsets_are_reported_redundant() {
     let truth = builtin::puma560_actual();
     let data = sim(&truth, 20, Noise::None, 2, false);
