@@ -187,7 +187,8 @@ pub struct SolveReport {
     pub problem: ProblemSize,
     /// Weights used.
     pub weights: WeightsUsed,
-    /// Fit of the initial model to the samples.
+    /// Fit of the initial model to the samples (after projecting its revolute screws exactly onto
+    /// `w . v = 0`, a change within the loaders' 1e-6 tolerance).
     pub before: ErrorStats,
     /// Fit of the calibrated model to the samples.
     pub after: ErrorStats,
