@@ -2,7 +2,7 @@
 //! reports, variance factors, outliers and validation.
 
 use super::*;
-use poe_calib_client::{simulate, Noise, SimConfig};
+use poe_calib_client::{paper_dataset, simulate, Noise, SimConfig};
 use poe_calib_proto::builtin;
 use poe_calib_proto::{MeasurementSet, PoeModel, Sigma, Target};
 
@@ -213,16 +213,7 @@ fn paper_noise_m20_median_zero_pose_distance_is_below_0_6() {
     let nominal = builtin::puma560_nominal();
     let d: Vec<f64> = (1..=40)
         .map(|seed| {
-            let data = sim(
-                &truth,
-                20,
-                Noise::Paper {
-                    pos: 1.0,
-                    rot: 0.01,
-                },
-                seed,
-                false,
-            );
+            let data = paper_dataset(20, seed);
             let cal = calibrate(&nominal, &data, &SolveOptions::default()).unwrap();
             assert_eq!(
                 cal.report.termination,
@@ -247,7 +238,6 @@ fn paper_noise_m20_median_zero_pose_distance_is_below_0_6() {
 fn gauss_newton_returns_its_best_iterate() {
     // The paper's own algorithm (undamped GN on the unweighted base-frame residual) wanders at
     // m = 20; whatever it does, the model returned is the lowest-cost one it saw.
-    let truth = builtin::puma560_actual();
     let opts = SolveOptions {
         method: Method::Gn,
         residual: ResidualKind::Spatial,
@@ -258,16 +248,7 @@ fn gauss_newton_returns_its_best_iterate() {
         ..Default::default()
     };
     for seed in 1..=3 {
-        let data = sim(
-            &truth,
-            20,
-            Noise::Paper {
-                pos: 1.0,
-                rot: 0.01,
-            },
-            seed,
-            false,
-        );
+        let data = paper_dataset(20, seed);
         let r = calibrate(&builtin::puma560_nominal(), &data, &opts)
             .unwrap()
             .report;
@@ -289,17 +270,7 @@ fn gauss_newton_returns_its_best_iterate() {
 
 #[test]
 fn under_determined_set_is_reported_as_such() {
-    let truth = builtin::puma560_actual();
-    let data = sim(
-        &truth,
-        3,
-        Noise::Paper {
-            pos: 1.0,
-            rot: 0.01,
-        },
-        1,
-        false,
-    );
+    let data = paper_dataset(3, 1);
     let cal = calibrate(&builtin::puma560_nominal(), &data, &SolveOptions::default()).unwrap();
     let r = &cal.report;
     assert_eq!(r.termination, Termination::RankDeficient);
@@ -499,28 +470,9 @@ fn gross_outliers_are_flagged() {
 
 #[test]
 fn validation_on_held_out_samples_improves() {
-    let truth = builtin::puma560_actual();
     let nominal = builtin::puma560_nominal();
-    let data = sim(
-        &truth,
-        30,
-        Noise::Paper {
-            pos: 1.0,
-            rot: 0.01,
-        },
-        31,
-        false,
-    );
-    let held = sim(
-        &truth,
-        30,
-        Noise::Paper {
-            pos: 1.0,
-            rot: 0.01,
-        },
-        32,
-        false,
-    );
+    let data = paper_dataset(30, 31);
+    let held = paper_dataset(30, 32);
     let cal = calibrate(&nominal, &data, &SolveOptions::default()).unwrap();
     let v = validate(&nominal, &cal.model, &held);
     assert!(
@@ -557,17 +509,7 @@ fn bad_calls_are_errors_not_panics() {
 
 #[test]
 fn progress_sees_every_iteration() {
-    let truth = builtin::puma560_actual();
-    let data = sim(
-        &truth,
-        20,
-        Noise::Paper {
-            pos: 1.0,
-            rot: 0.01,
-        },
-        3,
-        false,
-    );
+    let data = paper_dataset(20, 3);
     let mut seen = Vec::new();
     let cal = calibrate_with_progress(
         &builtin::puma560_nominal(),
