@@ -265,31 +265,8 @@ fn reproduce_fig4_prints_the_table_and_draws_the_svg() {
 }
 
 #[test]
-fn bench_reports_json() {
+fn bench_reports_json_and_allocations_do_not_grow_with_the_samples() {
     let env = TestEnv::new("bench");
-    let out = env.ok(&[
-        "bench",
-        "--sizes",
-        "20,50",
-        "--min-time",
-        "0",
-        "--min-reps",
-        "2",
-        "--json",
-    ]);
-    let b: serde_json::Value = serde_json::from_str(&out).unwrap();
-    let rows = b["solver"].as_array().unwrap();
-    assert_eq!(rows.len(), 2);
-    assert!(rows[0]["median_us"].as_f64().unwrap() > 0.0);
-    assert!(rows[1]["allocations_per_solve"].as_u64().unwrap() > 0);
-    let err = env.fails(&["bench", "--min-reps", "0"]);
-    assert!(err.contains("--min-reps"), "{err}");
-}
-
-#[test]
-fn a_solve_allocates_the_same_whatever_the_sample_count() {
-    // "Nothing is allocated per sample": 20x the samples, (almost) the same allocation count.
-    let env = TestEnv::new("allocs");
     let out = env.ok(&[
         "bench",
         "--sizes",
@@ -301,11 +278,15 @@ fn a_solve_allocates_the_same_whatever_the_sample_count() {
         "--json",
     ]);
     let b: serde_json::Value = serde_json::from_str(&out).unwrap();
-    let a: Vec<i64> = b["solver"]
-        .as_array()
-        .unwrap()
+    let rows = b["solver"].as_array().unwrap();
+    assert_eq!(rows.len(), 2);
+    assert!(rows[0]["median_us"].as_f64().unwrap() > 0.0);
+    // "Nothing is allocated per sample": 20x the samples, (almost) the same allocation count.
+    let a: Vec<i64> = rows
         .iter()
         .map(|r| r["allocations_per_solve"].as_i64().unwrap())
         .collect();
-    assert!((a[0] - a[1]).abs() <= 20, "allocations {a:?}");
+    assert!(a[0] > 0 && (a[0] - a[1]).abs() <= 20, "allocations {a:?}");
+    let err = env.fails(&["bench", "--min-reps", "0"]);
+    assert!(err.contains("--min-reps"), "{err}");
 }
