@@ -32,3 +32,25 @@ unsafe impl GlobalAlloc for Counting {
 pub fn allocations() -> u64 {
     ALLOCATIONS.try_with(|c| c.get()).unwrap_or(0)
 }
+
+/// Keeps glibc's `malloc` from returning the top of the heap to the kernel after every solve.
+///
+/// A solve allocates its work buffers (about 150 KiB for the Puma) and frees them at the end;
+/// with glibc's default 128 KiB trim threshold that free can shrink the heap, and the next solve
+/// page-faults the same memory back in (measured: ~30 faults and ~35 us per m = 20 solve,
+/// depending only on where the allocator happens to place the buffers). A long-running daemon
+/// reuses that memory constantly, so it keeps up to 16 MiB of free heap instead; that is
+/// retained address space, not growth (the heap is still reused first-fit).
+pub fn tune_malloc() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        unsafe extern "C" {
+            fn mallopt(param: i32, value: i32) -> i32;
+        }
+        const M_TRIM_THRESHOLD: i32 = -1;
+        // SAFETY: mallopt only sets an allocator parameter; called once, before any threads.
+        unsafe {
+            mallopt(M_TRIM_THRESHOLD, 16 << 20);
+        }
+    }
+}

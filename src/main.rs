@@ -11,6 +11,7 @@ use clap::Parser;
 use std::process::ExitCode;
 
 fn main() -> ExitCode {
+    alloc_count::tune_malloc();
     let args = cli::Cli::parse();
     tracing_subscriber::fmt()
         .with_env_filter(

@@ -133,7 +133,7 @@ pub(crate) fn spd_inverse(a: &[f64], n: usize) -> Option<Vec<f64>> {
     for j in 0..n {
         for i in j..n {
             let (ci, cj) = (&li[i * n..i * n + n], &li[j * n..j * n + n]);
-            let v: f64 = ci[i..].iter().zip(&cj[i..]).map(|(x, y)| x * y).sum();
+            let v = dot(&ci[i..], &cj[i..]);
             inv[j * n + i] = v;
             inv[i * n + j] = v;
         }
@@ -141,23 +141,44 @@ pub(crate) fn spd_inverse(a: &[f64], n: usize) -> Option<Vec<f64>> {
     Some(inv)
 }
 
+/// `a . b` over the shorter length, with four independent partial sums so that the additions
+/// are not one serial dependency chain (the hot loops here are latency-bound, not width-bound).
+#[inline]
+pub(crate) fn dot(a: &[f64], b: &[f64]) -> f64 {
+    let n = a.len().min(b.len());
+    let (a, b) = (&a[..n], &b[..n]);
+    let mut s = [0.0f64; 4];
+    let (ca, cb) = (a.chunks_exact(4), b.chunks_exact(4));
+    let (ra, rb) = (ca.remainder(), cb.remainder());
+    for (x, y) in ca.zip(cb) {
+        for k in 0..4 {
+            s[k] += x[k] * y[k];
+        }
+    }
+    let mut t = (s[0] + s[1]) + (s[2] + s[3]);
+    for (x, y) in ra.iter().zip(rb) {
+        t += x * y;
+    }
+    t
+}
+
 /// Solves `L L^T x = b` in place, `L` the lower triangle of `l` (column-major, leading dimension
 /// `ld`), for the leading `n` unknowns.
 pub(crate) fn cholesky_solve(l: &[f64], ld: usize, n: usize, b: &mut [f64]) {
     let at = |i: usize, j: usize| j * ld + i;
+    // Forward: column-oriented (axpy down contiguous columns of L).
     for i in 0..n {
-        let mut x = b[i];
-        for s in 0..i {
-            x -= l[at(i, s)] * b[s];
+        let xi = b[i] / l[at(i, i)];
+        b[i] = xi;
+        let col = &l[at(i + 1, i)..at(n, i)];
+        for (bs, &lsi) in b[i + 1..n].iter_mut().zip(col) {
+            *bs -= lsi * xi;
         }
-        b[i] = x / l[at(i, i)];
     }
+    // Backward with L^T: row i of L^T is column i of L, so each step is one contiguous dot.
     for i in (0..n).rev() {
-        let mut x = b[i];
-        for s in i + 1..n {
-            x -= l[at(s, i)] * b[s];
-        }
-        b[i] = x / l[at(i, i)];
+        let col = &l[at(i + 1, i)..at(n, i)];
+        b[i] = (b[i] - dot(col, &b[i + 1..n])) / l[at(i, i)];
     }
 }
 
@@ -202,9 +223,8 @@ pub(crate) fn symmetric_eigenvalues(a: &[f64], n: usize) -> Option<Vec<f64>> {
                 for j in 0..=l {
                     let row_j = &head[j * n..j * n + j + 1];
                     let uj = row_i[j];
-                    let mut acc = 0.0;
-                    for ((&ajk, &uk), ek) in row_j[..j].iter().zip(&row_i[..j]).zip(&mut e[..j]) {
-                        acc += ajk * uk;
+                    let acc = dot(&row_j[..j], &row_i[..j]);
+                    for (&ajk, ek) in row_j[..j].iter().zip(&mut e[..j]) {
                         *ek += ajk * uj;
                     }
                     e[j] += acc + row_j[j] * uj;

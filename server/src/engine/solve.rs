@@ -13,7 +13,7 @@ use super::jacobian::{
     MAX_DIM,
 };
 use super::linalg::{
-    cholesky_in_place, cholesky_solve, pivoted_cholesky, spd_inverse, symmetric_eigenvalues,
+    cholesky_in_place, cholesky_solve, dot, pivoted_cholesky, spd_inverse, symmetric_eigenvalues,
 };
 use super::params::Layout;
 use super::report::*;
@@ -433,14 +433,9 @@ pub fn calibrate_with_progress(
         }
         let step_norm = step_s.iter().map(|x| x * x).sum::<f64>().sqrt();
         // Predicted cost reduction of the linear model: -(2 s.g + s^T A s).
-        let mut sas = 0.0;
-        for j in 0..n {
-            let mut t = 0.0;
-            for i in 0..n {
-                t += a_s[j * n + i] * step_s[i];
-            }
-            sas += step_s[j] * t;
-        }
+        let sas: f64 = (0..n)
+            .map(|j| step_s[j] * dot(&a_s[j * n..j * n + n], &step_s))
+            .sum();
         let sg: f64 = step_s.iter().zip(&g_s).map(|(s, g)| s * g).sum();
         let predicted = -(2.0 * sg + sas);
         if lam <= 1e-6 && predicted <= opts.cost_tolerance * cost {
@@ -605,6 +600,22 @@ struct Diagnosis<'a> {
     before: ErrorStats,
 }
 
+/// The `n x n` sum of the accumulators' `J^T J` blocks (row-major lower triangles, `n + 1` wide),
+/// scaled to `A_ij / (d_i d_j)`, as a full symmetric matrix.
+fn gram_matrix(grams: &[&[f64]], n: usize, d: &[f64]) -> DMatrix<f64> {
+    let c = n + 1;
+    let mut a = DMatrix::zeros(n, n);
+    let s = a.as_mut_slice();
+    for i in 0..n {
+        for j in 0..=i {
+            let v = grams.iter().map(|g| g[i * c + j]).sum::<f64>() / (d[i] * d[j]);
+            s[j * n + i] = v;
+            s[i * n + j] = v;
+        }
+    }
+    a
+}
+
 /// A symmetric eigen-decomposition with eigenvalues sorted descending (vectors alike).
 fn sorted_eigen(a: DMatrix<f64>) -> SymmetricEigen<f64, nalgebra::Dyn> {
     let e = SymmetricEigen::new(a);
@@ -664,7 +675,8 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
     let mut rows: Rows = [[0.0; MAX_DIM + 1]; 6];
     let (acc_pos, acc_rot, n_pos, n_rot) = (&normal.pos, &normal.rot, normal.n_pos, normal.n_rot);
     let final_cost = normal.cost();
-    let a = DMatrix::from_fn(n, n, |i, j| normal.a(i, j));
+    let ones = vec![1.0; n];
+    let a = gram_matrix(&[&acc_pos.gram, &acc_rot.gram], n, &ones);
     let dsc: Vec<f64> = (0..n)
         .map(|j| {
             let c = a[(j, j)].max(0.0).sqrt();
@@ -675,9 +687,7 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
             }
         })
         .collect();
-    let scaled =
-        |mat: &DMatrix<f64>| DMatrix::from_fn(n, n, |i, j| mat[(i, j)] / (dsc[i] * dsc[j]));
-    let a_s = scaled(&a);
+    let a_s = gram_matrix(&[&acc_pos.gram, &acc_rot.gram], n, &dsc);
     let eig_tol = opts.rank_threshold * opts.rank_threshold;
     let sv = singular_values(&a_s);
     let smax = sv.first().copied().unwrap_or(0.0);
@@ -725,11 +735,11 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
         Some(e) => pinv(e, rank),
         None => inverse(a_s.clone()),
     };
-    let a_pos = scaled(&DMatrix::from_fn(n, n, |i, j| acc_pos.a(i, j)));
-    let a_rot = scaled(&DMatrix::from_fn(n, n, |i, j| acc_rot.a(i, j)));
+    let a_pos = gram_matrix(&[&acc_pos.gram], n, &dsc);
+    let a_rot = gram_matrix(&[&acc_rot.gram], n, &dsc);
     let factor = |rows: usize, cost: f64, a_g: &DMatrix<f64>| -> Option<f64> {
         // trace(C A_g), C and A_g symmetric.
-        let redundancy = rows as f64 - c0.component_mul(a_g).sum();
+        let redundancy = rows as f64 - dot(c0.as_slice(), a_g.as_slice());
         (rows > 0 && redundancy > 0.5).then(|| cost / redundancy)
     };
     let f_pos = factor(n_pos, acc_pos.cost(), &a_pos);
@@ -741,7 +751,12 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
     } else {
         c0
     };
-    let c_red = DMatrix::from_fn(n, n, |i, j| c_scaled[(i, j)] / (dsc[i] * dsc[j]));
+    let mut c_red = c_scaled;
+    for (j, col) in c_red.column_iter_mut().enumerate() {
+        for (x, di) in col.into_iter().zip(&dsc) {
+            *x /= di * dsc[j];
+        }
+    }
 
     // Unidentifiable directions (in physical coordinates).
     let t = layout.reduced_to_physical(model.dof());
@@ -784,9 +799,15 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
         ));
     }
 
-    let tc = &t * &c_red;
+    // diag(T C T^T): each physical parameter depends on a handful of reduced coordinates (its
+    // own block), so the rows of T are sparse.
     let cov_diag: Vec<f64> = (0..layout.physical)
-        .map(|i| tc.row(i).dot(&t.row(i)))
+        .map(|i| {
+            let row = t.row(i);
+            let nz = || (0..n).filter(|&k| row[k] != 0.0);
+            nz().map(|k| row[k] * nz().map(|l| c_red[(k, l)] * row[l]).sum::<f64>())
+                .sum()
+        })
         .collect();
     let init_vals = layout.physical_values(initial);
     let vals = layout.physical_values(model);
