@@ -1,7 +1,9 @@
-//! poe-calib's client side: the simulated-measurement generator (and, with the daemon, the
-//! client library robot processes link).
+//! poe-calib's client side: the client library robot processes link to reach the daemon, and
+//! the simulated-measurement generator that drives tests, the demo and load tests.
 #![warn(missing_docs)]
 
+mod client;
 pub mod sim;
 
-pub use sim::{paper_dataset, simulate, Noise, SimConfig, Simulator};
+pub use client::{BatchAck, Calibrated, Client, ClientError, ClientOptions, Robot};
+pub use sim::{paper_dataset, perturb, simulate, Noise, SimConfig, Simulator};

@@ -10,6 +10,8 @@ pub mod formats;
 pub mod lie;
 pub mod measurement;
 pub mod model;
+pub mod services;
+pub mod wire;
 
 pub use lie::{Se3, Twist};
 pub use measurement::{MeasurementSet, Sample, Sigma, Target};

@@ -2,3 +2,6 @@
 #![warn(missing_docs)]
 
 pub mod engine;
+pub mod daemon;
+
+pub use daemon::{run, DaemonConfig, DaemonError};

@@ -2,7 +2,10 @@
 
 mod bench;
 mod builtin;
+mod demo;
+mod remote;
 mod reproduce;
+mod serve;
 mod simulate;
 mod solve;
 
@@ -33,6 +36,26 @@ enum Command {
     Reproduce(reproduce::Args),
     /// Measure the solver's speed and allocations (release build recommended).
     Bench(bench::Args),
+    /// Run the calibration daemon in a namespace until SIGINT/SIGTERM.
+    Serve(serve::Args),
+    /// Register a robot with its nominal model.
+    Register(remote::RegisterArgs),
+    /// Push a measurement file; exits 0 only once every sample is acknowledged durable.
+    Push(remote::PushArgs),
+    /// Calibrate a robot from its stored samples (shows progress) and store the new version.
+    Calibrate(remote::CalibrateArgs),
+    /// Print or write a robot's model (current, or a version).
+    Model(remote::ModelArgs),
+    /// List a robot's model versions.
+    History(remote::HistoryArgs),
+    /// Make an earlier model version current.
+    Rollback(remote::RollbackArgs),
+    /// Remove a robot with its models and samples.
+    Remove(remote::RemoveArgs),
+    /// Show the daemon's robots and clients.
+    Status(remote::StatusArgs),
+    /// Run an embedded daemon with simulated robots and print their before/after accuracy.
+    Demo(demo::Args),
 }
 
 /// Runs the parsed command.
@@ -43,6 +66,16 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Solve(a) => solve::run(a),
         Command::Reproduce(a) => reproduce::run(a),
         Command::Bench(a) => bench::run(a),
+        Command::Serve(a) => serve::run(a),
+        Command::Register(a) => remote::register(a),
+        Command::Push(a) => remote::push(a),
+        Command::Calibrate(a) => remote::calibrate(a),
+        Command::Model(a) => remote::model(a),
+        Command::History(a) => remote::history(a),
+        Command::Rollback(a) => remote::rollback(a),
+        Command::Remove(a) => remote::remove(a),
+        Command::Status(a) => remote::status(a),
+        Command::Demo(a) => demo::run(a),
     }
 }
 

@@ -1,0 +1,681 @@
+//! The client library robot processes link: connects to a daemon's namespace, pushes
+//! measurement batches (acknowledged once durable) and runs calibrations.
+//!
+//! A client owns three services named by its random id: its batch service (it publishes),
+//! its reply service and reply event (it listens). It publishes requests on the shared control
+//! service and signals the daemon's wake-up event after every publish. Batches stay in memory
+//! until acknowledged and are retransmitted, preceded by a `Hello`, whenever no answer came in
+//! time: across a daemon restart the daemon re-opens the client's services on that `Hello` and
+//! deduplicates by sequence number, so every sample is stored exactly once.
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use poe_calib_proto::formats::{model_to_json, parse_model};
+use poe_calib_proto::services::{self, BatchService, BytesService, EventService};
+use poe_calib_proto::wire::{
+    self, codec, BatchHeader, CalibrateOptions, Envelope, ErrorCode, Namespace, Reply,
+    ReplyEnvelope, Request, SampleRecord, Status, VersionInfo, PROTOCOL_VERSION,
+};
+use poe_calib_proto::{PoeModel, Sample};
+use std::cell::RefCell;
+use std::collections::{BTreeMap, HashMap, VecDeque};
+use std::time::{Duration, Instant};
+
+/// What can go wrong in a client call.
+#[derive(Debug, thiserror::Error)]
+pub enum ClientError {
+    /// An iceoryx2 resource could not be created or used.
+    #[error("iceoryx2: {0}")]
+    Ipc(String),
+    /// No answer in time (is the daemon running in this namespace?).
+    #[error("timed out after {0:?} waiting for {1} (is `poe-calib serve` running in this namespace?)")]
+    Timeout(Duration, &'static str),
+    /// The daemon refused a request.
+    #[error("daemon: {message} ({code:?})")]
+    Daemon {
+        /// The error code.
+        code: ErrorCode,
+        /// The daemon's reason.
+        message: String,
+    },
+    /// The daemon rejected a batch; nothing of it was stored.
+    #[error("batch {sequence} rejected: {message} ({code:?})")]
+    Rejected {
+        /// The batch's sequence number.
+        sequence: u64,
+        /// The error code.
+        code: ErrorCode,
+        /// The reason, naming sample and field.
+        message: String,
+    },
+    /// Invalid arguments, caught before sending.
+    #[error("{0}")]
+    Invalid(String),
+    /// An answer that does not fit the request.
+    #[error("protocol: {0}")]
+    Protocol(String),
+}
+
+/// Timing of a client. Durations, not counts.
+#[derive(Clone, Debug)]
+pub struct ClientOptions {
+    /// How long a call waits for the daemon's answer before [`ClientError::Timeout`].
+    pub timeout: Duration,
+    /// How long an unacknowledged batch waits before it is sent again.
+    pub retransmit_after: Duration,
+}
+
+impl Default for ClientOptions {
+    fn default() -> Self {
+        ClientOptions {
+            timeout: Duration::from_secs(30),
+            retransmit_after: Duration::from_millis(1000),
+        }
+    }
+}
+
+/// A batch acknowledgement.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct BatchAck {
+    /// The batch's sequence number.
+    pub sequence: u64,
+    /// Samples in it.
+    pub stored: u32,
+    /// The robot's stored samples after it.
+    pub total: u64,
+}
+
+/// A calibration's result.
+#[derive(Clone, Debug)]
+pub struct Calibrated {
+    /// The new (now current) model version.
+    pub version: u32,
+    /// The calibrated model.
+    pub model: PoeModel,
+    /// The full solve report, as JSON.
+    pub report: serde_json::Value,
+}
+
+struct PendingBatch {
+    robot: String,
+    n_joints: usize,
+    samples: Vec<Sample>,
+    sent_at: Option<Instant>,
+}
+
+struct Inner {
+    node: Node<ipc::Service>,
+    id: u64,
+    opts: ClientOptions,
+    control: Publisher<ipc::Service, [u8], ()>,
+    wake: Notifier<ipc::Service>,
+    batch: Publisher<ipc::Service, [SampleRecord], BatchHeader>,
+    replies: Subscriber<ipc::Service, [u8], ()>,
+    listener: Listener<ipc::Service>,
+    _services: (BytesService, EventService, BatchService, BytesService, EventService),
+    next_request: u64,
+    next_sequence: u64,
+    unacked: BTreeMap<u64, PendingBatch>,
+    resolved: HashMap<u64, Result<BatchAck, ClientError>>,
+    answers: HashMap<u64, VecDeque<Reply>>,
+}
+
+/// A connection to a daemon. Not `Send` (iceoryx2 ports are not): make one per thread.
+///
+/// ```no_run
+/// use poe_calib_client::{Client, paper_dataset};
+/// use poe_calib_proto::{builtin, wire::{CalibrateOptions, Namespace}};
+///
+/// let client = Client::connect(&Namespace::new("default").unwrap()).unwrap();
+/// let robot = client.register_robot("arm-1", &builtin::puma560_nominal()).unwrap();
+/// let data = paper_dataset(20, 1);
+/// robot.push(&data.samples).unwrap();             // returns once the samples are durable
+/// let result = robot
+///     .calibrate(&CalibrateOptions::default(), |iteration, cost| {
+///         println!("iteration {iteration}: cost {cost:.3}");
+///     })
+///     .unwrap();
+/// println!("model version {}", result.version);
+/// ```
+pub struct Client {
+    inner: RefCell<Inner>,
+}
+
+/// A handle on one registered robot.
+pub struct Robot<'a> {
+    client: &'a Client,
+    name: String,
+    n_joints: usize,
+}
+
+fn ipc_err<E: std::fmt::Debug>(what: &'static str) -> impl FnOnce(E) -> ClientError {
+    move |e| ClientError::Ipc(format!("{what}: {e:?}"))
+}
+
+impl Client {
+    /// Connects to the daemon serving `namespace` with default timing.
+    pub fn connect(namespace: &Namespace) -> Result<Client, ClientError> {
+        Self::connect_with(namespace, ClientOptions::default())
+    }
+
+    /// Connects with explicit timing; waits up to `opts.timeout` for the daemon's welcome.
+    pub fn connect_with(namespace: &Namespace, opts: ClientOptions) -> Result<Client, ClientError> {
+        let cfg = namespace.config().map_err(ClientError::Ipc)?;
+        let _ = std::fs::create_dir_all(namespace.root_path());
+        // A library must not take over the host process's signals.
+        let node = NodeBuilder::new()
+            .config(&cfg)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<ipc::Service>()
+            .map_err(ipc_err("node"))?;
+        let id: u64 = rand::random::<u64>() | 1;
+        let name = |s: &str| services::name(s).map_err(ClientError::Ipc);
+        let control_name = name(wire::CONTROL_SERVICE)?;
+        let control_svc = services::open_control(&node, &control_name).map_err(ClientError::Ipc)?;
+        let wake_svc = services::open_wake(&node, &control_name).map_err(ClientError::Ipc)?;
+        let batch_name = name(&wire::batch_service(id))?;
+        let reply_name = name(&wire::reply_service(id))?;
+        let batch_svc =
+            services::open_batch_service(&node, &batch_name, true).map_err(ClientError::Ipc)?;
+        let reply_svc =
+            services::open_reply_service(&node, &reply_name, true).map_err(ClientError::Ipc)?;
+        let reply_ev =
+            services::open_reply_event(&node, &reply_name, true).map_err(ClientError::Ipc)?;
+        let listener = reply_ev
+            .listener_builder()
+            .create()
+            .map_err(ipc_err("reply listener"))?;
+        let replies = reply_svc
+            .subscriber_builder()
+            .buffer_size(wire::REPLY_BUFFER)
+            .create()
+            .map_err(ipc_err("reply subscriber"))?;
+        let control = control_svc
+            .publisher_builder()
+            .initial_max_slice_len(4096)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .backpressure_strategy(BackpressureStrategy::DiscardData)
+            .create()
+            .map_err(ipc_err("control publisher"))?;
+        let wake = wake_svc
+            .notifier_builder()
+            .create()
+            .map_err(ipc_err("wake notifier"))?;
+        let batch = batch_svc
+            .publisher_builder()
+            .initial_max_slice_len(64)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .backpressure_strategy(BackpressureStrategy::DiscardData)
+            .create()
+            .map_err(ipc_err("batch publisher"))?;
+        let client = Client {
+            inner: RefCell::new(Inner {
+                node,
+                id,
+                opts,
+                control,
+                wake,
+                batch,
+                replies,
+                listener,
+                _services: (control_svc, wake_svc, batch_svc, reply_svc, reply_ev),
+                next_request: 1,
+                next_sequence: 1,
+                unacked: BTreeMap::new(),
+                resolved: HashMap::new(),
+                answers: HashMap::new(),
+            }),
+        };
+        match client.call(Request::Hello { pid: std::process::id() }, "the daemon's welcome", |_, _| {})? {
+            Reply::Welcome { .. } => Ok(client),
+            other => Err(ClientError::Protocol(format!("expected Welcome, got {other:?}"))),
+        }
+    }
+
+    /// This client's id (it names the client's services).
+    pub fn id(&self) -> u64 {
+        self.inner.borrow().id
+    }
+
+    /// Registers a robot with its nominal model (idempotent for the same model).
+    pub fn register_robot(&self, name: &str, nominal: &PoeModel) -> Result<Robot<'_>, ClientError> {
+        wire::check_robot_name(name).map_err(ClientError::Invalid)?;
+        nominal
+            .validate()
+            .map_err(|e| ClientError::Invalid(format!("model: {e}")))?;
+        let req = Request::Register {
+            robot: name.to_string(),
+            model: model_to_json(nominal),
+        };
+        self.expect_done(req)?;
+        Ok(Robot {
+            client: self,
+            name: name.to_string(),
+            n_joints: nominal.dof(),
+        })
+    }
+
+    /// A handle on an already registered robot (its nominal model is fetched).
+    pub fn robot(&self, name: &str) -> Result<Robot<'_>, ClientError> {
+        let mut r = Robot {
+            client: self,
+            name: name.to_string(),
+            n_joints: 0,
+        };
+        let (_, nominal) = r.model(Some(0))?;
+        r.n_joints = nominal.dof();
+        Ok(r)
+    }
+
+    /// The daemon's status.
+    pub fn status(&self) -> Result<Status, ClientError> {
+        match self.call(Request::Status, "status", |_, _| {})? {
+            Reply::Status(s) => Ok(s),
+            other => Err(ClientError::Protocol(format!("expected Status, got {other:?}"))),
+        }
+    }
+
+    /// Waits until every pushed batch is acknowledged; returns the first rejection, if any.
+    pub fn flush(&self) -> Result<(), ClientError> {
+        let deadline = Instant::now() + self.inner.borrow().opts.timeout;
+        loop {
+            self.pump()?;
+            let mut inner = self.inner.borrow_mut();
+            let mut first_err = None;
+            let seqs: Vec<u64> = inner.resolved.keys().copied().collect();
+            for s in seqs {
+                if let Some(Err(e)) = inner.resolved.remove(&s) {
+                    first_err.get_or_insert(e);
+                }
+            }
+            if let Some(e) = first_err {
+                return Err(e);
+            }
+            if inner.unacked.is_empty() {
+                return Ok(());
+            }
+            let timeout = inner.opts.timeout;
+            drop(inner);
+            if Instant::now() >= deadline {
+                return Err(ClientError::Timeout(timeout, "batch acknowledgements"));
+            }
+            self.wait_a_little(deadline);
+        }
+    }
+
+    fn expect_done(&self, req: Request) -> Result<(), ClientError> {
+        match self.call(req, "the daemon's answer", |_, _| {})? {
+            Reply::Done => Ok(()),
+            other => Err(ClientError::Protocol(format!("expected Done, got {other:?}"))),
+        }
+    }
+
+    /// Sends a request and waits for its final answer, passing progress to `progress`.
+    fn call(
+        &self,
+        body: Request,
+        what: &'static str,
+        mut progress: impl FnMut(u32, f64),
+    ) -> Result<Reply, ClientError> {
+        let request = {
+            let mut inner = self.inner.borrow_mut();
+            let r = inner.next_request;
+            inner.next_request += 1;
+            r
+        };
+        let env = |inner: &Inner| Envelope {
+            version: PROTOCOL_VERSION,
+            client: inner.id,
+            request,
+            body: body.clone(),
+        };
+        let (timeout, retry) = {
+            let inner = self.inner.borrow();
+            (inner.opts.timeout, inner.opts.retransmit_after.max(Duration::from_millis(100)) * 5)
+        };
+        let deadline = Instant::now() + timeout;
+        let mut delivered = {
+            let inner = self.inner.borrow();
+            inner.send_control(&env(&inner))?
+        };
+        let mut last_heard = Instant::now();
+        loop {
+            self.pump()?;
+            let answer = self
+                .inner
+                .borrow_mut()
+                .answers
+                .get_mut(&request)
+                .and_then(|q| q.pop_front());
+            match answer {
+                Some(Reply::Progress { iteration, cost }) => {
+                    last_heard = Instant::now();
+                    progress(iteration, cost);
+                    continue;
+                }
+                Some(Reply::Error { code, message }) => {
+                    self.inner.borrow_mut().answers.remove(&request);
+                    return Err(ClientError::Daemon { code, message });
+                }
+                Some(other) => {
+                    self.inner.borrow_mut().answers.remove(&request);
+                    return Ok(other);
+                }
+                None => {}
+            }
+            if Instant::now() >= deadline {
+                self.inner.borrow_mut().answers.remove(&request);
+                return Err(ClientError::Timeout(timeout, what));
+            }
+            // Not delivered (no daemon, or its queue was full), or silence for long: the daemon
+            // may have restarted. Say hello again and resend.
+            if delivered == 0 || last_heard.elapsed() > retry {
+                let inner = self.inner.borrow();
+                inner.hello()?;
+                delivered = inner.send_control(&env(&inner))?;
+                last_heard = Instant::now();
+            }
+            self.wait_a_little(deadline);
+        }
+    }
+
+    fn wait_a_little(&self, deadline: Instant) {
+        let inner = self.inner.borrow();
+        let left = deadline.saturating_duration_since(Instant::now());
+        let _ = inner
+            .listener
+            .timed_wait(|_| {}, left.min(Duration::from_millis(50)));
+    }
+
+    /// Takes every reply that arrived, files acknowledgements and answers, and retransmits
+    /// batches that waited too long.
+    fn pump(&self) -> Result<(), ClientError> {
+        let mut inner = self.inner.borrow_mut();
+        let _ = inner.listener.try_wait(|_| {});
+        loop {
+            let env: ReplyEnvelope = match inner.replies.receive() {
+                Ok(Some(s)) => match codec::decode(s.payload()) {
+                    Ok(e) => e,
+                    Err(e) => {
+                        tracing::warn!(error = %e, "undecodable reply dropped");
+                        continue;
+                    }
+                },
+                Ok(None) => break,
+                Err(e) => return Err(ClientError::Ipc(format!("reply receive: {e:?}"))),
+            };
+            match env.body {
+                Reply::BatchAck {
+                    sequence,
+                    stored,
+                    total,
+                    ..
+                } => {
+                    if inner.unacked.remove(&sequence).is_some() {
+                        inner.resolved.insert(
+                            sequence,
+                            Ok(BatchAck {
+                                sequence,
+                                stored,
+                                total,
+                            }),
+                        );
+                    }
+                }
+                Reply::BatchRejected {
+                    sequence,
+                    code,
+                    message,
+                } => {
+                    if inner.unacked.remove(&sequence).is_some() {
+                        inner.resolved.insert(
+                            sequence,
+                            Err(ClientError::Rejected {
+                                sequence,
+                                code,
+                                message,
+                            }),
+                        );
+                    }
+                }
+                body => inner.answers.entry(env.request).or_default().push_back(body),
+            }
+        }
+        // Retransmit what waited too long, after a Hello (the daemon may be new).
+        let due: Vec<u64> = inner
+            .unacked
+            .iter()
+            .filter(|(_, p)| p.sent_at.is_none_or(|t| t.elapsed() >= inner.opts.retransmit_after))
+            .map(|(&s, _)| s)
+            .collect();
+        if !due.is_empty() {
+            inner.hello()?;
+            for s in due {
+                let sent = inner.send_batch(s)?;
+                let p = inner.unacked.get_mut(&s).expect("due batch is pending");
+                p.sent_at = Some(Instant::now());
+                if sent == 0 {
+                    break;
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+impl Inner {
+    fn send_control(&self, env: &Envelope) -> Result<usize, ClientError> {
+        let bytes = codec::encode(env).map_err(ClientError::Invalid)?;
+        let n = self
+            .control
+            .loan_slice_uninit(bytes.len())
+            .map_err(ipc_err("control loan"))?
+            .write_from_slice(&bytes)
+            .send()
+            .map_err(ipc_err("control send"))?;
+        let _ = self.wake.notify();
+        Ok(n)
+    }
+
+    fn hello(&self) -> Result<usize, ClientError> {
+        self.send_control(&Envelope {
+            version: PROTOCOL_VERSION,
+            client: self.id,
+            request: 0,
+            body: Request::Hello {
+                pid: std::process::id(),
+            },
+        })
+    }
+
+    /// Writes pending batch `seq` straight into a loaned shared-memory slice and sends it;
+    /// returns the number of receivers (0: not delivered, retransmitted later).
+    fn send_batch(&self, seq: u64) -> Result<usize, ClientError> {
+        let p = &self.unacked[&seq];
+        let mut loan = self
+            .batch
+            .loan_slice_uninit(p.samples.len())
+            .map_err(ipc_err("batch loan"))?;
+        *loan.user_header_mut() = BatchHeader::new(&p.robot, p.n_joints, seq, p.samples.len());
+        let n = loan
+            .write_from_fn(|i| SampleRecord::from_sample(&p.samples[i]))
+            .send()
+            .map_err(ipc_err("batch send"))?;
+        let _ = self.wake.notify();
+        Ok(n)
+    }
+}
+
+impl Drop for Client {
+    fn drop(&mut self) {
+        let inner = self.inner.borrow();
+        let _ = inner.send_control(&Envelope {
+            version: PROTOCOL_VERSION,
+            client: inner.id,
+            request: 0,
+            body: Request::Goodbye,
+        });
+        let _ = &inner.node;
+    }
+}
+
+impl Robot<'_> {
+    /// The robot's name.
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+
+    /// The robot's joint count (of its nominal model).
+    pub fn n_joints(&self) -> usize {
+        self.n_joints
+    }
+
+    /// Pushes samples and returns once every one is acknowledged durable (batches of at most
+    /// [`wire::MAX_BATCH_SAMPLES`]). A rejected batch stores nothing and fails the call.
+    pub fn push(&self, samples: &[Sample]) -> Result<Vec<BatchAck>, ClientError> {
+        let seqs = self.push_pipelined(samples)?;
+        let deadline = Instant::now() + self.client.inner.borrow().opts.timeout;
+        let mut acks = Vec::with_capacity(seqs.len());
+        for s in seqs {
+            loop {
+                self.client.pump()?;
+                let r = self.client.inner.borrow_mut().resolved.remove(&s);
+                match r {
+                    Some(Ok(a)) => {
+                        acks.push(a);
+                        break;
+                    }
+                    Some(Err(e)) => return Err(e),
+                    None => {}
+                }
+                if Instant::now() >= deadline {
+                    let t = self.client.inner.borrow().opts.timeout;
+                    return Err(ClientError::Timeout(t, "batch acknowledgements"));
+                }
+                self.client.wait_a_little(deadline);
+            }
+        }
+        Ok(acks)
+    }
+
+    /// Sends samples without waiting (at most [`wire::BATCH_BUFFER`] batches in flight; beyond
+    /// that it waits for acknowledgements); [`Client::flush`] waits for them. Returns the batches'
+    /// sequence numbers.
+    pub fn push_pipelined(&self, samples: &[Sample]) -> Result<Vec<u64>, ClientError> {
+        if samples.is_empty() {
+            return Ok(Vec::new());
+        }
+        let mut seqs = Vec::new();
+        for chunk in samples.chunks(wire::MAX_BATCH_SAMPLES) {
+            // Bound what is in flight.
+            let deadline = Instant::now() + self.client.inner.borrow().opts.timeout;
+            while self.client.inner.borrow().unacked.len() >= wire::BATCH_BUFFER {
+                self.client.pump()?;
+                if Instant::now() >= deadline {
+                    let t = self.client.inner.borrow().opts.timeout;
+                    return Err(ClientError::Timeout(t, "room in the batch queue"));
+                }
+                self.client.wait_a_little(deadline);
+            }
+            let mut inner = self.client.inner.borrow_mut();
+            let seq = inner.next_sequence;
+            inner.next_sequence += 1;
+            inner.unacked.insert(
+                seq,
+                PendingBatch {
+                    robot: self.name.clone(),
+                    n_joints: self.n_joints,
+                    samples: chunk.to_vec(),
+                    sent_at: Some(Instant::now()),
+                },
+            );
+            inner.send_batch(seq)?;
+            seqs.push(seq);
+        }
+        Ok(seqs)
+    }
+
+    /// Calibrates from every stored sample; `progress(iteration, cost)` is called as the solver
+    /// goes. Waits up to the client's timeout.
+    pub fn calibrate(
+        &self,
+        options: &CalibrateOptions,
+        progress: impl FnMut(u32, f64),
+    ) -> Result<Calibrated, ClientError> {
+        let req = Request::Calibrate {
+            robot: self.name.clone(),
+            options: options.clone(),
+        };
+        match self.client.call(req, "the calibration", progress)? {
+            Reply::Calibrated {
+                version,
+                model,
+                report,
+            } => Ok(Calibrated {
+                version,
+                model: parse_model(&model, "daemon reply")
+                    .map_err(|e| ClientError::Protocol(e.to_string()))?,
+                report: serde_json::from_str(&report)
+                    .map_err(|e| ClientError::Protocol(format!("report: {e}")))?,
+            }),
+            other => Err(ClientError::Protocol(format!("expected Calibrated, got {other:?}"))),
+        }
+    }
+
+    /// A model version (`None`: the current one; 0: the nominal) and its number.
+    pub fn model(&self, version: Option<u32>) -> Result<(u32, PoeModel), ClientError> {
+        let req = Request::GetModel {
+            robot: self.name.clone(),
+            version,
+        };
+        match self.client.call(req, "the model", |_, _| {})? {
+            Reply::Model { version, model } => Ok((
+                version,
+                parse_model(&model, "daemon reply").map_err(|e| ClientError::Protocol(e.to_string()))?,
+            )),
+            other => Err(ClientError::Protocol(format!("expected Model, got {other:?}"))),
+        }
+    }
+
+    /// The robot's model versions, oldest first.
+    pub fn history(&self) -> Result<Vec<VersionInfo>, ClientError> {
+        let req = Request::History {
+            robot: self.name.clone(),
+        };
+        match self.client.call(req, "the history", |_, _| {})? {
+            Reply::History { versions } => Ok(versions),
+            other => Err(ClientError::Protocol(format!("expected History, got {other:?}"))),
+        }
+    }
+
+    /// Makes an earlier version current.
+    pub fn rollback(&self, version: u32) -> Result<(), ClientError> {
+        self.client.expect_done(Request::Rollback {
+            robot: self.name.clone(),
+            version,
+        })
+    }
+
+    /// This robot's entry in the daemon's status.
+    pub fn status(&self) -> Result<wire::RobotStatus, ClientError> {
+        self.client
+            .status()?
+            .robots
+            .into_iter()
+            .find(|r| r.name == self.name)
+            .ok_or_else(|| ClientError::Daemon {
+                code: ErrorCode::UnknownRobot,
+                message: format!("no robot named {:?} is registered", self.name),
+            })
+    }
+
+    /// Removes the robot, its models and samples from the daemon.
+    pub fn remove(self) -> Result<(), ClientError> {
+        self.client.expect_done(Request::Remove {
+            robot: self.name.clone(),
+        })
+    }
+}

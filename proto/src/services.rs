@@ -1,0 +1,108 @@
+//! Opening the protocol's iceoryx2 services with the limits both sides agree on. Client and
+//! daemon call the same functions, so a service opens whichever side comes first.
+
+use crate::wire::{self, BatchHeader, SampleRecord};
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::{event, publish_subscribe};
+
+/// The shared control service (and the per-client reply services): `[u8]` payloads.
+pub type BytesService = publish_subscribe::PortFactory<ipc::Service, [u8], ()>;
+/// A client's batch service.
+pub type BatchService = publish_subscribe::PortFactory<ipc::Service, [SampleRecord], BatchHeader>;
+/// An event service.
+pub type EventService = event::PortFactory<ipc::Service>;
+
+fn err<E: std::fmt::Debug>(what: &'static str) -> impl FnOnce(E) -> String {
+    move |e| format!("{what}: {e:?}")
+}
+
+/// A service name.
+pub fn name(s: &str) -> Result<ServiceName, String> {
+    ServiceName::new(s).map_err(err("service name"))
+}
+
+/// Opens or creates the shared control service.
+pub fn open_control(node: &Node<ipc::Service>, name: &ServiceName) -> Result<BytesService, String> {
+    node.service_builder(name)
+        .publish_subscribe::<[u8]>()
+        .max_publishers(wire::MAX_CLIENTS + 4)
+        .max_subscribers(2)
+        .max_nodes(wire::MAX_CLIENTS + 8)
+        .subscriber_max_buffer_size(wire::CONTROL_BUFFER)
+        .enable_safe_overflow(false)
+        .open_or_create()
+        .map_err(err("control service"))
+}
+
+/// Opens or creates the daemon's wake-up event (named like the control service).
+pub fn open_wake(node: &Node<ipc::Service>, name: &ServiceName) -> Result<EventService, String> {
+    node.service_builder(name)
+        .event()
+        .max_notifiers(wire::MAX_CLIENTS + 64)
+        .max_listeners(2)
+        .max_nodes(wire::MAX_CLIENTS + 72)
+        .open_or_create()
+        .map_err(err("wake event"))
+}
+
+/// Opens a client's batch service; with `create` (the client) creates it if missing.
+pub fn open_batch_service(
+    node: &Node<ipc::Service>,
+    name: &ServiceName,
+    create: bool,
+) -> Result<BatchService, String> {
+    let b = node
+        .service_builder(name)
+        .publish_subscribe::<[SampleRecord]>()
+        .user_header::<BatchHeader>()
+        .max_publishers(1)
+        .max_subscribers(2)
+        .max_nodes(4)
+        .subscriber_max_buffer_size(wire::BATCH_BUFFER)
+        .enable_safe_overflow(false);
+    if create {
+        b.open_or_create().map_err(err("batch service"))
+    } else {
+        b.open().map_err(err("batch service"))
+    }
+}
+
+/// Opens a client's reply service; with `create` (the client) creates it if missing.
+pub fn open_reply_service(
+    node: &Node<ipc::Service>,
+    name: &ServiceName,
+    create: bool,
+) -> Result<BytesService, String> {
+    let b = node
+        .service_builder(name)
+        .publish_subscribe::<[u8]>()
+        .max_publishers(2)
+        .max_subscribers(1)
+        .max_nodes(4)
+        .subscriber_max_buffer_size(wire::REPLY_BUFFER)
+        .enable_safe_overflow(true);
+    if create {
+        b.open_or_create().map_err(err("reply service"))
+    } else {
+        b.open().map_err(err("reply service"))
+    }
+}
+
+/// Opens a client's reply event; with `create` (the client) creates it if missing.
+pub fn open_reply_event(
+    node: &Node<ipc::Service>,
+    name: &ServiceName,
+    create: bool,
+) -> Result<EventService, String> {
+    let b = node
+        .service_builder(name)
+        .event()
+        .max_notifiers(2)
+        .max_listeners(1)
+        .max_nodes(4);
+    if create {
+        b.open_or_create().map_err(err("reply event"))
+    } else {
+        b.open().map_err(err("reply event"))
+    }
+}

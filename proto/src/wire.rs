@@ -1,0 +1,709 @@
+//! The daemon's wire protocol: service names, the zero-copy batch payloads of the hot path, and
+//! the bincode-encoded control messages. `docs/PROTOCOL.md` documents the same for other languages.
+//!
+//! Hot path: a client writes measurement batches straight into a loaned slice of
+//! [`SampleRecord`]s with a [`BatchHeader`] user header on its own batch service. Control path:
+//! [`Envelope`]s of [`Request`]s on the shared control service, and [`ReplyEnvelope`]s on the
+//! client's reply service, encoded by [`codec`] (the only module that knows bincode).
+
+use crate::lie::Se3;
+use crate::measurement::{Sample, Sigma, Target};
+use crate::model::MAX_JOINTS;
+use iceoryx2::prelude::*;
+use nalgebra::{Matrix3, Vector3};
+use serde::{Deserialize, Serialize};
+
+/// Protocol version, in every batch header and control envelope. Bumped on any layout change.
+pub const PROTOCOL_VERSION: u32 = 1;
+
+/// Most samples in one batch (the batch service's largest slice).
+pub const MAX_BATCH_SAMPLES: usize = 4096;
+/// Longest robot name, in bytes (ASCII letters, digits, `-`, `_`).
+pub const MAX_ROBOT_NAME: usize = 63;
+/// Largest encoded control message accepted by either side, in bytes.
+pub const MAX_CONTROL_BYTES: usize = 4 << 20;
+/// Most clients connected to one daemon at a time (publishers on the control service).
+pub const MAX_CLIENTS: usize = 128;
+
+/// The shared control service (client -> daemon, `[u8]`), and the name of the daemon's wake-up
+/// event service, which every client notifies after publishing on any daemon-bound service.
+pub const CONTROL_SERVICE: &str = "poe-calib/v1/control";
+
+/// The per-client batch service (client -> daemon, `[SampleRecord]` with a [`BatchHeader`]).
+pub fn batch_service(client: u64) -> String {
+    format!("poe-calib/v1/client/{client:016x}/batch")
+}
+
+/// The per-client reply service (daemon -> client, `[u8]`) and its paired event service.
+pub fn reply_service(client: u64) -> String {
+    format!("poe-calib/v1/client/{client:016x}/reply")
+}
+
+/// Queue depth of the per-client batch service: batches in flight before the client must wait
+/// for the daemon to drain.
+pub const BATCH_BUFFER: usize = 16;
+/// Queue depth of the per-client reply service. It overflows safely (the oldest reply is
+/// dropped), so a client that stops reading can never block the daemon.
+pub const REPLY_BUFFER: usize = 64;
+/// Queue depth of each client's publisher on the shared control service.
+pub const CONTROL_BUFFER: usize = 64;
+
+/// The namespace every service, shm file and node lives in.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Namespace {
+    name: String,
+}
+
+/// Environment variable naming the namespace when `--namespace` is not given.
+pub const NAMESPACE_ENV: &str = "POE_CALIB_NAMESPACE";
+
+impl Namespace {
+    /// A namespace by name: 1-40 ASCII letters, digits, `-` or `_`.
+    pub fn new(name: &str) -> Result<Self, String> {
+        if name.is_empty()
+            || name.len() > 40
+            || !name
+                .bytes()
+                .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_')
+        {
+            return Err(format!(
+                "namespace {name:?}: use 1-40 ASCII letters, digits, '-' or '_'"
+            ));
+        }
+        Ok(Namespace {
+            name: name.to_string(),
+        })
+    }
+
+    /// `explicit`, else `$POE_CALIB_NAMESPACE`, else `default`.
+    pub fn resolve(explicit: Option<&str>) -> Result<Self, String> {
+        match explicit {
+            Some(n) => Self::new(n),
+            None => match std::env::var(NAMESPACE_ENV) {
+                Ok(n) if !n.is_empty() => Self::new(&n),
+                _ => Self::new("default"),
+            },
+        }
+    }
+
+    /// The namespace's name.
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+
+    /// Where iceoryx2 keeps this namespace's regular files: `$POE_CALIB_RUNTIME_DIR`, else
+    /// `$XDG_RUNTIME_DIR/poe-calib`, else `/tmp/poe-calib-$USER`, then `/<namespace>/`.
+    pub fn root_path(&self) -> std::path::PathBuf {
+        let base = std::env::var_os("POE_CALIB_RUNTIME_DIR")
+            .map(std::path::PathBuf::from)
+            .or_else(|| {
+                std::env::var_os("XDG_RUNTIME_DIR")
+                    .map(|d| std::path::PathBuf::from(d).join("poe-calib"))
+            })
+            .unwrap_or_else(|| {
+                let user = std::env::var("USER").unwrap_or_else(|_| "user".into());
+                std::path::PathBuf::from(format!("/tmp/poe-calib-{user}"))
+            });
+        base.join(&self.name)
+    }
+
+    /// The shm file prefix: `poe_<namespace>_`.
+    pub fn prefix(&self) -> String {
+        format!("poe_{}_", self.name)
+    }
+
+    /// The iceoryx2 configuration of this namespace (prefix and root path).
+    pub fn config(&self) -> Result<Config, String> {
+        let mut c = Config::default();
+        c.global.prefix = FileName::new(self.prefix().as_bytes())
+            .map_err(|e| format!("namespace prefix: {e:?}"))?;
+        let mut root = self.root_path().display().to_string();
+        root.push('/');
+        c.global
+            .set_root_path(&Path::new(root.as_bytes()).map_err(|e| format!("root path: {e:?}"))?);
+        Ok(c)
+    }
+
+    /// Removes what iceoryx2 leaves behind for this namespace (its `/dev/shm` files and root
+    /// directory). Only for namespaces no process uses any more (tests, the demo).
+    pub fn remove_leftovers(&self) {
+        let prefix = self.prefix();
+        if let Ok(rd) = std::fs::read_dir("/dev/shm") {
+            for e in rd.flatten() {
+                if e.file_name().to_string_lossy().starts_with(&prefix) {
+                    let _ = std::fs::remove_file(e.path());
+                }
+            }
+        }
+        let _ = std::fs::remove_dir_all(self.root_path());
+    }
+}
+
+/// Checks a robot name: 1-63 ASCII letters, digits, `-` or `_`.
+pub fn check_robot_name(name: &str) -> Result<(), String> {
+    if name.is_empty()
+        || name.len() > MAX_ROBOT_NAME
+        || !name
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_')
+    {
+        return Err(format!(
+            "robot name {name:?}: use 1-{MAX_ROBOT_NAME} ASCII letters, digits, '-' or '_'"
+        ));
+    }
+    Ok(())
+}
+
+/// The user header of every batch: which robot, which batch, how many samples.
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+#[type_name("poe_calib::BatchHeader")]
+pub struct BatchHeader {
+    /// [`PROTOCOL_VERSION`].
+    pub version: u32,
+    /// Joint count of every sample in the batch.
+    pub n_joints: u32,
+    /// The client's batch sequence number: 1, 2, 3, ... per client, never reused. The daemon
+    /// stores a batch at most once per (client, sequence).
+    pub sequence: u64,
+    /// Samples in the payload (equal to the slice length).
+    pub count: u32,
+    /// Reserved, zero.
+    pub flags: u32,
+    /// Length of the robot's name in `robot`.
+    pub robot_len: u32,
+    /// Reserved, zero.
+    pub reserved: u32,
+    /// The robot's name, ASCII, `robot_len` bytes, zero-padded.
+    pub robot: [u8; 64],
+}
+
+impl Default for BatchHeader {
+    fn default() -> Self {
+        BatchHeader {
+            version: PROTOCOL_VERSION,
+            n_joints: 0,
+            sequence: 0,
+            count: 0,
+            flags: 0,
+            robot_len: 0,
+            reserved: 0,
+            robot: [0; 64],
+        }
+    }
+}
+
+impl BatchHeader {
+    /// A header for `count` samples of `robot` (the name must pass [`check_robot_name`]).
+    pub fn new(robot: &str, n_joints: usize, sequence: u64, count: usize) -> Self {
+        let mut h = BatchHeader {
+            n_joints: n_joints as u32,
+            sequence,
+            count: count as u32,
+            robot_len: robot.len().min(64) as u32,
+            ..Default::default()
+        };
+        h.robot[..h.robot_len as usize].copy_from_slice(&robot.as_bytes()[..h.robot_len as usize]);
+        h
+    }
+
+    /// The robot name, if the header's bytes form one.
+    pub fn robot(&self) -> Result<&str, String> {
+        let len = self.robot_len as usize;
+        if len > MAX_ROBOT_NAME {
+            return Err(format!("header: robot_len {len} exceeds {MAX_ROBOT_NAME}"));
+        }
+        let name = std::str::from_utf8(&self.robot[..len])
+            .map_err(|_| "header: robot name is not UTF-8".to_string())?;
+        check_robot_name(name)?;
+        Ok(name)
+    }
+}
+
+/// `SampleRecord::kind` of a full-pose measurement.
+pub const KIND_POSE: u32 = 1;
+/// `SampleRecord::kind` of a position measurement.
+pub const KIND_POSITION: u32 = 2;
+/// `SampleRecord::flags` bit: `sigma` holds this sample's own sigma.
+pub const FLAG_SIGMA: u32 = 1;
+
+/// One measurement on the wire, fixed size (272 bytes), all values little-endian IEEE 754 on the
+/// platforms iceoryx2 shares memory between (same host).
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+#[type_name("poe_calib::SampleRecord")]
+pub struct SampleRecord {
+    /// Joint values; entries at and past the header's `n_joints` are ignored (write 0).
+    pub q: [f64; MAX_JOINTS],
+    /// [`KIND_POSE`] or [`KIND_POSITION`].
+    pub kind: u32,
+    /// Bit set of [`FLAG_SIGMA`].
+    pub flags: u32,
+    /// Pose: the rotation `base_from_tool`, row-major. Position: ignored.
+    pub rotation: [f64; 9],
+    /// Pose: the translation. Position: the measured position in the base frame.
+    pub translation: [f64; 3],
+    /// Position: the target's coordinates in the tool frame. Pose: ignored.
+    pub point: [f64; 3],
+    /// With [`FLAG_SIGMA`]: `[position, rotation]` standard deviations.
+    pub sigma: [f64; 2],
+}
+
+impl Default for SampleRecord {
+    fn default() -> Self {
+        SampleRecord {
+            q: [0.0; MAX_JOINTS],
+            kind: 0,
+            flags: 0,
+            rotation: [0.0; 9],
+            translation: [0.0; 3],
+            point: [0.0; 3],
+            sigma: [0.0; 2],
+        }
+    }
+}
+
+/// Why a [`SampleRecord`] does not decode to a [`Sample`]; `field` names the record field.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("sample {index}: {field}: {reason}")]
+pub struct RecordError {
+    /// Index of the sample in its batch.
+    pub index: usize,
+    /// The offending field, e.g. `q[2]` or `rotation`.
+    pub field: String,
+    /// What is wrong.
+    pub reason: String,
+}
+
+impl SampleRecord {
+    /// The record of a sample.
+    pub fn from_sample(s: &Sample) -> Self {
+        let mut r = SampleRecord {
+            q: s.q,
+            ..Default::default()
+        };
+        match &s.target {
+            Target::Pose(t) => {
+                r.kind = KIND_POSE;
+                for i in 0..3 {
+                    for j in 0..3 {
+                        r.rotation[3 * i + j] = t.rot[(i, j)];
+                    }
+                    r.translation[i] = t.trans[i];
+                }
+            }
+            Target::Position { position, point } => {
+                r.kind = KIND_POSITION;
+                for i in 0..3 {
+                    r.translation[i] = position[i];
+                    r.point[i] = point[i];
+                }
+            }
+        }
+        if let Some(sg) = s.sigma {
+            r.flags |= FLAG_SIGMA;
+            r.sigma = [sg.position, sg.rotation];
+        }
+        r
+    }
+
+    /// Decodes and validates sample `index` of a batch with `n_joints` joints: finite values,
+    /// a known kind, an orthonormal rotation (to 1e-6), positive sigmas.
+    pub fn to_sample(&self, index: usize, n_joints: usize) -> Result<Sample, RecordError> {
+        let err = |field: String, reason: &str| RecordError {
+            index,
+            field,
+            reason: reason.to_string(),
+        };
+        let finite = |name: &str, xs: &[f64]| -> Result<(), RecordError> {
+            match xs.iter().position(|x| !x.is_finite()) {
+                Some(k) => Err(err(format!("{name}[{k}]"), "not a finite number")),
+                None => Ok(()),
+            }
+        };
+        if n_joints > MAX_JOINTS {
+            return Err(err("n_joints".into(), "more than 16 joints"));
+        }
+        finite("q", &self.q[..n_joints])?;
+        let mut q = [0.0; MAX_JOINTS];
+        q[..n_joints].copy_from_slice(&self.q[..n_joints]);
+        if self.flags & !FLAG_SIGMA != 0 {
+            return Err(err("flags".into(), "unknown flag bits"));
+        }
+        let sigma = if self.flags & FLAG_SIGMA != 0 {
+            finite("sigma", &self.sigma)?;
+            let s = Sigma {
+                position: self.sigma[0],
+                rotation: self.sigma[1],
+            };
+            s.check().map_err(|e| err("sigma".into(), &e))?;
+            Some(s)
+        } else {
+            None
+        };
+        let target = match self.kind {
+            KIND_POSE => {
+                finite("rotation", &self.rotation)?;
+                finite("translation", &self.translation)?;
+                let rot = Matrix3::from_row_slice(&self.rotation);
+                let dev = (rot.transpose() * rot - Matrix3::identity()).abs().max();
+                if dev > 1e-6 || rot.determinant() < 0.0 {
+                    return Err(err(
+                        "rotation".into(),
+                        &format!("not a rotation (|R^T R - I| = {dev:.1e} or det < 0)"),
+                    ));
+                }
+                Target::Pose(Se3 {
+                    rot: crate::formats::orthonormalize(&rot),
+                    trans: Vector3::from_column_slice(&self.translation),
+                })
+            }
+            KIND_POSITION => {
+                finite("translation", &self.translation)?;
+                finite("point", &self.point)?;
+                Target::Position {
+                    position: Vector3::from_column_slice(&self.translation),
+                    point: Vector3::from_column_slice(&self.point),
+                }
+            }
+            k => return Err(err("kind".into(), &format!("unknown kind {k} (1 pose, 2 position)"))),
+        };
+        Ok(Sample { q, target, sigma })
+    }
+}
+
+/// Solver options a calibration request may set; `None` keeps the daemon's default.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct CalibrateOptions {
+    /// `"lm"` (default) or `"gn"`.
+    pub method: Option<String>,
+    /// `"tool"` (default) or `"spatial"`.
+    pub residual: Option<String>,
+    /// Sigma for samples without their own.
+    pub sigma: Option<Sigma>,
+    /// Also estimate joint offsets.
+    pub estimate_offsets: bool,
+    /// Iteration limit.
+    pub max_iterations: Option<u32>,
+}
+
+/// A control request (client -> daemon).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum Request {
+    /// Announces the client; the daemon opens its batch and reply services. Sent on connect and
+    /// again whenever the client retransmits (the daemon may have restarted).
+    Hello {
+        /// The client's process id (liveness).
+        pid: u32,
+    },
+    /// The client is leaving; the daemon drops its ports.
+    Goodbye,
+    /// Registers a robot with its nominal model (`poe-model/1` JSON). Registering an existing
+    /// robot with the same nominal model succeeds; with another, it fails.
+    Register {
+        /// Robot name.
+        robot: String,
+        /// Nominal model, `poe-model/1` JSON.
+        model: String,
+    },
+    /// Calibrates the robot from its stored samples, starting from its nominal model.
+    Calibrate {
+        /// Robot name.
+        robot: String,
+        /// Solver options.
+        options: CalibrateOptions,
+    },
+    /// Asks for a model: the current one, or a given version (0 is the nominal).
+    GetModel {
+        /// Robot name.
+        robot: String,
+        /// Version; `None` for the current.
+        version: Option<u32>,
+    },
+    /// Asks for the robot's model versions.
+    History {
+        /// Robot name.
+        robot: String,
+    },
+    /// Makes an earlier version current.
+    Rollback {
+        /// Robot name.
+        robot: String,
+        /// Version to make current (0 is the nominal).
+        version: u32,
+    },
+    /// Removes the robot, its models and its samples.
+    Remove {
+        /// Robot name.
+        robot: String,
+    },
+    /// Asks for the daemon's status.
+    Status,
+}
+
+/// A control message as sent: version, sender and request id around the request.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Envelope {
+    /// [`PROTOCOL_VERSION`].
+    pub version: u32,
+    /// The sending client's id (names its services).
+    pub client: u64,
+    /// The client's request id, echoed in every reply to it.
+    pub request: u64,
+    /// The request.
+    pub body: Request,
+}
+
+/// Error codes of [`Reply::Error`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[repr(u32)]
+pub enum ErrorCode {
+    /// The message could not be decoded or is too large.
+    Malformed = 1,
+    /// The protocol version is not this daemon's.
+    UnsupportedVersion = 2,
+    /// No robot of that name.
+    UnknownRobot = 3,
+    /// A sample of a batch is invalid (the message names sample and field); nothing was stored.
+    InvalidSample = 4,
+    /// The batch's joint count is not the robot's.
+    JointCount = 5,
+    /// The robot's sample store is at its bound; nothing was stored.
+    StoreFull = 6,
+    /// The model is invalid, or differs from the registered one.
+    InvalidModel = 7,
+    /// No such model version.
+    UnknownVersion = 8,
+    /// The calibration failed (no samples, non-finite result).
+    CalibrationFailed = 9,
+    /// Writing to the data directory failed; nothing was acknowledged.
+    Storage = 10,
+    /// The daemon is shutting down.
+    ShuttingDown = 11,
+    /// A bound was hit (robots, clients, queued solves).
+    Limit = 12,
+    /// Invalid request arguments (robot name, options).
+    InvalidArgument = 13,
+}
+
+/// One model version in a robot's history.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct VersionInfo {
+    /// Version number (0 is the nominal, calibrations count up from 1).
+    pub version: u32,
+    /// Unix time of creation, seconds.
+    pub created_unix: u64,
+    /// Samples the calibration used (0 for the nominal).
+    pub samples: u64,
+    /// Final RMS position error of the calibration (length unit), if calibrated.
+    pub rms_position: Option<f64>,
+    /// Whether this is the current version.
+    pub current: bool,
+}
+
+/// One robot in [`Reply::Status`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RobotStatus {
+    /// Robot name.
+    pub name: String,
+    /// Stored samples.
+    pub samples: u64,
+    /// The store's bound on samples.
+    pub max_samples: u64,
+    /// Current model version.
+    pub model_version: u32,
+    /// Whether a calibration is running.
+    pub solving: bool,
+    /// Batches stored.
+    pub batches: u64,
+    /// Batches rejected.
+    pub rejected: u64,
+}
+
+/// The daemon's status.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Status {
+    /// The daemon's protocol version.
+    pub protocol: u32,
+    /// Connected clients.
+    pub clients: u32,
+    /// Robots, by name.
+    pub robots: Vec<RobotStatus>,
+}
+
+/// A reply (daemon -> client).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum Reply {
+    /// The client's Hello was taken.
+    Welcome {
+        /// The daemon's process id.
+        pid: u32,
+    },
+    /// A batch is durable (or was already stored: `duplicate`).
+    BatchAck {
+        /// The batch's sequence number.
+        sequence: u64,
+        /// Samples in the batch.
+        stored: u32,
+        /// The robot's stored samples after it.
+        total: u64,
+        /// The batch had been stored before (a retransmission); nothing was added.
+        duplicate: bool,
+    },
+    /// A batch was rejected; nothing of it was stored.
+    BatchRejected {
+        /// The batch's sequence number.
+        sequence: u64,
+        /// Why.
+        code: ErrorCode,
+        /// The reason, naming the sample and field.
+        message: String,
+    },
+    /// A request failed.
+    Error {
+        /// Why.
+        code: ErrorCode,
+        /// The reason.
+        message: String,
+    },
+    /// A request succeeded with nothing to return.
+    Done,
+    /// Calibration progress: one per solver iteration.
+    Progress {
+        /// Iteration (1-based).
+        iteration: u32,
+        /// Cost after it.
+        cost: f64,
+    },
+    /// A calibration's result.
+    Calibrated {
+        /// The new model version (now current).
+        version: u32,
+        /// The calibrated model, `poe-model/1` JSON.
+        model: String,
+        /// The full solve report, JSON.
+        report: String,
+    },
+    /// A model.
+    Model {
+        /// Its version.
+        version: u32,
+        /// The model, `poe-model/1` JSON.
+        model: String,
+    },
+    /// A robot's versions, oldest first.
+    History {
+        /// The versions.
+        versions: Vec<VersionInfo>,
+    },
+    /// The daemon's status.
+    Status(Status),
+}
+
+/// A reply as sent: version and the request id it answers (0 for batch replies).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ReplyEnvelope {
+    /// [`PROTOCOL_VERSION`].
+    pub version: u32,
+    /// The request answered; 0 for batch acknowledgements and rejections.
+    pub request: u64,
+    /// The reply.
+    pub body: Reply,
+}
+
+/// The control codec: bincode 2, standard configuration (little-endian, variable-length
+/// integers), every decode bounded by [`MAX_CONTROL_BYTES`]. The only place that knows bincode.
+pub mod codec {
+    use super::MAX_CONTROL_BYTES;
+    use serde::{de::DeserializeOwned, Serialize};
+
+    fn config() -> impl bincode::config::Config {
+        bincode::config::standard().with_limit::<MAX_CONTROL_BYTES>()
+    }
+
+    /// Encodes a message.
+    pub fn encode<T: Serialize>(msg: &T) -> Result<Vec<u8>, String> {
+        let v = bincode::serde::encode_to_vec(msg, config()).map_err(|e| e.to_string())?;
+        if v.len() > MAX_CONTROL_BYTES {
+            return Err(format!(
+                "message of {} bytes exceeds the {MAX_CONTROL_BYTES}-byte limit",
+                v.len()
+            ));
+        }
+        Ok(v)
+    }
+
+    /// Decodes a message; trailing bytes, oversize input and bad encodings are errors.
+    pub fn decode<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, String> {
+        if bytes.len() > MAX_CONTROL_BYTES {
+            return Err(format!(
+                "message of {} bytes exceeds the {MAX_CONTROL_BYTES}-byte limit",
+                bytes.len()
+            ));
+        }
+        let (v, used) =
+            bincode::serde::decode_from_slice(bytes, config()).map_err(|e| e.to_string())?;
+        if used != bytes.len() {
+            return Err(format!("{} trailing bytes", bytes.len() - used));
+        }
+        Ok(v)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn records_round_trip_and_reject_bad_fields() {
+        let s = Sample::new(
+            &[0.1, 0.2, 0.3],
+            Target::Pose(Se3::IDENTITY),
+            Some(Sigma::default()),
+        );
+        let r = SampleRecord::from_sample(&s);
+        assert_eq!(r.to_sample(0, 3).unwrap(), s);
+        let mut bad = r;
+        bad.q[2] = f64::NAN;
+        let e = bad.to_sample(7, 3).unwrap_err();
+        assert_eq!((e.index, e.field.as_str()), (7, "q[2]"));
+        let mut bad = r;
+        bad.rotation[0] = 2.0;
+        assert_eq!(bad.to_sample(0, 3).unwrap_err().field, "rotation");
+        let mut bad = r;
+        bad.kind = 9;
+        assert_eq!(bad.to_sample(0, 3).unwrap_err().field, "kind");
+    }
+
+    #[test]
+    fn codec_round_trips_and_bounds() {
+        let m = Envelope {
+            version: PROTOCOL_VERSION,
+            client: 42,
+            request: 7,
+            body: Request::GetModel {
+                robot: "r1".into(),
+                version: Some(3),
+            },
+        };
+        let bytes = codec::encode(&m).unwrap();
+        assert_eq!(codec::decode::<Envelope>(&bytes).unwrap(), m);
+        assert!(codec::decode::<Envelope>(&bytes[..bytes.len() - 1]).is_err());
+        let mut long = bytes.clone();
+        long.push(0);
+        assert!(codec::decode::<Envelope>(&long).is_err());
+        // A length prefix claiming more than the limit is refused without allocating it.
+        let huge = [0x01, 0x2a, 0x07, 0x02, 0xfc, 0xff, 0xff, 0xff, 0x7f];
+        assert!(codec::decode::<Envelope>(&huge).is_err());
+    }
+
+    #[test]
+    fn header_names_and_layout_are_stable() {
+        assert_eq!(std::mem::size_of::<SampleRecord>(), 272);
+        assert_eq!(std::mem::size_of::<BatchHeader>(), 96);
+        let h = BatchHeader::new("robot-1", 6, 5, 20);
+        assert_eq!(h.robot().unwrap(), "robot-1");
+        assert!(Namespace::new("a/b").is_err());
+        assert!(check_robot_name("").is_err());
+    }
+}

@@ -1,0 +1,939 @@
+//! The calibration daemon: one event loop that owns every iceoryx2 port, a per-robot registry
+//! with a durable store, and a pool of solver threads. Started by `poe-calib serve` (or in-process
+//! by the demo and tests) through [`run`].
+//!
+//! Design choices, and why:
+//! - **Per-client batch services.** Each client publishes its measurement batches on its own
+//!   service (`poe-calib/v1/client/<id>/batch`). iceoryx2 gives every publisher-subscriber pair its
+//!   own queue anyway, but a service per client also lets the loop drain clients round-robin
+//!   with a per-client budget, size each client's shared memory on its own, and drop one client's
+//!   ports without touching the others: one robot's traffic never delays another's beyond one
+//!   budget of work.
+//! - **One wake-up event for everything daemon-bound.** Clients notify the event service named
+//!   like the control service after publishing on it or on their batch service; solver threads
+//!   notify it too. The loop blocks on that single listener (no spinning at idle) and, once
+//!   woken, drains every subscriber. The daemon creates the listener before it accepts anyone,
+//!   so no wake-up is lost; a 500 ms timeout bounds the latency of shutdown and housekeeping.
+//! - **No spinning before blocking.** On this kind of VM a cross-vCPU wake-up costs ~35 us while
+//!   an fsync costs more than that; spinning would burn a core the solver threads need for a
+//!   latency the durable acknowledgement does not reach anyway.
+//! - **Replies never block.** Reply services overflow safely (the oldest reply is dropped), so
+//!   a client that stops reading loses its own replies and nothing else. Clients retransmit
+//!   unacknowledged batches, and the daemon deduplicates by (client, sequence).
+//! - **Group commit.** All batches drained in one pass are appended first, then each touched
+//!   robot's log is synced once, then all are acknowledged.
+//! - **Coalesced calibrations.** While a robot's solve runs, further requests for it are queued
+//!   in one slot and all answered by the next solve, which uses every sample stored by then.
+//!   Calibrations start from the robot's nominal model, so a result is reproducible offline
+//!   with `poe-calib solve --model <nominal>` on the same samples.
+
+mod store;
+
+pub use store::{StoreError, StoredVersion};
+
+use crate::engine::{calibrate_with_progress, Method, ResidualKind, SolveOptions};
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use poe_calib_proto::formats::{model_to_json, parse_model};
+use poe_calib_proto::services::{
+    open_batch_service, open_control, open_reply_event, open_reply_service, open_wake,
+};
+use poe_calib_proto::wire::{
+    self, codec, BatchHeader, CalibrateOptions, Envelope, ErrorCode, Namespace, Reply,
+    ReplyEnvelope, Request, RobotStatus, SampleRecord, Status, PROTOCOL_VERSION,
+};
+use poe_calib_proto::{MeasurementSet, PoeModel, Sample};
+use std::collections::{HashMap, VecDeque};
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{mpsc, Arc, Mutex};
+use std::time::{Duration, Instant};
+use store::{Appended, Store};
+
+/// Daemon configuration. Every field states its unit; [`DaemonConfig::new`] gives the defaults.
+#[derive(Clone, Debug)]
+pub struct DaemonConfig {
+    /// The iceoryx2 namespace to serve.
+    pub namespace: Namespace,
+    /// The data directory (created if missing).
+    pub data_dir: PathBuf,
+    /// Most stored samples per robot; a batch that would pass it is rejected whole.
+    pub max_samples_per_robot: usize,
+    /// Most model versions kept per robot (the nominal always stays).
+    pub max_versions: usize,
+    /// Most registered robots.
+    pub max_robots: usize,
+    /// Solver threads (calibrations of different robots run concurrently up to this).
+    pub solver_threads: usize,
+    /// Batches taken from one client per pass of the loop, before the next client's turn.
+    pub batch_budget: usize,
+    /// Interval of housekeeping (dead clients, dead iceoryx2 nodes), in milliseconds.
+    pub sweep_interval_ms: u64,
+}
+
+impl DaemonConfig {
+    /// Defaults for a namespace and data directory.
+    pub fn new(namespace: Namespace, data_dir: PathBuf) -> Self {
+        DaemonConfig {
+            namespace,
+            data_dir,
+            max_samples_per_robot: 1_000_000,
+            max_versions: 100,
+            max_robots: 1024,
+            solver_threads: std::thread::available_parallelism().map_or(2, |n| n.get()),
+            batch_budget: 4,
+            sweep_interval_ms: 1000,
+        }
+    }
+}
+
+/// Why the daemon could not start or had to stop.
+#[derive(Debug, thiserror::Error)]
+pub enum DaemonError {
+    /// The data directory failed.
+    #[error(transparent)]
+    Store(#[from] StoreError),
+    /// An iceoryx2 resource could not be created.
+    #[error("iceoryx2: {0}")]
+    Ipc(String),
+}
+
+fn ipc<E: std::fmt::Debug>(what: &str) -> impl FnOnce(E) -> DaemonError + '_ {
+    move |e| DaemonError::Ipc(format!("{what}: {e:?}"))
+}
+
+/// What solver threads send back to the loop.
+enum WorkerMsg {
+    Progress {
+        robot: String,
+        iteration: u32,
+        cost: f64,
+    },
+    Done {
+        robot: String,
+        samples: u64,
+        result: Result<crate::engine::Calibration, String>,
+    },
+}
+
+struct Job {
+    robot: String,
+    nominal: PoeModel,
+    data: MeasurementSet,
+    options: SolveOptions,
+}
+
+/// Who waits for a calibration: (client, request).
+type Waiters = Vec<(u64, u64)>;
+
+#[derive(Default)]
+struct Solving {
+    running: Option<Waiters>,
+    queued: Option<(CalibrateOptions, Waiters)>,
+}
+
+struct ClientPorts {
+    pid: u32,
+    batch: Subscriber<ipc::Service, [SampleRecord], BatchHeader>,
+    reply: Publisher<ipc::Service, [u8], ()>,
+    reply_notifier: Notifier<ipc::Service>,
+}
+
+struct Daemon {
+    cfg: DaemonConfig,
+    node: Node<ipc::Service>,
+    store: Store,
+    clients: HashMap<u64, ClientPorts>,
+    order: VecDeque<u64>,
+    solving: HashMap<String, Solving>,
+    rejected: HashMap<String, u64>,
+    jobs: Option<mpsc::Sender<Job>>,
+    shutting_down: bool,
+}
+
+/// Runs the daemon until `shutdown` is set or the process gets SIGINT/SIGTERM. On the way out
+/// it stops accepting, lets running solves finish, flushes and drops its ports.
+pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonError> {
+    let icfg = cfg.namespace.config().map_err(DaemonError::Ipc)?;
+    std::fs::create_dir_all(cfg.namespace.root_path()).map_err(|e| {
+        DaemonError::Ipc(format!("{}: {e}", cfg.namespace.root_path().display()))
+    })?;
+    let node = NodeBuilder::new()
+        .name(&NodeName::new("poe-calib-daemon").map_err(ipc("node name"))?)
+        .config(&icfg)
+        .create::<ipc::Service>()
+        .map_err(ipc("node"))?;
+    let cleaned = node.try_cleanup_dead_nodes();
+    let (store, recovery) = Store::open(&cfg.data_dir)?;
+    tracing::info!(
+        data_dir = %cfg.data_dir.display(),
+        robots = recovery.robots,
+        samples = recovery.samples,
+        cut_bytes = recovery.cut_bytes,
+        dead_nodes_cleaned = cleaned.cleanups,
+        "store recovered"
+    );
+
+    let control_name = service_name(wire::CONTROL_SERVICE)?;
+    let control = open_control(&node, &control_name)?;
+    let control_sub = control
+        .subscriber_builder()
+        .buffer_size(wire::CONTROL_BUFFER)
+        .create()
+        .map_err(ipc("control subscriber"))?;
+    let wake = open_wake(&node, &control_name)?;
+    let listener = wake
+        .listener_builder()
+        .create()
+        .map_err(ipc("wake listener"))?;
+
+    // Solver threads: each owns its own node and notifier (iceoryx2 ports are not Send).
+    let (job_tx, job_rx) = mpsc::channel::<Job>();
+    let job_rx = Arc::new(Mutex::new(job_rx));
+    let (msg_tx, msg_rx) = mpsc::channel::<WorkerMsg>();
+    let mut workers = Vec::new();
+    for k in 0..cfg.solver_threads.max(1) {
+        let (job_rx, msg_tx, icfg, name) =
+            (job_rx.clone(), msg_tx.clone(), icfg.clone(), control_name.clone());
+        workers.push(
+            std::thread::Builder::new()
+                .name(format!("solver-{k}"))
+                .spawn(move || worker(job_rx, msg_tx, icfg, name))
+                .map_err(|e| DaemonError::Ipc(format!("solver thread: {e}")))?,
+        );
+    }
+    drop(msg_tx);
+
+    let mut d = Daemon {
+        cfg,
+        node,
+        store,
+        clients: HashMap::new(),
+        order: VecDeque::new(),
+        solving: HashMap::new(),
+        rejected: HashMap::new(),
+        jobs: Some(job_tx),
+        shutting_down: false,
+    };
+    tracing::info!(namespace = d.cfg.namespace.name(), "serving");
+    let mut last_sweep = Instant::now();
+    loop {
+        if shutdown.load(Ordering::Relaxed) || d.node.wait(Duration::ZERO).is_err() {
+            break;
+        }
+        let _ = listener.try_wait(|_| {});
+        let mut busy = d.drain_control(&control_sub);
+        busy |= d.drain_batches();
+        busy |= d.drain_workers(&msg_rx);
+        if last_sweep.elapsed() >= Duration::from_millis(d.cfg.sweep_interval_ms) {
+            d.sweep();
+            last_sweep = Instant::now();
+        }
+        if !busy {
+            let _ = listener.timed_wait(|_| {}, Duration::from_millis(500));
+        }
+    }
+
+    // Shutdown: stop accepting, finish running solves, flush, drop ports.
+    tracing::info!("shutting down");
+    d.shutting_down = true;
+    d.jobs = None;
+    for (_, s) in d.solving.iter_mut() {
+        s.queued = None;
+    }
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while d.solving.values().any(|s| s.running.is_some()) && Instant::now() < deadline {
+        match msg_rx.recv_timeout(Duration::from_millis(100)) {
+            Ok(m) => d.handle_worker(m),
+            Err(mpsc::RecvTimeoutError::Timeout) => {}
+            Err(mpsc::RecvTimeoutError::Disconnected) => break,
+        }
+    }
+    for r in d.store.robots.values_mut() {
+        if let Err(e) = r.sync() {
+            tracing::error!(robot = %r.name, error = %e, "final sync failed");
+        }
+    }
+    drop(d);
+    for w in workers {
+        let _ = w.join();
+    }
+    tracing::info!("stopped");
+    Ok(())
+}
+
+fn service_name(name: &str) -> Result<ServiceName, DaemonError> {
+    ServiceName::new(name).map_err(ipc("service name"))
+}
+
+impl From<String> for DaemonError {
+    fn from(e: String) -> Self {
+        DaemonError::Ipc(e)
+    }
+}
+
+fn worker(
+    jobs: Arc<Mutex<mpsc::Receiver<Job>>>,
+    out: mpsc::Sender<WorkerMsg>,
+    icfg: Config,
+    wake_name: ServiceName,
+) {
+    let notifier = NodeBuilder::new()
+        .config(&icfg)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .ok()
+        .and_then(|n| {
+            let ev = open_wake(&n, &wake_name).ok()?;
+            let nt = ev.notifier_builder().create().ok()?;
+            Some((n, ev, nt))
+        });
+    if notifier.is_none() {
+        tracing::warn!("solver thread has no wake-up notifier; results wait for the next tick");
+    }
+    let wake = || {
+        if let Some((_, _, n)) = &notifier {
+            let _ = n.notify();
+        }
+    };
+    loop {
+        let job = match jobs.lock().map(|rx| rx.recv()) {
+            Ok(Ok(job)) => job,
+            _ => return,
+        };
+        let samples = job.data.samples.len() as u64;
+        let mut last = Instant::now() - Duration::from_secs(1);
+        let result = calibrate_with_progress(&job.nominal, &job.data, &job.options, &mut |it| {
+            let _ = out.send(WorkerMsg::Progress {
+                robot: job.robot.clone(),
+                iteration: it.iteration as u32,
+                cost: it.cost,
+            });
+            // Wake the loop at most every 20 ms for progress: it forwards in batches.
+            if last.elapsed() > Duration::from_millis(20) {
+                wake();
+                last = Instant::now();
+            }
+        })
+        .map_err(|e| e.to_string());
+        let _ = out.send(WorkerMsg::Done {
+            robot: job.robot,
+            samples,
+            result,
+        });
+        wake();
+    }
+}
+
+fn solve_options(o: &CalibrateOptions) -> Result<SolveOptions, String> {
+    let mut s = SolveOptions::default();
+    match o.method.as_deref() {
+        None | Some("lm") => s.method = Method::Lm,
+        Some("gn") => s.method = Method::Gn,
+        Some(m) => return Err(format!("options.method: {m:?} is not \"lm\" or \"gn\"")),
+    }
+    match o.residual.as_deref() {
+        None | Some("tool") => s.residual = ResidualKind::Tool,
+        Some("spatial") => s.residual = ResidualKind::Spatial,
+        Some(r) => return Err(format!("options.residual: {r:?} is not \"tool\" or \"spatial\"")),
+    }
+    if let Some(sg) = o.sigma {
+        sg.check().map_err(|e| format!("options.{e}"))?;
+        s.sigma = Some(sg);
+    }
+    s.estimate_offsets = o.estimate_offsets;
+    if let Some(m) = o.max_iterations {
+        if m == 0 || m > 10_000 {
+            return Err(format!("options.max_iterations: {m} is not in 1..=10000"));
+        }
+        s.max_iterations = m as usize;
+    }
+    Ok(s)
+}
+
+impl Daemon {
+    fn reply(&mut self, client: u64, request: u64, body: Reply) {
+        let Some(c) = self.clients.get(&client) else {
+            return;
+        };
+        let msg = ReplyEnvelope {
+            version: PROTOCOL_VERSION,
+            request,
+            body,
+        };
+        let bytes = match codec::encode(&msg) {
+            Ok(b) => b,
+            Err(e) => {
+                tracing::error!(error = %e, "reply does not encode");
+                return;
+            }
+        };
+        let sent = c
+            .reply
+            .loan_slice_uninit(bytes.len())
+            .map(|s| s.write_from_slice(&bytes))
+            .map_err(|e| format!("{e:?}"))
+            .and_then(|s| s.send().map_err(|e| format!("{e:?}")));
+        match sent {
+            Ok(_) => {
+                let _ = c.reply_notifier.notify();
+            }
+            Err(e) => tracing::warn!(client = format!("{client:016x}"), error = %e, "reply not sent"),
+        }
+    }
+
+    fn error(&mut self, client: u64, request: u64, code: ErrorCode, message: String) {
+        tracing::debug!(?code, %message, "request failed");
+        self.reply(client, request, Reply::Error { code, message });
+    }
+
+    fn drain_control(&mut self, sub: &Subscriber<ipc::Service, [u8], ()>) -> bool {
+        let mut any = false;
+        // Bounded per pass so that a flood of control messages cannot starve batches.
+        for _ in 0..256 {
+            let sample = match sub.receive() {
+                Ok(Some(s)) => s,
+                Ok(None) => break,
+                Err(e) => {
+                    tracing::warn!(error = ?e, "control receive failed");
+                    break;
+                }
+            };
+            any = true;
+            let env: Envelope = match codec::decode(sample.payload()) {
+                Ok(e) => e,
+                Err(e) => {
+                    // No trustworthy sender to answer: log and go on.
+                    tracing::warn!(error = %e, bytes = sample.payload().len(), "undecodable control message dropped");
+                    continue;
+                }
+            };
+            drop(sample);
+            self.handle_request(env);
+        }
+        any
+    }
+
+    fn handle_request(&mut self, env: Envelope) {
+        let (client, request) = (env.client, env.request);
+        if env.version != PROTOCOL_VERSION {
+            self.error(
+                client,
+                request,
+                ErrorCode::UnsupportedVersion,
+                format!(
+                    "protocol version {} is not supported (daemon speaks {PROTOCOL_VERSION})",
+                    env.version
+                ),
+            );
+            return;
+        }
+        if !matches!(env.body, Request::Hello { .. }) && !self.clients.contains_key(&client) {
+            tracing::debug!(client = format!("{client:016x}"), "request from an unknown client dropped");
+            return;
+        }
+        if self.shutting_down {
+            self.error(client, request, ErrorCode::ShuttingDown, "the daemon is shutting down".into());
+            return;
+        }
+        match env.body {
+            Request::Hello { pid } => self.hello(client, request, pid),
+            Request::Goodbye => {
+                self.clients.remove(&client);
+                self.order.retain(|&c| c != client);
+                tracing::info!(client = format!("{client:016x}"), "client left");
+            }
+            Request::Register { robot, model } => self.register(client, request, robot, model),
+            Request::Calibrate { robot, options } => self.calibrate(client, request, robot, options),
+            Request::GetModel { robot, version } => {
+                let Some(r) = self.store.robots.get(&robot) else {
+                    return self.unknown_robot(client, request, &robot);
+                };
+                let v = version.unwrap_or(r.current);
+                match r.version(v) {
+                    Some(sv) => {
+                        let body = Reply::Model {
+                            version: v,
+                            model: sv.model.clone(),
+                        };
+                        self.reply(client, request, body)
+                    }
+                    None => self.error(
+                        client,
+                        request,
+                        ErrorCode::UnknownVersion,
+                        format!("robot {robot:?} has no version {v}"),
+                    ),
+                }
+            }
+            Request::History { robot } => match self.store.robots.get(&robot) {
+                Some(r) => {
+                    let versions = r.history();
+                    self.reply(client, request, Reply::History { versions })
+                }
+                None => self.unknown_robot(client, request, &robot),
+            },
+            Request::Rollback { robot, version } => {
+                let Some(r) = self.store.robots.get_mut(&robot) else {
+                    return self.unknown_robot(client, request, &robot);
+                };
+                let before = r.current;
+                if !r.rollback(version) {
+                    return self.error(
+                        client,
+                        request,
+                        ErrorCode::UnknownVersion,
+                        format!("robot {robot:?} has no version {version}"),
+                    );
+                }
+                match r.persist() {
+                    Ok(()) => self.reply(client, request, Reply::Done),
+                    Err(e) => {
+                        r.current = before;
+                        self.error(client, request, ErrorCode::Storage, e.to_string())
+                    }
+                }
+            }
+            Request::Remove { robot } => {
+                if self.solving.get(&robot).is_some_and(|s| s.running.is_some()) {
+                    return self.error(
+                        client,
+                        request,
+                        ErrorCode::InvalidArgument,
+                        format!("robot {robot:?} is being calibrated; remove it afterwards"),
+                    );
+                }
+                match self.store.remove(&robot) {
+                    Ok(true) => {
+                        self.solving.remove(&robot);
+                        self.reply(client, request, Reply::Done)
+                    }
+                    Ok(false) => self.unknown_robot(client, request, &robot),
+                    Err(e) => self.error(client, request, ErrorCode::Storage, e.to_string()),
+                }
+            }
+            Request::Status => {
+                let status = self.status();
+                self.reply(client, request, Reply::Status(status))
+            }
+        }
+    }
+
+    fn unknown_robot(&mut self, client: u64, request: u64, robot: &str) {
+        self.error(
+            client,
+            request,
+            ErrorCode::UnknownRobot,
+            format!("no robot named {robot:?} is registered"),
+        );
+    }
+
+    fn status(&self) -> Status {
+        let mut robots: Vec<RobotStatus> = self
+            .store
+            .robots
+            .values()
+            .map(|r| RobotStatus {
+                name: r.name.clone(),
+                samples: r.samples.len() as u64,
+                max_samples: self.cfg.max_samples_per_robot as u64,
+                model_version: r.current,
+                solving: self
+                    .solving
+                    .get(&r.name)
+                    .is_some_and(|s| s.running.is_some()),
+                batches: r.batches,
+                rejected: self.rejected.get(&r.name).copied().unwrap_or(0),
+            })
+            .collect();
+        robots.sort_by(|a, b| a.name.cmp(&b.name));
+        Status {
+            protocol: PROTOCOL_VERSION,
+            clients: self.clients.len() as u32,
+            robots,
+        }
+    }
+
+    fn hello(&mut self, client: u64, request: u64, pid: u32) {
+        if let Some(c) = self.clients.get_mut(&client) {
+            c.pid = pid;
+        } else {
+            if self.clients.len() >= wire::MAX_CLIENTS {
+                tracing::warn!(client = format!("{client:016x}"), "client refused: at MAX_CLIENTS");
+                return;
+            }
+            match self.open_client(client, pid) {
+                Ok(ports) => {
+                    self.clients.insert(client, ports);
+                    self.order.push_back(client);
+                    tracing::info!(client = format!("{client:016x}"), pid, "client connected");
+                }
+                Err(e) => {
+                    tracing::warn!(client = format!("{client:016x}"), error = %e, "client's services do not open");
+                    return;
+                }
+            }
+        }
+        self.reply(
+            client,
+            request,
+            Reply::Welcome {
+                pid: std::process::id(),
+            },
+        );
+    }
+
+    fn open_client(&self, client: u64, pid: u32) -> Result<ClientPorts, DaemonError> {
+        let batch_name = service_name(&wire::batch_service(client))?;
+        let reply_name = service_name(&wire::reply_service(client))?;
+        let batch_svc = open_batch_service(&self.node, &batch_name, false)?;
+        let batch = batch_svc
+            .subscriber_builder()
+            .buffer_size(wire::BATCH_BUFFER)
+            .create()
+            .map_err(ipc("batch subscriber"))?;
+        let reply_svc = open_reply_service(&self.node, &reply_name, false)?;
+        let reply = reply_svc
+            .publisher_builder()
+            .initial_max_slice_len(4096)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .create()
+            .map_err(ipc("reply publisher"))?;
+        let reply_ev = open_reply_event(&self.node, &reply_name, false)?;
+        let reply_notifier = reply_ev
+            .notifier_builder()
+            .create()
+            .map_err(ipc("reply notifier"))?;
+        Ok(ClientPorts {
+            pid,
+            batch,
+            reply,
+            reply_notifier,
+        })
+    }
+
+    fn register(&mut self, client: u64, request: u64, robot: String, model: String) {
+        if let Err(e) = wire::check_robot_name(&robot) {
+            return self.error(client, request, ErrorCode::InvalidArgument, e);
+        }
+        let nominal = match parse_model(&model, &format!("register {robot}: model")) {
+            Ok(m) => m,
+            Err(e) => return self.error(client, request, ErrorCode::InvalidModel, e.to_string()),
+        };
+        if let Some(r) = self.store.robots.get(&robot) {
+            if model_to_json(&r.nominal) == model_to_json(&nominal) {
+                return self.reply(client, request, Reply::Done);
+            }
+            return self.error(
+                client,
+                request,
+                ErrorCode::InvalidModel,
+                format!("robot {robot:?} is registered with another nominal model; remove it first"),
+            );
+        }
+        if self.store.robots.len() >= self.cfg.max_robots {
+            return self.error(
+                client,
+                request,
+                ErrorCode::Limit,
+                format!("the daemon holds its limit of {} robots", self.cfg.max_robots),
+            );
+        }
+        match self.store.register(&robot, &nominal) {
+            Ok(()) => {
+                tracing::info!(robot = %robot, joints = nominal.dof(), "robot registered");
+                self.reply(client, request, Reply::Done)
+            }
+            Err(e) => self.error(client, request, ErrorCode::Storage, e.to_string()),
+        }
+    }
+
+    fn calibrate(&mut self, client: u64, request: u64, robot: String, options: CalibrateOptions) {
+        if !self.store.robots.contains_key(&robot) {
+            return self.unknown_robot(client, request, &robot);
+        }
+        if let Err(e) = solve_options(&options) {
+            return self.error(client, request, ErrorCode::InvalidArgument, e);
+        }
+        let s = self.solving.entry(robot.clone()).or_default();
+        if s.running.is_some() {
+            // Coalesce: one queued slot per robot; later requests join it (and its options win).
+            match &mut s.queued {
+                Some((opts, waiters)) => {
+                    *opts = options;
+                    waiters.push((client, request));
+                }
+                None => s.queued = Some((options, vec![(client, request)])),
+            }
+            return;
+        }
+        self.start_solve(&robot, options, vec![(client, request)]);
+    }
+
+    fn start_solve(&mut self, robot: &str, options: CalibrateOptions, waiters: Waiters) {
+        let r = &self.store.robots[robot];
+        let job = Job {
+            robot: robot.to_string(),
+            nominal: r.nominal.clone(),
+            data: MeasurementSet {
+                robot: robot.to_string(),
+                n_joints: r.nominal.dof(),
+                sigma: None,
+                samples: r.samples.clone(),
+            },
+            options: solve_options(&options).expect("checked on arrival"),
+        };
+        let sent = self.jobs.as_ref().is_some_and(|tx| tx.send(job).is_ok());
+        if !sent {
+            for (c, q) in waiters {
+                self.error(c, q, ErrorCode::ShuttingDown, "the daemon is shutting down".into());
+            }
+            return;
+        }
+        tracing::info!(robot, samples = r.samples.len(), "calibration started");
+        self.solving.entry(robot.to_string()).or_default().running = Some(waiters);
+    }
+
+    fn drain_workers(&mut self, rx: &mpsc::Receiver<WorkerMsg>) -> bool {
+        let mut any = false;
+        while let Ok(m) = rx.try_recv() {
+            any = true;
+            self.handle_worker(m);
+        }
+        any
+    }
+
+    fn handle_worker(&mut self, m: WorkerMsg) {
+        match m {
+            WorkerMsg::Progress {
+                robot,
+                iteration,
+                cost,
+            } => {
+                let waiters = self
+                    .solving
+                    .get(&robot)
+                    .and_then(|s| s.running.clone())
+                    .unwrap_or_default();
+                for (c, q) in waiters {
+                    self.reply(c, q, Reply::Progress { iteration, cost });
+                }
+            }
+            WorkerMsg::Done {
+                robot,
+                samples,
+                result,
+            } => {
+                let (waiters, queued) = match self.solving.get_mut(&robot) {
+                    Some(s) => (s.running.take().unwrap_or_default(), s.queued.take()),
+                    None => (Vec::new(), None),
+                };
+                let outcome = match (result, self.store.robots.get_mut(&robot)) {
+                    (Ok(cal), Some(r)) => {
+                        let report = serde_json::to_string(&cal.report).expect("report serialises");
+                        let rms = Some(cal.report.after.position_rms);
+                        match r.add_version(&cal.model, report.clone(), samples, rms, self.cfg.max_versions) {
+                            Ok(version) => {
+                                tracing::info!(robot = %robot, version, samples, "calibration stored");
+                                Ok(Reply::Calibrated {
+                                    version,
+                                    model: model_to_json(&cal.model),
+                                    report,
+                                })
+                            }
+                            Err(e) => Err((ErrorCode::Storage, e.to_string())),
+                        }
+                    }
+                    (Err(e), _) => Err((ErrorCode::CalibrationFailed, e)),
+                    (Ok(_), None) => Err((ErrorCode::UnknownRobot, format!("robot {robot:?} was removed"))),
+                };
+                for (c, q) in waiters {
+                    match &outcome {
+                        Ok(body) => self.reply(c, q, body.clone()),
+                        Err((code, msg)) => self.error(c, q, *code, msg.clone()),
+                    }
+                }
+                if let Some((opts, w)) = queued {
+                    if self.store.robots.contains_key(&robot) && !self.shutting_down {
+                        self.start_solve(&robot, opts, w);
+                    }
+                }
+            }
+        }
+    }
+
+    /// One round-robin pass over the clients' batch services with a per-client budget; the
+    /// batches taken are appended, each touched robot is synced once, then all are answered.
+    fn drain_batches(&mut self) -> bool {
+        let mut answers: Vec<(u64, Reply)> = Vec::new();
+        let mut touched: Vec<String> = Vec::new();
+        let mut any = false;
+        let ids: Vec<u64> = self.order.iter().copied().collect();
+        for id in ids {
+            for _ in 0..self.cfg.batch_budget {
+                let Some(c) = self.clients.get(&id) else { break };
+                let sample = match c.batch.receive() {
+                    Ok(Some(s)) => s,
+                    Ok(None) => break,
+                    Err(e) => {
+                        tracing::warn!(client = format!("{id:016x}"), error = ?e, "batch receive failed");
+                        break;
+                    }
+                };
+                any = true;
+                let header = *sample.user_header();
+                let reply = self.ingest(id, &header, sample.payload(), &mut touched);
+                drop(sample);
+                answers.push((id, reply));
+            }
+        }
+        // Durable before acknowledged: sync every robot written in this pass.
+        let mut failed: Vec<String> = Vec::new();
+        for name in &touched {
+            if let Some(r) = self.store.robots.get_mut(name) {
+                if let Err(e) = r.sync() {
+                    tracing::error!(robot = %name, error = %e, "log sync failed");
+                    failed.push(e.to_string());
+                }
+            }
+        }
+        for (id, reply) in answers {
+            let reply = match (reply, failed.first()) {
+                (Reply::BatchAck { sequence, .. }, Some(e)) => Reply::BatchRejected {
+                    sequence,
+                    code: ErrorCode::Storage,
+                    message: format!("not durable: {e}"),
+                },
+                (r, _) => r,
+            };
+            self.reply(id, 0, reply);
+        }
+        // Rotate so that the next pass starts with another client.
+        if let Some(first) = self.order.pop_front() {
+            self.order.push_back(first);
+        }
+        any
+    }
+
+    fn ingest(
+        &mut self,
+        client: u64,
+        h: &BatchHeader,
+        records: &[SampleRecord],
+        touched: &mut Vec<String>,
+    ) -> Reply {
+        let sequence = h.sequence;
+        let reject = |code, message: String| Reply::BatchRejected {
+            sequence,
+            code,
+            message,
+        };
+        if h.version != PROTOCOL_VERSION {
+            return reject(
+                ErrorCode::UnsupportedVersion,
+                format!("batch {sequence}: protocol version {} (daemon speaks {PROTOCOL_VERSION})", h.version),
+            );
+        }
+        let robot = match h.robot() {
+            Ok(r) => r.to_string(),
+            Err(e) => return reject(ErrorCode::Malformed, format!("batch {sequence}: {e}")),
+        };
+        if h.count as usize != records.len() || records.len() > wire::MAX_BATCH_SAMPLES {
+            return reject(
+                ErrorCode::Malformed,
+                format!(
+                    "batch {sequence}: header count {} but {} records (at most {})",
+                    h.count,
+                    records.len(),
+                    wire::MAX_BATCH_SAMPLES
+                ),
+            );
+        }
+        let max = self.cfg.max_samples_per_robot;
+        let Some(r) = self.store.robots.get_mut(&robot) else {
+                return reject(
+                ErrorCode::UnknownRobot,
+                format!("batch {sequence}: no robot named {robot:?} is registered"),
+            );
+        };
+        let mut count_reject = |code, message| {
+            *self.rejected.entry(robot.clone()).or_default() += 1;
+            reject(code, message)
+        };
+        if h.n_joints as usize != r.nominal.dof() {
+            return count_reject(
+                ErrorCode::JointCount,
+                format!(
+                    "batch {sequence}: samples have {} joints but robot {robot:?} has {}",
+                    h.n_joints,
+                    r.nominal.dof()
+                ),
+            );
+        }
+        if r.is_duplicate(client, sequence) {
+            return Reply::BatchAck {
+                sequence,
+                stored: h.count,
+                total: r.samples.len() as u64,
+                duplicate: true,
+            };
+        }
+        let mut samples: Vec<Sample> = Vec::with_capacity(records.len());
+        for (i, rec) in records.iter().enumerate() {
+            match rec.to_sample(i, r.nominal.dof()) {
+                Ok(s) => samples.push(s),
+                Err(e) => {
+                    return count_reject(
+                        ErrorCode::InvalidSample,
+                        format!("batch {sequence}: {e}; nothing of the batch was stored"),
+                    )
+                }
+            }
+        }
+        if r.samples.len() + samples.len() > max {
+            return count_reject(
+                ErrorCode::StoreFull,
+                format!(
+                    "batch {sequence}: robot {robot:?} holds {} samples and its bound is {max}; nothing of the batch was stored",
+                    r.samples.len()
+                ),
+            );
+        }
+        match r.append(client, sequence, h.n_joints as usize, records, &samples) {
+            Ok(Appended::New) | Ok(Appended::Duplicate) => {
+                if !touched.contains(&robot) {
+                    touched.push(robot.clone());
+                }
+                Reply::BatchAck {
+                    sequence,
+                    stored: h.count,
+                    total: r.samples.len() as u64,
+                    duplicate: false,
+                }
+            }
+            Err(e) => reject(ErrorCode::Storage, format!("batch {sequence}: {e}")),
+        }
+    }
+
+    /// Housekeeping: forget clients whose process is gone, and clean dead iceoryx2 nodes.
+    fn sweep(&mut self) {
+        let dead: Vec<u64> = self
+            .clients
+            .iter()
+            .filter(|(_, c)| !std::path::Path::new(&format!("/proc/{}", c.pid)).exists())
+            .map(|(&id, _)| id)
+            .collect();
+        for id in dead {
+            tracing::info!(client = format!("{id:016x}"), "client process is gone; dropping its ports");
+            self.clients.remove(&id);
+            self.order.retain(|&c| c != id);
+        }
+        let c = self.node.try_cleanup_dead_nodes();
+        if c.cleanups > 0 || c.failed_cleanups > 0 {
+            tracing::info!(cleaned = c.cleanups, failed = c.failed_cleanups, "dead iceoryx2 nodes");
+        }
+    }
+}
+

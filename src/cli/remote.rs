@@ -1,0 +1,318 @@
+//! The client verbs (`register`, `push`, `calibrate`, `model`, `history`, `rollback`, `remove`,
+//! `status`): each is one client-library call against a running daemon.
+
+use super::serve::namespace;
+use anyhow::{Context, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+use poe_calib_client::Client;
+use poe_calib_proto::formats::{self, model_to_json};
+use poe_calib_proto::wire::CalibrateOptions;
+use poe_calib_proto::Sigma;
+use std::io::IsTerminal;
+use std::path::PathBuf;
+
+/// The namespace argument every client verb takes.
+#[derive(clap::Args, Debug)]
+pub struct Ns {
+    /// Namespace of the daemon; default $POE_CALIB_NAMESPACE, else "default".
+    #[arg(long)]
+    namespace: Option<String>,
+}
+
+fn connect(ns: &Ns) -> Result<Client> {
+    let ns = namespace(&ns.namespace)?;
+    Client::connect(&ns).with_context(|| format!("connecting to the daemon in namespace {:?}", ns.name()))
+}
+
+/// Arguments of `register`.
+#[derive(clap::Args, Debug)]
+pub struct RegisterArgs {
+    #[command(flatten)]
+    ns: Ns,
+    /// Robot name (letters, digits, '-', '_').
+    #[arg(long)]
+    robot: String,
+    /// Nominal model: poe-model/1 file or built-in name.
+    #[arg(long)]
+    model: String,
+}
+
+/// Runs `register`.
+pub fn register(a: RegisterArgs) -> Result<()> {
+    let model = super::load_model(&a.model)?;
+    let c = connect(&a.ns)?;
+    c.register_robot(&a.robot, &model)?;
+    println!("registered {} ({} joints)", a.robot, model.dof());
+    Ok(())
+}
+
+/// Arguments of `push`.
+#[derive(clap::Args, Debug)]
+pub struct PushArgs {
+    #[command(flatten)]
+    ns: Ns,
+    /// Robot name.
+    #[arg(long)]
+    robot: String,
+    /// poe-measurements/1 file.
+    #[arg(long)]
+    data: PathBuf,
+    /// Print the acknowledgement as JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Runs `push`: exits 0 only when every sample is acknowledged durable.
+pub fn push(a: PushArgs) -> Result<()> {
+    let c = connect(&a.ns)?;
+    let robot = c.robot(&a.robot)?;
+    // Checked here against the robot's joint count, so errors name the file, sample and field.
+    let set = formats::load_measurements(&a.data, Some(robot.n_joints()))?;
+    let mut samples = set.samples.clone();
+    if let Some(sg) = set.sigma {
+        // The file's set-wide sigma travels with each sample that has none of its own.
+        for s in samples.iter_mut().filter(|s| s.sigma.is_none()) {
+            s.sigma = Some(sg);
+        }
+    }
+    let acks = robot.push(&samples)?;
+    let total = acks.last().map_or(0, |a| a.total);
+    if a.json {
+        println!(
+            "{}",
+            serde_json::json!({"robot": a.robot, "pushed": samples.len(), "batches": acks.len(), "total": total})
+        );
+    } else {
+        println!(
+            "{}: {} samples acknowledged in {} batch(es); {} stored",
+            a.robot,
+            samples.len(),
+            acks.len(),
+            total
+        );
+    }
+    Ok(())
+}
+
+/// Arguments of `calibrate`.
+#[derive(clap::Args, Debug)]
+pub struct CalibrateArgs {
+    #[command(flatten)]
+    ns: Ns,
+    /// Robot name.
+    #[arg(long)]
+    robot: String,
+    /// Write the calibrated poe-model/1 here.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Print the full report as JSON (with the new version).
+    #[arg(long)]
+    json: bool,
+    /// Solver: lm or gn.
+    #[arg(long)]
+    method: Option<String>,
+    /// Residual: tool or spatial.
+    #[arg(long)]
+    residual: Option<String>,
+    /// Position sigma for samples without one.
+    #[arg(long, requires = "sigma_rot")]
+    sigma_pos: Option<f64>,
+    /// Rotation sigma for samples without one.
+    #[arg(long, requires = "sigma_pos")]
+    sigma_rot: Option<f64>,
+    /// Iteration limit.
+    #[arg(long)]
+    max_iterations: Option<u32>,
+}
+
+/// Runs `calibrate`, with a progress line on a terminal.
+pub fn calibrate(a: CalibrateArgs) -> Result<()> {
+    let c = connect(&a.ns)?;
+    let robot = c.robot(&a.robot)?;
+    let options = CalibrateOptions {
+        method: a.method,
+        residual: a.residual,
+        sigma: a.sigma_pos.zip(a.sigma_rot).map(|(position, rotation)| Sigma { position, rotation }),
+        estimate_offsets: false,
+        max_iterations: a.max_iterations,
+    };
+    let bar = if std::io::stderr().is_terminal() {
+        let b = ProgressBar::new_spinner();
+        b.set_style(ProgressStyle::with_template("{spinner} {msg}").expect("template"));
+        b.set_message(format!("calibrating {}", a.robot));
+        b.enable_steady_tick(std::time::Duration::from_millis(100));
+        b
+    } else {
+        ProgressBar::hidden()
+    };
+    let result = robot.calibrate(&options, |it, cost| {
+        bar.set_message(format!("calibrating {}: iteration {it}, cost {cost:.4e}", a.robot));
+    });
+    bar.finish_and_clear();
+    let result = result?;
+    if let Some(out) = &a.out {
+        super::write_file(out, &model_to_json(&result.model))?;
+    }
+    if a.json {
+        let mut v = result.report.clone();
+        v["version"] = serde_json::json!(result.version);
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    } else {
+        let r = &result.report;
+        println!(
+            "{}: version {} — {}\n  position RMS {:.4} -> {:.4} {}, rank {} of {}",
+            a.robot,
+            result.version,
+            r["message"].as_str().unwrap_or(""),
+            r["before"]["position_rms"].as_f64().unwrap_or(f64::NAN),
+            r["after"]["position_rms"].as_f64().unwrap_or(f64::NAN),
+            result.model.length_unit,
+            r["problem"]["rank"],
+            r["problem"]["parameters"],
+        );
+        if let Some(out) = &a.out {
+            println!("  wrote {}", out.display());
+        }
+    }
+    Ok(())
+}
+
+/// Arguments of `model`.
+#[derive(clap::Args, Debug)]
+pub struct ModelArgs {
+    #[command(flatten)]
+    ns: Ns,
+    /// Robot name.
+    #[arg(long)]
+    robot: String,
+    /// Version (0 is the nominal); default the current one.
+    #[arg(long)]
+    version: Option<u32>,
+    /// Write the poe-model/1 here instead of standard output.
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+/// Runs `model`.
+pub fn model(a: ModelArgs) -> Result<()> {
+    let c = connect(&a.ns)?;
+    let (version, m) = c.robot(&a.robot)?.model(a.version)?;
+    let text = model_to_json(&m);
+    match &a.out {
+        Some(out) => {
+            super::write_file(out, &text)?;
+            eprintln!("{}: version {version} written to {}", a.robot, out.display());
+        }
+        None => print!("{text}"),
+    }
+    Ok(())
+}
+
+/// Arguments of `history`.
+#[derive(clap::Args, Debug)]
+pub struct HistoryArgs {
+    #[command(flatten)]
+    ns: Ns,
+    /// Robot name.
+    #[arg(long)]
+    robot: String,
+    /// Print JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Runs `history`.
+pub fn history(a: HistoryArgs) -> Result<()> {
+    let c = connect(&a.ns)?;
+    let h = c.robot(&a.robot)?.history()?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&h)?);
+        return Ok(());
+    }
+    println!("{:>7}  {:>8}  {:>12}  {:>10}  created (unix)", "version", "current", "samples", "rms_pos");
+    for v in h {
+        println!(
+            "{:>7}  {:>8}  {:>12}  {:>10}  {}",
+            v.version,
+            if v.current { "*" } else { "" },
+            v.samples,
+            v.rms_position.map_or("-".into(), |x| format!("{x:.4}")),
+            v.created_unix
+        );
+    }
+    Ok(())
+}
+
+/// Arguments of `rollback`.
+#[derive(clap::Args, Debug)]
+pub struct RollbackArgs {
+    #[command(flatten)]
+    ns: Ns,
+    /// Robot name.
+    #[arg(long)]
+    robot: String,
+    /// Version to make current (0 is the nominal).
+    #[arg(long)]
+    version: u32,
+}
+
+/// Runs `rollback`.
+pub fn rollback(a: RollbackArgs) -> Result<()> {
+    let c = connect(&a.ns)?;
+    c.robot(&a.robot)?.rollback(a.version)?;
+    println!("{}: version {} is current", a.robot, a.version);
+    Ok(())
+}
+
+/// Arguments of `remove`.
+#[derive(clap::Args, Debug)]
+pub struct RemoveArgs {
+    #[command(flatten)]
+    ns: Ns,
+    /// Robot name.
+    #[arg(long)]
+    robot: String,
+}
+
+/// Runs `remove`.
+pub fn remove(a: RemoveArgs) -> Result<()> {
+    let c = connect(&a.ns)?;
+    c.robot(&a.robot)?.remove()?;
+    println!("{}: removed", a.robot);
+    Ok(())
+}
+
+/// Arguments of `status`.
+#[derive(clap::Args, Debug)]
+pub struct StatusArgs {
+    #[command(flatten)]
+    ns: Ns,
+    /// Print JSON: {"protocol", "clients", "robots": [{"name", "samples", "model_version", ...}]}.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Runs `status`.
+pub fn status(a: StatusArgs) -> Result<()> {
+    let c = connect(&a.ns)?;
+    let s = c.status()?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&s)?);
+        return Ok(());
+    }
+    println!("protocol {}, {} client(s) connected", s.protocol, s.clients);
+    if s.robots.is_empty() {
+        println!("no robots registered");
+    }
+    for r in &s.robots {
+        println!(
+            "  {:<24} {:>9} samples (bound {}), model version {}{}",
+            r.name,
+            r.samples,
+            r.max_samples,
+            r.model_version,
+            if r.solving { ", calibrating" } else { "" }
+        );
+    }
+    Ok(())
+}

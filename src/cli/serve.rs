@@ -1,0 +1,61 @@
+//! `poe-calib serve`: run the calibration daemon in a namespace until SIGINT/SIGTERM.
+
+use anyhow::{Context, Result};
+use poe_calib_proto::wire::Namespace;
+use poe_calib_server::{run as run_daemon, DaemonConfig};
+use std::path::PathBuf;
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+
+/// Arguments of `serve`.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Namespace (iceoryx2 prefix and root path); default $POE_CALIB_NAMESPACE, else "default".
+    #[arg(long)]
+    namespace: Option<String>,
+    /// Data directory; default $XDG_DATA_HOME/poe-calib/NS, else ~/.local/share/poe-calib/NS.
+    #[arg(long)]
+    data_dir: Option<PathBuf>,
+    /// Most stored samples per robot (a batch that would pass it is rejected whole).
+    #[arg(long, default_value_t = 1_000_000)]
+    max_samples: usize,
+    /// Most model versions kept per robot.
+    #[arg(long, default_value_t = 100)]
+    max_versions: usize,
+    /// Solver threads (default: one per core).
+    #[arg(long)]
+    solver_threads: Option<usize>,
+}
+
+/// The namespace of a verb's `--namespace`.
+pub fn namespace(arg: &Option<String>) -> Result<Namespace> {
+    Namespace::resolve(arg.as_deref()).map_err(anyhow::Error::msg)
+}
+
+fn default_data_dir(ns: &Namespace) -> PathBuf {
+    let base = std::env::var_os("XDG_DATA_HOME")
+        .map(PathBuf::from)
+        .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".local/share")))
+        .unwrap_or_else(|| PathBuf::from("."));
+    base.join("poe-calib").join(ns.name())
+}
+
+/// Runs `serve`.
+pub fn run(a: Args) -> Result<()> {
+    let ns = namespace(&a.namespace)?;
+    let data_dir = a.data_dir.unwrap_or_else(|| default_data_dir(&ns));
+    let mut cfg = DaemonConfig::new(ns.clone(), data_dir.clone());
+    cfg.max_samples_per_robot = a.max_samples;
+    cfg.max_versions = a.max_versions;
+    if let Some(t) = a.solver_threads {
+        cfg.solver_threads = t.max(1);
+    }
+    eprintln!(
+        "poe-calib: serving namespace {:?}, data in {} (Ctrl-C to stop)",
+        ns.name(),
+        data_dir.display()
+    );
+    // SIGINT/SIGTERM reach the daemon through its iceoryx2 node; the flag is for embedders.
+    run_daemon(cfg, Arc::new(AtomicBool::new(false)))
+        .with_context(|| format!("daemon in namespace {:?}", ns.name()))
+}
