@@ -91,3 +91,130 @@ impl TestEnv {
 pub fn read_json(p: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(p).expect("read")).expect("json")
 }
+
+use poe_calib_proto::wire::Namespace;
+use std::process::{Child, Stdio};
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+static NAMESPACES: AtomicUsize = AtomicUsize::new(0);
+
+/// A unique iceoryx2 namespace for one test; its shm files and root directory are removed when
+/// it drops (after every process using it is gone).
+pub struct TestNs {
+    /// The namespace.
+    pub ns: Namespace,
+}
+
+impl TestNs {
+    /// A fresh namespace `t<pid>x<n>`.
+    pub fn new() -> Self {
+        let n = NAMESPACES.fetch_add(1, Ordering::Relaxed);
+        let ns = Namespace::new(&format!("t{}x{n}", std::process::id())).expect("namespace");
+        ns.remove_leftovers();
+        TestNs { ns }
+    }
+
+    /// The namespace's name, for `--namespace`.
+    pub fn name(&self) -> &str {
+        self.ns.name()
+    }
+}
+
+impl Drop for TestNs {
+    fn drop(&mut self) {
+        self.ns.remove_leftovers();
+    }
+}
+
+/// A `poe-calib serve` child process; killed (and reaped) when it drops.
+pub struct Daemon {
+    child: Option<Child>,
+    ns: String,
+    data_dir: PathBuf,
+    log: PathBuf,
+}
+
+impl Daemon {
+    /// Starts a daemon on `ns` with its data in `data_dir`; `extra` are more `serve` flags.
+    pub fn start(ns: &TestNs, data_dir: &Path, extra: &[&str]) -> Daemon {
+        let mut d = Daemon {
+            child: None,
+            ns: ns.name().to_string(),
+            data_dir: data_dir.to_path_buf(),
+            log: data_dir.with_extension("log"),
+        };
+        d.spawn(extra);
+        d
+    }
+
+    fn spawn(&mut self, extra: &[&str]) {
+        let log = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&self.log)
+            .expect("daemon log");
+        let child = Command::new(env!("CARGO_BIN_EXE_poe-calib"))
+            .args(["serve", "--namespace", &self.ns, "--data-dir"])
+            .arg(&self.data_dir)
+            .args(extra)
+            .env("POE_CALIB_LOG", "info")
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(log)
+            .spawn()
+            .expect("spawn poe-calib serve");
+        self.child = Some(child);
+    }
+
+    /// The daemon's process id.
+    pub fn pid(&self) -> u32 {
+        self.child.as_ref().expect("running").id()
+    }
+
+    /// `kill -9`, reaped.
+    pub fn kill9(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+
+    /// SIGTERM, then waits for the exit; returns whether it exited with status 0.
+    pub fn terminate(&mut self) -> bool {
+        let Some(mut c) = self.child.take() else {
+            return false;
+        };
+        let _ = Command::new("kill")
+            .args(["-TERM", &c.id().to_string()])
+            .status();
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(20);
+        loop {
+            if let Ok(Some(st)) = c.try_wait() {
+                return st.success();
+            }
+            if std::time::Instant::now() > deadline {
+                let _ = c.kill();
+                let _ = c.wait();
+                return false;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(20));
+        }
+    }
+
+    /// Starts the daemon again on the same namespace and data directory.
+    pub fn restart(&mut self) {
+        self.kill9();
+        self.spawn(&[]);
+    }
+
+    /// The daemon's log so far.
+    pub fn log(&self) -> String {
+        std::fs::read_to_string(&self.log).unwrap_or_default()
+    }
+}
+
+impl Drop for Daemon {
+    fn drop(&mut self) {
+        self.kill9();
+    }
+}

@@ -31,7 +31,9 @@ pub enum ClientError {
     #[error("iceoryx2: {0}")]
     Ipc(String),
     /// No answer in time (is the daemon running in this namespace?).
-    #[error("timed out after {0:?} waiting for {1} (is `poe-calib serve` running in this namespace?)")]
+    #[error(
+        "timed out after {0:?} waiting for {1} (is `poe-calib serve` running in this namespace?)"
+    )]
     Timeout(Duration, &'static str),
     /// The daemon refused a request.
     #[error("daemon: {message} ({code:?})")]
@@ -115,7 +117,13 @@ struct Inner {
     batch: Publisher<ipc::Service, [SampleRecord], BatchHeader>,
     replies: Subscriber<ipc::Service, [u8], ()>,
     listener: Listener<ipc::Service>,
-    _services: (BytesService, EventService, BatchService, BytesService, EventService),
+    _services: (
+        BytesService,
+        EventService,
+        BatchService,
+        BytesService,
+        EventService,
+    ),
     next_request: u64,
     next_sequence: u64,
     unacked: BTreeMap<u64, PendingBatch>,
@@ -229,9 +237,17 @@ impl Client {
                 answers: HashMap::new(),
             }),
         };
-        match client.call(Request::Hello { pid: std::process::id() }, "the daemon's welcome", |_, _| {})? {
+        match client.call(
+            Request::Hello {
+                pid: std::process::id(),
+            },
+            "the daemon's welcome",
+            |_, _| {},
+        )? {
             Reply::Welcome { .. } => Ok(client),
-            other => Err(ClientError::Protocol(format!("expected Welcome, got {other:?}"))),
+            other => Err(ClientError::Protocol(format!(
+                "expected Welcome, got {other:?}"
+            ))),
         }
     }
 
@@ -270,11 +286,23 @@ impl Client {
         Ok(r)
     }
 
+    /// A handle on a robot without asking the daemon for its model: for relays that know the
+    /// joint count. The daemon still checks every batch's joint count against the robot's.
+    pub fn robot_with_joints(&self, name: &str, n_joints: usize) -> Robot<'_> {
+        Robot {
+            client: self,
+            name: name.to_string(),
+            n_joints,
+        }
+    }
+
     /// The daemon's status.
     pub fn status(&self) -> Result<Status, ClientError> {
         match self.call(Request::Status, "status", |_, _| {})? {
             Reply::Status(s) => Ok(s),
-            other => Err(ClientError::Protocol(format!("expected Status, got {other:?}"))),
+            other => Err(ClientError::Protocol(format!(
+                "expected Status, got {other:?}"
+            ))),
         }
     }
 
@@ -309,7 +337,9 @@ impl Client {
     fn expect_done(&self, req: Request) -> Result<(), ClientError> {
         match self.call(req, "the daemon's answer", |_, _| {})? {
             Reply::Done => Ok(()),
-            other => Err(ClientError::Protocol(format!("expected Done, got {other:?}"))),
+            other => Err(ClientError::Protocol(format!(
+                "expected Done, got {other:?}"
+            ))),
         }
     }
 
@@ -334,7 +364,10 @@ impl Client {
         };
         let (timeout, retry) = {
             let inner = self.inner.borrow();
-            (inner.opts.timeout, inner.opts.retransmit_after.max(Duration::from_millis(100)) * 5)
+            (
+                inner.opts.timeout,
+                inner.opts.retransmit_after.max(Duration::from_millis(100)) * 5,
+            )
         };
         let deadline = Instant::now() + timeout;
         let mut delivered = {
@@ -441,14 +474,21 @@ impl Client {
                         );
                     }
                 }
-                body => inner.answers.entry(env.request).or_default().push_back(body),
+                body => inner
+                    .answers
+                    .entry(env.request)
+                    .or_default()
+                    .push_back(body),
             }
         }
         // Retransmit what waited too long, after a Hello (the daemon may be new).
         let due: Vec<u64> = inner
             .unacked
             .iter()
-            .filter(|(_, p)| p.sent_at.is_none_or(|t| t.elapsed() >= inner.opts.retransmit_after))
+            .filter(|(_, p)| {
+                p.sent_at
+                    .is_none_or(|t| t.elapsed() >= inner.opts.retransmit_after)
+            })
             .map(|(&s, _)| s)
             .collect();
         if !due.is_empty() {
@@ -621,7 +661,9 @@ impl Robot<'_> {
                 report: serde_json::from_str(&report)
                     .map_err(|e| ClientError::Protocol(format!("report: {e}")))?,
             }),
-            other => Err(ClientError::Protocol(format!("expected Calibrated, got {other:?}"))),
+            other => Err(ClientError::Protocol(format!(
+                "expected Calibrated, got {other:?}"
+            ))),
         }
     }
 
@@ -634,9 +676,12 @@ impl Robot<'_> {
         match self.client.call(req, "the model", |_, _| {})? {
             Reply::Model { version, model } => Ok((
                 version,
-                parse_model(&model, "daemon reply").map_err(|e| ClientError::Protocol(e.to_string()))?,
+                parse_model(&model, "daemon reply")
+                    .map_err(|e| ClientError::Protocol(e.to_string()))?,
             )),
-            other => Err(ClientError::Protocol(format!("expected Model, got {other:?}"))),
+            other => Err(ClientError::Protocol(format!(
+                "expected Model, got {other:?}"
+            ))),
         }
     }
 
@@ -647,7 +692,9 @@ impl Robot<'_> {
         };
         match self.client.call(req, "the history", |_, _| {})? {
             Reply::History { versions } => Ok(versions),
-            other => Err(ClientError::Protocol(format!("expected History, got {other:?}"))),
+            other => Err(ClientError::Protocol(format!(
+                "expected History, got {other:?}"
+            ))),
         }
     }
 

@@ -246,6 +246,39 @@ pub fn paper_dataset(poses: usize, seed: u64) -> MeasurementSet {
     simulate(&poe_calib_proto::builtin::puma560_actual(), &cfg)
 }
 
+/// A copy of `model` with every screw and the home pose moved at random, for hidden truths:
+/// axis directions by `N(0, rot_sigma)` rad per component, axis points and the home position
+/// by `N(0, pos_sigma)` per component (length unit); a prismatic direction like an axis.
+/// Constraints are restored (`w . v = 0` for revolute joints). Deterministic in `seed`.
+pub fn perturb(model: &PoeModel, rot_sigma: f64, pos_sigma: f64, seed: u64) -> PoeModel {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let rot = rand_distr::Normal::new(0.0, rot_sigma.max(0.0)).expect("finite sigma");
+    let pos = rand_distr::Normal::new(0.0, pos_sigma.max(0.0)).expect("finite sigma");
+    let mut m = model.clone();
+    for j in &mut m.joints {
+        let prismatic = j.kind == poe_calib_proto::JointKind::Prismatic;
+        for k in 0..3 {
+            if prismatic {
+                // A direction (and gain): perturbed like an axis, not like a point.
+                j.screw[3 + k] += rng.sample(rot);
+            } else {
+                j.screw[k] += rng.sample(rot);
+                j.screw[3 + k] += rng.sample(pos);
+            }
+        }
+    }
+    m.project();
+    let twist = poe_calib_proto::Twist::from_fn(|k, _| {
+        if k < 3 {
+            rng.sample(rot)
+        } else {
+            rng.sample(pos)
+        }
+    });
+    m.home = m.home.compose(&poe_calib_proto::lie::se3_exp(&twist));
+    m
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -362,37 +395,4 @@ mod tests {
         let std = (sum2 / (3.0 * 4000.0)).sqrt();
         assert!((std - 0.2).abs() < 0.01, "std {std}");
     }
-}
-
-/// A copy of `model` with every screw and the home pose moved at random, for hidden truths:
-/// axis directions by `N(0, rot_sigma)` rad per component, axis points and the home position
-/// by `N(0, pos_sigma)` per component (length unit); a prismatic direction like an axis.
-/// Constraints are restored (`w . v = 0` for revolute joints). Deterministic in `seed`.
-pub fn perturb(model: &PoeModel, rot_sigma: f64, pos_sigma: f64, seed: u64) -> PoeModel {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let rot = rand_distr::Normal::new(0.0, rot_sigma.max(0.0)).expect("finite sigma");
-    let pos = rand_distr::Normal::new(0.0, pos_sigma.max(0.0)).expect("finite sigma");
-    let mut m = model.clone();
-    for j in &mut m.joints {
-        let prismatic = j.kind == poe_calib_proto::JointKind::Prismatic;
-        for k in 0..3 {
-            if prismatic {
-                // A direction (and gain): perturbed like an axis, not like a point.
-                j.screw[3 + k] += rng.sample(rot);
-            } else {
-                j.screw[k] += rng.sample(rot);
-                j.screw[3 + k] += rng.sample(pos);
-            }
-        }
-    }
-    m.project();
-    let twist = poe_calib_proto::Twist::from_fn(|k, _| {
-        if k < 3 {
-            rng.sample(rot)
-        } else {
-            rng.sample(pos)
-        }
-    });
-    m.home = m.home.compose(&poe_calib_proto::lie::se3_exp(&twist));
-    m
 }

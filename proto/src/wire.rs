@@ -366,7 +366,12 @@ impl SampleRecord {
                     point: Vector3::from_column_slice(&self.point),
                 }
             }
-            k => return Err(err("kind".into(), &format!("unknown kind {k} (1 pose, 2 position)"))),
+            k => {
+                return Err(err(
+                    "kind".into(),
+                    &format!("unknown kind {k} (1 pose, 2 position)"),
+                ))
+            }
         };
         Ok(Sample { q, target, sigma })
     }

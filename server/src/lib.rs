@@ -1,7 +1,7 @@
 //! poe-calib's server side: the calibration engine, usable as a library without the daemon.
 #![warn(missing_docs)]
 
-pub mod engine;
 pub mod daemon;
+pub mod engine;
 
 pub use daemon::{run, DaemonConfig, DaemonError};

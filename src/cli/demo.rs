@@ -77,7 +77,10 @@ fn robot_job(ns: &Namespace, k: usize, a: &Args) -> Result<Row> {
         &truth,
         &SimConfig {
             poses: a.poses,
-            noise: Noise::Paper { pos: 1.0, rot: 0.01 },
+            noise: Noise::Paper {
+                pos: 1.0,
+                rot: 0.01,
+            },
             seed,
             ..Default::default()
         },
@@ -106,7 +109,9 @@ fn robot_job(ns: &Namespace, k: usize, a: &Args) -> Result<Row> {
 pub fn run(a: Args) -> Result<()> {
     let started = Instant::now();
     let ns = Namespace::new(&format!("demo-{}", std::process::id())).map_err(anyhow::Error::msg)?;
-    let data_dir = tempfile::Builder::new().prefix("poe-calib-demo-").tempdir()?;
+    let data_dir = tempfile::Builder::new()
+        .prefix("poe-calib-demo-")
+        .tempdir()?;
     let shutdown = Arc::new(AtomicBool::new(false));
     let cfg = DaemonConfig::new(ns.clone(), data_dir.path().to_path_buf());
     let daemon = {
@@ -130,7 +135,10 @@ pub fn run(a: Args) -> Result<()> {
             .collect();
         handles
             .into_iter()
-            .map(|h| h.join().unwrap_or_else(|_| Err(anyhow::anyhow!("robot thread panicked"))))
+            .map(|h| {
+                h.join()
+                    .unwrap_or_else(|_| Err(anyhow::anyhow!("robot thread panicked")))
+            })
             .collect()
     });
     shutdown.store(true, Ordering::Relaxed);
@@ -157,23 +165,41 @@ pub fn run(a: Args) -> Result<()> {
             .collect();
         println!(
             "{}",
-            serde_json::to_string_pretty(&serde_json::json!({"robots": v, "seconds": elapsed.as_secs_f64()}))?
+            serde_json::to_string_pretty(
+                &serde_json::json!({"robots": v, "seconds": elapsed.as_secs_f64()})
+            )?
         );
         return Ok(());
     }
-    println!("Per-robot accuracy against each robot's hidden truth (paper noise: +-1 mm, +-0.01 rad):");
+    println!(
+        "Per-robot accuracy against each robot's hidden truth (paper noise: +-1 mm, +-0.01 rad):"
+    );
     println!(
         "{:<8} {:>7} {:>7} {:>5}  {:>21}  {:>25}",
         "robot", "samples", "version", "iters", "zero-pose dist (4.2)", "RMS position, 200 poses"
     );
-    println!("{:<8} {:>7} {:>7} {:>5}  {:>10} {:>10}  {:>12} {:>12}", "", "", "", "", "before", "after", "before mm", "after mm");
+    println!(
+        "{:<8} {:>7} {:>7} {:>5}  {:>10} {:>10}  {:>12} {:>12}",
+        "", "", "", "", "before", "after", "before mm", "after mm"
+    );
     for r in &rows {
         println!(
             "{:<8} {:>7} {:>7} {:>5}  {:>10.3} {:>10.3}  {:>12.3} {:>12.3}",
-            r.name, r.samples, r.version, r.iterations, r.before_zero, r.after_zero, r.before_rms, r.after_rms
+            r.name,
+            r.samples,
+            r.version,
+            r.iterations,
+            r.before_zero,
+            r.after_zero,
+            r.before_rms,
+            r.after_rms
         );
     }
-    println!("done in {:.2} s (daemon, {} clients, durable acknowledgements, calibrations)", elapsed.as_secs_f64(), rows.len());
+    println!(
+        "done in {:.2} s (daemon, {} clients, durable acknowledgements, calibrations)",
+        elapsed.as_secs_f64(),
+        rows.len()
+    );
     let _ = Duration::ZERO;
     Ok(())
 }

@@ -45,10 +45,12 @@ enum Command {
     /// Calibrate a robot from its stored samples (shows progress) and store the new version.
     Calibrate(remote::CalibrateArgs),
     /// Print or write a robot's model (current, or a version).
+    #[command(disable_version_flag = true)]
     Model(remote::ModelArgs),
     /// List a robot's model versions.
     History(remote::HistoryArgs),
     /// Make an earlier model version current.
+    #[command(disable_version_flag = true)]
     Rollback(remote::RollbackArgs),
     /// Remove a robot with its models and samples.
     Remove(remote::RemoveArgs),

@@ -21,7 +21,8 @@ pub struct Ns {
 
 fn connect(ns: &Ns) -> Result<Client> {
     let ns = namespace(&ns.namespace)?;
-    Client::connect(&ns).with_context(|| format!("connecting to the daemon in namespace {:?}", ns.name()))
+    Client::connect(&ns)
+        .with_context(|| format!("connecting to the daemon in namespace {:?}", ns.name()))
 }
 
 /// Arguments of `register`.
@@ -132,7 +133,10 @@ pub fn calibrate(a: CalibrateArgs) -> Result<()> {
     let options = CalibrateOptions {
         method: a.method,
         residual: a.residual,
-        sigma: a.sigma_pos.zip(a.sigma_rot).map(|(position, rotation)| Sigma { position, rotation }),
+        sigma: a
+            .sigma_pos
+            .zip(a.sigma_rot)
+            .map(|(position, rotation)| Sigma { position, rotation }),
         estimate_offsets: false,
         max_iterations: a.max_iterations,
     };
@@ -146,7 +150,10 @@ pub fn calibrate(a: CalibrateArgs) -> Result<()> {
         ProgressBar::hidden()
     };
     let result = robot.calibrate(&options, |it, cost| {
-        bar.set_message(format!("calibrating {}: iteration {it}, cost {cost:.4e}", a.robot));
+        bar.set_message(format!(
+            "calibrating {}: iteration {it}, cost {cost:.4e}",
+            a.robot
+        ));
     });
     bar.finish_and_clear();
     let result = result?;
@@ -201,7 +208,11 @@ pub fn model(a: ModelArgs) -> Result<()> {
     match &a.out {
         Some(out) => {
             super::write_file(out, &text)?;
-            eprintln!("{}: version {version} written to {}", a.robot, out.display());
+            eprintln!(
+                "{}: version {version} written to {}",
+                a.robot,
+                out.display()
+            );
         }
         None => print!("{text}"),
     }
@@ -229,7 +240,10 @@ pub fn history(a: HistoryArgs) -> Result<()> {
         println!("{}", serde_json::to_string_pretty(&h)?);
         return Ok(());
     }
-    println!("{:>7}  {:>8}  {:>12}  {:>10}  created (unix)", "version", "current", "samples", "rms_pos");
+    println!(
+        "{:>7}  {:>8}  {:>12}  {:>10}  created (unix)",
+        "version", "current", "samples", "rms_pos"
+    );
     for v in h {
         println!(
             "{:>7}  {:>8}  {:>12}  {:>10}  {}",

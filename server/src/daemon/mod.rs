@@ -114,7 +114,7 @@ enum WorkerMsg {
     Done {
         robot: String,
         samples: u64,
-        result: Result<crate::engine::Calibration, String>,
+        result: Box<Result<crate::engine::Calibration, String>>,
     },
 }
 
@@ -157,9 +157,8 @@ struct Daemon {
 /// it stops accepting, lets running solves finish, flushes and drops its ports.
 pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonError> {
     let icfg = cfg.namespace.config().map_err(DaemonError::Ipc)?;
-    std::fs::create_dir_all(cfg.namespace.root_path()).map_err(|e| {
-        DaemonError::Ipc(format!("{}: {e}", cfg.namespace.root_path().display()))
-    })?;
+    std::fs::create_dir_all(cfg.namespace.root_path())
+        .map_err(|e| DaemonError::Ipc(format!("{}: {e}", cfg.namespace.root_path().display())))?;
     let node = NodeBuilder::new()
         .name(&NodeName::new("poe-calib-daemon").map_err(ipc("node name"))?)
         .config(&icfg)
@@ -196,7 +195,7 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
     let mut workers = Vec::new();
     for k in 0..cfg.solver_threads.max(1) {
         let (job_rx, msg_tx, icfg, name) =
-            (job_rx.clone(), msg_tx.clone(), icfg.clone(), control_name.clone());
+            (job_rx.clone(), msg_tx.clone(), icfg.clone(), control_name);
         workers.push(
             std::thread::Builder::new()
                 .name(format!("solver-{k}"))
@@ -321,7 +320,7 @@ fn worker(
         let _ = out.send(WorkerMsg::Done {
             robot: job.robot,
             samples,
-            result,
+            result: Box::new(result),
         });
         wake();
     }
@@ -337,7 +336,11 @@ fn solve_options(o: &CalibrateOptions) -> Result<SolveOptions, String> {
     match o.residual.as_deref() {
         None | Some("tool") => s.residual = ResidualKind::Tool,
         Some("spatial") => s.residual = ResidualKind::Spatial,
-        Some(r) => return Err(format!("options.residual: {r:?} is not \"tool\" or \"spatial\"")),
+        Some(r) => {
+            return Err(format!(
+                "options.residual: {r:?} is not \"tool\" or \"spatial\""
+            ))
+        }
     }
     if let Some(sg) = o.sigma {
         sg.check().map_err(|e| format!("options.{e}"))?;
@@ -380,7 +383,9 @@ impl Daemon {
             Ok(_) => {
                 let _ = c.reply_notifier.notify();
             }
-            Err(e) => tracing::warn!(client = format!("{client:016x}"), error = %e, "reply not sent"),
+            Err(e) => {
+                tracing::warn!(client = format!("{client:016x}"), error = %e, "reply not sent")
+            }
         }
     }
 
@@ -431,11 +436,19 @@ impl Daemon {
             return;
         }
         if !matches!(env.body, Request::Hello { .. }) && !self.clients.contains_key(&client) {
-            tracing::debug!(client = format!("{client:016x}"), "request from an unknown client dropped");
+            tracing::debug!(
+                client = format!("{client:016x}"),
+                "request from an unknown client dropped"
+            );
             return;
         }
         if self.shutting_down {
-            self.error(client, request, ErrorCode::ShuttingDown, "the daemon is shutting down".into());
+            self.error(
+                client,
+                request,
+                ErrorCode::ShuttingDown,
+                "the daemon is shutting down".into(),
+            );
             return;
         }
         match env.body {
@@ -446,7 +459,9 @@ impl Daemon {
                 tracing::info!(client = format!("{client:016x}"), "client left");
             }
             Request::Register { robot, model } => self.register(client, request, robot, model),
-            Request::Calibrate { robot, options } => self.calibrate(client, request, robot, options),
+            Request::Calibrate { robot, options } => {
+                self.calibrate(client, request, robot, options)
+            }
             Request::GetModel { robot, version } => {
                 let Some(r) = self.store.robots.get(&robot) else {
                     return self.unknown_robot(client, request, &robot);
@@ -497,7 +512,11 @@ impl Daemon {
                 }
             }
             Request::Remove { robot } => {
-                if self.solving.get(&robot).is_some_and(|s| s.running.is_some()) {
+                if self
+                    .solving
+                    .get(&robot)
+                    .is_some_and(|s| s.running.is_some())
+                {
                     return self.error(
                         client,
                         request,
@@ -561,7 +580,10 @@ impl Daemon {
             c.pid = pid;
         } else {
             if self.clients.len() >= wire::MAX_CLIENTS {
-                tracing::warn!(client = format!("{client:016x}"), "client refused: at MAX_CLIENTS");
+                tracing::warn!(
+                    client = format!("{client:016x}"),
+                    "client refused: at MAX_CLIENTS"
+                );
                 return;
             }
             match self.open_client(client, pid) {
@@ -630,7 +652,9 @@ impl Daemon {
                 client,
                 request,
                 ErrorCode::InvalidModel,
-                format!("robot {robot:?} is registered with another nominal model; remove it first"),
+                format!(
+                    "robot {robot:?} is registered with another nominal model; remove it first"
+                ),
             );
         }
         if self.store.robots.len() >= self.cfg.max_robots {
@@ -638,7 +662,10 @@ impl Daemon {
                 client,
                 request,
                 ErrorCode::Limit,
-                format!("the daemon holds its limit of {} robots", self.cfg.max_robots),
+                format!(
+                    "the daemon holds its limit of {} robots",
+                    self.cfg.max_robots
+                ),
             );
         }
         match self.store.register(&robot, &nominal) {
@@ -688,7 +715,12 @@ impl Daemon {
         let sent = self.jobs.as_ref().is_some_and(|tx| tx.send(job).is_ok());
         if !sent {
             for (c, q) in waiters {
-                self.error(c, q, ErrorCode::ShuttingDown, "the daemon is shutting down".into());
+                self.error(
+                    c,
+                    q,
+                    ErrorCode::ShuttingDown,
+                    "the daemon is shutting down".into(),
+                );
             }
             return;
         }
@@ -730,11 +762,21 @@ impl Daemon {
                     Some(s) => (s.running.take().unwrap_or_default(), s.queued.take()),
                     None => (Vec::new(), None),
                 };
-                let outcome = match (result, self.store.robots.get_mut(&robot)) {
-                    (Ok(cal), Some(r)) => {
+                let outcome = match (*result, self.store.robots.get_mut(&robot)) {
+                    (Ok(mut cal), Some(r)) => {
+                        // Named as `poe-calib solve` names its output.
+                        if !cal.model.name.ends_with("-calibrated") {
+                            cal.model.name = format!("{}-calibrated", r.nominal.name);
+                        }
                         let report = serde_json::to_string(&cal.report).expect("report serialises");
                         let rms = Some(cal.report.after.position_rms);
-                        match r.add_version(&cal.model, report.clone(), samples, rms, self.cfg.max_versions) {
+                        match r.add_version(
+                            &cal.model,
+                            report.clone(),
+                            samples,
+                            rms,
+                            self.cfg.max_versions,
+                        ) {
                             Ok(version) => {
                                 tracing::info!(robot = %robot, version, samples, "calibration stored");
                                 Ok(Reply::Calibrated {
@@ -747,7 +789,10 @@ impl Daemon {
                         }
                     }
                     (Err(e), _) => Err((ErrorCode::CalibrationFailed, e)),
-                    (Ok(_), None) => Err((ErrorCode::UnknownRobot, format!("robot {robot:?} was removed"))),
+                    (Ok(_), None) => Err((
+                        ErrorCode::UnknownRobot,
+                        format!("robot {robot:?} was removed"),
+                    )),
                 };
                 for (c, q) in waiters {
                     match &outcome {
@@ -773,7 +818,9 @@ impl Daemon {
         let ids: Vec<u64> = self.order.iter().copied().collect();
         for id in ids {
             for _ in 0..self.cfg.batch_budget {
-                let Some(c) = self.clients.get(&id) else { break };
+                let Some(c) = self.clients.get(&id) else {
+                    break;
+                };
                 let sample = match c.batch.receive() {
                     Ok(Some(s)) => s,
                     Ok(None) => break,
@@ -833,7 +880,10 @@ impl Daemon {
         if h.version != PROTOCOL_VERSION {
             return reject(
                 ErrorCode::UnsupportedVersion,
-                format!("batch {sequence}: protocol version {} (daemon speaks {PROTOCOL_VERSION})", h.version),
+                format!(
+                    "batch {sequence}: protocol version {} (daemon speaks {PROTOCOL_VERSION})",
+                    h.version
+                ),
             );
         }
         let robot = match h.robot() {
@@ -853,7 +903,7 @@ impl Daemon {
         }
         let max = self.cfg.max_samples_per_robot;
         let Some(r) = self.store.robots.get_mut(&robot) else {
-                return reject(
+            return reject(
                 ErrorCode::UnknownRobot,
                 format!("batch {sequence}: no robot named {robot:?} is registered"),
             );
@@ -926,14 +976,20 @@ impl Daemon {
             .map(|(&id, _)| id)
             .collect();
         for id in dead {
-            tracing::info!(client = format!("{id:016x}"), "client process is gone; dropping its ports");
+            tracing::info!(
+                client = format!("{id:016x}"),
+                "client process is gone; dropping its ports"
+            );
             self.clients.remove(&id);
             self.order.retain(|&c| c != id);
         }
         let c = self.node.try_cleanup_dead_nodes();
         if c.cleanups > 0 || c.failed_cleanups > 0 {
-            tracing::info!(cleaned = c.cleanups, failed = c.failed_cleanups, "dead iceoryx2 nodes");
+            tracing::info!(
+                cleaned = c.cleanups,
+                failed = c.failed_cleanups,
+                "dead iceoryx2 nodes"
+            );
         }
     }
 }
-

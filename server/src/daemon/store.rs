@@ -61,9 +61,7 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), StoreError> {
 }
 
 fn sync_dir(dir: &Path) -> Result<(), StoreError> {
-    File::open(dir)
-        .and_then(|d| d.sync_all())
-        .map_err(io(dir))
+    File::open(dir).and_then(|d| d.sync_all()).map_err(io(dir))
 }
 
 /// One model version as stored.
@@ -373,8 +371,7 @@ impl Store {
             reason,
         };
         let bytes = std::fs::read(&state_path).map_err(io(&state_path))?;
-        let file: RobotFile =
-            serde_json::from_slice(&bytes).map_err(|e| corrupt(e.to_string()))?;
+        let file: RobotFile = serde_json::from_slice(&bytes).map_err(|e| corrupt(e.to_string()))?;
         if file.format != ROBOT_FORMAT {
             return Err(corrupt(format!("format {:?}", file.format)));
         }
@@ -504,8 +501,7 @@ fn replay(data: &[u8], robot: &mut RobotStore) -> usize {
         let len = u32_at(at + 4) as usize;
         let crc = u32_at(at + 8);
         let body = at + 12;
-        if len < 24 || body + len > data.len() || crc32fast::hash(&data[body..body + len]) != crc
-        {
+        if len < 24 || body + len > data.len() || crc32fast::hash(&data[body..body + len]) != crc {
             break;
         }
         let client = u64_at(body);
@@ -574,7 +570,10 @@ mod tests {
                 r.append(9, 1, 6, &recs, &samples).unwrap(),
                 Appended::Duplicate
             );
-            assert_eq!(r.append(9, 2, 6, &recs[..2], &samples[..2]).unwrap(), Appended::New);
+            assert_eq!(
+                r.append(9, 2, 6, &recs[..2], &samples[..2]).unwrap(),
+                Appended::New
+            );
             r.sync().unwrap();
         }
         let log = dir.path().join("robots/r1/samples.log");
@@ -586,9 +585,19 @@ mod tests {
         let r = &st.robots["r1"];
         assert_eq!(r.samples.len(), 5);
         assert!(rec.cut_bytes > 0);
-        assert!(!r.is_duplicate(9, 2), "the torn batch is not stored, so not a duplicate");
+        assert!(
+            !r.is_duplicate(9, 2),
+            "the torn batch is not stored, so not a duplicate"
+        );
         assert!(r.is_duplicate(9, 1));
-        assert_eq!(r.samples, records(5).1);
+        // Replay decodes exactly what ingest decoded from the same records.
+        let expected: Vec<Sample> = records(5)
+            .0
+            .iter()
+            .enumerate()
+            .map(|(i, rec)| rec.to_sample(i, 6).unwrap())
+            .collect();
+        assert_eq!(r.samples, expected);
     }
 
     #[test]
@@ -599,7 +608,8 @@ mod tests {
         st.register("r1", &nominal).unwrap();
         let r = st.robots.get_mut("r1").unwrap();
         for _ in 0..5 {
-            r.add_version(&nominal, "{}".into(), 3, Some(0.1), 3).unwrap();
+            r.add_version(&nominal, "{}".into(), 3, Some(0.1), 3)
+                .unwrap();
         }
         assert_eq!(
             r.versions.iter().map(|v| v.version).collect::<Vec<_>>(),

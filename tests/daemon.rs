@@ -1,0 +1,566 @@
+//! The daemon end to end: a real `poe-calib serve` process, real shared memory, clients in this
+//! process (the client library) and in child processes (the CLI).
+
+use crate::util::{Daemon, TestEnv, TestNs};
+use poe_calib_client::{
+    paper_dataset, perturb, simulate, Client, ClientError, ClientOptions, Noise, SimConfig,
+};
+use poe_calib_proto::formats::{load_model, model_to_json};
+use poe_calib_proto::wire::{CalibrateOptions, ErrorCode};
+use poe_calib_proto::{builtin, PoeModel, Sample};
+use poe_calib_server::engine::{calibrate, SolveOptions};
+use std::time::{Duration, Instant};
+
+fn connect(ns: &TestNs) -> Client {
+    Client::connect_with(
+        &ns.ns,
+        ClientOptions {
+            timeout: Duration::from_secs(30),
+            retransmit_after: Duration::from_millis(300),
+        },
+    )
+    .expect("connect")
+}
+
+/// A daemon with its namespace and directory; fields drop in order (daemon first).
+struct Served {
+    d: Daemon,
+    ns: TestNs,
+    env: TestEnv,
+}
+
+impl Served {
+    fn start(name: &str, extra: &[&str]) -> Served {
+        let env = TestEnv::new(name);
+        let ns = TestNs::new();
+        let d = Daemon::start(&ns, &env.path("data"), extra);
+        Served { d, ns, env }
+    }
+
+    fn client(&self) -> Client {
+        connect(&self.ns)
+    }
+}
+
+fn max_param_diff(a: &PoeModel, b: &PoeModel) -> f64 {
+    let mut d: f64 = 0.0;
+    for (ja, jb) in a.joints.iter().zip(&b.joints) {
+        d = d.max((ja.screw - jb.screw).abs().max());
+    }
+    d.max((a.home.rot - b.home.rot).abs().max())
+        .max((a.home.trans - b.home.trans).abs().max())
+}
+
+#[test]
+fn round_trip_matches_an_offline_solve() {
+    let srv = Served::start("roundtrip", &[]);
+    let client = srv.client();
+    let nominal = builtin::puma560_nominal();
+    let robot = client.register_robot("r1", &nominal).unwrap();
+    let data = paper_dataset(20, 7);
+    let acks = robot.push(&data.samples).unwrap();
+    assert_eq!(acks.iter().map(|a| a.stored).sum::<u32>(), 20);
+    let mut iterations = 0;
+    let got = robot
+        .calibrate(&CalibrateOptions::default(), |it, _| iterations = it)
+        .unwrap();
+    assert_eq!(got.version, 1);
+    assert!(iterations >= 1, "progress was reported");
+    let offline = calibrate(&nominal, &data, &SolveOptions::default()).unwrap();
+    let diff = max_param_diff(&got.model, &offline.model);
+    assert!(diff < 1e-9, "daemon and offline solve differ by {diff:e}");
+    assert_eq!(
+        got.report["problem"]["rank"].as_u64(),
+        Some(offline.report.problem.rank as u64)
+    );
+    // The stored model is what `model` returns, and the history has both versions.
+    let (v, current) = robot.model(None).unwrap();
+    assert_eq!(v, 1);
+    assert!(max_param_diff(&current, &got.model) == 0.0);
+    let h = robot.history().unwrap();
+    assert_eq!(h.iter().map(|v| v.version).collect::<Vec<_>>(), vec![0, 1]);
+    assert!(h[1].current && h[1].samples == 20);
+    // Rollback to the nominal, then forward again.
+    robot.rollback(0).unwrap();
+    assert_eq!(robot.model(None).unwrap().0, 0);
+    assert!(matches!(
+        robot.rollback(9),
+        Err(ClientError::Daemon {
+            code: ErrorCode::UnknownVersion,
+            ..
+        })
+    ));
+}
+
+#[test]
+fn cli_verbs_against_a_daemon() {
+    let srv = Served::start("cliverbs", &[]);
+    let n = srv.ns.name();
+    srv.env.ok(&[
+        "register",
+        "--namespace",
+        n,
+        "--robot",
+        "arm",
+        "--model",
+        "puma560-nominal",
+    ]);
+    let data = srv.env.simulate(
+        "d.json",
+        "puma560-actual",
+        20,
+        &["--noise", "paper", "--seed", "3"],
+    );
+    srv.env
+        .ok(&["push", "--namespace", n, "--robot", "arm", "--data", &data]);
+    let out = srv.env.path("cal.json").display().to_string();
+    let report: serde_json::Value = serde_json::from_str(&srv.env.ok(&[
+        "calibrate",
+        "--namespace",
+        n,
+        "--robot",
+        "arm",
+        "--out",
+        &out,
+        "--json",
+    ]))
+    .unwrap();
+    assert_eq!(report["version"], 1);
+    let cal = load_model(std::path::Path::new(&out)).unwrap();
+    assert!(cal.zero_pose_distance(&builtin::puma560_actual()) < 2.0);
+    let status: serde_json::Value =
+        serde_json::from_str(&srv.env.ok(&["status", "--namespace", n, "--json"])).unwrap();
+    assert_eq!(status["robots"][0]["name"], "arm");
+    assert_eq!(status["robots"][0]["samples"], 20);
+    assert_eq!(status["robots"][0]["model_version"], 1);
+    let model_out = srv.env.path("v0.json").display().to_string();
+    srv.env.ok(&[
+        "model",
+        "--namespace",
+        n,
+        "--robot",
+        "arm",
+        "--version",
+        "0",
+        "--out",
+        &model_out,
+    ]);
+    assert_eq!(
+        model_to_json(&load_model(std::path::Path::new(&model_out)).unwrap()),
+        model_to_json(&builtin::puma560_nominal())
+    );
+    assert!(srv
+        .env
+        .ok(&["history", "--namespace", n, "--robot", "arm"])
+        .contains('*'));
+    // A bad file is refused by push with the file, sample and field; nothing is stored.
+    let bad = srv.env.write(
+        "bad.json",
+        &std::fs::read_to_string(&data)
+            .unwrap()
+            .replacen("\"q\":[", "\"q\":[\"x\",", 1),
+    );
+    let err = srv
+        .env
+        .fails(&["push", "--namespace", n, "--robot", "arm", "--data", &bad]);
+    assert!(
+        err.contains("bad.json") && err.contains("samples[0]"),
+        "{err}"
+    );
+    let err = srv.env.fails(&[
+        "push",
+        "--namespace",
+        n,
+        "--robot",
+        "ghost",
+        "--data",
+        &data,
+    ]);
+    assert!(err.contains("ghost"), "{err}");
+    let status: serde_json::Value =
+        serde_json::from_str(&srv.env.ok(&["status", "--namespace", n, "--json"])).unwrap();
+    assert_eq!(status["robots"][0]["samples"], 20);
+    srv.env.ok(&["remove", "--namespace", n, "--robot", "arm"]);
+    let status: serde_json::Value =
+        serde_json::from_str(&srv.env.ok(&["status", "--namespace", n, "--json"])).unwrap();
+    assert_eq!(status["robots"].as_array().unwrap().len(), 0);
+}
+
+#[test]
+fn eight_robots_at_once_without_cross_talk() {
+    let srv = Served::start("eight", &[]);
+    let results: Vec<(String, f64, f64, u64)> = std::thread::scope(|s| {
+        let hs: Vec<_> = (0..8)
+            .map(|k| {
+                let ns = &srv.ns;
+                s.spawn(move || {
+                    let client = connect(ns);
+                    let name = format!("robot-{k}");
+                    let nominal = builtin::puma560_nominal();
+                    let truth = perturb(&builtin::puma560_actual(), 2e-3, 0.5, 100 + k);
+                    let data = simulate(
+                        &truth,
+                        &SimConfig {
+                            poses: 30 + k as usize,
+                            noise: Noise::None,
+                            seed: k,
+                            ..Default::default()
+                        },
+                    );
+                    let robot = client.register_robot(&name, &nominal).unwrap();
+                    for chunk in data.samples.chunks(7) {
+                        robot.push_pipelined(chunk).unwrap();
+                    }
+                    client.flush().unwrap();
+                    let got = robot
+                        .calibrate(&CalibrateOptions::default(), |_, _| {})
+                        .unwrap();
+                    let other = perturb(&builtin::puma560_actual(), 2e-3, 0.5, 100 + (k + 1) % 8);
+                    let stored = robot.status().unwrap().samples;
+                    (
+                        name,
+                        got.model.zero_pose_distance(&truth),
+                        got.model.zero_pose_distance(&other),
+                        stored,
+                    )
+                })
+            })
+            .collect();
+        hs.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    for (k, (name, own, other, stored)) in results.into_iter().enumerate() {
+        assert_eq!(stored, 30 + k as u64, "{name} has exactly its own samples");
+        assert!(
+            own < 1e-6,
+            "{name} recovers its own truth from noise-free data: {own:e}"
+        );
+        assert!(other > 1e-3, "{name} is not another robot's truth");
+    }
+}
+
+fn nan_sample() -> Sample {
+    let mut s = paper_dataset(1, 1).samples[0];
+    s.q[2] = f64::NAN;
+    s
+}
+
+#[test]
+fn bad_batches_are_rejected_whole_and_the_daemon_keeps_serving() {
+    let srv = Served::start("badinput", &[]);
+    let client = srv.client();
+    let robot = client
+        .register_robot("r1", &builtin::puma560_nominal())
+        .unwrap();
+    let good = paper_dataset(10, 2).samples;
+    robot.push(&good).unwrap();
+
+    // A non-finite value in sample 4 of a batch: the whole batch is refused, naming it.
+    let mut batch = paper_dataset(6, 3).samples;
+    batch[4] = nan_sample();
+    match robot.push(&batch) {
+        Err(ClientError::Rejected { code, message, .. }) => {
+            assert_eq!(code, ErrorCode::InvalidSample);
+            assert!(
+                message.contains("sample 4") && message.contains("q[2]"),
+                "{message}"
+            );
+        }
+        other => panic!("expected a rejection, got {other:?}"),
+    }
+    // A wrong joint count.
+    let wrong = client.robot_with_joints("r1", 3);
+    match wrong.push(&good[..2]) {
+        Err(ClientError::Rejected { code, message, .. }) => {
+            assert_eq!(code, ErrorCode::JointCount);
+            assert!(
+                message.contains("3 joints") && message.contains('6'),
+                "{message}"
+            );
+        }
+        other => panic!("expected a rejection, got {other:?}"),
+    }
+    // An unknown robot, for batches and for requests.
+    match client.robot_with_joints("ghost", 6).push(&good[..2]) {
+        Err(ClientError::Rejected { code, .. }) => assert_eq!(code, ErrorCode::UnknownRobot),
+        other => panic!("expected a rejection, got {other:?}"),
+    }
+    assert!(matches!(
+        client.robot("ghost"),
+        Err(ClientError::Daemon {
+            code: ErrorCode::UnknownRobot,
+            ..
+        })
+    ));
+    // An invalid model and an invalid option.
+    let mut broken = builtin::puma560_nominal();
+    for k in 0..3 {
+        broken.joints[0].screw[3 + k] = broken.joints[0].screw[k]; // w . v != 0
+    }
+    assert!(client.register_robot("r2", &broken).is_err());
+    let opts = CalibrateOptions {
+        method: Some("newton".into()),
+        ..Default::default()
+    };
+    assert!(matches!(
+        robot.calibrate(&opts, |_, _| {}),
+        Err(ClientError::Daemon {
+            code: ErrorCode::InvalidArgument,
+            ..
+        })
+    ));
+    // Nothing of the bad batches is stored, and the daemon still serves.
+    let st = robot.status().unwrap();
+    assert_eq!((st.samples, st.rejected), (10, 2));
+    let acks = robot.push(&good[..5]).unwrap();
+    assert_eq!(acks.last().unwrap().total, 15);
+    assert!(robot
+        .calibrate(&CalibrateOptions::default(), |_, _| {})
+        .is_ok());
+}
+
+#[test]
+fn the_sample_bound_is_reported_when_hit() {
+    let srv = Served::start("bound", &["--max-samples", "25"]);
+    let client = srv.client();
+    let robot = client
+        .register_robot("r1", &builtin::puma560_nominal())
+        .unwrap();
+    robot.push(&paper_dataset(20, 1).samples).unwrap();
+    match robot.push(&paper_dataset(10, 2).samples) {
+        Err(ClientError::Rejected { code, message, .. }) => {
+            assert_eq!(code, ErrorCode::StoreFull);
+            assert!(message.contains("25"), "{message}");
+        }
+        other => panic!("expected StoreFull, got {other:?}"),
+    }
+    let st = robot.status().unwrap();
+    assert_eq!((st.samples, st.max_samples), (20, 25));
+}
+
+#[test]
+fn kill_9_during_ingest_loses_no_acknowledged_sample_and_duplicates_none() {
+    let mut srv = Served::start("crash", &[]);
+    let (v1, model_v1) = {
+        let client = srv.client();
+        let robot = client
+            .register_robot("r1", &builtin::puma560_nominal())
+            .unwrap();
+        robot.push(&paper_dataset(20, 1).samples).unwrap();
+        let got = robot
+            .calibrate(&CalibrateOptions::default(), |_, _| {})
+            .unwrap();
+        (got.version, got.model)
+    };
+    let acked = std::sync::atomic::AtomicU64::new(0);
+    let batches = 60u64;
+    std::thread::scope(|s| {
+        let pusher = s.spawn(|| {
+            let client = connect(&srv.ns);
+            let robot = client.robot("r1").unwrap();
+            let data = paper_dataset(5 * batches as usize, 9).samples;
+            for chunk in data.chunks(5) {
+                // Blocks across the crash: retransmitted until the new daemon acknowledges.
+                robot.push(chunk).unwrap();
+                acked.fetch_add(chunk.len() as u64, std::sync::atomic::Ordering::SeqCst);
+            }
+        });
+        let t = Instant::now();
+        while acked.load(std::sync::atomic::Ordering::SeqCst) < 60
+            && t.elapsed() < Duration::from_secs(30)
+        {
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        let at_kill = acked.load(std::sync::atomic::Ordering::SeqCst);
+        srv.d.kill9();
+        // What was acknowledged before the kill is on disk: a fresh daemon has it.
+        srv.d.restart();
+        let client = srv.client();
+        let st = client.robot("r1").unwrap().status().unwrap();
+        assert!(
+            st.samples >= 20 + at_kill,
+            "{} stored, {} acknowledged before the kill",
+            st.samples,
+            20 + at_kill
+        );
+        pusher.join().unwrap();
+    });
+    let client = srv.client();
+    let robot = client.robot("r1").unwrap();
+    let st = robot.status().unwrap();
+    assert_eq!(
+        st.samples,
+        20 + 5 * batches,
+        "every sample stored exactly once"
+    );
+    let h = robot.history().unwrap();
+    assert_eq!(h.iter().map(|v| v.version).collect::<Vec<_>>(), vec![0, v1]);
+    let (v, m) = robot.model(None).unwrap();
+    assert_eq!(v, v1);
+    assert_eq!(model_to_json(&m), model_to_json(&model_v1));
+    assert!(srv.d.log().contains("store recovered"));
+}
+
+#[test]
+fn a_client_keeps_working_across_a_daemon_restart() {
+    let mut srv = Served::start("restart", &[]);
+    let client = srv.client();
+    let robot = client
+        .register_robot("r1", &builtin::puma560_nominal())
+        .unwrap();
+    robot.push(&paper_dataset(10, 1).samples).unwrap();
+    assert!(srv.d.terminate(), "SIGTERM ends the daemon with status 0");
+    // Pushed while no daemon runs: held by the client, delivered to the next daemon.
+    let seqs = robot.push_pipelined(&paper_dataset(10, 2).samples).unwrap();
+    assert_eq!(seqs.len(), 1);
+    std::thread::sleep(Duration::from_millis(200));
+    srv.d.restart();
+    client.flush().unwrap();
+    assert_eq!(robot.status().unwrap().samples, 20);
+    let got = robot
+        .calibrate(&CalibrateOptions::default(), |_, _| {})
+        .unwrap();
+    assert_eq!(got.version, 1);
+    srv.d.kill9();
+    srv.d.restart();
+    assert_eq!(robot.history().unwrap().len(), 2);
+    robot.push(&paper_dataset(5, 3).samples).unwrap();
+    assert_eq!(robot.status().unwrap().samples, 25);
+}
+
+/// A client that speaks the protocol by hand, floods requests and never reads a reply.
+fn stuck_client(ns: &TestNs) -> impl Drop {
+    use iceoryx2::prelude::*;
+    use poe_calib_proto::services;
+    use poe_calib_proto::wire::{self, codec, Envelope, Request, PROTOCOL_VERSION};
+    let cfg = ns.ns.config().unwrap();
+    let node = NodeBuilder::new()
+        .config(&cfg)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .unwrap();
+    let id = 0x5757_0000_0000_0001u64;
+    let reply = services::name(&wire::reply_service(id)).unwrap();
+    let batch = services::name(&wire::batch_service(id)).unwrap();
+    let control = services::name(wire::CONTROL_SERVICE).unwrap();
+    let r = services::open_reply_service(&node, &reply, true).unwrap();
+    let sub = r
+        .subscriber_builder()
+        .buffer_size(wire::REPLY_BUFFER)
+        .create()
+        .unwrap();
+    let e = services::open_reply_event(&node, &reply, true).unwrap();
+    let listener = e.listener_builder().create().unwrap();
+    let b = services::open_batch_service(&node, &batch, true).unwrap();
+    let c = services::open_control(&node, &control).unwrap();
+    let publ = c
+        .publisher_builder()
+        .initial_max_slice_len(256)
+        .allocation_strategy(AllocationStrategy::PowerOfTwo)
+        .backpressure_strategy(BackpressureStrategy::DiscardData)
+        .create()
+        .unwrap();
+    let w = services::open_wake(&node, &control).unwrap();
+    let notifier = w.notifier_builder().create().unwrap();
+    let send = |request: u64, body: Request| {
+        let bytes = codec::encode(&Envelope {
+            version: PROTOCOL_VERSION,
+            client: id,
+            request,
+            body,
+        })
+        .unwrap();
+        let n = publ
+            .loan_slice_uninit(bytes.len())
+            .unwrap()
+            .write_from_slice(&bytes)
+            .send()
+            .unwrap();
+        notifier.notify().unwrap();
+        n
+    };
+    send(
+        1,
+        Request::Hello {
+            pid: std::process::id(),
+        },
+    );
+    let mut delivered = 0;
+    for k in 0..5000u64 {
+        delivered += send(2 + k, Request::Status);
+        if k % 64 == 0 {
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    }
+    assert!(
+        delivered > wire::REPLY_BUFFER,
+        "the flood reached the daemon"
+    );
+    struct Hold<A, B, C, D, E, F, G, H>(A, B, C, D, E, F, G, H);
+    impl<A, B, C, D, E, F, G, H> Drop for Hold<A, B, C, D, E, F, G, H> {
+        fn drop(&mut self) {}
+    }
+    Hold(node, r, sub, e, listener, b, c, (publ, w, notifier))
+}
+
+#[test]
+fn a_client_that_stops_reading_does_not_block_the_daemon_or_others() {
+    let srv = Served::start("stuck", &[]);
+    let client = srv.client();
+    let robot = client
+        .register_robot("r1", &builtin::puma560_nominal())
+        .unwrap();
+    let _stuck = stuck_client(&srv.ns);
+    // Its reply queue has overflowed many times over; the daemon still answers everyone else.
+    let data = paper_dataset(40, 4).samples;
+    for chunk in data.chunks(4) {
+        robot.push(chunk).unwrap();
+    }
+    let st = client.status().unwrap();
+    assert_eq!(st.clients, 2, "the stuck client is still connected");
+    assert_eq!(st.robots[0].samples, 40);
+    assert!(robot
+        .calibrate(&CalibrateOptions::default(), |_, _| {})
+        .is_ok());
+}
+
+fn cpu_ticks(pid: u32) -> u64 {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap();
+    // Fields after the parenthesised command: utime is the 14th field, stime the 15th.
+    let rest = &stat[stat.rfind(')').unwrap() + 2..];
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    f[11].parse::<u64>().unwrap() + f[12].parse::<u64>().unwrap()
+}
+
+#[test]
+fn an_idle_daemon_uses_under_one_percent_cpu() {
+    let srv = Served::start("idle", &[]);
+    // With a robot and a connected client, then idle.
+    let client = srv.client();
+    client
+        .register_robot("r1", &builtin::puma560_nominal())
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(500));
+    let ticks_per_s = String::from_utf8(
+        std::process::Command::new("getconf")
+            .arg("CLK_TCK")
+            .output()
+            .unwrap()
+            .stdout,
+    )
+    .unwrap()
+    .trim()
+    .parse::<f64>()
+    .unwrap_or(100.0);
+    let (t0, c0) = (Instant::now(), cpu_ticks(srv.d.pid()));
+    std::thread::sleep(Duration::from_secs(4));
+    let (wall, cpu) = (
+        t0.elapsed().as_secs_f64(),
+        (cpu_ticks(srv.d.pid()) - c0) as f64 / ticks_per_s,
+    );
+    assert!(
+        cpu / wall < 0.01,
+        "idle daemon used {:.2}% CPU ({cpu:.3} s over {wall:.1} s)",
+        100.0 * cpu / wall
+    );
+    drop(client);
+}
