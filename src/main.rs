@@ -13,11 +13,14 @@ use std::process::ExitCode;
 fn main() -> ExitCode {
     alloc_count::tune_malloc();
     let args = cli::Cli::parse();
+    // RUST_LOG filters (POE_CALIB_LOG is an older alias); iceoryx2 logs through tracing too,
+    // behind its own gate IOX2_LOG_LEVEL (default warn: its info level dumps configurations).
+    let filter = tracing_subscriber::EnvFilter::try_from_env("RUST_LOG")
+        .or_else(|_| tracing_subscriber::EnvFilter::try_from_env("POE_CALIB_LOG"))
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
+    iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Warn);
     tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_env("POE_CALIB_LOG")
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
-        )
+        .with_env_filter(filter)
         .with_writer(std::io::stderr)
         .init();
     match cli::run(args) {

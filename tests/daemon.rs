@@ -564,3 +564,86 @@ fn an_idle_daemon_uses_under_one_percent_cpu() {
     );
     drop(client);
 }
+
+const HELPER_ENV: &str = "POE_CALIB_TEST_HELPER_NS";
+
+/// Not a test of its own: the client process of
+/// `a_killed_client_is_dropped_and_its_resources_cleaned`, which runs this test binary again
+/// with `HELPER_ENV` set. It connects, registers, pushes, prints its id and hangs until killed.
+#[test]
+#[ignore = "a helper process, started by another test"]
+fn helper_client_process() {
+    let Ok(ns) = std::env::var(HELPER_ENV) else {
+        return;
+    };
+    let ns = poe_calib_proto::wire::Namespace::new(&ns).unwrap();
+    let client = Client::connect(&ns).unwrap();
+    let robot = client
+        .register_robot("crasher", &builtin::puma560_nominal())
+        .unwrap();
+    robot.push(&paper_dataset(5, 1).samples).unwrap();
+    println!("ready {:x}", client.id());
+    use std::io::Write;
+    std::io::stdout().flush().unwrap();
+    loop {
+        std::thread::sleep(Duration::from_secs(1));
+    }
+}
+
+#[test]
+fn a_killed_client_is_dropped_and_its_resources_cleaned() {
+    use std::io::BufRead;
+    let srv = Served::start("deadclient", &[]);
+    let client = srv.client();
+    let mut child = std::process::Command::new(std::env::current_exe().unwrap())
+        .args([
+            "--exact",
+            "daemon::helper_client_process",
+            "--ignored",
+            "--nocapture",
+        ])
+        .env(HELPER_ENV, srv.ns.name())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    let mut out = std::io::BufReader::new(child.stdout.take().unwrap());
+    while !line.starts_with("ready") {
+        line.clear();
+        assert!(out.read_line(&mut line).unwrap() > 0, "helper exited early");
+    }
+    let id = u64::from_str_radix(line.trim().trim_start_matches("ready "), 16).unwrap();
+    assert_eq!(client.status().unwrap().clients, 2);
+    child.kill().unwrap();
+    child.wait().unwrap();
+    // The periodic sweep notices the dead process and drops its ports; the services it owned
+    // go with it, and its samples stay (they were acknowledged).
+    let cfg = srv.ns.ns.config().unwrap();
+    let batch = poe_calib_proto::services::name(&poe_calib_proto::wire::batch_service(id)).unwrap();
+    let t = Instant::now();
+    loop {
+        let st = client.status().unwrap();
+        use iceoryx2::service::Service as _;
+        let exists = iceoryx2::prelude::ipc::Service::does_exist(
+            &batch,
+            &cfg,
+            iceoryx2::service::messaging_pattern::MessagingPattern::PublishSubscribe,
+        )
+        .unwrap();
+        if st.clients == 1 && !exists {
+            assert_eq!(st.robots[0].samples, 5);
+            break;
+        }
+        assert!(
+            t.elapsed() < Duration::from_secs(15),
+            "dead client still present: {} clients, batch service exists: {exists}",
+            st.clients
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    // Others are unaffected.
+    let robot = client.robot("crasher").unwrap();
+    robot.push(&paper_dataset(3, 2).samples).unwrap();
+    assert_eq!(robot.status().unwrap().samples, 8);
+}

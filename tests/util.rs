@@ -30,6 +30,7 @@ impl TestEnv {
             .args(args)
             .current_dir(self.dir.path())
             .env_remove("POE_CALIB_LOG")
+            .env_remove("RUST_LOG")
             .output()
             .expect("spawn poe-calib")
     }
@@ -157,7 +158,7 @@ impl Daemon {
             .args(["serve", "--namespace", &self.ns, "--data-dir"])
             .arg(&self.data_dir)
             .args(extra)
-            .env("POE_CALIB_LOG", "info")
+            .env("RUST_LOG", "info")
             .stdin(Stdio::null())
             .stdout(Stdio::null())
             .stderr(log)

@@ -133,20 +133,31 @@ struct Inner {
 
 /// A connection to a daemon. Not `Send` (iceoryx2 ports are not): make one per thread.
 ///
-/// ```no_run
-/// use poe_calib_client::{Client, paper_dataset};
+/// ```
+/// use poe_calib_client::{paper_dataset, Client};
 /// use poe_calib_proto::{builtin, wire::{CalibrateOptions, Namespace}};
-///
-/// let client = Client::connect(&Namespace::new("default").unwrap()).unwrap();
-/// let robot = client.register_robot("arm-1", &builtin::puma560_nominal()).unwrap();
+/// # use std::sync::{atomic::{AtomicBool, Ordering}, Arc};
+/// # let ns = Namespace::new(&format!("doc{}", std::process::id()))?;
+/// # let dir = tempfile::tempdir()?;
+/// # let stop = Arc::new(AtomicBool::new(false));
+/// # let cfg = poe_calib_server::DaemonConfig::new(ns.clone(), dir.path().into());
+/// # let daemon = { let stop = stop.clone(); std::thread::spawn(move || poe_calib_server::run(cfg, stop)) };
+/// // With `poe-calib serve --namespace NS` running (here: embedded in this process):
+/// let client = Client::connect(&ns)?;
+/// let robot = client.register_robot("arm-1", &builtin::puma560_nominal())?;
 /// let data = paper_dataset(20, 1);
-/// robot.push(&data.samples).unwrap();             // returns once the samples are durable
-/// let result = robot
-///     .calibrate(&CalibrateOptions::default(), |iteration, cost| {
-///         println!("iteration {iteration}: cost {cost:.3}");
-///     })
-///     .unwrap();
-/// println!("model version {}", result.version);
+/// robot.push(&data.samples)?; // returns once the samples are durable
+/// let result = robot.calibrate(&CalibrateOptions::default(), |iteration, cost| {
+///     println!("iteration {iteration}: cost {cost:.3}");
+/// })?;
+/// assert_eq!(result.version, 1);
+/// assert!(result.model.zero_pose_distance(&builtin::puma560_actual()) < 2.0);
+/// # drop(robot);
+/// # drop(client);
+/// # stop.store(true, Ordering::Relaxed);
+/// # daemon.join().unwrap()?;
+/// # ns.remove_leftovers();
+/// # Ok::<(), Box<dyn std::error::Error>>(())
 /// ```
 pub struct Client {
     inner: RefCell<Inner>,

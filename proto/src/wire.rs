@@ -459,8 +459,10 @@ pub struct Envelope {
     pub body: Request,
 }
 
-/// Error codes of [`Reply::Error`].
+/// Error codes of [`Reply::Error`] and [`Reply::BatchRejected`]. On the wire each is its
+/// number (a `u32`), not its declaration index, so codes stay stable as variants are added.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(into = "u32", try_from = "u32")]
 #[repr(u32)]
 pub enum ErrorCode {
     /// The message could not be decoded or is too large.
@@ -489,6 +491,37 @@ pub enum ErrorCode {
     Limit = 12,
     /// Invalid request arguments (robot name, options).
     InvalidArgument = 13,
+}
+
+impl From<ErrorCode> for u32 {
+    fn from(c: ErrorCode) -> u32 {
+        c as u32
+    }
+}
+
+impl TryFrom<u32> for ErrorCode {
+    type Error = String;
+    fn try_from(v: u32) -> Result<Self, String> {
+        use ErrorCode::*;
+        const ALL: [ErrorCode; 13] = [
+            Malformed,
+            UnsupportedVersion,
+            UnknownRobot,
+            InvalidSample,
+            JointCount,
+            StoreFull,
+            InvalidModel,
+            UnknownVersion,
+            CalibrationFailed,
+            Storage,
+            ShuttingDown,
+            Limit,
+            InvalidArgument,
+        ];
+        ALL.into_iter()
+            .find(|&c| c as u32 == v)
+            .ok_or_else(|| format!("unknown error code {v}"))
+    }
 }
 
 /// One model version in a robot's history.
@@ -700,6 +733,47 @@ mod tests {
         // A length prefix claiming more than the limit is refused without allocating it.
         let huge = [0x01, 0x2a, 0x07, 0x02, 0xfc, 0xff, 0xff, 0xff, 0x7f];
         assert!(codec::decode::<Envelope>(&huge).is_err());
+    }
+
+    #[test]
+    fn control_encoding_is_the_documented_one() {
+        // docs/PROTOCOL.md spells these bytes out; a change here is a protocol change.
+        let env = Envelope {
+            version: PROTOCOL_VERSION,
+            client: 0x0102_0304_0506_0708,
+            request: 7,
+            body: Request::GetModel {
+                robot: "r1".into(),
+                version: Some(300),
+            },
+        };
+        assert_eq!(
+            codec::encode(&env).unwrap(),
+            [
+                1, // version
+                253, 8, 7, 6, 5, 4, 3, 2, 1, // client: u64 marker + little-endian
+                7, // request
+                4, // variant GetModel
+                2, b'r', b'1', // robot
+                1, 251, 44, 1, // Some(300): u16 marker + little-endian
+            ]
+        );
+        let reply = ReplyEnvelope {
+            version: PROTOCOL_VERSION,
+            request: 0,
+            body: Reply::BatchRejected {
+                sequence: 3,
+                code: ErrorCode::JointCount,
+                message: "x".into(),
+            },
+        };
+        assert_eq!(codec::encode(&reply).unwrap(), [1, 0, 2, 3, 5, 1, b'x']);
+        assert_eq!(
+            codec::decode::<ReplyEnvelope>(&[1, 0, 2, 3, 99, 1, b'x'])
+                .unwrap_err()
+                .contains("unknown error code 99"),
+            true
+        );
     }
 
     #[test]
