@@ -768,12 +768,9 @@ mod tests {
             },
         };
         assert_eq!(codec::encode(&reply).unwrap(), [1, 0, 2, 3, 5, 1, b'x']);
-        assert_eq!(
-            codec::decode::<ReplyEnvelope>(&[1, 0, 2, 3, 99, 1, b'x'])
-                .unwrap_err()
-                .contains("unknown error code 99"),
-            true
-        );
+        assert!(codec::decode::<ReplyEnvelope>(&[1, 0, 2, 3, 99, 1, b'x'])
+            .unwrap_err()
+            .contains("unknown error code 99"));
     }
 
     #[test]
