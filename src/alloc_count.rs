@@ -39,7 +39,8 @@ pub fn allocations() -> u64 {
 /// with glibc's default 128 KiB trim threshold that free can shrink the heap, and the next solve
 /// page-faults the same memory back in (measured: ~30 faults and ~35 us per m = 20 solve,
 /// depending only on where the allocator happens to place the buffers). A long-running daemon
-/// reuses that memory constantly, so it keeps up to 16 MiB of free heap instead; that is
+/// reuses that memory constantly, so it keeps up to 64 MiB of free heap instead, and takes
+/// buffers below 32 MiB from the heap rather than from fresh mmaps; that is
 /// retained address space, not growth (the heap is still reused first-fit).
 pub fn tune_malloc() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
@@ -48,9 +49,14 @@ pub fn tune_malloc() {
             fn mallopt(param: i32, value: i32) -> i32;
         }
         const M_TRIM_THRESHOLD: i32 = -1;
-        // SAFETY: mallopt only sets an allocator parameter; called once, before any threads.
+        const M_MMAP_THRESHOLD: i32 = -3;
+        // SAFETY: mallopt only sets allocator parameters; called once, before any threads.
         unsafe {
-            mallopt(M_TRIM_THRESHOLD, 16 << 20);
+            mallopt(M_TRIM_THRESHOLD, 64 << 20);
+            // Setting one threshold turns off glibc's adaptive mmap threshold, so set this one
+            // too: the daemon's per-batch buffers (~136 KiB for 500 samples) would otherwise be
+            // fresh mmaps, page-faulted and zeroed on every batch.
+            mallopt(M_MMAP_THRESHOLD, 32 << 20);
         }
     }
 }

@@ -523,12 +523,30 @@ fn a_client_that_stops_reading_does_not_block_the_daemon_or_others() {
         .is_ok());
 }
 
-fn cpu_ticks(pid: u32) -> u64 {
-    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap();
-    // Fields after the parenthesised command: utime is the 14th field, stime the 15th.
-    let rest = &stat[stat.rfind(')').unwrap() + 2..];
-    let f: Vec<&str> = rest.split_whitespace().collect();
-    f[11].parse::<u64>().unwrap() + f[12].parse::<u64>().unwrap()
+/// CPU time of every thread of `pid`, in seconds, from the scheduler's own nanosecond
+/// accounting (`/proc/PID/task/*/schedstat`; utime ticks are sampled and too coarse here).
+fn cpu_seconds(pid: u32) -> f64 {
+    thread_cpu(pid).iter().map(|(_, s)| s).sum()
+}
+
+/// CPU seconds per thread of `pid`, with the threads' names.
+fn thread_cpu(pid: u32) -> Vec<(String, f64)> {
+    let mut out = Vec::new();
+    for t in std::fs::read_dir(format!("/proc/{pid}/task"))
+        .unwrap()
+        .flatten()
+    {
+        let name = std::fs::read_to_string(t.path().join("comm")).unwrap_or_default();
+        if let Ok(s) = std::fs::read_to_string(t.path().join("schedstat")) {
+            let ns: u64 = s
+                .split_whitespace()
+                .next()
+                .and_then(|x| x.parse().ok())
+                .unwrap_or(0);
+            out.push((name.trim().to_string(), ns as f64 * 1e-9));
+        }
+    }
+    out
 }
 
 #[test]
@@ -540,26 +558,23 @@ fn an_idle_daemon_uses_under_one_percent_cpu() {
         .register_robot("r1", &builtin::puma560_nominal())
         .unwrap();
     std::thread::sleep(Duration::from_millis(500));
-    let ticks_per_s = String::from_utf8(
-        std::process::Command::new("getconf")
-            .arg("CLK_TCK")
-            .output()
-            .unwrap()
-            .stdout,
-    )
-    .unwrap()
-    .trim()
-    .parse::<f64>()
-    .unwrap_or(100.0);
-    let (t0, c0) = (Instant::now(), cpu_ticks(srv.d.pid()));
+    let (t0, c0) = (Instant::now(), cpu_seconds(srv.d.pid()));
+    let before = thread_cpu(srv.d.pid());
     std::thread::sleep(Duration::from_secs(4));
-    let (wall, cpu) = (
-        t0.elapsed().as_secs_f64(),
-        (cpu_ticks(srv.d.pid()) - c0) as f64 / ticks_per_s,
+    let after = thread_cpu(srv.d.pid());
+    let per_thread: Vec<String> = after
+        .iter()
+        .zip(&before)
+        .map(|((n, a), (_, b))| format!("{n} {:.1} ms", (a - b) * 1e3))
+        .collect();
+    let (wall, cpu) = (t0.elapsed().as_secs_f64(), cpu_seconds(srv.d.pid()) - c0);
+    eprintln!(
+        "idle daemon: {:.3}% CPU ({cpu:.4} s over {wall:.1} s)",
+        100.0 * cpu / wall
     );
     assert!(
         cpu / wall < 0.01,
-        "idle daemon used {:.2}% CPU ({cpu:.3} s over {wall:.1} s)",
+        "idle daemon used {:.2}% CPU ({cpu:.3} s over {wall:.1} s): {per_thread:?}",
         100.0 * cpu / wall
     );
     drop(client);

@@ -136,7 +136,7 @@ struct Inner {
 /// ```
 /// use poe_calib_client::{paper_dataset, Client};
 /// use poe_calib_proto::{builtin, wire::{CalibrateOptions, Namespace}};
-/// # use std::sync::{atomic::{AtomicBool, Ordering}, Arc};
+/// # use std::sync::{atomic::AtomicBool, Arc};
 /// # let ns = Namespace::new(&format!("doc{}", std::process::id()))?;
 /// # let dir = tempfile::tempdir()?;
 /// # let stop = Arc::new(AtomicBool::new(false));
@@ -154,7 +154,7 @@ struct Inner {
 /// assert!(result.model.zero_pose_distance(&builtin::puma560_actual()) < 2.0);
 /// # drop(robot);
 /// # drop(client);
-/// # stop.store(true, Ordering::Relaxed);
+/// # poe_calib_server::stop(&ns, &stop);
 /// # daemon.join().unwrap()?;
 /// # ns.remove_leftovers();
 /// # Ok::<(), Box<dyn std::error::Error>>(())
@@ -343,6 +343,25 @@ impl Client {
             }
             self.wait_a_little(deadline);
         }
+    }
+
+    /// Reads every reply that arrived and returns the batches resolved since the last call
+    /// (acknowledged or rejected), without blocking. It takes all of them, so do not mix it
+    /// with [`Robot::push`] (which waits for its own) on one client.
+    #[allow(clippy::type_complexity)]
+    pub fn poll(&self) -> Result<Vec<(u64, Result<BatchAck, ClientError>)>, ClientError> {
+        self.pump()?;
+        Ok(self.inner.borrow_mut().resolved.drain().collect())
+    }
+
+    /// Blocks until a reply arrives or `max` passes (at most 50 ms per call).
+    pub fn wait(&self, max: Duration) {
+        self.wait_a_little(Instant::now() + max);
+    }
+
+    /// Batches sent and not yet acknowledged or rejected.
+    pub fn in_flight(&self) -> usize {
+        self.inner.borrow().unacked.len()
     }
 
     fn expect_done(&self, req: Request) -> Result<(), ClientError> {

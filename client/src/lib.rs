@@ -3,6 +3,7 @@
 #![warn(missing_docs)]
 
 mod client;
+pub mod load;
 pub mod sim;
 
 pub use client::{BatchAck, Calibrated, Client, ClientError, ClientOptions, Robot};

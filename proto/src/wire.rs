@@ -155,7 +155,7 @@ pub fn check_robot_name(name: &str) -> Result<(), String> {
 }
 
 /// The user header of every batch: which robot, which batch, how many samples.
-#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
 #[repr(C)]
 #[type_name("poe_calib::BatchHeader")]
 pub struct BatchHeader {
@@ -227,9 +227,9 @@ pub const KIND_POSITION: u32 = 2;
 /// `SampleRecord::flags` bit: `sigma` holds this sample's own sigma.
 pub const FLAG_SIGMA: u32 = 1;
 
-/// One measurement on the wire, fixed size (272 bytes), all values little-endian IEEE 754 on the
-/// platforms iceoryx2 shares memory between (same host).
-#[derive(Debug, Clone, Copy, ZeroCopySend)]
+/// One measurement on the wire, fixed size (272 bytes, no padding), in the host's byte order
+/// (little-endian IEEE 754 on every platform iceoryx2 shares memory on).
+#[derive(Debug, Clone, Copy, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
 #[repr(C)]
 #[type_name("poe_calib::SampleRecord")]
 pub struct SampleRecord {
@@ -354,7 +354,13 @@ impl SampleRecord {
                     ));
                 }
                 Target::Pose(Se3 {
-                    rot: crate::formats::orthonormalize(&rot),
+                    // As the file loader does: project only what is not already a rotation to
+                    // rounding (the SVD costs more than everything else here).
+                    rot: if dev < 1e-14 {
+                        rot
+                    } else {
+                        crate::formats::orthonormalize(&rot)
+                    },
                     trans: Vector3::from_column_slice(&self.translation),
                 })
             }

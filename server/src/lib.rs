@@ -4,4 +4,4 @@
 pub mod daemon;
 pub mod engine;
 
-pub use daemon::{run, DaemonConfig, DaemonError};
+pub use daemon::{run, stop, DaemonConfig, DaemonError};

@@ -9,9 +9,9 @@ use poe_calib_proto::builtin;
 use poe_calib_proto::wire::{CalibrateOptions, Namespace};
 use poe_calib_proto::PoeModel;
 use poe_calib_server::{run as run_daemon, DaemonConfig};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 /// Arguments of `demo`.
 #[derive(clap::Args, Debug)]
@@ -141,7 +141,7 @@ pub fn run(a: Args) -> Result<()> {
             })
             .collect()
     });
-    shutdown.store(true, Ordering::Relaxed);
+    poe_calib_server::stop(&ns, &shutdown);
     let stopped = daemon.join();
     ns.remove_leftovers();
     match stopped {
@@ -200,6 +200,5 @@ pub fn run(a: Args) -> Result<()> {
         elapsed.as_secs_f64(),
         rows.len()
     );
-    let _ = Duration::ZERO;
     Ok(())
 }

@@ -3,6 +3,7 @@
 mod bench;
 mod builtin;
 mod demo;
+mod load;
 mod remote;
 mod reproduce;
 mod serve;
@@ -58,6 +59,11 @@ enum Command {
     Status(remote::StatusArgs),
     /// Run an embedded daemon with simulated robots and print their before/after accuracy.
     Demo(demo::Args),
+    /// Load-test a daemon with simulated robots (processes or threads); report rates, latencies, loss.
+    Load(load::Args),
+    /// One robot of a `load` run (started by `load`).
+    #[command(hide = true)]
+    LoadRobot(load::RobotArgs),
 }
 
 /// Runs the parsed command.
@@ -78,6 +84,8 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Remove(a) => remote::remove(a),
         Command::Status(a) => remote::status(a),
         Command::Demo(a) => demo::run(a),
+        Command::Load(a) => load::run(a),
+        Command::LoadRobot(a) => load::robot(a),
     }
 }
 

@@ -13,7 +13,7 @@
 //!   like the control service after publishing on it or on their batch service; solver threads
 //!   notify it too. The loop blocks on that single listener (no spinning at idle) and, once
 //!   woken, drains every subscriber. The daemon creates the listener before it accepts anyone,
-//!   so no wake-up is lost; a 500 ms timeout bounds the latency of shutdown and housekeeping.
+//!   so no wake-up is lost; at idle it wakes once a second for housekeeping.
 //! - **No spinning before blocking.** On this kind of VM a cross-vCPU wake-up costs ~35 us while
 //!   an fsync costs more than that; spinning would burn a core the solver threads need for a
 //!   latency the durable acknowledgement does not reach anyway.
@@ -50,7 +50,7 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{mpsc, Arc, Mutex};
 use std::time::{Duration, Instant};
-use store::{Appended, Store};
+use store::Store;
 
 /// Daemon configuration. Every field states its unit; [`DaemonConfig::new`] gives the defaults.
 #[derive(Clone, Debug)]
@@ -69,7 +69,8 @@ pub struct DaemonConfig {
     pub solver_threads: usize,
     /// Batches taken from one client per pass of the loop, before the next client's turn.
     pub batch_budget: usize,
-    /// Interval of housekeeping (dead clients, dead iceoryx2 nodes), in milliseconds.
+    /// Interval of housekeeping, in milliseconds: clients whose process is gone are dropped
+    /// every interval, dead iceoryx2 nodes cleaned every ten (and whenever a client died).
     pub sweep_interval_ms: u64,
 }
 
@@ -151,6 +152,89 @@ struct Daemon {
     rejected: HashMap<String, u64>,
     jobs: Option<mpsc::Sender<Job>>,
     shutting_down: bool,
+    syncs: mpsc::Sender<SyncJob>,
+    synced: mpsc::Receiver<SyncDone>,
+    /// The generation the next drain pass's writes belong to.
+    next_gen: u64,
+    /// Batch acknowledgements waiting for their generation to be durable.
+    pending_acks: VecDeque<(u64, u64, Reply)>,
+}
+
+/// Log records of one drain pass, to be written and made durable together.
+struct SyncJob {
+    gen: u64,
+    writes: Vec<(String, Arc<std::fs::File>, PathBuf, Vec<u8>)>,
+}
+
+/// Every generation up to `gen` is durable, or `error` says why not.
+struct SyncDone {
+    gen: u64,
+    error: Option<String>,
+}
+
+/// The writer: takes every job queued (group commit across passes), appends each record to
+/// its robot's log in order, syncs each log written once, and reports the highest generation
+/// covered. The event loop keeps draining while a write and sync are in flight, so the kernel's
+/// copy into the page cache runs on another core and the fsync latency is shared by every batch
+/// that arrived meanwhile instead of stalling ingest.
+fn writer(
+    jobs: mpsc::Receiver<SyncJob>,
+    out: mpsc::Sender<SyncDone>,
+    icfg: Config,
+    wake_name: ServiceName,
+) {
+    let wake = waker(&icfg, &wake_name);
+    while let Ok(first) = jobs.recv() {
+        let mut gen = first.gen;
+        let mut error = None;
+        let mut files: HashMap<String, (Arc<std::fs::File>, PathBuf)> = HashMap::new();
+        let mut job = Some(first);
+        while let Some(j) = job.take().or_else(|| jobs.try_recv().ok()) {
+            gen = gen.max(j.gen);
+            for (robot, f, p, rec) in j.writes {
+                if let Err(e) = store::write_record(&f, &p, &rec) {
+                    tracing::error!(error = %e, "log write failed");
+                    error = Some(e.to_string());
+                }
+                files.insert(robot, (f, p));
+            }
+        }
+        for (f, p) in files.values() {
+            if let Err(e) = f.sync_data() {
+                tracing::error!(file = %p.display(), error = %e, "log sync failed");
+                error = Some(format!("{}: {e}", p.display()));
+            }
+        }
+        if out.send(SyncDone { gen, error }).is_err() {
+            return;
+        }
+        wake();
+    }
+}
+
+/// A closure that wakes the event loop from another thread (its own node and notifier, since
+/// iceoryx2 ports are not Send).
+fn waker(icfg: &Config, wake_name: &ServiceName) -> impl Fn() {
+    let notifier = NodeBuilder::new()
+        .config(icfg)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .ok()
+        .and_then(|n| {
+            let ev = open_wake(&n, wake_name).ok()?;
+            let nt = ev.notifier_builder().create().ok()?;
+            Some((n, ev, nt))
+        });
+    if notifier.is_none() {
+        tracing::warn!(
+            "a daemon thread has no wake-up notifier; its results wait for the next tick"
+        );
+    }
+    move || {
+        if let Some((_, _, n)) = &notifier {
+            let _ = n.notify();
+        }
+    }
 }
 
 /// Runs the daemon until `shutdown` is set or the process gets SIGINT/SIGTERM. On the way out
@@ -204,6 +288,15 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
         );
     }
     drop(msg_tx);
+    let (sync_tx, sync_rx) = mpsc::channel::<SyncJob>();
+    let (synced_tx, synced_rx) = mpsc::channel::<SyncDone>();
+    let sync_thread = {
+        let icfg = icfg.clone();
+        std::thread::Builder::new()
+            .name("writer".into())
+            .spawn(move || writer(sync_rx, synced_tx, icfg, control_name))
+            .map_err(|e| DaemonError::Ipc(format!("writer thread: {e}")))?
+    };
 
     let mut d = Daemon {
         cfg,
@@ -215,9 +308,14 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
         rejected: HashMap::new(),
         jobs: Some(job_tx),
         shutting_down: false,
+        syncs: sync_tx,
+        synced: synced_rx,
+        next_gen: 1,
+        pending_acks: VecDeque::new(),
     };
     tracing::info!(namespace = d.cfg.namespace.name(), "serving");
     let mut last_sweep = Instant::now();
+    let mut last_full_sweep = Instant::now();
     loop {
         if shutdown.load(Ordering::Relaxed) || d.node.wait(Duration::ZERO).is_err() {
             break;
@@ -226,12 +324,19 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
         let mut busy = d.drain_control(&control_sub);
         busy |= d.drain_batches();
         busy |= d.drain_workers(&msg_rx);
+        busy |= d.release_acks();
         if last_sweep.elapsed() >= Duration::from_millis(d.cfg.sweep_interval_ms) {
-            d.sweep();
+            let full =
+                last_full_sweep.elapsed() >= Duration::from_millis(10 * d.cfg.sweep_interval_ms);
+            d.sweep(full);
+            if full {
+                last_full_sweep = Instant::now();
+            }
             last_sweep = Instant::now();
         }
         if !busy {
-            let _ = listener.timed_wait(|_| {}, Duration::from_millis(500));
+            // Idle: sleep until a wake-up, or until housekeeping is due.
+            let _ = listener.timed_wait(|_| {}, Duration::from_millis(d.cfg.sweep_interval_ms));
         }
     }
 
@@ -250,17 +355,37 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
             Err(mpsc::RecvTimeoutError::Disconnected) => break,
         }
     }
+    // Answer what is already written once it is durable, then sync everything once more.
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while !d.pending_acks.is_empty() && Instant::now() < deadline {
+        if !d.release_acks() {
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    }
     for r in d.store.robots.values_mut() {
         if let Err(e) = r.sync() {
             tracing::error!(robot = %r.name, error = %e, "final sync failed");
         }
     }
     drop(d);
+    let _ = sync_thread.join();
     for w in workers {
         let _ = w.join();
     }
     tracing::info!("stopped");
     Ok(())
+}
+
+/// Asks a daemon running in this process (started with `shutdown`) to stop: sets the flag and
+/// wakes its loop, which otherwise notices only at its next housekeeping tick.
+pub fn stop(namespace: &Namespace, shutdown: &AtomicBool) {
+    shutdown.store(true, Ordering::SeqCst);
+    if let Ok(cfg) = namespace.config() {
+        if let Ok(name) = service_name(wire::CONTROL_SERVICE) {
+            let wake = waker(&cfg, &name);
+            wake();
+        }
+    }
 }
 
 fn service_name(name: &str) -> Result<ServiceName, DaemonError> {
@@ -279,24 +404,7 @@ fn worker(
     icfg: Config,
     wake_name: ServiceName,
 ) {
-    let notifier = NodeBuilder::new()
-        .config(&icfg)
-        .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<ipc::Service>()
-        .ok()
-        .and_then(|n| {
-            let ev = open_wake(&n, &wake_name).ok()?;
-            let nt = ev.notifier_builder().create().ok()?;
-            Some((n, ev, nt))
-        });
-    if notifier.is_none() {
-        tracing::warn!("solver thread has no wake-up notifier; results wait for the next tick");
-    }
-    let wake = || {
-        if let Some((_, _, n)) = &notifier {
-            let _ = n.notify();
-        }
-    };
+    let wake = waker(&icfg, &wake_name);
     loop {
         let job = match jobs.lock().map(|rx| rx.recv()) {
             Ok(Ok(job)) => job,
@@ -813,7 +921,7 @@ impl Daemon {
     /// batches taken are appended, each touched robot is synced once, then all are answered.
     fn drain_batches(&mut self) -> bool {
         let mut answers: Vec<(u64, Reply)> = Vec::new();
-        let mut touched: Vec<String> = Vec::new();
+        let mut touched: Vec<(String, Vec<u8>)> = Vec::new();
         let mut any = false;
         let ids: Vec<u64> = self.order.iter().copied().collect();
         for id in ids {
@@ -836,30 +944,61 @@ impl Daemon {
                 answers.push((id, reply));
             }
         }
-        // Durable before acknowledged: sync every robot written in this pass.
-        let mut failed: Vec<String> = Vec::new();
-        for name in &touched {
-            if let Some(r) = self.store.robots.get_mut(name) {
-                if let Err(e) = r.sync() {
-                    tracing::error!(robot = %name, error = %e, "log sync failed");
-                    failed.push(e.to_string());
+        // Durable before acknowledged: the pass's logs go to the syncer as one generation, and
+        // its acknowledgements wait for it (rejections need no durability and go now).
+        if !answers.is_empty() {
+            let gen = self.next_gen;
+            let mut waiting = false;
+            for (id, reply) in answers {
+                if matches!(reply, Reply::BatchAck { .. }) {
+                    self.pending_acks.push_back((gen, id, reply));
+                    waiting = true;
+                } else {
+                    self.reply(id, 0, reply);
                 }
             }
-        }
-        for (id, reply) in answers {
-            let reply = match (reply, failed.first()) {
-                (Reply::BatchAck { sequence, .. }, Some(e)) => Reply::BatchRejected {
-                    sequence,
-                    code: ErrorCode::Storage,
-                    message: format!("not durable: {e}"),
-                },
-                (r, _) => r,
-            };
-            self.reply(id, 0, reply);
+            if waiting {
+                let writes = touched
+                    .into_iter()
+                    .filter_map(|(n, rec)| {
+                        let (f, p) = self.store.robots.get(&n)?.log_handle();
+                        Some((n, f, p, rec))
+                    })
+                    .collect();
+                self.next_gen += 1;
+                if self.syncs.send(SyncJob { gen, writes }).is_err() {
+                    tracing::error!("the syncer is gone; acknowledgements cannot be made durable");
+                }
+            }
         }
         // Rotate so that the next pass starts with another client.
         if let Some(first) = self.order.pop_front() {
             self.order.push_back(first);
+        }
+        any
+    }
+
+    /// Sends the acknowledgements whose generation the syncer reported durable.
+    fn release_acks(&mut self) -> bool {
+        let mut any = false;
+        while let Ok(done) = self.synced.try_recv() {
+            any = true;
+            while self
+                .pending_acks
+                .front()
+                .is_some_and(|(g, _, _)| *g <= done.gen)
+            {
+                let (_, id, reply) = self.pending_acks.pop_front().expect("front exists");
+                let reply = match (&done.error, reply) {
+                    (Some(e), Reply::BatchAck { sequence, .. }) => Reply::BatchRejected {
+                        sequence,
+                        code: ErrorCode::Storage,
+                        message: format!("not durable: {e}"),
+                    },
+                    (_, r) => r,
+                };
+                self.reply(id, 0, reply);
+            }
         }
         any
     }
@@ -869,7 +1008,7 @@ impl Daemon {
         client: u64,
         h: &BatchHeader,
         records: &[SampleRecord],
-        touched: &mut Vec<String>,
+        touched: &mut Vec<(String, Vec<u8>)>,
     ) -> Reply {
         let sequence = h.sequence;
         let reject = |code, message: String| Reply::BatchRejected {
@@ -951,37 +1090,38 @@ impl Daemon {
                 ),
             );
         }
-        match r.append(client, sequence, h.n_joints as usize, records, &samples) {
-            Ok(Appended::New) | Ok(Appended::Duplicate) => {
-                if !touched.contains(&robot) {
-                    touched.push(robot.clone());
-                }
-                Reply::BatchAck {
-                    sequence,
-                    stored: h.count,
-                    total: r.samples.len() as u64,
-                    duplicate: false,
-                }
-            }
-            Err(e) => reject(ErrorCode::Storage, format!("batch {sequence}: {e}")),
+        match r.stage(client, sequence, h.n_joints as usize, records, &samples) {
+            Some(rec) => touched.push((robot.clone(), rec)),
+            None => unreachable!("duplicates were answered above"),
+        }
+        Reply::BatchAck {
+            sequence,
+            stored: h.count,
+            total: r.samples.len() as u64,
+            duplicate: false,
         }
     }
 
     /// Housekeeping: forget clients whose process is gone, and clean dead iceoryx2 nodes.
-    fn sweep(&mut self) {
+    fn sweep(&mut self, full: bool) {
         let dead: Vec<u64> = self
             .clients
             .iter()
             .filter(|(_, c)| !std::path::Path::new(&format!("/proc/{}", c.pid)).exists())
             .map(|(&id, _)| id)
             .collect();
-        for id in dead {
+        for &id in &dead {
             tracing::info!(
                 client = format!("{id:016x}"),
                 "client process is gone; dropping its ports"
             );
             self.clients.remove(&id);
             self.order.retain(|&c| c != id);
+        }
+        // Node cleanup reads every node's description in the namespace: do it when a client
+        // died, and otherwise only on the slow period.
+        if !full && dead.is_empty() {
+            return;
         }
         let c = self.node.try_cleanup_dead_nodes();
         if c.cleanups > 0 || c.failed_cleanups > 0 {

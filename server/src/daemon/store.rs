@@ -10,7 +10,7 @@
 
 use poe_calib_proto::formats::{model_to_json, parse_model};
 use poe_calib_proto::wire::{SampleRecord, VersionInfo};
-use poe_calib_proto::{PoeModel, Sample, MAX_JOINTS};
+use poe_calib_proto::{PoeModel, Sample};
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::fs::{File, OpenOptions};
@@ -18,7 +18,7 @@ use std::io::{Read, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 
 const LOG_MAGIC: u32 = 0x3153_4350; // "PCS1"
-const RECORD_BYTES: usize = 272;
+const RECORD_BYTES: usize = std::mem::size_of::<SampleRecord>();
 const REGISTRY_FORMAT: &str = "poe-calib-registry/1";
 const ROBOT_FORMAT: &str = "poe-calib-robot/1";
 
@@ -62,6 +62,18 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), StoreError> {
 
 fn sync_dir(dir: &Path) -> Result<(), StoreError> {
     File::open(dir).and_then(|d| d.sync_all()).map_err(io(dir))
+}
+
+/// Appends one encoded record to a log; a failed write is cut back so that no partial record
+/// is left for the next one to follow.
+pub fn write_record(log: &File, path: &Path, rec: &[u8]) -> Result<(), StoreError> {
+    let mut log = log;
+    let start = log.seek(SeekFrom::End(0)).map_err(io(path))?;
+    if let Err(e) = log.write_all(rec) {
+        let _ = log.set_len(start);
+        return Err(io(path)(e));
+    }
+    Ok(())
 }
 
 /// One model version as stored.
@@ -114,11 +126,12 @@ pub struct RobotStore {
     pub batches: u64,
     /// Highest sequence stored per client (deduplication of retransmissions).
     last_sequence: HashMap<u64, u64>,
-    log: File,
+    log: std::sync::Arc<File>,
     log_path: PathBuf,
 }
 
 /// Outcome of [`RobotStore::append`].
+#[cfg(test)]
 #[derive(Debug, PartialEq, Eq)]
 pub enum Appended {
     /// Written (not yet synced).
@@ -136,6 +149,7 @@ impl RobotStore {
     }
 
     /// Appends a batch to the log (call [`RobotStore::sync`] before acknowledging it).
+    #[cfg(test)]
     pub fn append(
         &mut self,
         client: u64,
@@ -144,38 +158,55 @@ impl RobotStore {
         records: &[SampleRecord],
         samples: &[Sample],
     ) -> Result<Appended, StoreError> {
+        match self.stage(client, sequence, n_joints, records, samples) {
+            Some(rec) => {
+                write_record(&self.log, &self.log_path, &rec)?;
+                Ok(Appended::New)
+            }
+            None => Ok(Appended::Duplicate),
+        }
+    }
+
+    /// Takes a batch into the in-memory state and returns its encoded log record, which the
+    /// caller writes with [`write_record`] (on the daemon's writer thread) and syncs before
+    /// acknowledging; `None` for a retransmission already stored.
+    pub fn stage(
+        &mut self,
+        client: u64,
+        sequence: u64,
+        n_joints: usize,
+        records: &[SampleRecord],
+        samples: &[Sample],
+    ) -> Option<Vec<u8>> {
         if self.is_duplicate(client, sequence) {
-            return Ok(Appended::Duplicate);
+            return None;
         }
-        let mut payload = Vec::with_capacity(24 + records.len() * RECORD_BYTES);
-        payload.extend_from_slice(&client.to_le_bytes());
-        payload.extend_from_slice(&sequence.to_le_bytes());
-        payload.extend_from_slice(&(n_joints as u32).to_le_bytes());
-        payload.extend_from_slice(&(records.len() as u32).to_le_bytes());
-        for r in records {
-            encode_record(r, &mut payload);
-        }
-        let mut rec = Vec::with_capacity(12 + payload.len());
+        let len = 24 + records.len() * RECORD_BYTES;
+        let mut rec = Vec::with_capacity(12 + len);
         rec.extend_from_slice(&LOG_MAGIC.to_le_bytes());
-        rec.extend_from_slice(&(payload.len() as u32).to_le_bytes());
-        rec.extend_from_slice(&crc32fast::hash(&payload).to_le_bytes());
-        rec.extend_from_slice(&payload);
-        let path = self.log_path.clone();
-        let start = self.log.seek(SeekFrom::End(0)).map_err(io(&path))?;
-        if let Err(e) = self.log.write_all(&rec) {
-            // Leave no partial record behind for a later append to follow.
-            let _ = self.log.set_len(start);
-            return Err(io(&path)(e));
-        }
+        rec.extend_from_slice(&(len as u32).to_le_bytes());
+        rec.extend_from_slice(&[0; 4]); // the checksum, below
+        rec.extend_from_slice(&client.to_le_bytes());
+        rec.extend_from_slice(&sequence.to_le_bytes());
+        rec.extend_from_slice(&(n_joints as u32).to_le_bytes());
+        rec.extend_from_slice(&(records.len() as u32).to_le_bytes());
+        encode_records(records, &mut rec);
+        let crc = crc32fast::hash(&rec[12..]);
+        rec[8..12].copy_from_slice(&crc.to_le_bytes());
         self.samples.extend_from_slice(samples);
         self.batches += 1;
         self.last_sequence.insert(client, sequence);
-        Ok(Appended::New)
+        Some(rec)
     }
 
     /// Makes every appended batch durable.
     pub fn sync(&mut self) -> Result<(), StoreError> {
         self.log.sync_data().map_err(io(&self.log_path))
+    }
+
+    /// The log file, for syncing it on another thread (see the daemon's syncer).
+    pub fn log_handle(&self) -> (std::sync::Arc<File>, PathBuf) {
+        (self.log.clone(), self.log_path.clone())
     }
 
     /// The model of `version`, if kept.
@@ -264,43 +295,17 @@ fn now_unix() -> u64 {
         .map_or(0, |d| d.as_secs())
 }
 
-fn encode_record(r: &SampleRecord, out: &mut Vec<u8>) {
-    let f = |out: &mut Vec<u8>, xs: &[f64]| xs.iter().for_each(|x| out.extend(x.to_le_bytes()));
-    f(out, &r.q);
-    out.extend(r.kind.to_le_bytes());
-    out.extend(r.flags.to_le_bytes());
-    f(out, &r.rotation);
-    f(out, &r.translation);
-    f(out, &r.point);
-    f(out, &r.sigma);
+// The log stores records in their in-memory layout, which is little-endian only on
+// little-endian hosts; the format is documented as little-endian.
+#[cfg(not(target_endian = "little"))]
+compile_error!("the sample log format assumes a little-endian host");
+
+fn encode_records(records: &[SampleRecord], out: &mut Vec<u8>) {
+    out.extend_from_slice(bytemuck::cast_slice(records));
 }
 
 fn decode_record(b: &[u8]) -> SampleRecord {
-    let mut at = 0;
-    let mut f64s = |n: usize, out: &mut [f64]| {
-        for x in out.iter_mut().take(n) {
-            *x = f64::from_le_bytes(b[at..at + 8].try_into().expect("8 bytes"));
-            at += 8;
-        }
-    };
-    let mut r = SampleRecord::default();
-    f64s(MAX_JOINTS, &mut r.q);
-    let u = |at: usize| u32::from_le_bytes(b[at..at + 4].try_into().expect("4 bytes"));
-    r.kind = u(128);
-    r.flags = u(132);
-    let mut at2 = 136;
-    for out in [
-        &mut r.rotation[..],
-        &mut r.translation[..],
-        &mut r.point[..],
-        &mut r.sigma[..],
-    ] {
-        for x in out.iter_mut() {
-            *x = f64::from_le_bytes(b[at2..at2 + 8].try_into().expect("8 bytes"));
-            at2 += 8;
-        }
-    }
-    r
+    bytemuck::pod_read_unaligned(&b[..RECORD_BYTES])
 }
 
 /// The data directory: the registry and every robot's store.
@@ -403,7 +408,7 @@ impl Store {
             samples: Vec::new(),
             batches: 0,
             last_sequence: HashMap::new(),
-            log,
+            log: std::sync::Arc::new(log),
             log_path: log_path.clone(),
         };
         let good = replay(&data, &mut robot);
@@ -462,7 +467,7 @@ impl Store {
             samples: Vec::new(),
             batches: 0,
             last_sequence: HashMap::new(),
-            log,
+            log: std::sync::Arc::new(log),
             log_path,
         };
         robot.persist()?;

@@ -1,0 +1,363 @@
+//! `poe-calib load`: a scripted load test. N simulated robots, each its own process by default
+//! (`--threads` for threads), stream batches into a daemon, calibrate now and then, and at the
+//! end compare what was acknowledged with the daemon's own counts.
+
+use super::serve::namespace;
+use anyhow::{bail, Context, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+use poe_calib_client::load::{run_robot, LoadConfig, Percentiles, RobotStats};
+use poe_calib_proto::wire::Namespace;
+use poe_calib_server::{run as run_daemon, DaemonConfig};
+use std::io::{BufRead, IsTerminal, Write};
+use std::process::{Command, Stdio};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+/// Arguments of `load`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct Args {
+    /// Namespace of the daemon to load (ignored with --embedded).
+    #[arg(long)]
+    namespace: Option<String>,
+    /// Start a daemon in this process, in a temporary namespace and data directory.
+    #[arg(long)]
+    embedded: bool,
+    /// Simulated robots.
+    #[arg(long, default_value_t = 8)]
+    robots: usize,
+    /// Run the robots as threads of this process instead of one process each.
+    #[arg(long)]
+    threads: bool,
+    /// Samples per batch.
+    #[arg(long, default_value_t = 500)]
+    batch: usize,
+    /// Batches per second per robot; 0: as fast as acknowledgements allow.
+    #[arg(long, default_value_t = 0.0)]
+    rate: f64,
+    /// A calibration every K batches per robot; 0: never.
+    #[arg(long, default_value_t = 0)]
+    calibrate_every: u64,
+    /// Seconds to stream.
+    #[arg(long, default_value_t = 10.0)]
+    duration: f64,
+    /// Batches in flight per robot (1-16).
+    #[arg(long, default_value_t = 8)]
+    window: usize,
+    /// Robot names are PREFIX-1..N (default: load-<pid>).
+    #[arg(long)]
+    prefix: Option<String>,
+    /// Print the summary as JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Arguments of the hidden `load-robot` verb: one robot of a `load` run, in its own process.
+#[derive(clap::Args, Debug)]
+pub struct RobotArgs {
+    /// Namespace of the daemon.
+    #[arg(long)]
+    namespace: String,
+    /// The robot's load, as JSON.
+    #[arg(long)]
+    config: String,
+}
+
+/// Runs `load-robot`: progress lines `P sent acked errors`, then `R <stats JSON>`.
+pub fn robot(a: RobotArgs) -> Result<()> {
+    let ns = Namespace::new(&a.namespace).map_err(anyhow::Error::msg)?;
+    let cfg: LoadConfig = serde_json::from_str(&a.config).context("--config")?;
+    let out = std::io::stdout();
+    let stats = run_robot(&ns, &cfg, |s| {
+        let mut o = out.lock();
+        let _ = writeln!(o, "P {} {} {}", s.samples_sent, s.samples_acked, s.errors);
+        let _ = o.flush();
+    })?;
+    let mut o = out.lock();
+    writeln!(o, "R {}", serde_json::to_string(&stats)?)?;
+    o.flush()?;
+    Ok(())
+}
+
+#[derive(Default)]
+struct Live {
+    sent: AtomicU64,
+    acked: AtomicU64,
+    errors: AtomicU64,
+}
+
+/// Per-robot live totals (each robot reports its own running totals; the display sums them).
+struct Board {
+    per_robot: Vec<Live>,
+}
+
+impl Board {
+    fn set(&self, k: usize, sent: u64, acked: u64, errors: u64) {
+        let l = &self.per_robot[k];
+        l.sent.store(sent, Ordering::Relaxed);
+        l.acked.store(acked, Ordering::Relaxed);
+        l.errors.store(errors, Ordering::Relaxed);
+    }
+    fn totals(&self) -> (u64, u64, u64) {
+        self.per_robot.iter().fold((0, 0, 0), |t, l| {
+            (
+                t.0 + l.sent.load(Ordering::Relaxed),
+                t.1 + l.acked.load(Ordering::Relaxed),
+                t.2 + l.errors.load(Ordering::Relaxed),
+            )
+        })
+    }
+}
+
+fn run_process(ns: &Namespace, k: usize, cfg: &LoadConfig, board: &Board) -> Result<RobotStats> {
+    let mut child = Command::new(std::env::current_exe()?)
+        .args(["load-robot", "--namespace", ns.name(), "--config"])
+        .arg(serde_json::to_string(cfg)?)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .context("spawning a load-robot process")?;
+    let mut result = None;
+    let reader = std::io::BufReader::new(child.stdout.take().expect("piped"));
+    for line in reader.lines() {
+        let line = line?;
+        if let Some(p) = line.strip_prefix("P ") {
+            let v: Vec<u64> = p.split(' ').filter_map(|x| x.parse().ok()).collect();
+            if v.len() == 3 {
+                board.set(k, v[0], v[1], v[2]);
+            }
+        } else if let Some(r) = line.strip_prefix("R ") {
+            result = Some(serde_json::from_str::<RobotStats>(r)?);
+        }
+    }
+    let status = child.wait()?;
+    match result {
+        Some(r) if status.success() => Ok(r),
+        _ => bail!("robot {} ({}) failed: {status}", k + 1, cfg.robot),
+    }
+}
+
+/// The summary `load --json` prints.
+#[derive(serde::Serialize)]
+pub struct Summary {
+    robots: usize,
+    processes: bool,
+    batch: usize,
+    duration_s: f64,
+    samples_sent: u64,
+    samples_acked: u64,
+    lost: u64,
+    ingest_per_s: f64,
+    ingest_mb_per_s: f64,
+    batches: u64,
+    rejected: u64,
+    calibrations: u64,
+    errors: u64,
+    ack_latency_us: Percentiles,
+    calibrate_latency_us: Percentiles,
+    last_error: Option<String>,
+}
+
+/// Runs a load and returns its summary (also used by `bench`).
+pub fn measure(a: &Args, ns: &Namespace, show: bool) -> Result<Summary> {
+    let prefix = a
+        .prefix
+        .clone()
+        .unwrap_or_else(|| format!("load-{}", std::process::id()));
+    let cfgs: Vec<LoadConfig> = (0..a.robots)
+        .map(|k| LoadConfig {
+            robot: format!("{prefix}-{}", k + 1),
+            batch: a.batch,
+            rate: a.rate,
+            calibrate_every: a.calibrate_every,
+            duration_s: a.duration,
+            window: a.window,
+            seed: k as u64 + 1,
+        })
+        .collect();
+    let board = Board {
+        per_robot: (0..a.robots).map(|_| Live::default()).collect(),
+    };
+    let done = AtomicBool::new(false);
+    let started = Instant::now();
+    let results: Vec<Result<RobotStats>> = std::thread::scope(|s| {
+        let display = s.spawn(|| {
+            if !show {
+                return;
+            }
+            let bar = ProgressBar::new_spinner();
+            bar.set_style(ProgressStyle::with_template("{spinner} {msg}").expect("template"));
+            let mut last = (Instant::now(), 0u64);
+            while !done.load(Ordering::Relaxed) {
+                std::thread::sleep(Duration::from_millis(250));
+                let (sent, acked, errors) = board.totals();
+                let dt = last.0.elapsed().as_secs_f64().max(1e-3);
+                let rate = (acked.saturating_sub(last.1)) as f64 / dt;
+                last = (Instant::now(), acked);
+                bar.set_message(format!(
+                    "{:>5.1} s  sent {sent}  acked {acked}  ({:.0} samples/s)  errors {errors}",
+                    started.elapsed().as_secs_f64(),
+                    rate
+                ));
+                bar.tick();
+            }
+            bar.finish_and_clear();
+        });
+        let hs: Vec<_> = cfgs
+            .iter()
+            .enumerate()
+            .map(|(k, cfg)| {
+                let board = &board;
+                let threads = a.threads;
+                s.spawn(move || -> Result<RobotStats> {
+                    if threads {
+                        Ok(run_robot(ns, cfg, |st| {
+                            board.set(k, st.samples_sent, st.samples_acked, st.errors)
+                        })?)
+                    } else {
+                        run_process(ns, k, cfg, board)
+                    }
+                })
+            })
+            .collect();
+        let r = hs
+            .into_iter()
+            .map(|h| {
+                h.join()
+                    .unwrap_or_else(|_| Err(anyhow::anyhow!("robot thread panicked")))
+            })
+            .collect();
+        done.store(true, Ordering::Relaxed);
+        let _ = display.join();
+        r
+    });
+    let stats = results.into_iter().collect::<Result<Vec<_>>>()?;
+    let mut acks: Vec<u32> = stats
+        .iter()
+        .flat_map(|s| s.ack_latency_us.iter().copied())
+        .collect();
+    let mut cals: Vec<u32> = stats
+        .iter()
+        .flat_map(|s| s.calibrate_latency_us.iter().copied())
+        .collect();
+    let sum = |f: fn(&RobotStats) -> u64| stats.iter().map(f).sum::<u64>();
+    let elapsed = stats
+        .iter()
+        .map(|s| s.elapsed_s)
+        .fold(0.0f64, f64::max)
+        .max(1e-9);
+    let acked = sum(|s| s.samples_acked);
+    Ok(Summary {
+        robots: a.robots,
+        processes: !a.threads,
+        batch: a.batch,
+        duration_s: a.duration,
+        samples_sent: sum(|s| s.samples_sent),
+        samples_acked: acked,
+        lost: sum(|s| s.lost),
+        ingest_per_s: acked as f64 / elapsed,
+        ingest_mb_per_s: acked as f64 * 272.0 / elapsed / 1e6,
+        batches: sum(|s| s.batches),
+        rejected: sum(|s| s.rejected),
+        calibrations: sum(|s| s.calibrations),
+        errors: sum(|s| s.errors),
+        ack_latency_us: Percentiles::of(&mut acks),
+        calibrate_latency_us: Percentiles::of(&mut cals),
+        last_error: stats.iter().rev().find_map(|s| s.last_error.clone()),
+    })
+}
+
+/// An in-process daemon in a temporary namespace, stopped and cleaned on drop.
+pub struct Embedded {
+    /// Its namespace.
+    pub ns: Namespace,
+    stop: Arc<AtomicBool>,
+    thread: Option<std::thread::JoinHandle<Result<(), poe_calib_server::DaemonError>>>,
+    _dir: tempfile::TempDir,
+}
+
+impl Embedded {
+    /// Starts one; `tag` goes into the namespace's name.
+    pub fn start(tag: &str) -> Result<Embedded> {
+        let ns =
+            Namespace::new(&format!("{tag}-{}", std::process::id())).map_err(anyhow::Error::msg)?;
+        ns.remove_leftovers();
+        let dir = tempfile::Builder::new()
+            .prefix("poe-calib-embedded-")
+            .tempdir()?;
+        let stop = Arc::new(AtomicBool::new(false));
+        let cfg = DaemonConfig::new(ns.clone(), dir.path().to_path_buf());
+        let s = stop.clone();
+        let thread = std::thread::Builder::new()
+            .name("daemon".into())
+            .spawn(move || run_daemon(cfg, s))?;
+        Ok(Embedded {
+            ns,
+            stop,
+            thread: Some(thread),
+            _dir: dir,
+        })
+    }
+}
+
+impl Drop for Embedded {
+    fn drop(&mut self) {
+        poe_calib_server::stop(&self.ns, &self.stop);
+        if let Some(t) = self.thread.take() {
+            match t.join() {
+                Ok(Err(e)) => eprintln!("poe-calib: embedded daemon: {e}"),
+                Err(_) => eprintln!("poe-calib: embedded daemon panicked"),
+                Ok(Ok(())) => {}
+            }
+        }
+        self.ns.remove_leftovers();
+    }
+}
+
+/// Runs `load`.
+pub fn run(a: Args) -> Result<()> {
+    let embedded = if a.embedded {
+        Some(Embedded::start("load")?)
+    } else {
+        None
+    };
+    let ns = match &embedded {
+        Some(e) => e.ns.clone(),
+        None => namespace(&a.namespace)?,
+    };
+    let show = std::io::stderr().is_terminal();
+    let summary = measure(&a, &ns, show)?;
+    drop(embedded);
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    } else {
+        let s = &summary;
+        println!(
+            "{} robots ({}), {} s, batches of {}:",
+            s.robots,
+            if s.processes { "processes" } else { "threads" },
+            s.duration_s,
+            s.batch
+        );
+        println!(
+            "  samples sent {}  acknowledged {}  lost {}  rejected batches {}  errors {}",
+            s.samples_sent, s.samples_acked, s.lost, s.rejected, s.errors
+        );
+        println!(
+            "  ingest {:.0} samples/s ({:.1} MB/s), {} batches, {} calibrations",
+            s.ingest_per_s, s.ingest_mb_per_s, s.batches, s.calibrations
+        );
+        let p =
+            |x: &Percentiles| format!("p50 {} p90 {} p99 {} max {}", x.p50, x.p90, x.p99, x.max);
+        println!("  ack latency us:       {}", p(&s.ack_latency_us));
+        println!("  calibrate latency us: {}", p(&s.calibrate_latency_us));
+        if let Some(e) = &s.last_error {
+            println!("  last error: {e}");
+        }
+    }
+    if summary.lost > 0 {
+        bail!("{} acknowledged or sent samples were lost", summary.lost);
+    }
+    Ok(())
+}
