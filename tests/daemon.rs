@@ -662,3 +662,43 @@ fn a_killed_client_is_dropped_and_its_resources_cleaned() {
     robot.push(&paper_dataset(3, 2).samples).unwrap();
     assert_eq!(robot.status().unwrap().samples, 8);
 }
+
+#[test]
+fn a_small_load_runs_end_to_end_and_loses_nothing() {
+    let srv = Served::start("load", &[]);
+    let out = srv.env.ok(&[
+        "load",
+        "--namespace",
+        srv.ns.name(),
+        "--robots",
+        "4",
+        "--duration",
+        "2",
+        "--batch",
+        "50",
+        "--calibrate-every",
+        "20",
+        "--json",
+    ]);
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["robots"], 4);
+    assert_eq!(v["lost"], 0, "{v}");
+    assert_eq!(v["errors"], 0, "{v}");
+    assert!(v["samples_acked"].as_u64().unwrap() > 0);
+    assert_eq!(v["samples_acked"], v["samples_sent"]);
+    assert!(v["calibrations"].as_u64().unwrap() > 0);
+    // The daemon's own count agrees.
+    let status: serde_json::Value =
+        serde_json::from_str(
+            &srv.env
+                .ok(&["status", "--namespace", srv.ns.name(), "--json"]),
+        )
+        .unwrap();
+    let stored: u64 = status["robots"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["samples"].as_u64().unwrap())
+        .sum();
+    assert_eq!(stored, v["samples_acked"].as_u64().unwrap());
+}

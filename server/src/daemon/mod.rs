@@ -20,8 +20,12 @@
 //! - **Replies never block.** Reply services overflow safely (the oldest reply is dropped), so
 //!   a client that stops reading loses its own replies and nothing else. Clients retransmit
 //!   unacknowledged batches, and the daemon deduplicates by (client, sequence).
-//! - **Group commit.** All batches drained in one pass are appended first, then each touched
-//!   robot's log is synced once, then all are acknowledged.
+//! - **Pipelined group commit.** The loop validates a pass's batches, takes them into memory
+//!   and hands their encoded log records to one writer thread as a generation; the writer
+//!   appends everything queued, `fdatasync`s each log written once, and reports the generation
+//!   durable, and only then does the loop acknowledge those batches. The loop keeps draining
+//!   while a write and sync are in flight, so one fsync is shared by every batch that arrived
+//!   meanwhile and the kernel's copy into the page cache runs on the other core.
 //! - **Coalesced calibrations.** While a robot's solve runs, further requests for it are queued
 //!   in one slot and all answered by the next solve, which uses every sample stored by then.
 //!   Calibrations start from the robot's nominal model, so a result is reproducible offline
