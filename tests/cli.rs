@@ -269,6 +269,8 @@ fn bench_reports_json_and_allocations_do_not_grow_with_the_samples() {
     let env = TestEnv::new("bench");
     let out = env.ok(&[
         "bench",
+        "--sections",
+        "solver",
         "--sizes",
         "100,2000",
         "--min-time",
@@ -289,4 +291,35 @@ fn bench_reports_json_and_allocations_do_not_grow_with_the_samples() {
     assert!(a[0] > 0 && (a[0] - a[1]).abs() <= 20, "allocations {a:?}");
     let err = env.fails(&["bench", "--min-reps", "0"]);
     assert!(err.contains("--min-reps"), "{err}");
+    let err = env.fails(&["bench", "--sections", "solver,nope"]);
+    assert!(err.contains("nope"), "{err}");
+}
+
+#[test]
+fn bench_measures_the_transport_floor_and_ingest_with_real_processes() {
+    let env = TestEnv::new("benchipc");
+    let out = env.ok(&[
+        "bench",
+        "--sections",
+        "transport,ingest",
+        "--round-trips",
+        "200",
+        "--robots",
+        "2",
+        "--ingest-seconds",
+        "1",
+        "--batch",
+        "50",
+        "--json",
+    ]);
+    let b: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let rt = &b["round_trips"];
+    for k in ["raw_iceoryx2_us", "daemon_status_us", "calibrate_m20_us"] {
+        assert!(rt[k]["p50"].as_u64().unwrap() > 0, "{k}: {rt}");
+    }
+    assert!(rt["daemon_overhead_p50"].as_f64().unwrap() > 0.0);
+    let ing = &b["ingest"];
+    assert_eq!(ing["n_robots_lost"], 0, "{ing}");
+    assert!(ing["raw_iceoryx2_samples_per_s"].as_f64().unwrap() > 0.0);
+    assert!(ing["n_robots_samples_per_s"].as_f64().unwrap() > 0.0);
 }

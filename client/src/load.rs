@@ -78,10 +78,11 @@ pub fn run_robot(
     let robot = client.register_robot(&cfg.robot, &nominal)?;
     // A pool of distinct measurements, cycled: the generator's cost stays out of the figures.
     let truth = perturb(&builtin::puma560_actual(), 2e-3, 0.5, cfg.seed);
+    let batch = cfg.batch.clamp(1, poe_calib_proto::wire::MAX_BATCH_SAMPLES);
     let pool = simulate(
         &truth,
         &SimConfig {
-            poses: 512.max(cfg.batch),
+            poses: batch * 512usize.div_ceil(batch),
             noise: Noise::Paper {
                 pos: 1.0,
                 rot: 0.01,
@@ -97,7 +98,6 @@ pub fn run_robot(
     };
     let start_count = robot.status()?.samples;
     let window = cfg.window.clamp(1, poe_calib_proto::wire::BATCH_BUFFER);
-    let batch = cfg.batch.clamp(1, poe_calib_proto::wire::MAX_BATCH_SAMPLES);
     let mut sent_at: HashMap<u64, (Instant, usize)> = HashMap::new();
     let mut next = 0usize;
     let start = Instant::now();
@@ -130,10 +130,11 @@ pub fn run_robot(
         settle(&mut st, &mut sent_at)?;
         let due = cfg.rate <= 0.0 || (st.batches as f64) < cfg.rate * start.elapsed().as_secs_f64();
         if due && client.in_flight() < window {
-            let chunk: Vec<_> = (0..batch).map(|k| pool[(next + k) % pool.len()]).collect();
+            // The pool holds a whole number of batches, so a batch is a slice of it.
+            let chunk = &pool[next..next + batch];
             next = (next + batch) % pool.len();
             let t = Instant::now();
-            for seq in robot.push_pipelined(&chunk)? {
+            for seq in robot.push_pipelined(chunk)? {
                 sent_at.insert(seq, (t, chunk.len()));
             }
             st.batches += 1;

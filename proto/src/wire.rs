@@ -23,7 +23,7 @@ pub const MAX_ROBOT_NAME: usize = 63;
 /// Largest encoded control message accepted by either side, in bytes.
 pub const MAX_CONTROL_BYTES: usize = 4 << 20;
 /// Most clients connected to one daemon at a time (publishers on the control service).
-pub const MAX_CLIENTS: usize = 128;
+pub const MAX_CLIENTS: usize = 512;
 
 /// The shared control service (client -> daemon, `[u8]`), and the name of the daemon's wake-up
 /// event service, which every client notifies after publishing on any daemon-bound service.

@@ -7,6 +7,7 @@
 //! by the binary's allocator: a count that does not grow with m shows that nothing is allocated
 //! per sample.
 
+use super::bench_ipc;
 use crate::alloc_count::allocations;
 use anyhow::{bail, Result};
 use poe_calib_client::paper_dataset;
@@ -27,6 +28,32 @@ pub struct Args {
     /// And at least this many solves.
     #[arg(long, default_value_t = 15, value_parser = clap::value_parser!(u64).range(1..))]
     min_reps: u64,
+    /// Sections to run: solver, transport (round trips, calibrate latency under load), ingest,
+    /// memory, scaling (1..256 robot processes; slow, not in the default set).
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "solver,transport,ingest,memory"
+    )]
+    sections: Vec<String>,
+    /// Round trips timed per kind (raw and daemon).
+    #[arg(long, default_value_t = 5000)]
+    round_trips: usize,
+    /// Robot processes of the many-robot ingest and of the load behind the calibrations.
+    #[arg(long, default_value_t = 32)]
+    robots: usize,
+    /// Seconds of each ingest run.
+    #[arg(long, default_value_t = 4.0)]
+    ingest_seconds: f64,
+    /// Samples per batch in the ingest runs.
+    #[arg(long, default_value_t = 500)]
+    batch: usize,
+    /// Robot counts of the scaling section.
+    #[arg(long, value_delimiter = ',', default_value = "1,4,16,32,64,128,256")]
+    scaling_robots: Vec<usize>,
+    /// Where the scaling section draws its curve.
+    #[arg(long, default_value = "scaling.svg")]
+    scaling_svg: std::path::PathBuf,
     /// Print the results as JSON.
     #[arg(long)]
     json: bool,
@@ -59,10 +86,19 @@ pub fn run(a: Args) -> Result<()> {
             "warning: this is a debug build; run `cargo run --release -- bench` for real figures"
         );
     }
+    for sct in &a.sections {
+        if !["solver", "transport", "ingest", "memory", "scaling"].contains(&sct.as_str()) {
+            bail!(
+                "--sections: unknown section {sct:?} (solver, transport, ingest, memory, scaling)"
+            );
+        }
+    }
+    let on = |s: &str| a.sections.iter().any(|x| x == s);
     let nominal = builtin::puma560_nominal();
     let opts = SolveOptions::default();
     let mut rows = Vec::new();
-    for &m in &a.sizes {
+    let sizes: &[usize] = if on("solver") { &a.sizes } else { &[] };
+    for &m in sizes {
         if m == 0 {
             bail!("--sizes: 0 is not a problem size");
         }
@@ -99,19 +135,62 @@ pub fn run(a: Args) -> Result<()> {
             eprintln!("bench: m = {m} done ({} solves)", times.len());
         }
     }
+    let transport = if on("transport") {
+        eprintln!("bench: round trips (raw iceoryx2, daemon status, calibrate m = 20 idle and under load)");
+        Some(bench_ipc::round_trips(
+            5000,
+            a.robots,
+            a.ingest_seconds.max(3.0),
+        )?)
+    } else {
+        None
+    };
+    let ingest = if on("ingest") {
+        eprintln!("bench: ingest (raw iceoryx2, 1 robot, {} robots)", a.robots);
+        Some(bench_ipc::ingest(a.batch, a.robots, a.ingest_seconds)?)
+    } else {
+        None
+    };
+    let memory = if on("memory") {
+        eprintln!("bench: memory (1, 100, 1000 robots; 100000 stored samples)");
+        Some(bench_ipc::memory()?)
+    } else {
+        None
+    };
+    let scaling = if on("scaling") {
+        let pts = bench_ipc::scaling(&a.scaling_robots, a.ingest_seconds, a.batch)?;
+        bench_ipc::draw_scaling(&pts, &a.scaling_svg)?;
+        eprintln!("bench: scaling curve drawn to {}", a.scaling_svg.display());
+        Some(pts)
+    } else {
+        None
+    };
+    let all = serde_json::json!({
+        "solver": rows, "round_trips": transport, "ingest": ingest, "memory": memory,
+        "scaling": scaling,
+    });
     if a.json {
-        println!(
-            "{}",
-            serde_json::to_string_pretty(&serde_json::json!({"solver": rows}))?
-        );
+        println!("{}", serde_json::to_string_pretty(&all)?);
         return Ok(());
     }
+    if !rows.is_empty() {
+        print_solver(&rows);
+    }
+    for key in ["round_trips", "ingest", "memory", "scaling"] {
+        if !all[key].is_null() {
+            println!("\n{key}:\n{}", serde_json::to_string_pretty(&all[key])?);
+        }
+    }
+    Ok(())
+}
+
+fn print_solver(rows: &[SolverRow]) {
     println!("solve (Puma 560 from nominal, paper noise, LM, tool-frame residual, full report), one thread");
     println!(
         "{:>6} {:>6} {:>12} {:>12} {:>6} {:>7} {:>18} {:>12}",
         "m", "reps", "median us", "p99 us", "iters", "passes", "ns/sample/pass", "allocs/solve"
     );
-    for r in &rows {
+    for r in rows {
         println!(
             "{:>6} {:>6} {:>12.1} {:>12.1} {:>6} {:>7} {:>18.0} {:>12}",
             r.m,
@@ -124,5 +203,4 @@ pub fn run(a: Args) -> Result<()> {
             r.allocations_per_solve
         );
     }
-    Ok(())
 }

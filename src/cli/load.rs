@@ -52,6 +52,25 @@ pub struct Args {
     json: bool,
 }
 
+impl Args {
+    /// A load of `robots` processes streaming `batch`-sample batches as fast as acknowledged.
+    pub fn for_bench(robots: usize, duration: f64, batch: usize, prefix: &str) -> Args {
+        Args {
+            namespace: None,
+            embedded: false,
+            robots,
+            threads: false,
+            batch,
+            rate: 0.0,
+            calibrate_every: 0,
+            duration,
+            window: 8,
+            prefix: Some(format!("{prefix}-{}", std::process::id())),
+            json: false,
+        }
+    }
+}
+
 /// Arguments of the hidden `load-robot` verb: one robot of a `load` run, in its own process.
 #[derive(clap::Args, Debug)]
 pub struct RobotArgs {
@@ -157,6 +176,21 @@ pub struct Summary {
     ack_latency_us: Percentiles,
     calibrate_latency_us: Percentiles,
     last_error: Option<String>,
+}
+
+impl Summary {
+    /// Samples acknowledged per second.
+    pub fn ingest_per_s(&self) -> f64 {
+        self.ingest_per_s
+    }
+    /// Samples lost.
+    pub fn lost(&self) -> u64 {
+        self.lost
+    }
+    /// Acknowledgement latency.
+    pub fn ack_latency(&self) -> Percentiles {
+        self.ack_latency_us
+    }
 }
 
 /// Runs a load and returns its summary (also used by `bench`).

@@ -1,6 +1,7 @@
 //! The command line: one module per verb, each owning its arguments and its handler.
 
 mod bench;
+mod bench_ipc;
 mod builtin;
 mod demo;
 mod load;
@@ -35,7 +36,7 @@ enum Command {
     Solve(solve::Args),
     /// Reproduce an experiment of the paper (`fig4`).
     Reproduce(reproduce::Args),
-    /// Measure the solver's speed and allocations (release build recommended).
+    /// Benchmarks: the solver, round trips against the raw iceoryx2 floor, ingest, memory, scaling.
     Bench(bench::Args),
     /// Run the calibration daemon in a namespace until SIGINT/SIGTERM.
     Serve(serve::Args),
@@ -64,6 +65,9 @@ enum Command {
     /// One robot of a `load` run (started by `load`).
     #[command(hide = true)]
     LoadRobot(load::RobotArgs),
+    /// The raw iceoryx2 peer of `bench` (started by `bench`).
+    #[command(hide = true)]
+    BenchPeer(bench_ipc::PeerArgs),
 }
 
 /// Runs the parsed command.
@@ -86,6 +90,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Demo(a) => demo::run(a),
         Command::Load(a) => load::run(a),
         Command::LoadRobot(a) => load::robot(a),
+        Command::BenchPeer(a) => bench_ipc::peer(a),
     }
 }
 

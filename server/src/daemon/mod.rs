@@ -160,14 +160,14 @@ struct Daemon {
     synced: mpsc::Receiver<SyncDone>,
     /// The generation the next drain pass's writes belong to.
     next_gen: u64,
-    /// Batch acknowledgements waiting for their generation to be durable.
-    pending_acks: VecDeque<(u64, u64, Reply)>,
+    /// Replies waiting for their generation to be durable: (generation, client, request).
+    pending_acks: VecDeque<(u64, u64, u64, Reply)>,
 }
 
-/// Log records of one drain pass, to be written and made durable together.
+/// Journal records of one drain pass (or one model change), to be made durable together.
 struct SyncJob {
     gen: u64,
-    writes: Vec<(String, Arc<std::fs::File>, PathBuf, Vec<u8>)>,
+    records: Vec<Vec<u8>>,
 }
 
 /// Every generation up to `gen` is durable, or `error` says why not.
@@ -176,38 +176,36 @@ struct SyncDone {
     error: Option<String>,
 }
 
-/// The writer: takes every job queued (group commit across passes), appends each record to
-/// its robot's log in order, syncs each log written once, and reports the highest generation
-/// covered. The event loop keeps draining while a write and sync are in flight, so the kernel's
-/// copy into the page cache runs on another core and the fsync latency is shared by every batch
-/// that arrived meanwhile instead of stalling ingest.
+/// The writer: takes every job queued (group commit across passes), appends their records to
+/// the journal in order, syncs it once, and reports the highest generation covered. The event
+/// loop keeps draining while a write and sync are in flight, so the kernel's copy into the page
+/// cache runs on another core and one fsync is shared by every batch, of every robot, that
+/// arrived meanwhile instead of stalling ingest.
 fn writer(
+    journal: (Arc<std::fs::File>, PathBuf),
     jobs: mpsc::Receiver<SyncJob>,
     out: mpsc::Sender<SyncDone>,
     icfg: Config,
     wake_name: ServiceName,
 ) {
+    let (file, path) = journal;
     let wake = waker(&icfg, &wake_name);
     while let Ok(first) = jobs.recv() {
         let mut gen = first.gen;
         let mut error = None;
-        let mut files: HashMap<String, (Arc<std::fs::File>, PathBuf)> = HashMap::new();
         let mut job = Some(first);
         while let Some(j) = job.take().or_else(|| jobs.try_recv().ok()) {
             gen = gen.max(j.gen);
-            for (robot, f, p, rec) in j.writes {
-                if let Err(e) = store::write_record(&f, &p, &rec) {
-                    tracing::error!(error = %e, "log write failed");
+            if error.is_none() {
+                if let Err(e) = store::append(&file, &path, &j.records) {
+                    tracing::error!(error = %e, "journal write failed");
                     error = Some(e.to_string());
                 }
-                files.insert(robot, (f, p));
             }
         }
-        for (f, p) in files.values() {
-            if let Err(e) = f.sync_data() {
-                tracing::error!(file = %p.display(), error = %e, "log sync failed");
-                error = Some(format!("{}: {e}", p.display()));
-            }
+        if let Err(e) = file.sync_data() {
+            tracing::error!(file = %path.display(), error = %e, "journal sync failed");
+            error = Some(format!("{}: {e}", path.display()));
         }
         if out.send(SyncDone { gen, error }).is_err() {
             return;
@@ -253,11 +251,12 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
         .create::<ipc::Service>()
         .map_err(ipc("node"))?;
     let cleaned = node.try_cleanup_dead_nodes();
-    let (store, recovery) = Store::open(&cfg.data_dir)?;
+    let (store, recovery) = Store::open(&cfg.data_dir, cfg.max_versions)?;
     tracing::info!(
         data_dir = %cfg.data_dir.display(),
         robots = recovery.robots,
         samples = recovery.samples,
+        skipped_records = recovery.skipped,
         cut_bytes = recovery.cut_bytes,
         dead_nodes_cleaned = cleaned.cleanups,
         "store recovered"
@@ -296,9 +295,10 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
     let (synced_tx, synced_rx) = mpsc::channel::<SyncDone>();
     let sync_thread = {
         let icfg = icfg.clone();
+        let journal = store.journal();
         std::thread::Builder::new()
             .name("writer".into())
-            .spawn(move || writer(sync_rx, synced_tx, icfg, control_name))
+            .spawn(move || writer(journal, sync_rx, synced_tx, icfg, control_name))
             .map_err(|e| DaemonError::Ipc(format!("writer thread: {e}")))?
     };
 
@@ -326,7 +326,7 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
         }
         let _ = listener.try_wait(|_| {});
         let mut busy = d.drain_control(&control_sub);
-        busy |= d.drain_batches();
+        busy |= d.drain_batches(&control_sub, &msg_rx);
         busy |= d.drain_workers(&msg_rx);
         busy |= d.release_acks();
         if last_sweep.elapsed() >= Duration::from_millis(d.cfg.sweep_interval_ms) {
@@ -366,10 +366,8 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
             std::thread::sleep(Duration::from_millis(1));
         }
     }
-    for r in d.store.robots.values_mut() {
-        if let Err(e) = r.sync() {
-            tracing::error!(robot = %r.name, error = %e, "final sync failed");
-        }
+    if let Err(e) = d.store.sync() {
+        tracing::error!(error = %e, "final sync failed");
     }
     drop(d);
     let _ = sync_thread.join();
@@ -606,22 +604,16 @@ impl Daemon {
                 let Some(r) = self.store.robots.get_mut(&robot) else {
                     return self.unknown_robot(client, request, &robot);
                 };
-                let before = r.current;
-                if !r.rollback(version) {
+                let Some(rec) = r.rollback(version) else {
                     return self.error(
                         client,
                         request,
                         ErrorCode::UnknownVersion,
                         format!("robot {robot:?} has no version {version}"),
                     );
-                }
-                match r.persist() {
-                    Ok(()) => self.reply(client, request, Reply::Done),
-                    Err(e) => {
-                        r.current = before;
-                        self.error(client, request, ErrorCode::Storage, e.to_string())
-                    }
-                }
+                };
+                // Answered once the change is durable.
+                self.commit(vec![rec], vec![(client, request, Reply::Done)]);
             }
             Request::Remove { robot } => {
                 if self
@@ -874,7 +866,7 @@ impl Daemon {
                     Some(s) => (s.running.take().unwrap_or_default(), s.queued.take()),
                     None => (Vec::new(), None),
                 };
-                let outcome = match (*result, self.store.robots.get_mut(&robot)) {
+                match (*result, self.store.robots.get_mut(&robot)) {
                     (Ok(mut cal), Some(r)) => {
                         // Named as `poe-calib solve` names its output.
                         if !cal.model.name.ends_with("-calibrated") {
@@ -882,34 +874,31 @@ impl Daemon {
                         }
                         let report = serde_json::to_string(&cal.report).expect("report serialises");
                         let rms = Some(cal.report.after.position_rms);
-                        match r.add_version(
-                            &cal.model,
-                            report.clone(),
-                            samples,
-                            rms,
-                            self.cfg.max_versions,
-                        ) {
-                            Ok(version) => {
-                                tracing::info!(robot = %robot, version, samples, "calibration stored");
-                                Ok(Reply::Calibrated {
-                                    version,
-                                    model: model_to_json(&cal.model),
-                                    report,
-                                })
-                            }
-                            Err(e) => Err((ErrorCode::Storage, e.to_string())),
-                        }
+                        let (version, rec) = r.add_version(&cal.model, &report, samples, rms);
+                        tracing::info!(robot = %robot, version, samples, "calibration stored");
+                        let body = Reply::Calibrated {
+                            version,
+                            model: model_to_json(&cal.model),
+                            report,
+                        };
+                        // Answered once the new version is durable (one group commit).
+                        let replies = waiters
+                            .into_iter()
+                            .map(|(c, q)| (c, q, body.clone()))
+                            .collect();
+                        self.commit(vec![rec], replies);
                     }
-                    (Err(e), _) => Err((ErrorCode::CalibrationFailed, e)),
-                    (Ok(_), None) => Err((
-                        ErrorCode::UnknownRobot,
-                        format!("robot {robot:?} was removed"),
-                    )),
-                };
-                for (c, q) in waiters {
-                    match &outcome {
-                        Ok(body) => self.reply(c, q, body.clone()),
-                        Err((code, msg)) => self.error(c, q, *code, msg.clone()),
+                    (result, _) => {
+                        let (code, msg) = match result {
+                            Err(e) => (ErrorCode::CalibrationFailed, e),
+                            Ok(_) => (
+                                ErrorCode::UnknownRobot,
+                                format!("robot {robot:?} was removed"),
+                            ),
+                        };
+                        for (c, q) in waiters {
+                            self.error(c, q, code, msg.clone());
+                        }
                     }
                 }
                 if let Some((opts, w)) = queued {
@@ -923,12 +912,23 @@ impl Daemon {
 
     /// One round-robin pass over the clients' batch services with a per-client budget; the
     /// batches taken are appended, each touched robot is synced once, then all are answered.
-    fn drain_batches(&mut self) -> bool {
+    fn drain_batches(
+        &mut self,
+        control: &Subscriber<ipc::Service, [u8], ()>,
+        workers: &mpsc::Receiver<WorkerMsg>,
+    ) -> bool {
         let mut answers: Vec<(u64, Reply)> = Vec::new();
-        let mut touched: Vec<(String, Vec<u8>)> = Vec::new();
+        let mut touched: Vec<Vec<u8>> = Vec::new();
         let mut any = false;
         let ids: Vec<u64> = self.order.iter().copied().collect();
-        for id in ids {
+        for (k, id) in ids.into_iter().enumerate() {
+            // Requests, solver results and durable acknowledgements do not wait for a whole
+            // pass over every client's batches.
+            if k > 0 {
+                self.drain_control(control);
+                self.drain_workers(workers);
+                self.release_acks();
+            }
             for _ in 0..self.cfg.batch_budget {
                 let Some(c) = self.clients.get(&id) else {
                     break;
@@ -951,28 +951,16 @@ impl Daemon {
         // Durable before acknowledged: the pass's logs go to the syncer as one generation, and
         // its acknowledgements wait for it (rejections need no durability and go now).
         if !answers.is_empty() {
-            let gen = self.next_gen;
-            let mut waiting = false;
+            let mut waiting = Vec::new();
             for (id, reply) in answers {
                 if matches!(reply, Reply::BatchAck { .. }) {
-                    self.pending_acks.push_back((gen, id, reply));
-                    waiting = true;
+                    waiting.push((id, 0, reply));
                 } else {
                     self.reply(id, 0, reply);
                 }
             }
-            if waiting {
-                let writes = touched
-                    .into_iter()
-                    .filter_map(|(n, rec)| {
-                        let (f, p) = self.store.robots.get(&n)?.log_handle();
-                        Some((n, f, p, rec))
-                    })
-                    .collect();
-                self.next_gen += 1;
-                if self.syncs.send(SyncJob { gen, writes }).is_err() {
-                    tracing::error!("the syncer is gone; acknowledgements cannot be made durable");
-                }
+            if !waiting.is_empty() {
+                self.commit(touched, waiting);
             }
         }
         // Rotate so that the next pass starts with another client.
@@ -980,6 +968,19 @@ impl Daemon {
             self.order.push_back(first);
         }
         any
+    }
+
+    /// Hands journal records to the writer as one generation; `replies` are sent once it is
+    /// durable.
+    fn commit(&mut self, records: Vec<Vec<u8>>, replies: Vec<(u64, u64, Reply)>) {
+        let gen = self.next_gen;
+        self.next_gen += 1;
+        for (c, q, r) in replies {
+            self.pending_acks.push_back((gen, c, q, r));
+        }
+        if self.syncs.send(SyncJob { gen, records }).is_err() {
+            tracing::error!("the writer is gone; nothing more can be made durable");
+        }
     }
 
     /// Sends the acknowledgements whose generation the syncer reported durable.
@@ -990,18 +991,22 @@ impl Daemon {
             while self
                 .pending_acks
                 .front()
-                .is_some_and(|(g, _, _)| *g <= done.gen)
+                .is_some_and(|(g, ..)| *g <= done.gen)
             {
-                let (_, id, reply) = self.pending_acks.pop_front().expect("front exists");
+                let (_, id, request, reply) = self.pending_acks.pop_front().expect("front exists");
                 let reply = match (&done.error, reply) {
                     (Some(e), Reply::BatchAck { sequence, .. }) => Reply::BatchRejected {
                         sequence,
                         code: ErrorCode::Storage,
                         message: format!("not durable: {e}"),
                     },
+                    (Some(e), Reply::Done) => Reply::Error {
+                        code: ErrorCode::Storage,
+                        message: format!("not durable: {e}"),
+                    },
                     (_, r) => r,
                 };
-                self.reply(id, 0, reply);
+                self.reply(id, request, reply);
             }
         }
         any
@@ -1012,7 +1017,7 @@ impl Daemon {
         client: u64,
         h: &BatchHeader,
         records: &[SampleRecord],
-        touched: &mut Vec<(String, Vec<u8>)>,
+        touched: &mut Vec<Vec<u8>>,
     ) -> Reply {
         let sequence = h.sequence;
         let reject = |code, message: String| Reply::BatchRejected {
@@ -1095,7 +1100,7 @@ impl Daemon {
             );
         }
         match r.stage(client, sequence, h.n_joints as usize, records, &samples) {
-            Some(rec) => touched.push((robot.clone(), rec)),
+            Some(rec) => touched.push(rec),
             None => unreachable!("duplicates were answered above"),
         }
         Reply::BatchAck {

@@ -1,12 +1,21 @@
-//! The daemon's durable state in its data directory: the robot registry and each robot's model
-//! history (atomic replace), and each robot's measurements (an append-only, checksummed log).
+//! The daemon's durable state in its data directory: the robot registry (atomic replace) and
+//! one shared, append-only, checksummed journal of everything else (measurement batches, model
+//! versions, rollbacks), so that one `fdatasync` makes a whole group of changes of every robot
+//! durable at once.
 //!
-//! Layout: `registry.json`, `robots/<name>/state.json`, `robots/<name>/samples.log`.
-//! A log record is `magic u32 | payload length u32 | crc32 u32 | payload`, the payload being
-//! `client u64 | sequence u64 | n_joints u32 | count u32 | count x 272-byte sample records`, all
-//! little-endian. A record is acknowledged only after it was written and `fdatasync`ed. Recovery
-//! (cold start and crash alike) replays the log and cuts it at the first record that is short or
-//! fails its checksum: a torn tail is removed, never half-read.
+//! Layout: `registry.json` (robots, their nominal models and incarnation numbers) and
+//! `journal.log`. A journal record is `magic u32 | payload length u32 | crc32 u32 | payload`,
+//! little-endian; the payload starts with its kind (u8) and the robot's incarnation (u64):
+//! - kind 1, a batch: `client u64 | sequence u64 | n_joints u32 | count u32 | count compact
+//!   sample records` (only the fields the sample's kind uses, see `encode_compact`);
+//! - kind 2, a model version: `version u32 | created_unix u64 | samples u64 | rms f64 (NaN: none)
+//!   | model length u32 | model (poe-model/1 JSON) | report length u32 | report (JSON)`;
+//! - kind 3, the current version: `version u32`.
+//!
+//! An incarnation names one registration of a robot: records of a robot that was removed (and
+//! perhaps registered again under the same name) carry an old incarnation and are skipped.
+//! Recovery (cold start and crash alike) replays the journal and cuts it at the first record
+//! that is short or fails its checksum: a torn tail is removed, never half-read.
 
 use poe_calib_proto::formats::{model_to_json, parse_model};
 use poe_calib_proto::wire::{SampleRecord, VersionInfo};
@@ -16,11 +25,18 @@ use std::collections::HashMap;
 use std::fs::{File, OpenOptions};
 use std::io::{Read, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
-const LOG_MAGIC: u32 = 0x3153_4350; // "PCS1"
-const RECORD_BYTES: usize = std::mem::size_of::<SampleRecord>();
-const REGISTRY_FORMAT: &str = "poe-calib-registry/1";
-const ROBOT_FORMAT: &str = "poe-calib-robot/1";
+const MAGIC: u32 = 0x314a_4350; // "PCJ1"
+const REGISTRY_FORMAT: &str = "poe-calib-registry/2";
+const KIND_BATCH: u8 = 1;
+const KIND_VERSION: u8 = 2;
+const KIND_CURRENT: u8 = 3;
+
+// Sample records are journalled in their in-memory layout, which is the documented
+// little-endian layout only on little-endian hosts.
+#[cfg(not(target_endian = "little"))]
+compile_error!("the journal format assumes a little-endian host");
 
 /// A storage failure, naming the file.
 #[derive(Debug, thiserror::Error)]
@@ -57,27 +73,26 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), StoreError> {
     f.write_all(bytes).map_err(io(&tmp))?;
     f.sync_all().map_err(io(&tmp))?;
     std::fs::rename(&tmp, path).map_err(io(path))?;
-    sync_dir(path.parent().unwrap_or(Path::new(".")))
-}
-
-fn sync_dir(dir: &Path) -> Result<(), StoreError> {
+    let dir = path.parent().unwrap_or(Path::new("."));
     File::open(dir).and_then(|d| d.sync_all()).map_err(io(dir))
 }
 
-/// Appends one encoded record to a log; a failed write is cut back so that no partial record
-/// is left for the next one to follow.
-pub fn write_record(log: &File, path: &Path, rec: &[u8]) -> Result<(), StoreError> {
-    let mut log = log;
-    let start = log.seek(SeekFrom::End(0)).map_err(io(path))?;
-    if let Err(e) = log.write_all(rec) {
-        let _ = log.set_len(start);
-        return Err(io(path)(e));
+/// Appends encoded records to the journal; a failed write is cut back so that no partial
+/// record is left for the next one to follow.
+pub fn append(journal: &File, path: &Path, records: &[Vec<u8>]) -> Result<(), StoreError> {
+    let mut f = journal;
+    let start = f.seek(SeekFrom::End(0)).map_err(io(path))?;
+    for r in records {
+        if let Err(e) = f.write_all(r) {
+            let _ = f.set_len(start);
+            return Err(io(path)(e));
+        }
     }
     Ok(())
 }
 
-/// One model version as stored.
-#[derive(Clone, Debug, Serialize, Deserialize)]
+/// One model version, in memory (its report lives in the journal only).
+#[derive(Clone, Debug)]
 pub struct StoredVersion {
     /// Version number (0: the nominal).
     pub version: u32,
@@ -89,32 +104,32 @@ pub struct StoredVersion {
     pub rms_position: Option<f64>,
     /// The model, `poe-model/1` JSON.
     pub model: String,
-    /// The solve report, JSON (none for the nominal).
-    pub report: Option<String>,
 }
 
-#[derive(Serialize, Deserialize)]
-struct RobotFile {
-    format: String,
+#[derive(Clone, Serialize, Deserialize)]
+struct RegistryEntry {
     name: String,
-    current: u32,
-    next_version: u32,
-    versions: Vec<StoredVersion>,
+    incarnation: u64,
+    registered_unix: u64,
+    nominal: String,
 }
 
 #[derive(Serialize, Deserialize)]
 struct RegistryFile {
     format: String,
-    robots: Vec<String>,
+    next_incarnation: u64,
+    robots: Vec<RegistryEntry>,
 }
 
-/// One robot's durable state, kept in memory and mirrored to disk.
+/// One robot's state, rebuilt from the registry and the journal.
 pub struct RobotStore {
-    dir: PathBuf,
     /// Robot name.
     pub name: String,
+    incarnation: u64,
+    registered_unix: u64,
     /// The nominal model (version 0).
     pub nominal: PoeModel,
+    nominal_text: String,
     /// Versions, oldest first (always holds version 0).
     pub versions: Vec<StoredVersion>,
     /// The current version.
@@ -126,21 +141,121 @@ pub struct RobotStore {
     pub batches: u64,
     /// Highest sequence stored per client (deduplication of retransmissions).
     last_sequence: HashMap<u64, u64>,
-    log: std::sync::Arc<File>,
-    log_path: PathBuf,
+    max_versions: usize,
 }
 
-/// Outcome of [`RobotStore::append`].
-#[cfg(test)]
-#[derive(Debug, PartialEq, Eq)]
-pub enum Appended {
-    /// Written (not yet synced).
-    New,
-    /// Already stored earlier (a retransmission); nothing written.
-    Duplicate,
+fn frame(kind: u8, incarnation: u64, body_len: usize, body: impl FnOnce(&mut Vec<u8>)) -> Vec<u8> {
+    let len = 9 + body_len;
+    let mut rec = Vec::with_capacity(12 + len);
+    rec.extend_from_slice(&MAGIC.to_le_bytes());
+    rec.extend_from_slice(&(len as u32).to_le_bytes());
+    rec.extend_from_slice(&[0; 4]); // the checksum, below
+    rec.push(kind);
+    rec.extend_from_slice(&incarnation.to_le_bytes());
+    body(&mut rec);
+    debug_assert_eq!(rec.len(), 12 + len);
+    let crc = crc32fast::hash(&rec[12..]);
+    rec[8..12].copy_from_slice(&crc.to_le_bytes());
+    rec
+}
+
+/// Bytes of a sample record in the journal: only what its kind uses (a 6-joint pose takes 152
+/// bytes instead of the wire record's 272), since the disk's bandwidth bounds ingest.
+fn compact_len(r: &SampleRecord, n_joints: usize) -> usize {
+    let target = if r.kind == poe_calib_proto::wire::KIND_POSE {
+        12
+    } else {
+        6
+    };
+    let sigma = if r.flags & poe_calib_proto::wire::FLAG_SIGMA != 0 {
+        2
+    } else {
+        0
+    };
+    8 + 8 * (n_joints + target + sigma)
+}
+
+/// `kind u32 | flags u32 | q[n_joints] | pose: rotation[9] translation[3], else translation[3]
+/// point[3] | with FLAG_SIGMA: sigma[2]`, f64 little-endian. The record was validated first,
+/// so its kind is one of the two.
+fn encode_compact(r: &SampleRecord, n_joints: usize, out: &mut Vec<u8>) {
+    out.extend_from_slice(&r.kind.to_le_bytes());
+    out.extend_from_slice(&r.flags.to_le_bytes());
+    out.extend_from_slice(bytemuck::cast_slice(&r.q[..n_joints]));
+    if r.kind == poe_calib_proto::wire::KIND_POSE {
+        out.extend_from_slice(bytemuck::cast_slice(&r.rotation));
+        out.extend_from_slice(bytemuck::cast_slice(&r.translation));
+    } else {
+        out.extend_from_slice(bytemuck::cast_slice(&r.translation));
+        out.extend_from_slice(bytemuck::cast_slice(&r.point));
+    }
+    if r.flags & poe_calib_proto::wire::FLAG_SIGMA != 0 {
+        out.extend_from_slice(bytemuck::cast_slice(&r.sigma));
+    }
+}
+
+/// Decodes one compact record at the start of `b`; returns it and its length.
+fn decode_compact(b: &[u8], n_joints: usize) -> Option<(SampleRecord, usize)> {
+    let u = |at: usize| Some(u32::from_le_bytes(b.get(at..at + 4)?.try_into().ok()?));
+    let mut r = SampleRecord {
+        kind: u(0)?,
+        flags: u(4)?,
+        ..Default::default()
+    };
+    let len = compact_len(&r, n_joints);
+    let body = b.get(8..len)?;
+    let mut at = 0;
+    let mut take = |out: &mut [f64]| {
+        let bytes = 8 * out.len();
+        for (x, c) in out.iter_mut().zip(body[at..at + bytes].chunks_exact(8)) {
+            *x = f64::from_le_bytes(c.try_into().expect("8 bytes"));
+        }
+        at += bytes;
+    };
+    take(&mut r.q[..n_joints]);
+    if r.kind == poe_calib_proto::wire::KIND_POSE {
+        take(&mut r.rotation);
+        take(&mut r.translation);
+    } else {
+        take(&mut r.translation);
+        take(&mut r.point);
+    }
+    if r.flags & poe_calib_proto::wire::FLAG_SIGMA != 0 {
+        take(&mut r.sigma);
+    }
+    Some((r, len))
+}
+
+fn now_unix() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs())
 }
 
 impl RobotStore {
+    fn new(e: &RegistryEntry, nominal: PoeModel, max_versions: usize) -> Self {
+        RobotStore {
+            name: e.name.clone(),
+            incarnation: e.incarnation,
+            registered_unix: e.registered_unix,
+            nominal,
+            nominal_text: e.nominal.clone(),
+            versions: vec![StoredVersion {
+                version: 0,
+                created_unix: e.registered_unix,
+                samples: 0,
+                rms_position: None,
+                model: e.nominal.clone(),
+            }],
+            current: 0,
+            next_version: 1,
+            samples: Vec::new(),
+            batches: 0,
+            last_sequence: HashMap::new(),
+            max_versions,
+        }
+    }
+
     /// Whether `(client, sequence)` is already stored.
     pub fn is_duplicate(&self, client: u64, sequence: u64) -> bool {
         self.last_sequence
@@ -148,28 +263,8 @@ impl RobotStore {
             .is_some_and(|&s| sequence <= s)
     }
 
-    /// Appends a batch to the log (call [`RobotStore::sync`] before acknowledging it).
-    #[cfg(test)]
-    pub fn append(
-        &mut self,
-        client: u64,
-        sequence: u64,
-        n_joints: usize,
-        records: &[SampleRecord],
-        samples: &[Sample],
-    ) -> Result<Appended, StoreError> {
-        match self.stage(client, sequence, n_joints, records, samples) {
-            Some(rec) => {
-                write_record(&self.log, &self.log_path, &rec)?;
-                Ok(Appended::New)
-            }
-            None => Ok(Appended::Duplicate),
-        }
-    }
-
-    /// Takes a batch into the in-memory state and returns its encoded log record, which the
-    /// caller writes with [`write_record`] (on the daemon's writer thread) and syncs before
-    /// acknowledging; `None` for a retransmission already stored.
+    /// Takes a batch into memory and returns its journal record (the caller appends it and
+    /// syncs before acknowledging); `None` for a retransmission already stored.
     pub fn stage(
         &mut self,
         client: u64,
@@ -181,32 +276,26 @@ impl RobotStore {
         if self.is_duplicate(client, sequence) {
             return None;
         }
-        let len = 24 + records.len() * RECORD_BYTES;
-        let mut rec = Vec::with_capacity(12 + len);
-        rec.extend_from_slice(&LOG_MAGIC.to_le_bytes());
-        rec.extend_from_slice(&(len as u32).to_le_bytes());
-        rec.extend_from_slice(&[0; 4]); // the checksum, below
-        rec.extend_from_slice(&client.to_le_bytes());
-        rec.extend_from_slice(&sequence.to_le_bytes());
-        rec.extend_from_slice(&(n_joints as u32).to_le_bytes());
-        rec.extend_from_slice(&(records.len() as u32).to_le_bytes());
-        encode_records(records, &mut rec);
-        let crc = crc32fast::hash(&rec[12..]);
-        rec[8..12].copy_from_slice(&crc.to_le_bytes());
-        self.samples.extend_from_slice(samples);
-        self.batches += 1;
-        self.last_sequence.insert(client, sequence);
+        let n = n_joints.min(poe_calib_proto::MAX_JOINTS);
+        let body: usize = records.iter().map(|r| compact_len(r, n)).sum();
+        let rec = frame(KIND_BATCH, self.incarnation, 24 + body, |b| {
+            b.extend_from_slice(&client.to_le_bytes());
+            b.extend_from_slice(&sequence.to_le_bytes());
+            b.extend_from_slice(&(n_joints as u32).to_le_bytes());
+            b.extend_from_slice(&(records.len() as u32).to_le_bytes());
+            for r in records {
+                encode_compact(r, n, b);
+            }
+        });
+        self.apply_batch(client, sequence, samples);
         Some(rec)
     }
 
-    /// Makes every appended batch durable.
-    pub fn sync(&mut self) -> Result<(), StoreError> {
-        self.log.sync_data().map_err(io(&self.log_path))
-    }
-
-    /// The log file, for syncing it on another thread (see the daemon's syncer).
-    pub fn log_handle(&self) -> (std::sync::Arc<File>, PathBuf) {
-        (self.log.clone(), self.log_path.clone())
+    fn apply_batch(&mut self, client: u64, sequence: u64, samples: &[Sample]) {
+        self.samples.extend_from_slice(samples);
+        self.batches += 1;
+        let last = self.last_sequence.entry(client).or_insert(0);
+        *last = (*last).max(sequence);
     }
 
     /// The model of `version`, if kept.
@@ -214,28 +303,48 @@ impl RobotStore {
         self.versions.iter().find(|v| v.version == version)
     }
 
-    /// Adds a calibrated version, makes it current and persists; keeps at most `max_versions`
-    /// (dropping the oldest calibrated versions that are not current; version 0 always stays).
+    /// Adds a calibrated version and makes it current; returns it and its journal record.
+    /// At most `max_versions` are kept (the oldest calibrated versions that are not current are
+    /// dropped; version 0 always stays).
     pub fn add_version(
         &mut self,
         model: &PoeModel,
-        report: String,
+        report: &str,
         samples: u64,
         rms_position: Option<f64>,
-        max_versions: usize,
-    ) -> Result<u32, StoreError> {
-        let version = self.next_version;
-        self.next_version += 1;
-        self.versions.push(StoredVersion {
-            version,
+    ) -> (u32, Vec<u8>) {
+        let v = StoredVersion {
+            version: self.next_version,
             created_unix: now_unix(),
             samples,
             rms_position,
             model: model_to_json(model),
-            report: Some(report),
-        });
-        self.current = version;
-        while self.versions.len() > max_versions.max(2) {
+        };
+        let rec = frame(
+            KIND_VERSION,
+            self.incarnation,
+            4 + 8 + 8 + 8 + 4 + v.model.len() + 4 + report.len(),
+            |b| {
+                b.extend_from_slice(&v.version.to_le_bytes());
+                b.extend_from_slice(&v.created_unix.to_le_bytes());
+                b.extend_from_slice(&v.samples.to_le_bytes());
+                b.extend_from_slice(&v.rms_position.unwrap_or(f64::NAN).to_le_bytes());
+                b.extend_from_slice(&(v.model.len() as u32).to_le_bytes());
+                b.extend_from_slice(v.model.as_bytes());
+                b.extend_from_slice(&(report.len() as u32).to_le_bytes());
+                b.extend_from_slice(report.as_bytes());
+            },
+        );
+        let version = v.version;
+        self.apply_version(v);
+        (version, rec)
+    }
+
+    fn apply_version(&mut self, v: StoredVersion) {
+        self.next_version = self.next_version.max(v.version + 1);
+        self.current = v.version;
+        self.versions.push(v);
+        while self.versions.len() > self.max_versions.max(2) {
             let current = self.current;
             match self
                 .versions
@@ -248,17 +357,15 @@ impl RobotStore {
                 None => break,
             }
         }
-        self.persist()?;
-        Ok(version)
     }
 
-    /// Makes `version` current and persists.
-    pub fn rollback(&mut self, version: u32) -> bool {
-        if self.version(version).is_none() {
-            return false;
-        }
+    /// Makes `version` current; returns its journal record, or `None` if it is not kept.
+    pub fn rollback(&mut self, version: u32) -> Option<Vec<u8>> {
+        self.version(version)?;
         self.current = version;
-        true
+        Some(frame(KIND_CURRENT, self.incarnation, 4, |b| {
+            b.extend_from_slice(&version.to_le_bytes())
+        }))
     }
 
     /// The history as the protocol reports it.
@@ -274,43 +381,15 @@ impl RobotStore {
             })
             .collect()
     }
-
-    /// Writes `state.json` by atomic replace.
-    pub fn persist(&self) -> Result<(), StoreError> {
-        let file = RobotFile {
-            format: ROBOT_FORMAT.into(),
-            name: self.name.clone(),
-            current: self.current,
-            next_version: self.next_version,
-            versions: self.versions.clone(),
-        };
-        let text = serde_json::to_vec_pretty(&file).expect("state serialises");
-        write_atomic(&self.dir.join("state.json"), &text)
-    }
 }
 
-fn now_unix() -> u64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0, |d| d.as_secs())
-}
-
-// The log stores records in their in-memory layout, which is little-endian only on
-// little-endian hosts; the format is documented as little-endian.
-#[cfg(not(target_endian = "little"))]
-compile_error!("the sample log format assumes a little-endian host");
-
-fn encode_records(records: &[SampleRecord], out: &mut Vec<u8>) {
-    out.extend_from_slice(bytemuck::cast_slice(records));
-}
-
-fn decode_record(b: &[u8]) -> SampleRecord {
-    bytemuck::pod_read_unaligned(&b[..RECORD_BYTES])
-}
-
-/// The data directory: the registry and every robot's store.
+/// The data directory: the registry, the journal, and every robot rebuilt from them.
 pub struct Store {
     dir: PathBuf,
+    journal: Arc<File>,
+    journal_path: PathBuf,
+    next_incarnation: u64,
+    max_versions: usize,
     /// Robots by name.
     pub robots: HashMap<String, RobotStore>,
 }
@@ -322,115 +401,116 @@ pub struct Recovery {
     pub robots: usize,
     /// Samples replayed.
     pub samples: usize,
-    /// Bytes of torn tail cut from logs.
+    /// Journal records skipped because their robot was removed.
+    pub skipped: usize,
+    /// Bytes of torn tail cut from the journal.
     pub cut_bytes: u64,
 }
 
 impl Store {
-    /// Opens (creating if needed) the data directory and recovers every robot.
-    pub fn open(dir: &Path) -> Result<(Store, Recovery), StoreError> {
-        std::fs::create_dir_all(dir.join("robots")).map_err(io(dir))?;
+    /// Opens (creating if needed) the data directory and recovers every robot, keeping at most
+    /// `max_versions` model versions per robot.
+    pub fn open(dir: &Path, max_versions: usize) -> Result<(Store, Recovery), StoreError> {
+        std::fs::create_dir_all(dir).map_err(io(dir))?;
         let reg_path = dir.join("registry.json");
-        let names = match std::fs::read(&reg_path) {
-            Ok(b) => {
-                let r: RegistryFile =
-                    serde_json::from_slice(&b).map_err(|e| StoreError::Corrupt {
-                        file: reg_path.display().to_string(),
-                        reason: e.to_string(),
-                    })?;
-                if r.format != REGISTRY_FORMAT {
-                    return Err(StoreError::Corrupt {
-                        file: reg_path.display().to_string(),
-                        reason: format!("format {:?}, expected {REGISTRY_FORMAT:?}", r.format),
-                    });
-                }
-                r.robots
-            }
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Vec::new(),
-            Err(e) => return Err(io(&reg_path)(e)),
-        };
-        let mut store = Store {
-            dir: dir.to_path_buf(),
-            robots: HashMap::new(),
-        };
-        let mut rec = Recovery::default();
-        for name in names {
-            let (robot, cut) = store.load_robot(&name)?;
-            rec.robots += 1;
-            rec.samples += robot.samples.len();
-            rec.cut_bytes += cut;
-            store.robots.insert(name, robot);
-        }
-        Ok((store, rec))
-    }
-
-    fn robot_dir(&self, name: &str) -> PathBuf {
-        self.dir.join("robots").join(name)
-    }
-
-    fn load_robot(&self, name: &str) -> Result<(RobotStore, u64), StoreError> {
-        let dir = self.robot_dir(name);
-        let state_path = dir.join("state.json");
-        let corrupt = |reason: String| StoreError::Corrupt {
-            file: state_path.display().to_string(),
+        let corrupt = |file: &Path, reason: String| StoreError::Corrupt {
+            file: file.display().to_string(),
             reason,
         };
-        let bytes = std::fs::read(&state_path).map_err(io(&state_path))?;
-        let file: RobotFile = serde_json::from_slice(&bytes).map_err(|e| corrupt(e.to_string()))?;
-        if file.format != ROBOT_FORMAT {
-            return Err(corrupt(format!("format {:?}", file.format)));
+        let reg = match std::fs::read(&reg_path) {
+            Ok(b) => {
+                let r: RegistryFile =
+                    serde_json::from_slice(&b).map_err(|e| corrupt(&reg_path, e.to_string()))?;
+                if r.format != REGISTRY_FORMAT {
+                    return Err(corrupt(
+                        &reg_path,
+                        format!("format {:?}, expected {REGISTRY_FORMAT:?}", r.format),
+                    ));
+                }
+                r
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => RegistryFile {
+                format: REGISTRY_FORMAT.into(),
+                next_incarnation: 1,
+                robots: Vec::new(),
+            },
+            Err(e) => return Err(io(&reg_path)(e)),
+        };
+        let mut robots = HashMap::new();
+        for e in &reg.robots {
+            let nominal = parse_model(
+                &e.nominal,
+                &format!("{} (robot {})", reg_path.display(), e.name),
+            )
+            .map_err(|err| corrupt(&reg_path, err.to_string()))?;
+            robots.insert(e.name.clone(), RobotStore::new(e, nominal, max_versions));
         }
-        let nominal_text = file
-            .versions
-            .iter()
-            .find(|v| v.version == 0)
-            .ok_or_else(|| corrupt("no version 0 (nominal)".into()))?
-            .model
-            .clone();
-        let nominal = parse_model(&nominal_text, &state_path.display().to_string())
-            .map_err(|e| corrupt(e.to_string()))?;
-        let log_path = dir.join("samples.log");
-        let mut log = OpenOptions::new()
+        let journal_path = dir.join("journal.log");
+        let mut journal = OpenOptions::new()
             .read(true)
             .append(true)
             .create(true)
-            .open(&log_path)
-            .map_err(io(&log_path))?;
+            .open(&journal_path)
+            .map_err(io(&journal_path))?;
         let mut data = Vec::new();
-        log.read_to_end(&mut data).map_err(io(&log_path))?;
-        let mut robot = RobotStore {
-            dir,
-            name: name.to_string(),
-            nominal,
-            versions: file.versions,
-            current: file.current,
-            next_version: file.next_version,
-            samples: Vec::new(),
-            batches: 0,
-            last_sequence: HashMap::new(),
-            log: std::sync::Arc::new(log),
-            log_path: log_path.clone(),
+        journal.read_to_end(&mut data).map_err(io(&journal_path))?;
+        let mut rec = Recovery::default();
+        let good = {
+            let mut by_incarnation: HashMap<u64, &mut RobotStore> =
+                robots.values_mut().map(|r| (r.incarnation, r)).collect();
+            replay(&data, &mut by_incarnation, &mut rec)
         };
-        let good = replay(&data, &mut robot);
-        let cut = data.len() as u64 - good as u64;
-        if cut > 0 {
+        rec.cut_bytes = data.len() as u64 - good as u64;
+        if rec.cut_bytes > 0 {
             tracing::warn!(
-                file = %log_path.display(),
+                file = %journal_path.display(),
                 offset = good,
-                bytes = cut,
-                "cutting a torn or corrupt tail from the sample log"
+                bytes = rec.cut_bytes,
+                "cutting a torn or corrupt tail from the journal"
             );
-            robot.log.set_len(good as u64).map_err(io(&log_path))?;
-            robot.log.sync_all().map_err(io(&log_path))?;
+            journal.set_len(good as u64).map_err(io(&journal_path))?;
+            journal.sync_all().map_err(io(&journal_path))?;
         }
-        Ok((robot, cut))
+        rec.robots = robots.len();
+        rec.samples = robots.values().map(|r| r.samples.len()).sum();
+        Ok((
+            Store {
+                dir: dir.to_path_buf(),
+                journal: Arc::new(journal),
+                journal_path,
+                next_incarnation: reg.next_incarnation,
+                max_versions,
+                robots,
+            },
+            rec,
+        ))
     }
 
-    fn persist_registry(&self) -> Result<(), StoreError> {
-        let mut robots: Vec<String> = self.robots.keys().cloned().collect();
-        robots.sort();
+    /// The journal, for the writer thread.
+    pub fn journal(&self) -> (Arc<File>, PathBuf) {
+        (self.journal.clone(), self.journal_path.clone())
+    }
+
+    /// Makes everything appended durable (used at shutdown and in tests).
+    pub fn sync(&self) -> Result<(), StoreError> {
+        self.journal.sync_data().map_err(io(&self.journal_path))
+    }
+
+    fn persist_registry(&self, next_incarnation: u64) -> Result<(), StoreError> {
+        let mut robots: Vec<RegistryEntry> = self
+            .robots
+            .values()
+            .map(|r| RegistryEntry {
+                name: r.name.clone(),
+                incarnation: r.incarnation,
+                registered_unix: r.registered_unix,
+                nominal: r.nominal_text.clone(),
+            })
+            .collect();
+        robots.sort_by(|a, b| a.name.cmp(&b.name));
         let text = serde_json::to_vec_pretty(&RegistryFile {
             format: REGISTRY_FORMAT.into(),
+            next_incarnation,
             robots,
         })
         .expect("registry serialises");
@@ -439,104 +519,129 @@ impl Store {
 
     /// Registers a robot with its nominal model; durable on return.
     pub fn register(&mut self, name: &str, nominal: &PoeModel) -> Result<(), StoreError> {
-        let dir = self.robot_dir(name);
-        // A leftover directory of a robot removed before a crash is stale: start afresh.
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).map_err(io(&dir))?;
-        let log_path = dir.join("samples.log");
-        let log = OpenOptions::new()
-            .read(true)
-            .append(true)
-            .create(true)
-            .open(&log_path)
-            .map_err(io(&log_path))?;
-        let robot = RobotStore {
-            dir: dir.clone(),
+        let e = RegistryEntry {
             name: name.to_string(),
-            nominal: nominal.clone(),
-            versions: vec![StoredVersion {
-                version: 0,
-                created_unix: now_unix(),
-                samples: 0,
-                rms_position: None,
-                model: model_to_json(nominal),
-                report: None,
-            }],
-            current: 0,
-            next_version: 1,
-            samples: Vec::new(),
-            batches: 0,
-            last_sequence: HashMap::new(),
-            log: std::sync::Arc::new(log),
-            log_path,
+            incarnation: self.next_incarnation,
+            registered_unix: now_unix(),
+            nominal: model_to_json(nominal),
         };
-        robot.persist()?;
-        sync_dir(&self.dir.join("robots"))?;
-        self.robots.insert(name.to_string(), robot);
-        if let Err(e) = self.persist_registry() {
+        self.robots.insert(
+            name.to_string(),
+            RobotStore::new(&e, nominal.clone(), self.max_versions),
+        );
+        if let Err(err) = self.persist_registry(self.next_incarnation + 1) {
             self.robots.remove(name);
-            return Err(e);
+            return Err(err);
         }
+        self.next_incarnation += 1;
         Ok(())
     }
 
-    /// Removes a robot: first from the registry (durably), then its files.
+    /// Removes a robot (durably, from the registry); its journal records are skipped from then
+    /// on.
     pub fn remove(&mut self, name: &str) -> Result<bool, StoreError> {
         let Some(robot) = self.robots.remove(name) else {
             return Ok(false);
         };
-        if let Err(e) = self.persist_registry() {
+        if let Err(e) = self.persist_registry(self.next_incarnation) {
             self.robots.insert(name.to_string(), robot);
             return Err(e);
         }
-        let _ = std::fs::remove_dir_all(&robot.dir);
         Ok(true)
     }
 }
 
-/// Replays log records into `robot`; returns the length of the good prefix.
-fn replay(data: &[u8], robot: &mut RobotStore) -> usize {
+/// Replays journal records into the robots; returns the length of the good prefix.
+fn replay(data: &[u8], robots: &mut HashMap<u64, &mut RobotStore>, rec: &mut Recovery) -> usize {
     let mut at = 0;
     let u32_at = |at: usize| u32::from_le_bytes(data[at..at + 4].try_into().expect("4 bytes"));
     let u64_at = |at: usize| u64::from_le_bytes(data[at..at + 8].try_into().expect("8 bytes"));
     while at + 12 <= data.len() {
-        if u32_at(at) != LOG_MAGIC {
+        if u32_at(at) != MAGIC {
             break;
         }
         let len = u32_at(at + 4) as usize;
-        let crc = u32_at(at + 8);
         let body = at + 12;
-        if len < 24 || body + len > data.len() || crc32fast::hash(&data[body..body + len]) != crc {
+        if len < 9
+            || body + len > data.len()
+            || crc32fast::hash(&data[body..body + len]) != u32_at(at + 8)
+        {
             break;
         }
-        let client = u64_at(body);
-        let sequence = u64_at(body + 8);
-        let n_joints = u32_at(body + 16) as usize;
-        let count = u32_at(body + 20) as usize;
-        if len != 24 + count * RECORD_BYTES {
-            break;
-        }
-        let mut samples = Vec::with_capacity(count);
-        let mut ok = true;
-        for k in 0..count {
-            let off = body + 24 + k * RECORD_BYTES;
-            match decode_record(&data[off..off + RECORD_BYTES]).to_sample(k, n_joints) {
-                Ok(s) => samples.push(s),
-                Err(e) => {
-                    tracing::warn!(robot = %robot.name, error = %e, "invalid record in the sample log");
-                    ok = false;
-                    break;
+        let (kind, incarnation) = (data[body], u64_at(body + 1));
+        let p = body + 9;
+        let end = body + len;
+        let Some(robot) = robots.get_mut(&incarnation) else {
+            rec.skipped += 1;
+            at = end;
+            continue;
+        };
+        let ok = match kind {
+            KIND_BATCH if end - p >= 24 => {
+                let (client, sequence) = (u64_at(p), u64_at(p + 8));
+                let (n_joints, count) = (u32_at(p + 16) as usize, u32_at(p + 20) as usize);
+                let mut off = p + 24;
+                let mut samples = Vec::with_capacity(count.min(1 << 16));
+                let mut ok = n_joints <= poe_calib_proto::MAX_JOINTS;
+                for k in 0..count {
+                    if !ok {
+                        break;
+                    }
+                    match decode_compact(&data[off..end], n_joints) {
+                        Some((r, len)) => match r.to_sample(k, n_joints) {
+                            Ok(s) => {
+                                samples.push(s);
+                                off += len;
+                            }
+                            Err(e) => {
+                                tracing::warn!(robot = %robot.name, error = %e, "invalid record in the journal");
+                                ok = false;
+                            }
+                        },
+                        None => ok = false,
+                    }
+                }
+                if ok && off == end {
+                    robot.apply_batch(client, sequence, &samples);
+                    true
+                } else {
+                    false
                 }
             }
-        }
+            KIND_VERSION if end - p >= 36 => {
+                let ml = u32_at(p + 28) as usize;
+                let model = data
+                    .get(p + 32..p + 32 + ml)
+                    .and_then(|b| std::str::from_utf8(b).ok());
+                match model {
+                    Some(m) => {
+                        let rms =
+                            f64::from_le_bytes(data[p + 20..p + 28].try_into().expect("8 bytes"));
+                        robot.apply_version(StoredVersion {
+                            version: u32_at(p),
+                            created_unix: u64_at(p + 4),
+                            samples: u64_at(p + 12),
+                            rms_position: (!rms.is_nan()).then_some(rms),
+                            model: m.to_string(),
+                        });
+                        true
+                    }
+                    None => false,
+                }
+            }
+            KIND_CURRENT if end - p == 4 => {
+                let v = u32_at(p);
+                if robot.version(v).is_some() {
+                    robot.current = v;
+                }
+                true
+            }
+            _ => false,
+        };
         if !ok {
             break;
         }
-        robot.samples.extend(samples);
-        robot.batches += 1;
-        let last = robot.last_sequence.entry(client).or_insert(0);
-        *last = (*last).max(sequence);
-        at = body + len;
+        at = end;
     }
     at
 }
@@ -546,83 +651,133 @@ mod tests {
     use super::*;
     use poe_calib_proto::builtin;
 
-    fn records(n: usize) -> (Vec<SampleRecord>, Vec<Sample>) {
-        let data = poe_calib_client_free_samples(n);
-        (data.iter().map(SampleRecord::from_sample).collect(), data)
-    }
-
-    fn poe_calib_client_free_samples(n: usize) -> Vec<Sample> {
+    /// Poses, and every third a position with its own sigma: both compact layouts.
+    fn records(n: usize) -> Vec<SampleRecord> {
         let m = builtin::puma560_actual();
         (0..n)
             .map(|i| {
                 let q: Vec<f64> = (0..6).map(|j| ((i * 7 + j) as f64).sin()).collect();
-                Sample::new(&q, poe_calib_proto::Target::Pose(m.forward(&q)), None)
+                if i % 3 == 2 {
+                    return SampleRecord::from_sample(&Sample::new(
+                        &q,
+                        poe_calib_proto::Target::Position {
+                            position: m.forward(&q).trans,
+                            point: nalgebra::Vector3::new(1.0, -2.0, 3.5),
+                        },
+                        Some(poe_calib_proto::Sigma::default()),
+                    ));
+                }
+                SampleRecord::from_sample(&Sample::new(
+                    &q,
+                    poe_calib_proto::Target::Pose(m.forward(&q)),
+                    None,
+                ))
             })
             .collect()
     }
 
+    fn decoded(recs: &[SampleRecord]) -> Vec<Sample> {
+        recs.iter()
+            .enumerate()
+            .map(|(i, r)| r.to_sample(i, 6).unwrap())
+            .collect()
+    }
+
+    fn push(st: &mut Store, robot: &str, client: u64, seq: u64, recs: &[SampleRecord]) -> bool {
+        let samples = decoded(recs);
+        let r = st.robots.get_mut(robot).unwrap();
+        match r.stage(client, seq, 6, recs, &samples) {
+            Some(rec) => {
+                let (j, p) = st.journal();
+                append(&j, &p, &[rec]).unwrap();
+                true
+            }
+            None => false,
+        }
+    }
+
     #[test]
-    fn log_survives_reopen_dedups_and_cuts_a_torn_tail() {
+    fn journal_survives_reopen_dedups_and_cuts_a_torn_tail() {
         let dir = tempfile::tempdir().unwrap();
         let nominal = builtin::puma560_nominal();
         {
-            let (mut st, _) = Store::open(dir.path()).unwrap();
+            let (mut st, _) = Store::open(dir.path(), 10).unwrap();
             st.register("r1", &nominal).unwrap();
-            let r = st.robots.get_mut("r1").unwrap();
-            let (recs, samples) = records(5);
-            assert_eq!(r.append(9, 1, 6, &recs, &samples).unwrap(), Appended::New);
-            assert_eq!(
-                r.append(9, 1, 6, &recs, &samples).unwrap(),
-                Appended::Duplicate
+            st.register("r2", &nominal).unwrap();
+            let recs = records(5);
+            assert!(push(&mut st, "r1", 9, 1, &recs));
+            assert!(
+                !push(&mut st, "r1", 9, 1, &recs),
+                "a retransmission is not stored again"
             );
-            assert_eq!(
-                r.append(9, 2, 6, &recs[..2], &samples[..2]).unwrap(),
-                Appended::New
-            );
-            r.sync().unwrap();
+            assert!(push(&mut st, "r2", 9, 1, &recs[..1]));
+            assert!(push(&mut st, "r1", 9, 2, &recs[..2]));
+            st.sync().unwrap();
         }
-        let log = dir.path().join("robots/r1/samples.log");
-        let full = std::fs::metadata(&log).unwrap().len();
-        // Tear the last record in half.
-        let f = OpenOptions::new().write(true).open(&log).unwrap();
-        f.set_len(full - 100).unwrap();
-        let (st, rec) = Store::open(dir.path()).unwrap();
-        let r = &st.robots["r1"];
-        assert_eq!(r.samples.len(), 5);
+        let journal = dir.path().join("journal.log");
+        let full = std::fs::metadata(&journal).unwrap().len();
+        // Tear the last record (r1's second batch) in half.
+        OpenOptions::new()
+            .write(true)
+            .open(&journal)
+            .unwrap()
+            .set_len(full - 100)
+            .unwrap();
+        let (st, rec) = Store::open(dir.path(), 10).unwrap();
         assert!(rec.cut_bytes > 0);
+        let r = &st.robots["r1"];
+        assert_eq!(
+            r.samples,
+            decoded(&records(5)),
+            "replay decodes what ingest decoded"
+        );
+        assert!(r.is_duplicate(9, 1));
         assert!(
             !r.is_duplicate(9, 2),
             "the torn batch is not stored, so not a duplicate"
         );
-        assert!(r.is_duplicate(9, 1));
-        // Replay decodes exactly what ingest decoded from the same records.
-        let expected: Vec<Sample> = records(5)
-            .0
-            .iter()
-            .enumerate()
-            .map(|(i, rec)| rec.to_sample(i, 6).unwrap())
-            .collect();
-        assert_eq!(r.samples, expected);
+        assert_eq!(st.robots["r2"].samples.len(), 1);
+        assert!(
+            std::fs::metadata(&journal).unwrap().len() < full - 100,
+            "the torn tail was cut"
+        );
     }
 
     #[test]
-    fn versions_persist_and_are_bounded() {
+    fn versions_rollbacks_and_removal_replay() {
         let dir = tempfile::tempdir().unwrap();
         let nominal = builtin::puma560_nominal();
-        let (mut st, _) = Store::open(dir.path()).unwrap();
-        st.register("r1", &nominal).unwrap();
-        let r = st.robots.get_mut("r1").unwrap();
-        for _ in 0..5 {
-            r.add_version(&nominal, "{}".into(), 3, Some(0.1), 3)
-                .unwrap();
+        let actual = builtin::puma560_actual();
+        {
+            let (mut st, _) = Store::open(dir.path(), 3).unwrap();
+            st.register("r1", &nominal).unwrap();
+            st.register("gone", &nominal).unwrap();
+            let mut recs = Vec::new();
+            let r = st.robots.get_mut("r1").unwrap();
+            for _ in 0..5 {
+                recs.push(r.add_version(&actual, "{}", 3, Some(0.1)).1);
+            }
+            recs.push(r.rollback(4).unwrap());
+            assert!(r.rollback(2).is_none(), "version 2 was pruned");
+            let g = st.robots.get_mut("gone").unwrap();
+            recs.push(g.add_version(&actual, "{}", 1, None).1);
+            let (j, p) = st.journal();
+            append(&j, &p, &recs).unwrap();
+            st.sync().unwrap();
+            assert!(st.remove("gone").unwrap());
+            // Registered again: a new incarnation that does not inherit the old records.
+            st.register("gone", &actual).unwrap();
         }
+        let (st, rec) = Store::open(dir.path(), 3).unwrap();
+        let r = &st.robots["r1"];
         assert_eq!(
             r.versions.iter().map(|v| v.version).collect::<Vec<_>>(),
             vec![0, 4, 5]
         );
-        drop(st);
-        let (st, _) = Store::open(dir.path()).unwrap();
-        assert_eq!(st.robots["r1"].current, 5);
-        assert_eq!(st.robots["r1"].history().len(), 3);
+        assert_eq!(r.current, 4);
+        assert_eq!(r.version(5).unwrap().model, model_to_json(&actual));
+        assert_eq!(st.robots["gone"].versions.len(), 1);
+        assert_eq!(st.robots["gone"].versions[0].model, model_to_json(&actual));
+        assert_eq!(rec.skipped, 1);
     }
 }

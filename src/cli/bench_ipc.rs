@@ -1,0 +1,594 @@
+//! The daemon's half of `poe-calib bench`: the raw iceoryx2 floor beside the daemon's own figures,
+//! measured in one run on one machine with one wait strategy (block on an iceoryx2 listener; no
+//! spinning anywhere): request and calibrate round trips, ingest against raw throughput, memory,
+//! and how ingest scales with the number of robot processes.
+//!
+//! Every measurement runs against real processes: a `bench-peer` child for the raw figures, a
+//! `poe-calib serve` child for the daemon's, and `load-robot` children for ingest.
+
+use super::load::{measure, Args as LoadArgs};
+use anyhow::{bail, Context, Result};
+use iceoryx2::prelude::*;
+use poe_calib_client::load::Percentiles;
+use poe_calib_client::{paper_dataset, Client};
+use poe_calib_proto::builtin;
+use poe_calib_proto::wire::{CalibrateOptions, Namespace};
+use serde::Serialize;
+use std::io::BufRead;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+const PING: &str = "poe-bench/ping";
+const PONG: &str = "poe-bench/pong";
+const BULK: &str = "poe-bench/bulk";
+
+/// Arguments of the hidden `bench-peer` verb: the raw iceoryx2 peer of `bench`.
+#[derive(clap::Args, Debug)]
+pub struct PeerArgs {
+    /// Namespace of the run.
+    #[arg(long)]
+    namespace: String,
+}
+
+type Bytes =
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, [u8], ()>;
+type Ev = iceoryx2::service::port_factory::event::PortFactory<ipc::Service>;
+
+fn node(ns: &Namespace) -> Result<Node<ipc::Service>> {
+    let cfg = ns.config().map_err(anyhow::Error::msg)?;
+    std::fs::create_dir_all(ns.root_path())?;
+    NodeBuilder::new()
+        .config(&cfg)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .map_err(|e| anyhow::anyhow!("node: {e:?}"))
+}
+
+/// The same QoS the daemon's batch services use: no overflow, a 16-deep queue.
+fn bytes_service(n: &Node<ipc::Service>, name: &str) -> Result<Bytes> {
+    n.service_builder(&ServiceName::new(name).map_err(|e| anyhow::anyhow!("{e:?}"))?)
+        .publish_subscribe::<[u8]>()
+        .max_publishers(1)
+        .max_subscribers(1)
+        .subscriber_max_buffer_size(16)
+        .enable_safe_overflow(false)
+        .open_or_create()
+        .map_err(|e| anyhow::anyhow!("{name}: {e:?}"))
+}
+
+fn event_service(n: &Node<ipc::Service>, name: &str) -> Result<Ev> {
+    n.service_builder(&ServiceName::new(name).map_err(|e| anyhow::anyhow!("{e:?}"))?)
+        .event()
+        .open_or_create()
+        .map_err(|e| anyhow::anyhow!("{name} event: {e:?}"))
+}
+
+fn ipc<E: std::fmt::Debug>(e: E) -> anyhow::Error {
+    anyhow::anyhow!("{e:?}")
+}
+
+/// Runs `bench-peer`: echoes every ping as a pong and drains the bulk service, reading every
+/// byte; an empty bulk message ends it, and it prints `messages bytes checksum`.
+pub fn peer(a: PeerArgs) -> Result<()> {
+    let ns = Namespace::new(&a.namespace).map_err(anyhow::Error::msg)?;
+    let n = node(&ns)?;
+    let (ping, pong, bulk) = (
+        bytes_service(&n, PING)?,
+        bytes_service(&n, PONG)?,
+        bytes_service(&n, BULK)?,
+    );
+    let (ping_ev, pong_ev) = (event_service(&n, PING)?, event_service(&n, PONG)?);
+    let listener = ping_ev.listener_builder().create().map_err(ipc)?;
+    let notifier = pong_ev.notifier_builder().create().map_err(ipc)?;
+    let sub = ping.subscriber_builder().create().map_err(ipc)?;
+    let bulk_sub = bulk.subscriber_builder().create().map_err(ipc)?;
+    let publ = pong
+        .publisher_builder()
+        .initial_max_slice_len(64)
+        .allocation_strategy(AllocationStrategy::PowerOfTwo)
+        .create()
+        .map_err(ipc)?;
+    println!("ready");
+    let (mut msgs, mut bytes, mut sum) = (0u64, 0u64, 0u64);
+    let mut idle = Instant::now();
+    loop {
+        let _ = listener.timed_wait(|_| {}, Duration::from_millis(100));
+        let mut any = false;
+        while let Some(s) = sub.receive().map_err(ipc)? {
+            any = true;
+            publ.loan_slice_uninit(s.payload().len())
+                .map_err(ipc)?
+                .write_from_slice(s.payload())
+                .send()
+                .map_err(ipc)?;
+            notifier.notify().map_err(ipc)?;
+        }
+        while let Some(s) = bulk_sub.receive().map_err(ipc)? {
+            any = true;
+            let p = s.payload();
+            if p.is_empty() {
+                println!("{msgs} {bytes} {sum}");
+                return Ok(());
+            }
+            // Read every byte, as the daemon reads every record.
+            sum = sum.wrapping_add(p.chunks(8).map(|c| c[0] as u64).sum::<u64>());
+            msgs += 1;
+            bytes += p.len() as u64;
+        }
+        if any {
+            idle = Instant::now();
+        } else if idle.elapsed() > Duration::from_secs(60) {
+            bail!("bench-peer: no traffic for 60 s");
+        }
+    }
+}
+
+struct Peer {
+    child: Child,
+    out: std::io::Lines<std::io::BufReader<std::process::ChildStdout>>,
+}
+
+impl Peer {
+    fn start(ns: &Namespace) -> Result<Peer> {
+        let mut child = Command::new(std::env::current_exe()?)
+            .args(["bench-peer", "--namespace", ns.name()])
+            .stdout(Stdio::piped())
+            .stdin(Stdio::null())
+            .spawn()?;
+        let mut out = std::io::BufReader::new(child.stdout.take().expect("piped")).lines();
+        match out.next() {
+            Some(Ok(l)) if l == "ready" => Ok(Peer { child, out }),
+            other => bail!("bench-peer did not start: {other:?}"),
+        }
+    }
+}
+
+impl Drop for Peer {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// The raw floor: a 64-byte round trip to a `bench-peer` process, blocking on listeners both
+/// ways, exactly as the client library and the daemon wait.
+struct RawPinger {
+    _peer: Peer,
+    _node: Node<ipc::Service>,
+    _services: (Bytes, Bytes, Ev, Ev),
+    listener: iceoryx2::port::listener::Listener<ipc::Service>,
+    notifier: iceoryx2::port::notifier::Notifier<ipc::Service>,
+    sub: iceoryx2::port::subscriber::Subscriber<ipc::Service, [u8], ()>,
+    publ: iceoryx2::port::publisher::Publisher<ipc::Service, [u8], ()>,
+}
+
+impl RawPinger {
+    fn new(ns: &Namespace) -> Result<RawPinger> {
+        let nd = node(ns)?;
+        let peer = Peer::start(ns)?;
+        let (ping, pong) = (bytes_service(&nd, PING)?, bytes_service(&nd, PONG)?);
+        let (ping_ev, pong_ev) = (event_service(&nd, PING)?, event_service(&nd, PONG)?);
+        let listener = pong_ev.listener_builder().create().map_err(ipc)?;
+        let notifier = ping_ev.notifier_builder().create().map_err(ipc)?;
+        let sub = pong.subscriber_builder().create().map_err(ipc)?;
+        let publ = ping
+            .publisher_builder()
+            .initial_max_slice_len(64)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .create()
+            .map_err(ipc)?;
+        Ok(RawPinger {
+            _peer: peer,
+            _node: nd,
+            _services: (ping, pong, ping_ev, pong_ev),
+            listener,
+            notifier,
+            sub,
+            publ,
+        })
+    }
+
+    /// One round trip, microseconds.
+    fn ping(&self) -> Result<u32> {
+        let payload = [7u8; 64];
+        let t = Instant::now();
+        let mut delivered = 0;
+        while delivered == 0 {
+            delivered = self
+                .publ
+                .loan_slice_uninit(64)
+                .map_err(ipc)?
+                .write_from_slice(&payload)
+                .send()
+                .map_err(ipc)?;
+            if delivered == 0 {
+                std::thread::sleep(Duration::from_millis(1));
+            }
+        }
+        self.notifier.notify().map_err(ipc)?;
+        loop {
+            if self.sub.receive().map_err(ipc)?.is_some() {
+                break;
+            }
+            self.listener
+                .timed_wait(|_| {}, Duration::from_millis(100))
+                .map_err(ipc)?;
+        }
+        let _ = self.listener.try_wait(|_| {});
+        Ok(t.elapsed().as_micros() as u32)
+    }
+}
+
+/// Raw throughput of `payload`-byte messages to another process (no loss: the publisher waits
+/// while the peer's queue is full), for `secs` seconds.
+fn raw_throughput(ns: &Namespace, payload: usize, secs: f64) -> Result<(f64, f64)> {
+    let nd = node(ns)?;
+    let mut peer = Peer::start(ns)?;
+    let bulk = bytes_service(&nd, BULK)?;
+    let ev = event_service(&nd, PING)?;
+    let notifier = ev.notifier_builder().create().map_err(ipc)?;
+    let publ = bulk
+        .publisher_builder()
+        .initial_max_slice_len(payload)
+        .allocation_strategy(AllocationStrategy::PowerOfTwo)
+        .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+        .create()
+        .map_err(ipc)?;
+    let data: Vec<u8> = (0..payload).map(|i| (i % 251) as u8).collect();
+    let start = Instant::now();
+    let mut sent = 0u64;
+    while start.elapsed().as_secs_f64() < secs {
+        let n = publ
+            .loan_slice_uninit(payload)
+            .map_err(ipc)?
+            .write_from_slice(&data)
+            .send()
+            .map_err(ipc)?;
+        if n > 0 {
+            sent += 1;
+        }
+        notifier.notify().map_err(ipc)?;
+    }
+    publ.loan_slice_uninit(0)
+        .map_err(ipc)?
+        .write_from_slice(&[])
+        .send()
+        .map_err(ipc)?;
+    notifier.notify().map_err(ipc)?;
+    let line = peer.out.next().context("bench-peer result")??;
+    let elapsed = start.elapsed().as_secs_f64();
+    let got: u64 = line.split(' ').next().unwrap_or("0").parse()?;
+    if got != sent {
+        bail!("raw throughput: sent {sent} messages, the peer read {got}");
+    }
+    Ok((
+        got as f64 / elapsed,
+        got as f64 * payload as f64 / elapsed / 1e6,
+    ))
+}
+
+/// A `poe-calib serve` child in its own namespace and data directory.
+struct ServeChild {
+    child: Child,
+    ns: Namespace,
+    _dir: tempfile::TempDir,
+}
+
+impl ServeChild {
+    fn start(tag: &str) -> Result<ServeChild> {
+        let ns =
+            Namespace::new(&format!("{tag}-{}", std::process::id())).map_err(anyhow::Error::msg)?;
+        ns.remove_leftovers();
+        let dir = tempfile::Builder::new()
+            .prefix("poe-calib-bench-")
+            .tempdir()?;
+        let child = Command::new(std::env::current_exe()?)
+            .args(["serve", "--namespace", ns.name(), "--data-dir"])
+            .arg(dir.path().join("data"))
+            .args(["--max-samples", "100000000"])
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()?;
+        Ok(ServeChild {
+            child,
+            ns,
+            _dir: dir,
+        })
+    }
+
+    fn rss_kib(&self) -> Result<u64> {
+        let s = std::fs::read_to_string(format!("/proc/{}/status", self.child.id()))?;
+        s.lines()
+            .find_map(|l| l.strip_prefix("VmRSS:"))
+            .and_then(|v| v.split_whitespace().next())
+            .and_then(|v| v.parse().ok())
+            .context("VmRSS")
+    }
+}
+
+impl Drop for ServeChild {
+    fn drop(&mut self) {
+        let _ = Command::new("kill")
+            .args(["-TERM", &self.child.id().to_string()])
+            .status();
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while Instant::now() < deadline {
+            if let Ok(Some(_)) = self.child.try_wait() {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+        self.ns.remove_leftovers();
+    }
+}
+
+/// Round trips: raw iceoryx2 beside the daemon's `status` and `calibrate` (m = 20).
+#[derive(Serialize, Debug)]
+pub struct RoundTrips {
+    raw_iceoryx2_us: Percentiles,
+    daemon_status_us: Percentiles,
+    daemon_overhead_p50: f64,
+    daemon_overhead_p99: f64,
+    calibrate_m20_us: Percentiles,
+    calibrate_m20_under_load_us: Percentiles,
+    load_during_calibrations_per_s: f64,
+}
+
+/// Ingest against the raw transport for the same payload.
+#[derive(Serialize, Debug)]
+pub struct Ingest {
+    batch: usize,
+    payload_bytes: usize,
+    raw_iceoryx2_msgs_per_s: f64,
+    raw_iceoryx2_samples_per_s: f64,
+    raw_iceoryx2_mb_per_s: f64,
+    one_robot_samples_per_s: f64,
+    one_robot_mb_per_s: f64,
+    n_robots: usize,
+    n_robots_samples_per_s: f64,
+    n_robots_mb_per_s: f64,
+    n_robots_lost: u64,
+    n_robots_ack_latency_us: Percentiles,
+}
+
+/// Daemon memory.
+#[derive(Serialize, Debug)]
+pub struct Memory {
+    rss_kib_1_robot: u64,
+    rss_kib_100_robots: u64,
+    rss_kib_1000_robots: u64,
+    kib_per_robot: f64,
+    stored_samples: u64,
+    bytes_per_stored_sample: f64,
+}
+
+/// One point of the scaling curve.
+#[derive(Serialize, Debug, Clone)]
+pub struct ScalePoint {
+    robots: usize,
+    samples_per_s: f64,
+    ack_p50_us: u64,
+    ack_p99_us: u64,
+    lost: u64,
+}
+
+fn load_args(robots: usize, secs: f64, batch: usize, prefix: &str) -> LoadArgs {
+    LoadArgs::for_bench(robots, secs, batch, prefix)
+}
+
+/// Section 2: round trips.
+pub fn round_trips(n: usize, load_robots: usize, load_secs: f64) -> Result<RoundTrips> {
+    let raw_ns =
+        Namespace::new(&format!("bench-raw-{}", std::process::id())).map_err(anyhow::Error::msg)?;
+    raw_ns.remove_leftovers();
+    let d = ServeChild::start("bench-rt")?;
+    let client = Client::connect(&d.ns)?;
+    // Raw and daemon round trips alternate, so that both see the same machine.
+    let (raw, status) = {
+        let pinger = RawPinger::new(&raw_ns)?;
+        let (mut raw, mut status) = (Vec::with_capacity(n), Vec::with_capacity(n));
+        for k in 0..n + n / 10 {
+            let r = pinger.ping()?;
+            let t = Instant::now();
+            client.status()?;
+            let s = t.elapsed().as_micros() as u32;
+            if k >= n / 10 {
+                raw.push(r);
+                status.push(s);
+            }
+        }
+        (Percentiles::of(&mut raw), Percentiles::of(&mut status))
+    };
+    raw_ns.remove_leftovers();
+    let robot = client.register_robot("bench-m20", &builtin::puma560_nominal())?;
+    robot.push(&paper_dataset(20, 1).samples)?;
+    let calib = |reps: usize| -> Result<Percentiles> {
+        let mut lat = Vec::with_capacity(reps);
+        for _ in 0..reps {
+            let t = Instant::now();
+            robot.calibrate(&CalibrateOptions::default(), |_, _| {})?;
+            lat.push(t.elapsed().as_micros() as u32);
+        }
+        Ok(Percentiles::of(&mut lat))
+    };
+    let idle_cal = calib(n.min(200))?;
+    // The same calibrations while robot processes stream batches as fast as they can.
+    let args = load_args(load_robots, load_secs, 500, "bench-bg");
+    let (loaded_cal, load) = std::thread::scope(|s| {
+        let h = s.spawn(|| measure(&args, &d.ns, false));
+        std::thread::sleep(Duration::from_millis(800));
+        let mut lat = Vec::new();
+        let end = Instant::now() + Duration::from_secs_f64((load_secs - 1.5).max(0.5));
+        while Instant::now() < end {
+            let t = Instant::now();
+            if robot
+                .calibrate(&CalibrateOptions::default(), |_, _| {})
+                .is_ok()
+            {
+                lat.push(t.elapsed().as_micros() as u32);
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        (Percentiles::of(&mut lat), h.join().expect("load thread"))
+    });
+    let load = load?;
+    Ok(RoundTrips {
+        daemon_overhead_p50: status.p50 as f64 / raw.p50.max(1) as f64,
+        daemon_overhead_p99: status.p99 as f64 / raw.p99.max(1) as f64,
+        raw_iceoryx2_us: raw,
+        daemon_status_us: status,
+        calibrate_m20_us: idle_cal,
+        calibrate_m20_under_load_us: loaded_cal,
+        load_during_calibrations_per_s: load.ingest_per_s(),
+    })
+}
+
+/// Section 3: ingest.
+pub fn ingest(batch: usize, n_robots: usize, secs: f64) -> Result<Ingest> {
+    let payload = batch * std::mem::size_of::<poe_calib_proto::wire::SampleRecord>();
+    let raw_ns =
+        Namespace::new(&format!("bench-tp-{}", std::process::id())).map_err(anyhow::Error::msg)?;
+    raw_ns.remove_leftovers();
+    let raw = raw_throughput(&raw_ns, payload, secs.min(3.0));
+    raw_ns.remove_leftovers();
+    let (raw_msgs, raw_mb) = raw?;
+    let d = ServeChild::start("bench-in")?;
+    let one = measure(&load_args(1, secs, batch, "bench-one"), &d.ns, false)?;
+    let many = measure(
+        &load_args(n_robots, secs, batch, "bench-many"),
+        &d.ns,
+        false,
+    )?;
+    Ok(Ingest {
+        batch,
+        payload_bytes: payload,
+        raw_iceoryx2_msgs_per_s: raw_msgs,
+        raw_iceoryx2_samples_per_s: raw_msgs * batch as f64,
+        raw_iceoryx2_mb_per_s: raw_mb,
+        one_robot_samples_per_s: one.ingest_per_s(),
+        one_robot_mb_per_s: one.ingest_per_s() * 272.0 / 1e6,
+        n_robots,
+        n_robots_samples_per_s: many.ingest_per_s(),
+        n_robots_mb_per_s: many.ingest_per_s() * 272.0 / 1e6,
+        n_robots_lost: many.lost(),
+        n_robots_ack_latency_us: many.ack_latency(),
+    })
+}
+
+/// Section 4: memory.
+pub fn memory() -> Result<Memory> {
+    let d = ServeChild::start("bench-mem")?;
+    let client = Client::connect(&d.ns)?;
+    let nominal = builtin::puma560_nominal();
+    let mut rss = Vec::new();
+    let mut registered = 0;
+    for target in [1usize, 100, 1000] {
+        while registered < target {
+            client.register_robot(&format!("mem-{registered}"), &nominal)?;
+            registered += 1;
+        }
+        std::thread::sleep(Duration::from_millis(200));
+        rss.push(d.rss_kib()?);
+    }
+    let robot = client.robot("mem-0")?;
+    let samples = paper_dataset(4000, 3).samples;
+    let stored = 100_000u64;
+    let before = d.rss_kib()?;
+    for _ in 0..(stored as usize / samples.len()) {
+        robot.push_pipelined(&samples)?;
+    }
+    client.flush()?;
+    std::thread::sleep(Duration::from_millis(200));
+    let after = d.rss_kib()?;
+    Ok(Memory {
+        rss_kib_1_robot: rss[0],
+        rss_kib_100_robots: rss[1],
+        rss_kib_1000_robots: rss[2],
+        kib_per_robot: (rss[2] as f64 - rss[0] as f64) / 999.0,
+        stored_samples: stored,
+        bytes_per_stored_sample: (after as f64 - before as f64) * 1024.0 / stored as f64,
+    })
+}
+
+/// Scaling: ingest with 1 .. 256 robot processes against one daemon.
+pub fn scaling(counts: &[usize], secs: f64, batch: usize) -> Result<Vec<ScalePoint>> {
+    let mut out = Vec::new();
+    for &n in counts {
+        let d = ServeChild::start(&format!("bench-sc{n}"))?;
+        let s = measure(&load_args(n, secs, batch, "sc"), &d.ns, false)?;
+        let lat = s.ack_latency();
+        eprintln!(
+            "bench: scaling {n} robots: {:.0} samples/s",
+            s.ingest_per_s()
+        );
+        out.push(ScalePoint {
+            robots: n,
+            samples_per_s: s.ingest_per_s(),
+            ack_p50_us: lat.p50,
+            ack_p99_us: lat.p99,
+            lost: s.lost(),
+        });
+    }
+    Ok(out)
+}
+
+/// Draws the scaling curve: ingest rate and p99 acknowledgement latency against robots.
+pub fn draw_scaling(points: &[ScalePoint], path: &std::path::Path) -> Result<()> {
+    use plotters::prelude::*;
+    let root = SVGBackend::new(path, (960, 420)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let (left, right) = root.split_horizontally(480);
+    let xmax = points.iter().map(|p| p.robots).max().unwrap_or(1) as f64;
+    let x = |p: &ScalePoint| (p.robots as f64).log2();
+    let ymax = points.iter().map(|p| p.samples_per_s).fold(0.0, f64::max) * 1.15 / 1e6;
+    let mut c = ChartBuilder::on(&left)
+        .caption("ingest, acknowledged durable", ("sans-serif", 18))
+        .margin(12)
+        .x_label_area_size(36)
+        .y_label_area_size(56)
+        .build_cartesian_2d(0.0..xmax.log2().max(1.0), 0.0..ymax.max(0.1))?;
+    c.configure_mesh()
+        .x_desc("robot processes (log2)")
+        .y_desc("million samples / s")
+        .x_label_formatter(&|v| format!("{}", 2f64.powf(*v).round()))
+        .draw()?;
+    c.draw_series(LineSeries::new(
+        points.iter().map(|p| (x(p), p.samples_per_s / 1e6)),
+        &BLUE,
+    ))?;
+    c.draw_series(
+        points
+            .iter()
+            .map(|p| Circle::new((x(p), p.samples_per_s / 1e6), 4, BLUE.filled())),
+    )?;
+    let lmax = points.iter().map(|p| p.ack_p99_us).max().unwrap_or(1) as f64 * 1.15 / 1e3;
+    let mut c = ChartBuilder::on(&right)
+        .caption("acknowledgement latency", ("sans-serif", 18))
+        .margin(12)
+        .x_label_area_size(36)
+        .y_label_area_size(56)
+        .build_cartesian_2d(0.0..xmax.log2().max(1.0), 0.0..lmax.max(0.1))?;
+    c.configure_mesh()
+        .x_desc("robot processes (log2)")
+        .y_desc("ms")
+        .x_label_formatter(&|v| format!("{}", 2f64.powf(*v).round()))
+        .draw()?;
+    c.draw_series(LineSeries::new(
+        points.iter().map(|p| (x(p), p.ack_p99_us as f64 / 1e3)),
+        &RED,
+    ))?
+    .label("p99")
+    .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], RED));
+    c.draw_series(LineSeries::new(
+        points.iter().map(|p| (x(p), p.ack_p50_us as f64 / 1e3)),
+        &BLACK,
+    ))?
+    .label("p50")
+    .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], BLACK));
+    c.configure_series_labels().border_style(BLACK).draw()?;
+    root.present()?;
+    Ok(())
+}
