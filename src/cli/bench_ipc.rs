@@ -379,6 +379,11 @@ fn load_args(robots: usize, secs: f64, batch: usize, prefix: &str) -> LoadArgs {
     LoadArgs::for_bench(robots, secs, batch, prefix)
 }
 
+/// Flushes the page cache's dirty data (`sync`), so that a run starts on a quiet disk.
+fn settle_disk() {
+    let _ = Command::new("sync").status();
+}
+
 /// Section 2: round trips.
 pub fn round_trips(n: usize, load_robots: usize, load_secs: f64) -> Result<RoundTrips> {
     let raw_ns =
@@ -455,13 +460,15 @@ pub fn ingest(batch: usize, n_robots: usize, secs: f64) -> Result<Ingest> {
     let raw = raw_throughput(&raw_ns, payload, secs.min(3.0));
     raw_ns.remove_leftovers();
     let (raw_msgs, raw_mb) = raw?;
-    let d = ServeChild::start("bench-in")?;
-    let one = measure(&load_args(1, secs, batch, "bench-one"), &d.ns, false)?;
-    let many = measure(
-        &load_args(n_robots, secs, batch, "bench-many"),
-        &d.ns,
-        false,
-    )?;
+    // Each run gets a fresh daemon on a settled disk, so that one run's write-back does not
+    // fall into the next.
+    let run = |n: usize, tag: &str| -> Result<super::load::Summary> {
+        settle_disk();
+        let d = ServeChild::start(tag)?;
+        measure(&load_args(n, secs, batch, tag), &d.ns, false)
+    };
+    let one = run(1, "bench-one")?;
+    let many = run(n_robots, "bench-many")?;
     Ok(Ingest {
         batch,
         payload_bytes: payload,
@@ -517,6 +524,7 @@ pub fn memory() -> Result<Memory> {
 pub fn scaling(counts: &[usize], secs: f64, batch: usize) -> Result<Vec<ScalePoint>> {
     let mut out = Vec::new();
     for &n in counts {
+        settle_disk();
         let d = ServeChild::start(&format!("bench-sc{n}"))?;
         let s = measure(&load_args(n, secs, batch, "sc"), &d.ns, false)?;
         let lat = s.ack_latency();

@@ -156,12 +156,23 @@ struct Daemon {
     rejected: HashMap<String, u64>,
     jobs: Option<mpsc::Sender<Job>>,
     shutting_down: bool,
-    syncs: mpsc::Sender<SyncJob>,
+    /// The writers' queues: [`Lane::Batches`] and [`Lane::Models`].
+    syncs: [mpsc::Sender<SyncJob>; 2],
     synced: mpsc::Receiver<SyncDone>,
-    /// The generation the next drain pass's writes belong to.
-    next_gen: u64,
-    /// Replies waiting for their generation to be durable: (generation, client, request).
-    pending_acks: VecDeque<(u64, u64, u64, Reply)>,
+    /// Per lane, the generation the next commit belongs to.
+    next_gen: [u64; 2],
+    /// Per lane, replies waiting for their generation to be durable: (generation, client,
+    /// request, reply).
+    pending_acks: [VecDeque<(u64, u64, u64, Reply)>; 2],
+}
+
+/// Which journal (and writer thread) a commit goes to.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Lane {
+    /// Measurement batches: `journal.log`.
+    Batches = 0,
+    /// Model versions and rollbacks: `models.log`.
+    Models = 1,
 }
 
 /// Journal records of one drain pass (or one model change), to be made durable together.
@@ -170,8 +181,9 @@ struct SyncJob {
     records: Vec<Vec<u8>>,
 }
 
-/// Every generation up to `gen` is durable, or `error` says why not.
+/// Every generation of `lane` up to `gen` is durable, or `error` says why not.
 struct SyncDone {
+    lane: usize,
     gen: u64,
     error: Option<String>,
 }
@@ -182,6 +194,7 @@ struct SyncDone {
 /// cache runs on another core and one fsync is shared by every batch, of every robot, that
 /// arrived meanwhile instead of stalling ingest.
 fn writer(
+    lane: usize,
     journal: (Arc<std::fs::File>, PathBuf),
     jobs: mpsc::Receiver<SyncJob>,
     out: mpsc::Sender<SyncDone>,
@@ -207,7 +220,7 @@ fn writer(
             tracing::error!(file = %path.display(), error = %e, "journal sync failed");
             error = Some(format!("{}: {e}", path.display()));
         }
-        if out.send(SyncDone { gen, error }).is_err() {
+        if out.send(SyncDone { lane, gen, error }).is_err() {
             return;
         }
         wake();
@@ -291,16 +304,25 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
         );
     }
     drop(msg_tx);
-    let (sync_tx, sync_rx) = mpsc::channel::<SyncJob>();
     let (synced_tx, synced_rx) = mpsc::channel::<SyncDone>();
-    let sync_thread = {
-        let icfg = icfg.clone();
-        let journal = store.journal();
-        std::thread::Builder::new()
-            .name("writer".into())
-            .spawn(move || writer(journal, sync_rx, synced_tx, icfg, control_name))
-            .map_err(|e| DaemonError::Ipc(format!("writer thread: {e}")))?
-    };
+    let mut syncs = Vec::new();
+    let mut sync_threads = Vec::new();
+    for (lane, name, file) in [
+        (Lane::Batches, "writer", store.journal()),
+        (Lane::Models, "model-writer", store.models()),
+    ] {
+        let (tx, rx) = mpsc::channel::<SyncJob>();
+        let (icfg, done) = (icfg.clone(), synced_tx.clone());
+        syncs.push(tx);
+        sync_threads.push(
+            std::thread::Builder::new()
+                .name(name.into())
+                .spawn(move || writer(lane as usize, file, rx, done, icfg, control_name))
+                .map_err(|e| DaemonError::Ipc(format!("{name} thread: {e}")))?,
+        );
+    }
+    drop(synced_tx);
+    let syncs: [mpsc::Sender<SyncJob>; 2] = syncs.try_into().expect("two lanes");
 
     let mut d = Daemon {
         cfg,
@@ -312,10 +334,10 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
         rejected: HashMap::new(),
         jobs: Some(job_tx),
         shutting_down: false,
-        syncs: sync_tx,
+        syncs,
         synced: synced_rx,
-        next_gen: 1,
-        pending_acks: VecDeque::new(),
+        next_gen: [1, 1],
+        pending_acks: [VecDeque::new(), VecDeque::new()],
     };
     tracing::info!(namespace = d.cfg.namespace.name(), "serving");
     let mut last_sweep = Instant::now();
@@ -361,7 +383,7 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
     }
     // Answer what is already written once it is durable, then sync everything once more.
     let deadline = Instant::now() + Duration::from_secs(10);
-    while !d.pending_acks.is_empty() && Instant::now() < deadline {
+    while d.pending_acks.iter().any(|q| !q.is_empty()) && Instant::now() < deadline {
         if !d.release_acks() {
             std::thread::sleep(Duration::from_millis(1));
         }
@@ -370,7 +392,9 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
         tracing::error!(error = %e, "final sync failed");
     }
     drop(d);
-    let _ = sync_thread.join();
+    for t in sync_threads {
+        let _ = t.join();
+    }
     for w in workers {
         let _ = w.join();
     }
@@ -613,7 +637,11 @@ impl Daemon {
                     );
                 };
                 // Answered once the change is durable.
-                self.commit(vec![rec], vec![(client, request, Reply::Done)]);
+                self.commit(
+                    Lane::Models,
+                    vec![rec],
+                    vec![(client, request, Reply::Done)],
+                );
             }
             Request::Remove { robot } => {
                 if self
@@ -886,7 +914,7 @@ impl Daemon {
                             .into_iter()
                             .map(|(c, q)| (c, q, body.clone()))
                             .collect();
-                        self.commit(vec![rec], replies);
+                        self.commit(Lane::Models, vec![rec], replies);
                     }
                     (result, _) => {
                         let (code, msg) = match result {
@@ -960,7 +988,7 @@ impl Daemon {
                 }
             }
             if !waiting.is_empty() {
-                self.commit(touched, waiting);
+                self.commit(Lane::Batches, touched, waiting);
             }
         }
         // Rotate so that the next pass starts with another client.
@@ -970,37 +998,39 @@ impl Daemon {
         any
     }
 
-    /// Hands journal records to the writer as one generation; `replies` are sent once it is
-    /// durable.
-    fn commit(&mut self, records: Vec<Vec<u8>>, replies: Vec<(u64, u64, Reply)>) {
-        let gen = self.next_gen;
-        self.next_gen += 1;
+    /// Hands journal records to a lane's writer as one generation; `replies` are sent once it
+    /// is durable.
+    fn commit(&mut self, lane: Lane, records: Vec<Vec<u8>>, replies: Vec<(u64, u64, Reply)>) {
+        let l = lane as usize;
+        let gen = self.next_gen[l];
+        self.next_gen[l] += 1;
         for (c, q, r) in replies {
-            self.pending_acks.push_back((gen, c, q, r));
+            self.pending_acks[l].push_back((gen, c, q, r));
         }
-        if self.syncs.send(SyncJob { gen, records }).is_err() {
-            tracing::error!("the writer is gone; nothing more can be made durable");
+        if self.syncs[l].send(SyncJob { gen, records }).is_err() {
+            tracing::error!(?lane, "a writer is gone; nothing more can be made durable");
         }
     }
 
-    /// Sends the acknowledgements whose generation the syncer reported durable.
+    /// Sends the replies whose generation a writer reported durable.
     fn release_acks(&mut self) -> bool {
         let mut any = false;
         while let Ok(done) = self.synced.try_recv() {
             any = true;
-            while self
-                .pending_acks
+            while self.pending_acks[done.lane]
                 .front()
                 .is_some_and(|(g, ..)| *g <= done.gen)
             {
-                let (_, id, request, reply) = self.pending_acks.pop_front().expect("front exists");
+                let (_, id, request, reply) = self.pending_acks[done.lane]
+                    .pop_front()
+                    .expect("front exists");
                 let reply = match (&done.error, reply) {
                     (Some(e), Reply::BatchAck { sequence, .. }) => Reply::BatchRejected {
                         sequence,
                         code: ErrorCode::Storage,
                         message: format!("not durable: {e}"),
                     },
-                    (Some(e), Reply::Done) => Reply::Error {
+                    (Some(e), Reply::Done | Reply::Calibrated { .. }) => Reply::Error {
                         code: ErrorCode::Storage,
                         message: format!("not durable: {e}"),
                     },

@@ -3,8 +3,9 @@
 //! versions, rollbacks), so that one `fdatasync` makes a whole group of changes of every robot
 //! durable at once.
 //!
-//! Layout: `registry.json` (robots, their nominal models and incarnation numbers) and
-//! `journal.log`. A journal record is `magic u32 | payload length u32 | crc32 u32 | payload`,
+//! Layout: `registry.json` (robots, their nominal models and incarnation numbers),
+//! `journal.log` (batches) and `models.log` (versions and rollbacks: a small file of its own, so
+//! that a new version is durable after one short fsync even while batches stream in). A journal record is `magic u32 | payload length u32 | crc32 u32 | payload`,
 //! little-endian; the payload starts with its kind (u8) and the robot's incarnation (u64):
 //! - kind 1, a batch: `client u64 | sequence u64 | n_joints u32 | count u32 | count compact
 //!   sample records` (only the fields the sample's kind uses, see `encode_compact`);
@@ -388,6 +389,8 @@ pub struct Store {
     dir: PathBuf,
     journal: Arc<File>,
     journal_path: PathBuf,
+    models: Arc<File>,
+    models_path: PathBuf,
     next_incarnation: u64,
     max_versions: usize,
     /// Robots by name.
@@ -445,32 +448,39 @@ impl Store {
             .map_err(|err| corrupt(&reg_path, err.to_string()))?;
             robots.insert(e.name.clone(), RobotStore::new(e, nominal, max_versions));
         }
-        let journal_path = dir.join("journal.log");
-        let mut journal = OpenOptions::new()
-            .read(true)
-            .append(true)
-            .create(true)
-            .open(&journal_path)
-            .map_err(io(&journal_path))?;
-        let mut data = Vec::new();
-        journal.read_to_end(&mut data).map_err(io(&journal_path))?;
         let mut rec = Recovery::default();
-        let good = {
-            let mut by_incarnation: HashMap<u64, &mut RobotStore> =
-                robots.values_mut().map(|r| (r.incarnation, r)).collect();
-            replay(&data, &mut by_incarnation, &mut rec)
+        let mut open_log = |name: &str| -> Result<(File, PathBuf), StoreError> {
+            let path = dir.join(name);
+            let mut f = OpenOptions::new()
+                .read(true)
+                .append(true)
+                .create(true)
+                .open(&path)
+                .map_err(io(&path))?;
+            let mut data = Vec::new();
+            f.read_to_end(&mut data).map_err(io(&path))?;
+            let good = {
+                let mut by_incarnation: HashMap<u64, &mut RobotStore> =
+                    robots.values_mut().map(|r| (r.incarnation, r)).collect();
+                replay(&data, &mut by_incarnation, &mut rec)
+            };
+            let cut = data.len() as u64 - good as u64;
+            if cut > 0 {
+                tracing::warn!(
+                    file = %path.display(),
+                    offset = good,
+                    bytes = cut,
+                    "cutting a torn or corrupt tail"
+                );
+                f.set_len(good as u64).map_err(io(&path))?;
+                f.sync_all().map_err(io(&path))?;
+            }
+            rec.cut_bytes += cut;
+            Ok((f, path))
         };
-        rec.cut_bytes = data.len() as u64 - good as u64;
-        if rec.cut_bytes > 0 {
-            tracing::warn!(
-                file = %journal_path.display(),
-                offset = good,
-                bytes = rec.cut_bytes,
-                "cutting a torn or corrupt tail from the journal"
-            );
-            journal.set_len(good as u64).map_err(io(&journal_path))?;
-            journal.sync_all().map_err(io(&journal_path))?;
-        }
+        // Model changes first: a batch never depends on them, and versions replay in order.
+        let (models, models_path) = open_log("models.log")?;
+        let (journal, journal_path) = open_log("journal.log")?;
         rec.robots = robots.len();
         rec.samples = robots.values().map(|r| r.samples.len()).sum();
         Ok((
@@ -478,6 +488,8 @@ impl Store {
                 dir: dir.to_path_buf(),
                 journal: Arc::new(journal),
                 journal_path,
+                models: Arc::new(models),
+                models_path,
                 next_incarnation: reg.next_incarnation,
                 max_versions,
                 robots,
@@ -486,14 +498,21 @@ impl Store {
         ))
     }
 
-    /// The journal, for the writer thread.
+    /// The batch journal, for its writer thread.
     pub fn journal(&self) -> (Arc<File>, PathBuf) {
         (self.journal.clone(), self.journal_path.clone())
     }
 
+    /// The model journal (versions, rollbacks), for its writer thread: a small file of its own,
+    /// so that making a new version durable does not wait for the batches' megabytes.
+    pub fn models(&self) -> (Arc<File>, PathBuf) {
+        (self.models.clone(), self.models_path.clone())
+    }
+
     /// Makes everything appended durable (used at shutdown and in tests).
     pub fn sync(&self) -> Result<(), StoreError> {
-        self.journal.sync_data().map_err(io(&self.journal_path))
+        self.journal.sync_data().map_err(io(&self.journal_path))?;
+        self.models.sync_data().map_err(io(&self.models_path))
     }
 
     fn persist_registry(&self, next_incarnation: u64) -> Result<(), StoreError> {
@@ -761,7 +780,7 @@ mod tests {
             assert!(r.rollback(2).is_none(), "version 2 was pruned");
             let g = st.robots.get_mut("gone").unwrap();
             recs.push(g.add_version(&actual, "{}", 1, None).1);
-            let (j, p) = st.journal();
+            let (j, p) = st.models();
             append(&j, &p, &recs).unwrap();
             st.sync().unwrap();
             assert!(st.remove("gone").unwrap());
