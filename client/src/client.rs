@@ -126,6 +126,7 @@ struct Inner {
     ),
     next_request: u64,
     next_sequence: u64,
+    last_hello: Instant,
     unacked: BTreeMap<u64, PendingBatch>,
     resolved: HashMap<u64, Result<BatchAck, ClientError>>,
     answers: HashMap<u64, VecDeque<Reply>>,
@@ -243,6 +244,7 @@ impl Client {
                 _services: (control_svc, wake_svc, batch_svc, reply_svc, reply_ev),
                 next_request: 1,
                 next_sequence: 1,
+                last_hello: Instant::now(),
                 unacked: BTreeMap::new(),
                 resolved: HashMap::new(),
                 answers: HashMap::new(),
@@ -522,14 +524,23 @@ impl Client {
             .map(|(&s, _)| s)
             .collect();
         if !due.is_empty() {
-            inner.hello()?;
+            // An unanswered or undeliverable batch may mean a new daemon that does not know
+            // this client yet: say hello first, at most once per retransmission interval (more
+            // would only crowd the queues).
+            if inner.last_hello.elapsed() >= inner.opts.retransmit_after {
+                inner.hello()?;
+                inner.last_hello = Instant::now();
+            }
+            // In sequence order, stopping at the first that is not delivered: the daemon must
+            // never see a batch before an earlier one that it has not stored.
             for s in due {
                 let sent = inner.send_batch(s)?;
                 let p = inner.unacked.get_mut(&s).expect("due batch is pending");
-                p.sent_at = Some(Instant::now());
                 if sent == 0 {
+                    p.sent_at = None;
                     break;
                 }
+                p.sent_at = Some(Instant::now());
             }
         }
         Ok(())
@@ -653,16 +664,21 @@ impl Robot<'_> {
             let mut inner = self.client.inner.borrow_mut();
             let seq = inner.next_sequence;
             inner.next_sequence += 1;
+            // Batches reach the daemon in sequence order: while an earlier one is undelivered,
+            // this one waits for the retransmission that delivers them in order.
+            let blocked = inner.unacked.values().any(|p| p.sent_at.is_none());
             inner.unacked.insert(
                 seq,
                 PendingBatch {
                     robot: self.name.clone(),
                     n_joints: self.n_joints,
                     samples: chunk.to_vec(),
-                    sent_at: Some(Instant::now()),
+                    sent_at: None,
                 },
             );
-            inner.send_batch(seq)?;
+            if !blocked && inner.send_batch(seq)? > 0 {
+                inner.unacked.get_mut(&seq).expect("just inserted").sent_at = Some(Instant::now());
+            }
             seqs.push(seq);
         }
         Ok(seqs)

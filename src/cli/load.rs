@@ -84,6 +84,9 @@ pub struct RobotArgs {
 
 /// Runs `load-robot`: progress lines `P sent acked errors`, then `R <stats JSON>`.
 pub fn robot(a: RobotArgs) -> Result<()> {
+    // Hundreds of these start and stop together; iceoryx2's warnings about cleaning up after
+    // each other (dead nodes without a readable config) are noise here.
+    iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
     let ns = Namespace::new(&a.namespace).map_err(anyhow::Error::msg)?;
     let cfg: LoadConfig = serde_json::from_str(&a.config).context("--config")?;
     let out = std::io::stdout();

@@ -730,13 +730,17 @@ impl Daemon {
                 }
             }
         }
-        self.reply(
-            client,
-            request,
-            Reply::Welcome {
-                pid: std::process::id(),
-            },
-        );
+        // Request 0 is a client re-attaching before a retransmission: nobody waits for an
+        // answer, and answering would only crowd the client's reply queue.
+        if request != 0 {
+            self.reply(
+                client,
+                request,
+                Reply::Welcome {
+                    pid: std::process::id(),
+                },
+            );
+        }
     }
 
     fn open_client(&self, client: u64, pid: u32) -> Result<ClientPorts, DaemonError> {

@@ -140,9 +140,47 @@ pub struct RobotStore {
     pub samples: Vec<Sample>,
     /// Batches stored.
     pub batches: u64,
-    /// Highest sequence stored per client (deduplication of retransmissions).
-    last_sequence: HashMap<u64, u64>,
+    /// The sequences stored per client (deduplication of retransmissions).
+    stored_sequences: HashMap<u64, Sequences>,
     max_versions: usize,
+}
+
+/// The set of sequence numbers stored for one client: every number up to `through`, plus the
+/// ones above it in `above`. Exact, so that a batch that arrives after a later one (a client
+/// that does not keep the protocol's order) is still stored rather than taken for a
+/// retransmission. Gaps further than [`Sequences::WINDOW`] below the highest number are closed:
+/// a client has at most 16 batches outstanding, so such a number can only be a batch that was
+/// rejected (which a client never sends again).
+#[derive(Debug, Default, Clone)]
+struct Sequences {
+    through: u64,
+    above: std::collections::BTreeSet<u64>,
+}
+
+impl Sequences {
+    const WINDOW: u64 = 4096;
+
+    fn contains(&self, s: u64) -> bool {
+        s <= self.through || self.above.contains(&s)
+    }
+
+    fn insert(&mut self, s: u64) {
+        if s <= self.through {
+            return;
+        }
+        self.above.insert(s);
+        while self.above.remove(&(self.through + 1)) {
+            self.through += 1;
+        }
+        let max = self.above.last().copied().unwrap_or(self.through);
+        if max > self.through + Self::WINDOW {
+            self.through = max - Self::WINDOW;
+            self.above.retain(|&x| x > max - Self::WINDOW);
+            while self.above.remove(&(self.through + 1)) {
+                self.through += 1;
+            }
+        }
+    }
 }
 
 fn frame(kind: u8, incarnation: u64, body_len: usize, body: impl FnOnce(&mut Vec<u8>)) -> Vec<u8> {
@@ -252,16 +290,16 @@ impl RobotStore {
             next_version: 1,
             samples: Vec::new(),
             batches: 0,
-            last_sequence: HashMap::new(),
+            stored_sequences: HashMap::new(),
             max_versions,
         }
     }
 
     /// Whether `(client, sequence)` is already stored.
     pub fn is_duplicate(&self, client: u64, sequence: u64) -> bool {
-        self.last_sequence
+        self.stored_sequences
             .get(&client)
-            .is_some_and(|&s| sequence <= s)
+            .is_some_and(|q| q.contains(sequence))
     }
 
     /// Takes a batch into memory and returns its journal record (the caller appends it and
@@ -295,8 +333,10 @@ impl RobotStore {
     fn apply_batch(&mut self, client: u64, sequence: u64, samples: &[Sample]) {
         self.samples.extend_from_slice(samples);
         self.batches += 1;
-        let last = self.last_sequence.entry(client).or_insert(0);
-        *last = (*last).max(sequence);
+        self.stored_sequences
+            .entry(client)
+            .or_default()
+            .insert(sequence);
     }
 
     /// The model of `version`, if kept.
@@ -760,6 +800,45 @@ mod tests {
             std::fs::metadata(&journal).unwrap().len() < full - 100,
             "the torn tail was cut"
         );
+    }
+
+    #[test]
+    fn sequences_are_exact_with_gaps_and_bounded() {
+        let mut q = Sequences::default();
+        for s in [1, 2, 4, 5] {
+            q.insert(s);
+        }
+        assert!(q.contains(2) && q.contains(5));
+        assert!(
+            !q.contains(3),
+            "3 arrived after 4 and 5 and must still be stored"
+        );
+        q.insert(3);
+        assert_eq!((q.through, q.above.len()), (5, 0));
+        // A number that never comes (a rejected batch) stops `through`; far above, it is closed.
+        for s in 7..7 + Sequences::WINDOW + 10 {
+            q.insert(s);
+        }
+        assert!(q.above.len() as u64 <= Sequences::WINDOW);
+        assert!(q.contains(6));
+    }
+
+    #[test]
+    fn a_late_batch_behind_a_later_one_is_stored() {
+        let dir = tempfile::tempdir().unwrap();
+        let (mut st, _) = Store::open(dir.path(), 10).unwrap();
+        st.register("r1", &builtin::puma560_nominal()).unwrap();
+        let recs = records(3);
+        assert!(push(&mut st, "r1", 9, 2, &recs[..1]));
+        assert!(
+            push(&mut st, "r1", 9, 1, &recs[1..]),
+            "sequence 1 after 2 is new"
+        );
+        st.sync().unwrap();
+        drop(st);
+        let (st, _) = Store::open(dir.path(), 10).unwrap();
+        assert_eq!(st.robots["r1"].samples.len(), 3);
+        assert!(st.robots["r1"].is_duplicate(9, 1) && st.robots["r1"].is_duplicate(9, 2));
     }
 
     #[test]
