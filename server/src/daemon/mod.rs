@@ -48,7 +48,7 @@ use poe_calib_proto::wire::{
     self, codec, BatchHeader, CalibrateOptions, Envelope, ErrorCode, Namespace, Reply,
     ReplyEnvelope, Request, RobotStatus, SampleRecord, Status, PROTOCOL_VERSION,
 };
-use poe_calib_proto::{MeasurementSet, PoeModel, Sample};
+use poe_calib_proto::{MeasurementSet, PoeModel};
 use std::collections::{HashMap, VecDeque};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -844,7 +844,7 @@ impl Daemon {
                 robot: robot.to_string(),
                 n_joints: r.nominal.dof(),
                 sigma: None,
-                samples: r.samples.clone(),
+                samples: r.samples.decode(),
             },
             options: solve_options(&options).expect("checked on arrival"),
         };
@@ -1112,10 +1112,11 @@ impl Daemon {
                 duplicate: true,
             };
         }
-        let mut samples: Vec<Sample> = Vec::with_capacity(records.len());
+        // Every record is checked before any is stored (the decoded samples are not kept: the
+        // store holds the compact records).
         for (i, rec) in records.iter().enumerate() {
             match rec.to_sample(i, r.nominal.dof()) {
-                Ok(s) => samples.push(s),
+                Ok(_) => {}
                 Err(e) => {
                     return count_reject(
                         ErrorCode::InvalidSample,
@@ -1124,7 +1125,7 @@ impl Daemon {
                 }
             }
         }
-        if r.samples.len() + samples.len() > max {
+        if r.samples.len() + records.len() > max {
             return count_reject(
                 ErrorCode::StoreFull,
                 format!(
@@ -1133,7 +1134,7 @@ impl Daemon {
                 ),
             );
         }
-        match r.stage(client, sequence, h.n_joints as usize, records, &samples) {
+        match r.stage(client, sequence, h.n_joints as usize, records) {
             Some(rec) => touched.push(rec),
             None => unreachable!("duplicates were answered above"),
         }

@@ -92,6 +92,45 @@ pub fn append(journal: &File, path: &Path, records: &[Vec<u8>]) -> Result<(), St
     Ok(())
 }
 
+/// A robot's stored samples, kept in the journal's compact encoding (152 bytes for a 6-joint
+/// pose rather than 256 for a decoded [`Sample`]): memory per stored sample is about the
+/// sample's own size, and a calibration decodes them once.
+#[derive(Debug, Default)]
+#[allow(clippy::len_without_is_empty)]
+pub struct Samples {
+    bytes: Vec<u8>,
+    len: usize,
+    n_joints: usize,
+}
+
+impl Samples {
+    /// Number of samples.
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    fn extend(&mut self, compact: &[u8], count: usize) {
+        self.bytes.extend_from_slice(compact);
+        self.len += count;
+    }
+
+    /// Every sample, decoded (they were validated on the way in).
+    pub fn decode(&self) -> Vec<Sample> {
+        let mut out = Vec::with_capacity(self.len);
+        let mut at = 0;
+        while at < self.bytes.len() {
+            let (r, n) =
+                decode_compact(&self.bytes[at..], self.n_joints).expect("stored records decode");
+            out.push(
+                r.to_sample(out.len(), self.n_joints)
+                    .expect("stored records are valid"),
+            );
+            at += n;
+        }
+        out
+    }
+}
+
 /// One model version, in memory (its report lives in the journal only).
 #[derive(Clone, Debug)]
 pub struct StoredVersion {
@@ -137,7 +176,7 @@ pub struct RobotStore {
     pub current: u32,
     next_version: u32,
     /// Stored samples, in arrival order.
-    pub samples: Vec<Sample>,
+    pub samples: Samples,
     /// Batches stored.
     pub batches: u64,
     /// The sequences stored per client (deduplication of retransmissions).
@@ -273,6 +312,7 @@ fn now_unix() -> u64 {
 
 impl RobotStore {
     fn new(e: &RegistryEntry, nominal: PoeModel, max_versions: usize) -> Self {
+        let n_joints = nominal.dof();
         RobotStore {
             name: e.name.clone(),
             incarnation: e.incarnation,
@@ -288,7 +328,10 @@ impl RobotStore {
             }],
             current: 0,
             next_version: 1,
-            samples: Vec::new(),
+            samples: Samples {
+                n_joints,
+                ..Default::default()
+            },
             batches: 0,
             stored_sequences: HashMap::new(),
             max_versions,
@@ -310,7 +353,6 @@ impl RobotStore {
         sequence: u64,
         n_joints: usize,
         records: &[SampleRecord],
-        samples: &[Sample],
     ) -> Option<Vec<u8>> {
         if self.is_duplicate(client, sequence) {
             return None;
@@ -326,12 +368,13 @@ impl RobotStore {
                 encode_compact(r, n, b);
             }
         });
-        self.apply_batch(client, sequence, samples);
+        // The compact records follow the frame (12), kind and incarnation (9) and batch header (24).
+        self.apply_batch(client, sequence, &rec[12 + 9 + 24..], records.len());
         Some(rec)
     }
 
-    fn apply_batch(&mut self, client: u64, sequence: u64, samples: &[Sample]) {
-        self.samples.extend_from_slice(samples);
+    fn apply_batch(&mut self, client: u64, sequence: u64, compact: &[u8], count: usize) {
+        self.samples.extend(compact, count);
         self.batches += 1;
         self.stored_sequences
             .entry(client)
@@ -640,18 +683,14 @@ fn replay(data: &[u8], robots: &mut HashMap<u64, &mut RobotStore>, rec: &mut Rec
                 let (client, sequence) = (u64_at(p), u64_at(p + 8));
                 let (n_joints, count) = (u32_at(p + 16) as usize, u32_at(p + 20) as usize);
                 let mut off = p + 24;
-                let mut samples = Vec::with_capacity(count.min(1 << 16));
-                let mut ok = n_joints <= poe_calib_proto::MAX_JOINTS;
+                let mut ok = n_joints == robot.nominal.dof();
                 for k in 0..count {
                     if !ok {
                         break;
                     }
                     match decode_compact(&data[off..end], n_joints) {
                         Some((r, len)) => match r.to_sample(k, n_joints) {
-                            Ok(s) => {
-                                samples.push(s);
-                                off += len;
-                            }
+                            Ok(_) => off += len,
                             Err(e) => {
                                 tracing::warn!(robot = %robot.name, error = %e, "invalid record in the journal");
                                 ok = false;
@@ -661,7 +700,7 @@ fn replay(data: &[u8], robots: &mut HashMap<u64, &mut RobotStore>, rec: &mut Rec
                     }
                 }
                 if ok && off == end {
-                    robot.apply_batch(client, sequence, &samples);
+                    robot.apply_batch(client, sequence, &data[p + 24..end], count);
                     true
                 } else {
                     false
@@ -743,9 +782,8 @@ mod tests {
     }
 
     fn push(st: &mut Store, robot: &str, client: u64, seq: u64, recs: &[SampleRecord]) -> bool {
-        let samples = decoded(recs);
         let r = st.robots.get_mut(robot).unwrap();
-        match r.stage(client, seq, 6, recs, &samples) {
+        match r.stage(client, seq, 6, recs) {
             Some(rec) => {
                 let (j, p) = st.journal();
                 append(&j, &p, &[rec]).unwrap();
@@ -786,7 +824,7 @@ mod tests {
         assert!(rec.cut_bytes > 0);
         let r = &st.robots["r1"];
         assert_eq!(
-            r.samples,
+            r.samples.decode(),
             decoded(&records(5)),
             "replay decodes what ingest decoded"
         );
