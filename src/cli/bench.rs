@@ -152,7 +152,7 @@ pub fn run(a: Args) -> Result<()> {
         None
     };
     let memory = if on("memory") {
-        eprintln!("bench: memory (1, 100, 1000 robots; 100000 stored samples)");
+        eprintln!("bench: memory (1, 100, 1000 robots; 1000000 stored samples)");
         Some(bench_ipc::memory()?)
     } else {
         None

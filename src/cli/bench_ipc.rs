@@ -500,14 +500,22 @@ pub fn memory() -> Result<Memory> {
         std::thread::sleep(Duration::from_millis(200));
         rss.push(d.rss_kib()?);
     }
+    // Per stored sample: the growth from 100000 to 1100000 samples, so that the transport's
+    // shared memory (mapped once the first batches flow) is not counted as storage.
     let robot = client.robot("mem-0")?;
     let samples = paper_dataset(4000, 3).samples;
-    let stored = 100_000u64;
+    let push = |n: usize| -> Result<()> {
+        for _ in 0..n / samples.len() {
+            robot.push_pipelined(&samples)?;
+        }
+        client.flush()?;
+        Ok(())
+    };
+    push(100_000)?;
+    std::thread::sleep(Duration::from_millis(200));
     let before = d.rss_kib()?;
-    for _ in 0..(stored as usize / samples.len()) {
-        robot.push_pipelined(&samples)?;
-    }
-    client.flush()?;
+    let stored = 1_000_000u64;
+    push(stored as usize)?;
     std::thread::sleep(Duration::from_millis(200));
     let after = d.rss_kib()?;
     Ok(Memory {
