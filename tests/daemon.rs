@@ -80,6 +80,15 @@ fn round_trip_matches_an_offline_solve() {
     let h = robot.history().unwrap();
     assert_eq!(h.iter().map(|v| v.version).collect::<Vec<_>>(), vec![0, 1]);
     assert!(h[1].current && h[1].samples == 20);
+    // A timeout too short for any solve is reported as such.
+    assert!(matches!(
+        robot.calibrate_within(
+            &CalibrateOptions::default(),
+            Duration::from_nanos(1),
+            |_, _| {}
+        ),
+        Err(ClientError::Timeout(..))
+    ));
     // Rollback to the nominal, then forward again.
     robot.rollback(0).unwrap();
     assert_eq!(robot.model(None).unwrap().0, 0);

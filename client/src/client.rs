@@ -130,6 +130,8 @@ struct Inner {
     unacked: BTreeMap<u64, PendingBatch>,
     resolved: HashMap<u64, Result<BatchAck, ClientError>>,
     answers: HashMap<u64, VecDeque<Reply>>,
+    /// Requests a call is waiting for; replies to any other (a call that timed out) are dropped.
+    waiting: std::collections::HashSet<u64>,
 }
 
 /// A connection to a daemon. Not `Send` (iceoryx2 ports are not): make one per thread.
@@ -248,6 +250,7 @@ impl Client {
                 unacked: BTreeMap::new(),
                 resolved: HashMap::new(),
                 answers: HashMap::new(),
+                waiting: Default::default(),
             }),
         };
         match client.call(
@@ -380,27 +383,55 @@ impl Client {
         &self,
         body: Request,
         what: &'static str,
+        progress: impl FnMut(u32, f64),
+    ) -> Result<Reply, ClientError> {
+        let timeout = self.inner.borrow().opts.timeout;
+        self.call_within(body, what, timeout, progress)
+    }
+
+    /// [`Client::call`] with its own timeout.
+    fn call_within(
+        &self,
+        body: Request,
+        what: &'static str,
+        timeout: Duration,
         mut progress: impl FnMut(u32, f64),
     ) -> Result<Reply, ClientError> {
         let request = {
             let mut inner = self.inner.borrow_mut();
             let r = inner.next_request;
             inner.next_request += 1;
+            inner.waiting.insert(r);
             r
         };
+        let result = self.wait_for(request, body, what, timeout, &mut progress);
+        let mut inner = self.inner.borrow_mut();
+        inner.waiting.remove(&request);
+        inner.answers.remove(&request);
+        result
+    }
+
+    fn wait_for(
+        &self,
+        request: u64,
+        body: Request,
+        what: &'static str,
+        timeout: Duration,
+        progress: &mut impl FnMut(u32, f64),
+    ) -> Result<Reply, ClientError> {
         let env = |inner: &Inner| Envelope {
             version: PROTOCOL_VERSION,
             client: inner.id,
             request,
             body: body.clone(),
         };
-        let (timeout, retry) = {
-            let inner = self.inner.borrow();
-            (
-                inner.opts.timeout,
-                inner.opts.retransmit_after.max(Duration::from_millis(100)) * 5,
-            )
-        };
+        let retry = self
+            .inner
+            .borrow()
+            .opts
+            .retransmit_after
+            .max(Duration::from_millis(100))
+            * 5;
         let deadline = Instant::now() + timeout;
         let mut delivered = {
             let inner = self.inner.borrow();
@@ -506,11 +537,15 @@ impl Client {
                         );
                     }
                 }
-                body => inner
-                    .answers
-                    .entry(env.request)
-                    .or_default()
-                    .push_back(body),
+                body => {
+                    if inner.waiting.contains(&env.request) {
+                        inner
+                            .answers
+                            .entry(env.request)
+                            .or_default()
+                            .push_back(body)
+                    }
+                }
             }
         }
         // Retransmit what waited too long, after a Hello (the daemon may be new).
@@ -691,11 +726,26 @@ impl Robot<'_> {
         options: &CalibrateOptions,
         progress: impl FnMut(u32, f64),
     ) -> Result<Calibrated, ClientError> {
+        let timeout = self.client.inner.borrow().opts.timeout;
+        self.calibrate_within(options, timeout, progress)
+    }
+
+    /// [`Robot::calibrate`], waiting at most `timeout` for the result
+    /// ([`ClientError::Timeout`] after it; the daemon still finishes and stores the solve).
+    pub fn calibrate_within(
+        &self,
+        options: &CalibrateOptions,
+        timeout: Duration,
+        progress: impl FnMut(u32, f64),
+    ) -> Result<Calibrated, ClientError> {
         let req = Request::Calibrate {
             robot: self.name.clone(),
             options: options.clone(),
         };
-        match self.client.call(req, "the calibration", progress)? {
+        match self
+            .client
+            .call_within(req, "the calibration", timeout, progress)?
+        {
             Reply::Calibrated {
                 version,
                 model,
