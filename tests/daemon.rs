@@ -89,6 +89,15 @@ fn round_trip_matches_an_offline_solve() {
         ),
         Err(ClientError::Timeout(..))
     ));
+    // The daemon still finishes that solve and stores it as version 2.
+    let t = Instant::now();
+    while robot.history().unwrap().len() < 3 {
+        assert!(
+            t.elapsed() < Duration::from_secs(20),
+            "the abandoned calibration never landed"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
     // Rollback to the nominal, then forward again.
     robot.rollback(0).unwrap();
     assert_eq!(robot.model(None).unwrap().0, 0);

@@ -203,6 +203,9 @@ fn writer(
 ) {
     let (file, path) = journal;
     let wake = waker(&icfg, &wake_name);
+    if lane == Lane::Models as usize {
+        raise_priority("model writer");
+    }
     while let Ok(first) = jobs.recv() {
         let mut gen = first.gen;
         let mut error = None;
@@ -225,6 +228,31 @@ fn writer(
         }
         wake();
     }
+}
+
+/// Raises the calling thread's scheduling priority (nice -10) so that a calibration's solve and
+/// its version's fsync are not queued behind the robot processes that stream batches on the
+/// same cores. Needs `CAP_SYS_NICE` (or root); without it the thread keeps its priority and the
+/// daemon says so once per thread at debug level.
+fn raise_priority(what: &str) {
+    #[cfg(target_os = "linux")]
+    {
+        unsafe extern "C" {
+            fn setpriority(which: i32, who: u32, prio: i32) -> i32;
+            fn gettid() -> i32;
+        }
+        const PRIO_PROCESS: i32 = 0;
+        // SAFETY: both calls only read their integer arguments; `who` is this thread's id.
+        let ok = unsafe { setpriority(PRIO_PROCESS, gettid() as u32, -10) } == 0;
+        if !ok {
+            tracing::debug!(
+                thread = what,
+                "could not raise the thread's priority (needs CAP_SYS_NICE)"
+            );
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    let _ = what;
 }
 
 /// A closure that wakes the event loop from another thread (its own node and notifier, since
@@ -431,6 +459,7 @@ fn worker(
     wake_name: ServiceName,
 ) {
     let wake = waker(&icfg, &wake_name);
+    raise_priority("solver");
     loop {
         let job = match jobs.lock().map(|rx| rx.recv()) {
             Ok(Ok(job)) => job,
