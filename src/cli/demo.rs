@@ -8,10 +8,10 @@ use poe_calib_client::{perturb, simulate, Client, Noise, SimConfig};
 use poe_calib_proto::builtin;
 use poe_calib_proto::wire::{CalibrateOptions, Namespace};
 use poe_calib_proto::PoeModel;
-use poe_calib_server::{run as run_daemon, DaemonConfig};
-use std::sync::atomic::AtomicBool;
-use std::sync::Arc;
+use poe_calib_server::engine::error_stats;
 use std::time::Instant;
+
+use super::serve::Embedded;
 
 /// Arguments of `demo`.
 #[derive(clap::Args, Debug)]
@@ -45,7 +45,7 @@ struct Row {
     seconds: f64,
 }
 
-/// RMS position error of `model` against `truth` over fresh random poses (validation).
+/// RMS position error of `model` against `truth` over 200 fresh noise-free poses (validation).
 fn rms_against(model: &PoeModel, truth: &PoeModel, seed: u64) -> f64 {
     let cfg = SimConfig {
         poses: 200,
@@ -53,18 +53,7 @@ fn rms_against(model: &PoeModel, truth: &PoeModel, seed: u64) -> f64 {
         seed,
         ..Default::default()
     };
-    let set = simulate(truth, &cfg);
-    let n = truth.dof();
-    let sq: f64 = set
-        .samples
-        .iter()
-        .map(|s| {
-            let p = model.forward(&s.q[..n]).trans;
-            let t = truth.forward(&s.q[..n]).trans;
-            (p - t).norm_squared()
-        })
-        .sum();
-    (sq / set.samples.len() as f64).sqrt()
+    error_stats(model, &simulate(truth, &cfg)).position_rms
 }
 
 fn robot_job(ns: &Namespace, k: usize, a: &Args) -> Result<Row> {
@@ -108,18 +97,8 @@ fn robot_job(ns: &Namespace, k: usize, a: &Args) -> Result<Row> {
 /// Runs `demo`.
 pub fn run(a: Args) -> Result<()> {
     let started = Instant::now();
-    let ns = Namespace::new(&format!("demo-{}", std::process::id())).map_err(anyhow::Error::msg)?;
-    let data_dir = tempfile::Builder::new()
-        .prefix("poe-calib-demo-")
-        .tempdir()?;
-    let shutdown = Arc::new(AtomicBool::new(false));
-    let cfg = DaemonConfig::new(ns.clone(), data_dir.path().to_path_buf());
-    let daemon = {
-        let shutdown = shutdown.clone();
-        std::thread::Builder::new()
-            .name("daemon".into())
-            .spawn(move || run_daemon(cfg, shutdown))?
-    };
+    let daemon = Embedded::start("demo")?;
+    let ns = daemon.ns.clone();
     eprintln!(
         "demo: daemon in namespace {:?}, {} simulated robots x {} poses",
         ns.name(),
@@ -141,13 +120,7 @@ pub fn run(a: Args) -> Result<()> {
             })
             .collect()
     });
-    poe_calib_server::stop(&ns, &shutdown);
-    let stopped = daemon.join();
-    ns.remove_leftovers();
-    match stopped {
-        Ok(r) => r.context("embedded daemon")?,
-        Err(_) => anyhow::bail!("embedded daemon panicked"),
-    }
+    daemon.finish()?;
     let rows = rows.into_iter().collect::<Result<Vec<_>>>()?;
     let elapsed = started.elapsed();
     if a.json {

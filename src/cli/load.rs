@@ -7,11 +7,9 @@ use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use poe_calib_client::load::{run_robot, LoadConfig, Percentiles, RobotStats};
 use poe_calib_proto::wire::Namespace;
-use poe_calib_server::{run as run_daemon, DaemonConfig};
 use std::io::{BufRead, IsTerminal, Write};
 use std::process::{Command, Stdio};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 /// Arguments of `load`.
@@ -305,57 +303,10 @@ pub fn measure(a: &Args, ns: &Namespace, show: bool) -> Result<Summary> {
     })
 }
 
-/// An in-process daemon in a temporary namespace, stopped and cleaned on drop.
-pub struct Embedded {
-    /// Its namespace.
-    pub ns: Namespace,
-    stop: Arc<AtomicBool>,
-    thread: Option<std::thread::JoinHandle<Result<(), poe_calib_server::DaemonError>>>,
-    _dir: tempfile::TempDir,
-}
-
-impl Embedded {
-    /// Starts one; `tag` goes into the namespace's name.
-    pub fn start(tag: &str) -> Result<Embedded> {
-        let ns =
-            Namespace::new(&format!("{tag}-{}", std::process::id())).map_err(anyhow::Error::msg)?;
-        ns.remove_leftovers();
-        let dir = tempfile::Builder::new()
-            .prefix("poe-calib-embedded-")
-            .tempdir()?;
-        let stop = Arc::new(AtomicBool::new(false));
-        let cfg = DaemonConfig::new(ns.clone(), dir.path().to_path_buf());
-        let s = stop.clone();
-        let thread = std::thread::Builder::new()
-            .name("daemon".into())
-            .spawn(move || run_daemon(cfg, s))?;
-        Ok(Embedded {
-            ns,
-            stop,
-            thread: Some(thread),
-            _dir: dir,
-        })
-    }
-}
-
-impl Drop for Embedded {
-    fn drop(&mut self) {
-        poe_calib_server::stop(&self.ns, &self.stop);
-        if let Some(t) = self.thread.take() {
-            match t.join() {
-                Ok(Err(e)) => eprintln!("poe-calib: embedded daemon: {e}"),
-                Err(_) => eprintln!("poe-calib: embedded daemon panicked"),
-                Ok(Ok(())) => {}
-            }
-        }
-        self.ns.remove_leftovers();
-    }
-}
-
 /// Runs `load`.
 pub fn run(a: Args) -> Result<()> {
     let embedded = if a.embedded {
-        Some(Embedded::start("load")?)
+        Some(super::serve::Embedded::start("load")?)
     } else {
         None
     };
@@ -365,7 +316,9 @@ pub fn run(a: Args) -> Result<()> {
     };
     let show = std::io::stderr().is_terminal();
     let summary = measure(&a, &ns, show)?;
-    drop(embedded);
+    if let Some(e) = embedded {
+        e.finish()?;
+    }
     if a.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {

@@ -59,3 +59,61 @@ pub fn run(a: Args) -> Result<()> {
     run_daemon(cfg, Arc::new(AtomicBool::new(false)))
         .with_context(|| format!("daemon in namespace {:?}", ns.name()))
 }
+
+/// A daemon in this process (the demo, `load --embedded`), in a temporary namespace and data
+/// directory: [`Embedded::finish`] stops it and reports how it ended; dropping it stops it too.
+pub struct Embedded {
+    /// Its namespace.
+    pub ns: Namespace,
+    stop: Arc<AtomicBool>,
+    thread: Option<std::thread::JoinHandle<Result<(), poe_calib_server::DaemonError>>>,
+    _dir: tempfile::TempDir,
+}
+
+impl Embedded {
+    /// Starts one; `tag` and this process's id name its namespace.
+    pub fn start(tag: &str) -> Result<Embedded> {
+        let ns =
+            Namespace::new(&format!("{tag}-{}", std::process::id())).map_err(anyhow::Error::msg)?;
+        ns.remove_leftovers();
+        let dir = tempfile::Builder::new()
+            .prefix(&format!("poe-calib-{tag}-"))
+            .tempdir()?;
+        let stop = Arc::new(AtomicBool::new(false));
+        let cfg = DaemonConfig::new(ns.clone(), dir.path().to_path_buf());
+        let s = stop.clone();
+        let thread = std::thread::Builder::new()
+            .name("daemon".into())
+            .spawn(move || run_daemon(cfg, s))?;
+        Ok(Embedded {
+            ns,
+            stop,
+            thread: Some(thread),
+            _dir: dir,
+        })
+    }
+
+    /// Stops the daemon, waits for it and removes the namespace's leftovers.
+    pub fn finish(mut self) -> Result<()> {
+        self.stop_and_join()
+    }
+
+    fn stop_and_join(&mut self) -> Result<()> {
+        poe_calib_server::stop(&self.ns, &self.stop);
+        let r = match self.thread.take().map(|t| t.join()) {
+            Some(Ok(r)) => r.context("embedded daemon"),
+            Some(Err(_)) => Err(anyhow::anyhow!("embedded daemon panicked")),
+            None => Ok(()),
+        };
+        self.ns.remove_leftovers();
+        r
+    }
+}
+
+impl Drop for Embedded {
+    fn drop(&mut self) {
+        if let Err(e) = self.stop_and_join() {
+            eprintln!("poe-calib: {e:#}");
+        }
+    }
+}
