@@ -111,29 +111,41 @@ fn read(path: &Path) -> Result<String, LoadError> {
     })
 }
 
-/// Writes `text` to `path` atomically (temporary file, fsync, rename).
-pub fn write_atomic(path: &Path, text: &str) -> Result<(), LoadError> {
+/// Writes `bytes` to `path` by atomic replace: temporary file, fsync, rename, then an fsync of
+/// the directory so that the rename itself is durable. The daemon's registry and the CLI's
+/// output files both go through here.
+pub fn write_atomic(path: &Path, bytes: impl AsRef<[u8]>) -> Result<(), LoadError> {
     use std::io::Write;
-    let io = |source| LoadError::Io {
-        file: path.display().to_string(),
-        source,
+    let io = |file: &Path| {
+        let file = file.display().to_string();
+        move |source| LoadError::Io { file, source }
     };
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty());
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
     let tmp = path.with_extension(format!(
         "{}.tmp{}",
         path.extension().and_then(|e| e.to_str()).unwrap_or(""),
         std::process::id()
     ));
-    let mut f = std::fs::File::create(&tmp).map_err(io)?;
-    f.write_all(text.as_bytes()).map_err(io)?;
-    f.sync_all().map_err(io)?;
-    std::fs::rename(&tmp, path).map_err(io)?;
-    if let Some(d) = dir {
-        if let Ok(dirf) = std::fs::File::open(d) {
-            let _ = dirf.sync_all();
-        }
+    let mut f = std::fs::File::create(&tmp).map_err(io(&tmp))?;
+    f.write_all(bytes.as_ref()).map_err(io(&tmp))?;
+    f.sync_all().map_err(io(&tmp))?;
+    std::fs::rename(&tmp, path).map_err(io(path))?;
+    std::fs::File::open(dir)
+        .and_then(|d| d.sync_all())
+        .map_err(io(dir))
+}
+
+/// `r` itself when it is a rotation to rounding (so that stored numbers round-trip exactly),
+/// else the nearest rotation. Callers have checked that `r` is close to one.
+pub fn as_rotation(r: &Matrix3<f64>) -> Matrix3<f64> {
+    if Se3::orthonormality_error(r) < 1e-14 {
+        *r
+    } else {
+        orthonormalize(r)
     }
-    Ok(())
 }
 
 fn check_finite(file: &str, field: &str, values: &[f64]) -> Result<(), LoadError> {
@@ -181,13 +193,7 @@ fn parse_pose(file: &str, field: &str, rows: &[[f64; 4]; 4]) -> Result<Se3, Load
             "rotation has determinant -1 (a reflection)",
         ));
     }
-    // Already orthonormal to rounding: keep the file's numbers so that files round-trip exactly.
-    let rot = if err < 1e-14 {
-        tf.rot
-    } else {
-        orthonormalize(&tf.rot)
-    };
-    Ok(Se3::new(rot, tf.trans))
+    Ok(Se3::new(as_rotation(&tf.rot), tf.trans))
 }
 
 /// The nearest rotation (polar factor `U V^T` of the SVD).

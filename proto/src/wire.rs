@@ -346,21 +346,15 @@ impl SampleRecord {
                 finite("rotation", &self.rotation)?;
                 finite("translation", &self.translation)?;
                 let rot = Matrix3::from_row_slice(&self.rotation);
-                let dev = (rot.transpose() * rot - Matrix3::identity()).abs().max();
-                if dev > 1e-6 || rot.determinant() < 0.0 {
+                let dev = Se3::orthonormality_error(&rot);
+                if dev > crate::formats::ORTHONORMAL_TOLERANCE || rot.determinant() < 0.0 {
                     return Err(err(
                         "rotation".into(),
                         &format!("not a rotation (|R^T R - I| = {dev:.1e} or det < 0)"),
                     ));
                 }
                 Target::Pose(Se3 {
-                    // As the file loader does: project only what is not already a rotation to
-                    // rounding (the SVD costs more than everything else here).
-                    rot: if dev < 1e-14 {
-                        rot
-                    } else {
-                        crate::formats::orthonormalize(&rot)
-                    },
+                    rot: crate::formats::as_rotation(&rot),
                     trans: Vector3::from_column_slice(&self.translation),
                 })
             }

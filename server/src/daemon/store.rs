@@ -67,15 +67,15 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> StoreError + '_ {
     }
 }
 
-/// Writes `bytes` to `path` by atomic replace: temporary file, fsync, rename, directory fsync.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), StoreError> {
-    let tmp = path.with_extension("tmp");
-    let mut f = File::create(&tmp).map_err(io(&tmp))?;
-    f.write_all(bytes).map_err(io(&tmp))?;
-    f.sync_all().map_err(io(&tmp))?;
-    std::fs::rename(&tmp, path).map_err(io(path))?;
-    let dir = path.parent().unwrap_or(Path::new("."));
-    File::open(dir).and_then(|d| d.sync_all()).map_err(io(dir))
+/// [`poe_calib_proto::formats::write_atomic`], with the store's error type.
+fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), StoreError> {
+    poe_calib_proto::formats::write_atomic(path, bytes).map_err(|e| match e {
+        poe_calib_proto::formats::LoadError::Io { file, source } => StoreError::Io { file, source },
+        other => StoreError::Corrupt {
+            file: path.display().to_string(),
+            reason: other.to_string(),
+        },
+    })
 }
 
 /// Appends encoded records to the journal; a failed write is cut back so that no partial
