@@ -60,12 +60,7 @@ pub const NAMESPACE_ENV: &str = "POE_CALIB_NAMESPACE";
 impl Namespace {
     /// A namespace by name: 1-40 ASCII letters, digits, `-` or `_`.
     pub fn new(name: &str) -> Result<Self, String> {
-        if name.is_empty()
-            || name.len() > 40
-            || !name
-                .bytes()
-                .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_')
-        {
+        if !is_plain_name(name, 40) {
             return Err(format!(
                 "namespace {name:?}: use 1-40 ASCII letters, digits, '-' or '_'"
             ));
@@ -139,14 +134,18 @@ impl Namespace {
     }
 }
 
-/// Checks a robot name: 1-63 ASCII letters, digits, `-` or `_`.
-pub fn check_robot_name(name: &str) -> Result<(), String> {
-    if name.is_empty()
-        || name.len() > MAX_ROBOT_NAME
-        || !name
+/// Whether `name` is 1..=`max` ASCII letters, digits, `-` or `_` (namespaces, robots).
+fn is_plain_name(name: &str, max: usize) -> bool {
+    !name.is_empty()
+        && name.len() <= max
+        && name
             .bytes()
             .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_')
-    {
+}
+
+/// Checks a robot name: 1-63 ASCII letters, digits, `-` or `_`.
+pub fn check_robot_name(name: &str) -> Result<(), String> {
+    if !is_plain_name(name, MAX_ROBOT_NAME) {
         return Err(format!(
             "robot name {name:?}: use 1-{MAX_ROBOT_NAME} ASCII letters, digits, '-' or '_'"
         ));
@@ -459,12 +458,32 @@ pub struct Envelope {
     pub body: Request,
 }
 
-/// Error codes of [`Reply::Error`] and [`Reply::BatchRejected`]. On the wire each is its
-/// number (a `u32`), not its declaration index, so codes stay stable as variants are added.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(into = "u32", try_from = "u32")]
-#[repr(u32)]
-pub enum ErrorCode {
+/// Declares [`ErrorCode`] and its conversion from the wire number from one list.
+macro_rules! error_codes {
+    ($($(#[$doc:meta])* $name:ident = $value:literal,)+) => {
+        /// Error codes of [`Reply::Error`] and [`Reply::BatchRejected`]. On the wire each is its
+        /// number (a `u32`), not its declaration index, so codes stay stable as variants are
+        /// added.
+        #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+        #[serde(into = "u32", try_from = "u32")]
+        #[repr(u32)]
+        pub enum ErrorCode {
+            $($(#[$doc])* $name = $value,)+
+        }
+
+        impl TryFrom<u32> for ErrorCode {
+            type Error = String;
+            fn try_from(v: u32) -> Result<Self, String> {
+                match v {
+                    $($value => Ok(ErrorCode::$name),)+
+                    _ => Err(format!("unknown error code {v}")),
+                }
+            }
+        }
+    };
+}
+
+error_codes! {
     /// The message could not be decoded or is too large.
     Malformed = 1,
     /// The protocol version is not this daemon's.
@@ -496,31 +515,6 @@ pub enum ErrorCode {
 impl From<ErrorCode> for u32 {
     fn from(c: ErrorCode) -> u32 {
         c as u32
-    }
-}
-
-impl TryFrom<u32> for ErrorCode {
-    type Error = String;
-    fn try_from(v: u32) -> Result<Self, String> {
-        use ErrorCode::*;
-        const ALL: [ErrorCode; 13] = [
-            Malformed,
-            UnsupportedVersion,
-            UnknownRobot,
-            InvalidSample,
-            JointCount,
-            StoreFull,
-            InvalidModel,
-            UnknownVersion,
-            CalibrationFailed,
-            Storage,
-            ShuttingDown,
-            Limit,
-            InvalidArgument,
-        ];
-        ALL.into_iter()
-            .find(|&c| c as u32 == v)
-            .ok_or_else(|| format!("unknown error code {v}"))
     }
 }
 

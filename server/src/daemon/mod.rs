@@ -33,7 +33,7 @@
 
 mod store;
 
-pub use store::{StoreError, StoredVersion};
+pub use store::StoreError;
 
 use crate::engine::{calibrate_with_progress, Method, ResidualKind, SolveOptions};
 use iceoryx2::port::notifier::Notifier;
@@ -42,7 +42,7 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use poe_calib_proto::formats::{model_to_json, parse_model};
 use poe_calib_proto::services::{
-    open_batch_service, open_control, open_reply_event, open_reply_service, open_wake,
+    self, open_batch_service, open_control, open_reply_event, open_reply_service, open_wake,
 };
 use poe_calib_proto::wire::{
     self, codec, BatchHeader, CalibrateOptions, Envelope, ErrorCode, Namespace, Reply,
@@ -303,7 +303,7 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
         "store recovered"
     );
 
-    let control_name = service_name(wire::CONTROL_SERVICE)?;
+    let control_name = services::name(wire::CONTROL_SERVICE)?;
     let control = open_control(&node, &control_name)?;
     let control_sub = control
         .subscriber_builder()
@@ -435,15 +435,11 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
 pub fn stop(namespace: &Namespace, shutdown: &AtomicBool) {
     shutdown.store(true, Ordering::SeqCst);
     if let Ok(cfg) = namespace.config() {
-        if let Ok(name) = service_name(wire::CONTROL_SERVICE) {
+        if let Ok(name) = services::name(wire::CONTROL_SERVICE) {
             let wake = waker(&cfg, &name);
             wake();
         }
     }
-}
-
-fn service_name(name: &str) -> Result<ServiceName, DaemonError> {
-    ServiceName::new(name).map_err(ipc("service name"))
 }
 
 impl From<String> for DaemonError {
@@ -773,8 +769,8 @@ impl Daemon {
     }
 
     fn open_client(&self, client: u64, pid: u32) -> Result<ClientPorts, DaemonError> {
-        let batch_name = service_name(&wire::batch_service(client))?;
-        let reply_name = service_name(&wire::reply_service(client))?;
+        let batch_name = services::name(&wire::batch_service(client))?;
+        let reply_name = services::name(&wire::reply_service(client))?;
         let batch_svc = open_batch_service(&self.node, &batch_name, false)?;
         let batch = batch_svc
             .subscriber_builder()
