@@ -126,7 +126,8 @@ enum WorkerMsg {
 struct Job {
     robot: String,
     nominal: PoeModel,
-    data: MeasurementSet,
+    /// A copy of the robot's compact samples: decoded on the solver thread, not the loop's.
+    samples: store::Samples,
     options: SolveOptions,
 }
 
@@ -461,9 +462,15 @@ fn worker(
             Ok(Ok(job)) => job,
             _ => return,
         };
-        let samples = job.data.samples.len() as u64;
+        let data = MeasurementSet {
+            robot: job.robot.clone(),
+            n_joints: job.nominal.dof(),
+            sigma: None,
+            samples: job.samples.decode(),
+        };
+        let samples = data.samples.len() as u64;
         let mut last = Instant::now() - Duration::from_secs(1);
-        let result = calibrate_with_progress(&job.nominal, &job.data, &job.options, &mut |it| {
+        let result = calibrate_with_progress(&job.nominal, &data, &job.options, &mut |it| {
             let _ = out.send(WorkerMsg::Progress {
                 robot: job.robot.clone(),
                 iteration: it.iteration as u32,
@@ -865,12 +872,7 @@ impl Daemon {
         let job = Job {
             robot: robot.to_string(),
             nominal: r.nominal.clone(),
-            data: MeasurementSet {
-                robot: robot.to_string(),
-                n_joints: r.nominal.dof(),
-                sigma: None,
-                samples: r.samples.decode(),
-            },
+            samples: r.samples.clone(),
             options: solve_options(&options).expect("checked on arrival"),
         };
         let sent = self.jobs.as_ref().is_some_and(|tx| tx.send(job).is_ok());

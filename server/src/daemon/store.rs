@@ -95,7 +95,7 @@ pub fn append(journal: &File, path: &Path, records: &[Vec<u8>]) -> Result<(), St
 /// A robot's stored samples, kept in the journal's compact encoding (152 bytes for a 6-joint
 /// pose rather than 256 for a decoded [`Sample`]): memory per stored sample is about the
 /// sample's own size, and a calibration decodes them once.
-#[derive(Debug, Default)]
+#[derive(Debug, Default, Clone)]
 #[allow(clippy::len_without_is_empty)]
 pub struct Samples {
     bytes: Vec<u8>,
