@@ -557,20 +557,16 @@ pub fn draw_scaling(points: &[ScalePoint], path: &std::path::Path) -> Result<()>
     let root = SVGBackend::new(path, (960, 420)).into_drawing_area();
     root.fill(&WHITE)?;
     let (left, right) = root.split_horizontally(480);
-    let xmax = points.iter().map(|p| p.robots).max().unwrap_or(1) as f64;
     let x = |p: &ScalePoint| (p.robots as f64).log2();
+    let xmax = points.iter().map(x).fold(1.0, f64::max);
     let ymax = points.iter().map(|p| p.samples_per_s).fold(0.0, f64::max) * 1.15 / 1e6;
-    let mut c = ChartBuilder::on(&left)
-        .caption("ingest, acknowledged durable", ("sans-serif", 18))
-        .margin(12)
-        .x_label_area_size(36)
-        .y_label_area_size(56)
-        .build_cartesian_2d(0.0..xmax.log2().max(1.0), 0.0..ymax.max(0.1))?;
-    c.configure_mesh()
-        .x_desc("robot processes (log2)")
-        .y_desc("million samples / s")
-        .x_label_formatter(&|v| format!("{}", 2f64.powf(*v).round()))
-        .draw()?;
+    let mut c = scaling_panel(
+        &left,
+        "ingest, acknowledged durable",
+        xmax,
+        ymax,
+        "million samples / s",
+    )?;
     c.draw_series(LineSeries::new(
         points.iter().map(|p| (x(p), p.samples_per_s / 1e6)),
         &BLUE,
@@ -581,30 +577,56 @@ pub fn draw_scaling(points: &[ScalePoint], path: &std::path::Path) -> Result<()>
             .map(|p| Circle::new((x(p), p.samples_per_s / 1e6), 4, BLUE.filled())),
     )?;
     let lmax = points.iter().map(|p| p.ack_p99_us).max().unwrap_or(1) as f64 * 1.15 / 1e3;
-    let mut c = ChartBuilder::on(&right)
-        .caption("acknowledgement latency", ("sans-serif", 18))
-        .margin(12)
-        .x_label_area_size(36)
-        .y_label_area_size(56)
-        .build_cartesian_2d(0.0..xmax.log2().max(1.0), 0.0..lmax.max(0.1))?;
-    c.configure_mesh()
-        .x_desc("robot processes (log2)")
-        .y_desc("ms")
-        .x_label_formatter(&|v| format!("{}", 2f64.powf(*v).round()))
-        .draw()?;
-    c.draw_series(LineSeries::new(
-        points.iter().map(|p| (x(p), p.ack_p99_us as f64 / 1e3)),
-        &RED,
-    ))?
-    .label("p99")
-    .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], RED));
-    c.draw_series(LineSeries::new(
-        points.iter().map(|p| (x(p), p.ack_p50_us as f64 / 1e3)),
-        &BLACK,
-    ))?
-    .label("p50")
-    .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], BLACK));
+    let mut c = scaling_panel(&right, "acknowledgement latency", xmax, lmax, "ms")?;
+    let series: [(&str, RGBColor, fn(&ScalePoint) -> u64); 2] = [
+        ("p99", RED, |p| p.ack_p99_us),
+        ("p50", BLACK, |p| p.ack_p50_us),
+    ];
+    for (label, color, f) in series {
+        c.draw_series(LineSeries::new(
+            points.iter().map(|p| (x(p), f(p) as f64 / 1e3)),
+            &color,
+        ))?
+        .label(label)
+        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], color));
+    }
     c.configure_series_labels().border_style(BLACK).draw()?;
     root.present()?;
     Ok(())
+}
+
+/// One panel of the scaling figure: robots on a log2 axis, `ymax` on a linear one.
+fn scaling_panel<'a, 'b>(
+    area: &'a plotters::prelude::DrawingArea<
+        plotters::prelude::SVGBackend<'b>,
+        plotters::coord::Shift,
+    >,
+    caption: &str,
+    xmax: f64,
+    ymax: f64,
+    y_desc: &str,
+) -> Result<
+    plotters::prelude::ChartContext<
+        'a,
+        plotters::prelude::SVGBackend<'b>,
+        plotters::prelude::Cartesian2d<
+            plotters::coord::types::RangedCoordf64,
+            plotters::coord::types::RangedCoordf64,
+        >,
+    >,
+> {
+    use plotters::prelude::*;
+    let mut c = ChartBuilder::on(area)
+        .caption(caption, ("sans-serif", 18))
+        .margin(12)
+        .x_label_area_size(36)
+        .y_label_area_size(56)
+        .build_cartesian_2d(0.0..xmax, 0.0..ymax.max(0.1))?;
+    c.configure_mesh()
+        .x_desc("robot processes (log2)")
+        .y_desc(y_desc)
+        .light_line_style(WHITE)
+        .x_label_formatter(&|v| format!("{}", 2f64.powf(*v).round()))
+        .draw()?;
+    Ok(c)
 }
