@@ -578,7 +578,8 @@ pub fn draw_scaling(points: &[ScalePoint], path: &std::path::Path) -> Result<()>
     )?;
     let lmax = points.iter().map(|p| p.ack_p99_us).max().unwrap_or(1) as f64 * 1.15 / 1e3;
     let mut c = scaling_panel(&right, "acknowledgement latency", xmax, lmax, "ms")?;
-    let series: [(&str, RGBColor, fn(&ScalePoint) -> u64); 2] = [
+    type Series = (&'static str, RGBColor, fn(&ScalePoint) -> u64);
+    let series: [Series; 2] = [
         ("p99", RED, |p| p.ack_p99_us),
         ("p50", BLACK, |p| p.ack_p50_us),
     ];
@@ -625,7 +626,8 @@ fn scaling_panel<'a, 'b>(
     c.configure_mesh()
         .x_desc("robot processes (log2)")
         .y_desc(y_desc)
-        .light_line_style(WHITE)
+        .x_max_light_lines(0)
+        .y_max_light_lines(0)
         .x_label_formatter(&|v| format!("{}", 2f64.powf(*v).round()))
         .draw()?;
     Ok(c)
