@@ -6,11 +6,44 @@
 //! inverts a singular matrix: it factors only the pivoted leading block whose pivots clear the
 //! threshold.
 
+/// Defines `fn` twice, as written and as an AVX2+FMA copy chosen at run time where the processor
+/// has it (detection is cached by `std`). The kernels here are small dense loops; the wider
+/// vectors of the second copy are what the portable `x86_64` baseline lacks.
+macro_rules! multiversion {
+    ($(#[$m:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) -> $ret:ty $body:block) => {
+        $(#[$m])*
+        $vis fn $name($($arg: $ty),*) -> $ret {
+            #[inline(always)]
+            fn body($($arg: $ty),*) -> $ret $body
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx2,fma")]
+                unsafe fn fast($($arg: $ty),*) -> $ret {
+                    body($($arg),*)
+                }
+                if std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+                {
+                    // SAFETY: the features `fast` was compiled for were just detected.
+                    return unsafe { fast($($arg),*) };
+                }
+            }
+            body($($arg),*)
+        }
+    };
+}
+
+multiversion! {
 /// Factors the symmetric positive semi-definite `n x n` matrix `a` (column-major, only the lower
 /// triangle is read) as `P^T A P = L L^T`, stopping at the first pivot `<= tol`.
 ///
 /// On return `work` holds `L` in its lower triangle (in pivoted order), `perm[k]` is the original
 /// index of pivoted column `k`, and the returned rank `r` is the number of accepted pivots.
+///
+/// Left-looking (LAPACK `dpstrf`'s scheme without its blocking): the trailing diagonal is
+/// down-dated after every pivot so the next pivot can be chosen, and column `k` of `L` is formed
+/// only once it is chosen, from the columns before it four at a time ([`update_column`]), so
+/// each entry of the column is loaded and stored once per four earlier columns.
 pub(crate) fn pivoted_cholesky(
     a: &[f64],
     n: usize,
@@ -18,18 +51,21 @@ pub(crate) fn pivoted_cholesky(
     work: &mut [f64],
     perm: &mut [usize],
 ) -> usize {
-    work[..n * n].copy_from_slice(&a[..n * n]);
+    let lower = |i: usize, j: usize| if i >= j { a[j * n + i] } else { a[i * n + j] };
     for (k, p) in perm.iter_mut().enumerate().take(n) {
         *p = k;
     }
-    let at = |i: usize, j: usize| j * n + i;
+    // The trailing diagonal, down-dated as columns are formed, lives on L's own diagonal slots.
+    for j in 0..n {
+        work[j * n + j] = a[j * n + j];
+    }
     for k in 0..n {
-        // Choose the largest remaining diagonal.
-        let (mut best, mut best_val) = (k, work[at(k, k)]);
+        let (mut best, mut best_val) = (k, work[k * n + k]);
         for j in k + 1..n {
-            if work[at(j, j)] > best_val {
+            let v = work[j * n + j];
+            if v > best_val {
                 best = j;
-                best_val = work[at(j, j)];
+                best_val = v;
             }
         }
         // NaN pivots stop the factorisation too.
@@ -37,74 +73,90 @@ pub(crate) fn pivoted_cholesky(
             return k;
         }
         if best != k {
-            swap_symmetric(work, n, k, best);
             perm.swap(k, best);
+            work.swap(k * n + k, best * n + best);
+            // Rows k and best of the columns formed so far.
+            for p in 0..k {
+                work.swap(p * n + k, p * n + best);
+            }
         }
-        let d = work[at(k, k)].sqrt();
-        work[at(k, k)] = d;
+        let d = work[k * n + k].sqrt();
+        let (head, tail) = work.split_at_mut(k * n);
+        tail[k] = d;
+        let pk = perm[k];
         for i in k + 1..n {
-            work[at(i, k)] /= d;
+            tail[i] = lower(perm[i], pk);
         }
-        // Schur complement update of the trailing lower triangle, column by column.
-        for j in k + 1..n {
-            let ljk = work[at(j, k)];
-            if ljk == 0.0 {
-                continue;
-            }
-            let (head, tail) = work.split_at_mut(j * n);
-            let col_k = &head[k * n + j..k * n + n];
-            for (x, &l) in tail[j..n].iter_mut().zip(col_k) {
-                *x -= l * ljk;
-            }
+        update_column(head, n, k, k, &mut tail[k + 1..n], k + 1);
+        let inv = 1.0 / d;
+        for i in k + 1..n {
+            let l = tail[i] * inv;
+            tail[i] = l;
+        }
+        for i in k + 1..n {
+            let l = tail[i];
+            tail[(i - k) * n + i] -= l * l;
         }
     }
     n
 }
+}
 
-/// Swaps rows and columns `p < q` of a symmetric matrix stored in its lower triangle.
-fn swap_symmetric(w: &mut [f64], n: usize, p: usize, q: usize) {
-    let at = |i: usize, j: usize| j * n + i;
-    w.swap(at(p, p), at(q, q));
-    for j in 0..p {
-        w.swap(at(p, j), at(q, j));
+/// `out[r] -= sum_{p < k} L[row0 + r, p] L[c, p]` for the columns `0..k` of the column-major `l`
+/// (leading dimension `ld`), `c` the row whose entries are the coefficients. Four columns are
+/// folded per sweep, so `out` is loaded and stored once per four columns, and the inner loop
+/// runs down contiguous columns and vectorises.
+#[inline(always)]
+fn update_column(l: &[f64], ld: usize, k: usize, c: usize, out: &mut [f64], row0: usize) {
+    let len = out.len();
+    let col = |p: usize| &l[p * ld + row0..p * ld + row0 + len];
+    let mut p = 0;
+    while p + 4 <= k {
+        let (c0, c1, c2, c3) = (
+            l[p * ld + c],
+            l[(p + 1) * ld + c],
+            l[(p + 2) * ld + c],
+            l[(p + 3) * ld + c],
+        );
+        let (x0, x1, x2, x3) = (col(p), col(p + 1), col(p + 2), col(p + 3));
+        for ((((o, &y0), &y1), &y2), &y3) in out.iter_mut().zip(x0).zip(x1).zip(x2).zip(x3) {
+            *o -= (y0 * c0 + y1 * c1) + (y2 * c2 + y3 * c3);
+        }
+        p += 4;
     }
-    for i in p + 1..q {
-        w.swap(at(i, p), at(q, i));
-    }
-    for i in q + 1..n {
-        w.swap(at(i, p), at(i, q));
+    while p < k {
+        let c0 = l[p * ld + c];
+        for (o, &y0) in out.iter_mut().zip(col(p)) {
+            *o -= y0 * c0;
+        }
+        p += 1;
     }
 }
 
+multiversion! {
 /// Factors the `n x n` symmetric positive-definite `a` (lower triangle, column-major) in place
-/// as `L L^T` (right-looking, so every inner loop runs down a contiguous column). Returns
-/// `false` if a pivot is not positive.
+/// as `L L^T`: left-looking, each column formed from the earlier ones four at a time
+/// ([`update_column`]). Returns `false` if a pivot is not positive.
 pub(crate) fn cholesky_in_place(a: &mut [f64], n: usize) -> bool {
     for k in 0..n {
-        let d = a[k * n + k];
+        let (head, tail) = a.split_at_mut(k * n);
+        update_column(head, n, k, k, &mut tail[k..n], k);
+        let d = tail[k];
         if d <= 0.0 || d.is_nan() {
             return false;
         }
         let d = d.sqrt();
-        a[k * n + k] = d;
-        for i in k + 1..n {
-            a[k * n + i] /= d;
-        }
-        for j in k + 1..n {
-            let ljk = a[k * n + j];
-            if ljk == 0.0 {
-                continue;
-            }
-            let (head, tail) = a.split_at_mut(j * n);
-            let col_k = &head[k * n..k * n + n];
-            for (x, &l) in tail[j..n].iter_mut().zip(&col_k[j..n]) {
-                *x -= l * ljk;
-            }
+        tail[k] = d;
+        let inv = 1.0 / d;
+        for x in &mut tail[k + 1..n] {
+            *x *= inv;
         }
     }
     true
 }
+}
 
+multiversion! {
 /// The inverse of a symmetric positive-definite matrix (column-major, `n x n`) by Cholesky:
 /// `A^-1 = L^-T L^-1`. Returns `None` if `a` is not positive definite.
 pub(crate) fn spd_inverse(a: &[f64], n: usize) -> Option<Vec<f64>> {
@@ -140,6 +192,7 @@ pub(crate) fn spd_inverse(a: &[f64], n: usize) -> Option<Vec<f64>> {
     }
     Some(inv)
 }
+}
 
 /// `a . b` over the shorter length, with four independent partial sums so that the additions
 /// are not one serial dependency chain (the hot loops here are latency-bound, not width-bound).
@@ -162,9 +215,10 @@ pub(crate) fn dot(a: &[f64], b: &[f64]) -> f64 {
     t
 }
 
+multiversion! {
 /// Solves `L L^T x = b` in place, `L` the lower triangle of `l` (column-major, leading dimension
 /// `ld`), for the leading `n` unknowns.
-pub(crate) fn cholesky_solve(l: &[f64], ld: usize, n: usize, b: &mut [f64]) {
+pub(crate) fn cholesky_solve(l: &[f64], ld: usize, n: usize, b: &mut [f64]) -> () {
     let at = |i: usize, j: usize| j * ld + i;
     // Forward: column-oriented (axpy down contiguous columns of L).
     for i in 0..n {
@@ -181,7 +235,9 @@ pub(crate) fn cholesky_solve(l: &[f64], ld: usize, n: usize, b: &mut [f64]) {
         b[i] = (b[i] - dot(col, &b[i + 1..n])) / l[at(i, i)];
     }
 }
+}
 
+multiversion! {
 /// Eigenvalues of the symmetric `n x n` matrix `a` (column-major; the lower triangle is read),
 /// unsorted: Householder reduction to tridiagonal form, then the implicit QL iteration with
 /// Wilkinson-type shifts (the classical `tred2` / `tqli` pair, eigenvalues only). About a quarter
@@ -252,20 +308,34 @@ pub(crate) fn symmetric_eigenvalues(a: &[f64], n: usize) -> Option<Vec<f64>> {
     for i in 0..n {
         d[i] = w[i * n + i];
     }
-    // QL on the tridiagonal (d, e); e shifted so that e[i] couples d[i] and d[i + 1].
+    tridiagonal_eigenvalues(&mut d, &mut e).then_some(d)
+}
+}
+
+/// Eigenvalues of the symmetric tridiagonal matrix with diagonal `d` and off-diagonal `e[1..n]`
+/// (`e[i]` couples `d[i - 1]` and `d[i]`, `e[0]` unused), into `d`: the square-root-free
+/// implicit QL iteration of Pal, Walker and Kahan (LAPACK `dsterf`), which works on the squared
+/// off-diagonal and so needs one division per rotation instead of a square root and two
+/// divisions, with 2 x 2 blocks solved in closed form. Returns `false` if some eigenvalue takes
+/// more than 60 sweeps.
+fn tridiagonal_eigenvalues(d: &mut [f64], e: &mut [f64]) -> bool {
+    let n = d.len();
+    // e2[i] = e_i^2 couples d[i] and d[i + 1].
     for i in 1..n {
-        e[i - 1] = e[i];
+        e[i - 1] = e[i] * e[i];
     }
     if n > 0 {
         e[n - 1] = 0.0;
     }
+    let e2 = e;
+    let eps2 = f64::EPSILON * f64::EPSILON;
     for l in 0..n {
         let mut iter = 0;
         loop {
             let mut m = l;
             while m + 1 < n {
                 let dd = d[m].abs() + d[m + 1].abs();
-                if e[m].abs() <= f64::EPSILON * dd {
+                if e2[m] <= eps2 * dd * dd {
                     break;
                 }
                 m += 1;
@@ -273,46 +343,66 @@ pub(crate) fn symmetric_eigenvalues(a: &[f64], n: usize) -> Option<Vec<f64>> {
             if m == l {
                 break;
             }
+            if m == l + 1 {
+                let (r1, r2) = eigenvalues_2x2(d[l], e2[l].sqrt(), d[l + 1]);
+                d[l] = r1;
+                d[l + 1] = r2;
+                e2[l] = 0.0;
+                break;
+            }
             iter += 1;
             if iter > 60 {
-                return None;
+                return false;
             }
-            let mut g = (d[l + 1] - d[l]) / (2.0 * e[l]);
-            let mut r = (g * g + 1.0).sqrt();
-            g = d[m] - d[l] + e[l] / (g + r.copysign(g));
-            let (mut s, mut c, mut p) = (1.0, 1.0, 0.0);
-            let mut i = m as isize - 1;
-            let mut early = false;
-            while i >= l as isize {
-                let iu = i as usize;
-                let f = s * e[iu];
-                let b = c * e[iu];
-                r = (f * f + g * g).sqrt();
-                e[iu + 1] = r;
-                if r == 0.0 {
-                    d[iu + 1] -= p;
-                    e[m] = 0.0;
-                    early = true;
-                    break;
+            let rte = e2[l].sqrt();
+            let sigma = (d[l + 1] - d[l]) / (2.0 * rte);
+            let r = sigma.hypot(1.0);
+            let sigma = d[l] - rte / (sigma + r.copysign(sigma));
+            let (mut c, mut s) = (1.0, 0.0);
+            let mut gamma = d[m] - sigma;
+            let mut p = gamma * gamma;
+            for i in (l..m).rev() {
+                let bb = e2[i];
+                let r = p + bb;
+                if i + 1 != m {
+                    e2[i + 1] = s * r;
                 }
-                s = f / r;
-                c = g / r;
-                g = d[iu + 1] - p;
-                r = (d[iu] - g) * s + 2.0 * c * b;
-                p = s * r;
-                d[iu + 1] = g + p;
-                g = c * r - b;
-                i -= 1;
+                let oldc = c;
+                c = p / r;
+                s = bb / r;
+                let oldgam = gamma;
+                let alpha = d[i];
+                gamma = c * (alpha - sigma) - s * oldgam;
+                d[i + 1] = oldgam + (alpha - gamma);
+                p = if c != 0.0 {
+                    gamma * gamma / c
+                } else {
+                    oldc * bb
+                };
             }
-            if early {
-                continue;
-            }
-            d[l] -= p;
-            e[l] = g;
-            e[m] = 0.0;
+            e2[l] = s * p;
+            d[l] = sigma + gamma;
         }
     }
-    Some(d)
+    true
+}
+
+/// Eigenvalues of `[[a, b], [b, c]]` (LAPACK `dlae2`): the larger in magnitude first, the other
+/// from the determinant so that it keeps its relative accuracy.
+fn eigenvalues_2x2(a: f64, b: f64, c: f64) -> (f64, f64) {
+    let sm = a + c;
+    let (acmx, acmn) = if a.abs() > c.abs() { (a, c) } else { (c, a) };
+    let rt = (a - c).hypot(2.0 * b);
+    if sm == 0.0 {
+        return (0.5 * rt, -0.5 * rt);
+    }
+    let rt1 = if sm > 0.0 {
+        0.5 * (sm + rt)
+    } else {
+        0.5 * (sm - rt)
+    };
+    let rt2 = (acmx / rt1) * acmn - (b / rt1) * b;
+    (rt1, rt2)
 }
 
 /// `gram += X^T X` on the lower triangle (row-major `gram[i * c + j]`, `j <= i`), for the
@@ -421,6 +511,34 @@ mod tests {
                 assert!((g - w).abs() <= 1e-12 * scale, "{rows}x{n}: {g} vs {w}");
             }
         }
+    }
+
+    #[test]
+    fn eigenvalues_are_exact_on_known_spectra() {
+        // Q diag(l) Q^T with Q orthogonal: repeated, zero, negative and widely graded eigenvalues.
+        let spectra: [&[f64]; 5] = [
+            &[0.0, 0.0, 1.0, 1.0, 2.0],
+            &[1e-12, 1e-6, 1.0, 3.0, 3.0, 7.5],
+            &[-2.0, 5.0],
+            &[4.0],
+            &[1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0],
+        ];
+        for want in spectra {
+            let n = want.len();
+            let b = DMatrix::from_fn(n, n, |i, j| ((i * 7 + j * 3 + 1) as f64 * 0.71).sin());
+            let q = b.qr().q();
+            let a = &q
+                * DMatrix::from_diagonal(&nalgebra::DVector::from_row_slice(want))
+                * q.transpose();
+            let mut got = symmetric_eigenvalues(a.as_slice(), n).unwrap();
+            got.sort_by(f64::total_cmp);
+            for (g, w) in got.iter().zip(want) {
+                assert!((g - w).abs() <= 1e-13 * 8.0, "{want:?}: got {got:?}");
+            }
+        }
+        assert_eq!(eigenvalues_2x2(3.0, 0.0, -1.0), (3.0, -1.0));
+        let (r1, r2) = eigenvalues_2x2(2.0, 1.0, 2.0);
+        assert!((r1 - 3.0).abs() < 1e-15 && (r2 - 1.0).abs() < 1e-15);
     }
 
     #[test]
