@@ -11,7 +11,7 @@ use poe_calib_proto::{builtin, PoeModel, Sample};
 use poe_calib_server::engine::{calibrate, SolveOptions};
 use std::time::{Duration, Instant};
 
-fn connect(ns: &TestNs) -> Client {
+pub(crate) fn connect(ns: &TestNs) -> Client {
     Client::connect_with(
         &ns.ns,
         ClientOptions {
@@ -23,21 +23,21 @@ fn connect(ns: &TestNs) -> Client {
 }
 
 /// A daemon with its namespace and directory; fields drop in order (daemon first).
-struct Served {
-    d: Daemon,
-    ns: TestNs,
-    env: TestEnv,
+pub(crate) struct Served {
+    pub d: Daemon,
+    pub ns: TestNs,
+    pub env: TestEnv,
 }
 
 impl Served {
-    fn start(name: &str, extra: &[&str]) -> Served {
+    pub fn start(name: &str, extra: &[&str]) -> Served {
         let env = TestEnv::new(name);
         let ns = TestNs::new();
         let d = Daemon::start(&ns, &env.path("data"), extra);
         Served { d, ns, env }
     }
 
-    fn client(&self) -> Client {
+    pub fn client(&self) -> Client {
         connect(&self.ns)
     }
 }

@@ -2,4 +2,5 @@
 
 mod cli;
 mod daemon;
+mod hardening;
 mod util;

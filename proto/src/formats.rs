@@ -115,6 +115,16 @@ fn read(path: &Path) -> Result<String, LoadError> {
 /// the directory so that the rename itself is durable. The daemon's registry and the CLI's
 /// output files both go through here.
 pub fn write_atomic(path: &Path, bytes: impl AsRef<[u8]>) -> Result<(), LoadError> {
+    write_atomic_mode(path, bytes.as_ref(), 0o666)
+}
+
+/// [`write_atomic`] for state only its owner may read or write (mode 0600 on Unix).
+pub fn write_atomic_private(path: &Path, bytes: impl AsRef<[u8]>) -> Result<(), LoadError> {
+    write_atomic_mode(path, bytes.as_ref(), 0o600)
+}
+
+/// [`write_atomic`] with the new file's permission bits (before the umask) on Unix.
+fn write_atomic_mode(path: &Path, bytes: &[u8], mode: u32) -> Result<(), LoadError> {
     use std::io::Write;
     let io = |file: &Path| {
         let file = file.display().to_string();
@@ -129,8 +139,14 @@ pub fn write_atomic(path: &Path, bytes: impl AsRef<[u8]>) -> Result<(), LoadErro
         path.extension().and_then(|e| e.to_str()).unwrap_or(""),
         std::process::id()
     ));
-    let mut f = std::fs::File::create(&tmp).map_err(io(&tmp))?;
-    f.write_all(bytes.as_ref()).map_err(io(&tmp))?;
+    let mut options = std::fs::OpenOptions::new();
+    options.write(true).create(true).truncate(true);
+    #[cfg(unix)]
+    std::os::unix::fs::OpenOptionsExt::mode(&mut options, mode);
+    #[cfg(not(unix))]
+    let _ = mode;
+    let mut f = options.open(&tmp).map_err(io(&tmp))?;
+    f.write_all(bytes).map_err(io(&tmp))?;
     f.sync_all().map_err(io(&tmp))?;
     std::fs::rename(&tmp, path).map_err(io(path))?;
     std::fs::File::open(dir)

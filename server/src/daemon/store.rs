@@ -50,6 +50,14 @@ pub enum StoreError {
         /// The cause.
         source: std::io::Error,
     },
+    /// The data directory is held by another daemon.
+    #[error("data directory {dir} is in use by {holder} (another poe-calib daemon?); its daemon.lock is held. Stop that daemon or give another --data-dir")]
+    Locked {
+        /// The directory.
+        dir: String,
+        /// Who holds it, as far as the lock file says.
+        holder: String,
+    },
     /// A state file that does not parse.
     #[error("{file}: {reason}")]
     Corrupt {
@@ -67,9 +75,9 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> StoreError + '_ {
     }
 }
 
-/// [`poe_calib_proto::formats::write_atomic`], with the store's error type.
+/// [`poe_calib_proto::formats::write_atomic_private`], with the store's error type.
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), StoreError> {
-    poe_calib_proto::formats::write_atomic(path, bytes).map_err(|e| match e {
+    poe_calib_proto::formats::write_atomic_private(path, bytes).map_err(|e| match e {
         poe_calib_proto::formats::LoadError::Io { file, source } => StoreError::Io { file, source },
         other => StoreError::Corrupt {
             file: path.display().to_string(),
@@ -478,6 +486,9 @@ pub struct Store {
     max_versions: usize,
     /// Robots by name.
     pub robots: HashMap<String, RobotStore>,
+    /// `daemon.lock`, held (an exclusive `flock`) for the store's life: the kernel releases it
+    /// when the process ends, however it ends.
+    _lock: File,
 }
 
 /// What recovery found, for the log.
@@ -497,7 +508,7 @@ impl Store {
     /// Opens (creating if needed) the data directory and recovers every robot, keeping at most
     /// `max_versions` model versions per robot.
     pub fn open(dir: &Path, max_versions: usize) -> Result<(Store, Recovery), StoreError> {
-        std::fs::create_dir_all(dir).map_err(io(dir))?;
+        let lock = lock_data_dir(dir)?;
         let reg_path = dir.join("registry.json");
         let corrupt = |file: &Path, reason: String| StoreError::Corrupt {
             file: file.display().to_string(),
@@ -505,6 +516,9 @@ impl Store {
         };
         let reg = match std::fs::read(&reg_path) {
             Ok(b) => {
+                if let Ok(f) = File::open(&reg_path) {
+                    restrict(&f, &reg_path)?;
+                }
                 let r: RegistryFile =
                     serde_json::from_slice(&b).map_err(|e| corrupt(&reg_path, e.to_string()))?;
                 if r.format != REGISTRY_FORMAT {
@@ -534,12 +548,10 @@ impl Store {
         let mut rec = Recovery::default();
         let mut open_log = |name: &str| -> Result<(File, PathBuf), StoreError> {
             let path = dir.join(name);
-            let mut f = OpenOptions::new()
-                .read(true)
-                .append(true)
-                .create(true)
+            let mut f = private(OpenOptions::new().read(true).append(true).create(true))
                 .open(&path)
                 .map_err(io(&path))?;
+            restrict(&f, &path)?;
             let mut data = Vec::new();
             f.read_to_end(&mut data).map_err(io(&path))?;
             let good = {
@@ -576,6 +588,7 @@ impl Store {
                 next_incarnation: reg.next_incarnation,
                 max_versions,
                 robots,
+                _lock: lock,
             },
             rec,
         ))
@@ -651,6 +664,66 @@ impl Store {
         }
         Ok(true)
     }
+}
+
+/// Creates the data directory (mode 0700) if needed, tightens an existing one to its owner, and
+/// takes `daemon.lock` (an exclusive, non-blocking `flock`), writing this process's id into it.
+/// A second daemon on the same directory gets a clear error naming the holder.
+fn lock_data_dir(dir: &Path) -> Result<File, StoreError> {
+    let mut builder = std::fs::DirBuilder::new();
+    builder.recursive(true);
+    #[cfg(unix)]
+    std::os::unix::fs::DirBuilderExt::mode(&mut builder, 0o700);
+    builder.create(dir).map_err(io(dir))?;
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        std::fs::set_permissions(dir, std::fs::Permissions::from_mode(0o700)).map_err(io(dir))?;
+    }
+    let path = dir.join("daemon.lock");
+    let mut f = private(OpenOptions::new().read(true).write(true).create(true))
+        .open(&path)
+        .map_err(io(&path))?;
+    match f.try_lock() {
+        Ok(()) => {}
+        Err(std::fs::TryLockError::WouldBlock) => {
+            let mut holder = String::new();
+            let _ = f.read_to_string(&mut holder);
+            let holder = holder.trim();
+            return Err(StoreError::Locked {
+                dir: dir.display().to_string(),
+                holder: if holder.is_empty() {
+                    "another process".into()
+                } else {
+                    format!("process {holder}")
+                },
+            });
+        }
+        Err(std::fs::TryLockError::Error(e)) => return Err(io(&path)(e)),
+    }
+    f.set_len(0).map_err(io(&path))?;
+    writeln!(f, "{}", std::process::id()).map_err(io(&path))?;
+    Ok(f)
+}
+
+/// `options` creating files with mode 0600 on Unix.
+fn private(options: &mut OpenOptions) -> &mut OpenOptions {
+    #[cfg(unix)]
+    std::os::unix::fs::OpenOptionsExt::mode(options, 0o600);
+    options
+}
+
+/// Tightens an existing state file to mode 0600 (files of an older daemon may be wider).
+fn restrict(f: &File, path: &Path) -> Result<(), StoreError> {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        f.set_permissions(std::fs::Permissions::from_mode(0o600))
+            .map_err(io(path))?;
+    }
+    #[cfg(not(unix))]
+    let _ = (f, path);
+    Ok(())
 }
 
 /// Replays journal records into the robots; returns the length of the good prefix.
@@ -748,6 +821,42 @@ fn replay(data: &[u8], robots: &mut HashMap<u64, &mut RobotStore>, rec: &mut Rec
 mod tests {
     use super::*;
     use poe_calib_proto::builtin;
+
+    #[test]
+    fn the_data_directory_is_locked_and_private() {
+        use std::os::unix::fs::PermissionsExt;
+        let dir = tempfile::tempdir().unwrap();
+        let data = dir.path().join("data");
+        let (mut st, _) = Store::open(&data, 10).unwrap();
+        st.register("r1", &builtin::puma560_nominal()).unwrap();
+        let second = Store::open(&data, 10)
+            .err()
+            .expect("a second open must fail");
+        let msg = second.to_string();
+        assert!(
+            matches!(second, StoreError::Locked { .. })
+                && msg.contains(&format!("process {}", std::process::id()))
+                && msg.contains("daemon.lock"),
+            "{msg}"
+        );
+        let mode = |p: &Path| std::fs::metadata(p).unwrap().permissions().mode() & 0o777;
+        assert_eq!(mode(&data), 0o700);
+        for f in ["registry.json", "journal.log", "models.log", "daemon.lock"] {
+            assert_eq!(mode(&data.join(f)), 0o600, "{f}");
+        }
+        drop(st);
+        // The lock goes with its holder; an older, wider directory is tightened on open.
+        std::fs::set_permissions(&data, std::fs::Permissions::from_mode(0o755)).unwrap();
+        std::fs::set_permissions(
+            data.join("journal.log"),
+            std::fs::Permissions::from_mode(0o644),
+        )
+        .unwrap();
+        let (st, _) = Store::open(&data, 10).unwrap();
+        assert!(st.robots.contains_key("r1"));
+        assert_eq!(mode(&data), 0o700);
+        assert_eq!(mode(&data.join("journal.log")), 0o600);
+    }
 
     /// Poses, and every third a position with its own sigma: both compact layouts.
     fn records(n: usize) -> Vec<SampleRecord> {
