@@ -536,7 +536,7 @@ mod tests {
     fn series_branches_match_long_reference_series() {
         // Catches a missing or wrong term: at t = 0.25 the theta^10 terms are still ~1e-15
         // relative, so each coefficient must agree with a 14-term series to ~1e-16.
-        let sign = |k: u32| if k % 2 == 0 { 1.0 } else { -1.0 };
+        let sign = |k: u32| if k.is_multiple_of(2) { 1.0 } else { -1.0 };
         for t in [0.1, 0.2, SERIES_THRESHOLD * (1.0 - 1e-12)] {
             let (a, b, c) = so3_coefficients(t);
             let [_, _, _, c2, c3] = se3_coefficients(t);
