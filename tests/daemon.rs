@@ -114,7 +114,7 @@ fn round_trip_matches_an_offline_solve() {
 fn cli_verbs_against_a_daemon() {
     let srv = Served::start("cliverbs", &[]);
     let n = srv.ns.name();
-    srv.env.ok(&[
+    let reg: serde_json::Value = serde_json::from_str(&srv.env.ok(&[
         "register",
         "--namespace",
         n,
@@ -122,26 +122,52 @@ fn cli_verbs_against_a_daemon() {
         "arm",
         "--model",
         "puma560-nominal",
-    ]);
+        "--json",
+    ]))
+    .unwrap();
+    let cred = reg["credential"].as_str().unwrap().to_string();
+    assert_eq!(cred.len(), 32);
+    let wrong = "0123456789abcdef0123456789abcdef";
+    // A verb that changes a robot: its stdout on success (`ok`), else its stderr.
+    let change = |ok: bool, verb: &str, robot: &str, cred: &str, extra: &[&str]| -> String {
+        let mut a = vec![
+            verb,
+            "--namespace",
+            n,
+            "--robot",
+            robot,
+            "--credential",
+            cred,
+        ];
+        a.extend_from_slice(extra);
+        if ok {
+            srv.env.ok(&a)
+        } else {
+            srv.env.fails(&a)
+        }
+    };
     let data = srv.env.simulate(
         "d.json",
         "puma560-actual",
         20,
         &["--noise", "paper", "--seed", "3"],
     );
-    srv.env
-        .ok(&["push", "--namespace", n, "--robot", "arm", "--data", &data]);
+    // Changes need the robot's credential: none is a usage error, a wrong one the daemon's.
+    let err = srv
+        .env
+        .fails(&["push", "--namespace", n, "--robot", "arm", "--data", &data]);
+    assert!(err.contains("--credential"), "{err}");
+    let err = change(false, "push", "arm", wrong, &["--data", &data]);
+    assert!(err.contains("wrong credential"), "{err}");
+    change(true, "push", "arm", &cred, &["--data", &data]);
     let out = srv.env.path("cal.json").display().to_string();
-    let report: serde_json::Value = serde_json::from_str(&srv.env.ok(&[
+    let report: serde_json::Value = serde_json::from_str(&change(
+        true,
         "calibrate",
-        "--namespace",
-        n,
-        "--robot",
         "arm",
-        "--out",
-        &out,
-        "--json",
-    ]))
+        &cred,
+        &["--out", &out, "--json"],
+    ))
     .unwrap();
     assert_eq!(report["version"], 1);
     let cal = load_model(std::path::Path::new(&out)).unwrap();
@@ -178,27 +204,19 @@ fn cli_verbs_against_a_daemon() {
             .unwrap()
             .replacen("\"q\":[", "\"q\":[\"x\",", 1),
     );
-    let err = srv
-        .env
-        .fails(&["push", "--namespace", n, "--robot", "arm", "--data", &bad]);
+    let err = change(false, "push", "arm", &cred, &["--data", &bad]);
     assert!(
         err.contains("bad.json") && err.contains("samples[0]"),
         "{err}"
     );
-    let err = srv.env.fails(&[
-        "push",
-        "--namespace",
-        n,
-        "--robot",
-        "ghost",
-        "--data",
-        &data,
-    ]);
+    let err = change(false, "push", "ghost", &cred, &["--data", &data]);
     assert!(err.contains("ghost"), "{err}");
     let status: serde_json::Value =
         serde_json::from_str(&srv.env.ok(&["status", "--namespace", n, "--json"])).unwrap();
     assert_eq!(status["robots"][0]["samples"], 20);
-    srv.env.ok(&["remove", "--namespace", n, "--robot", "arm"]);
+    let err = change(false, "remove", "arm", wrong, &[]);
+    assert!(err.contains("wrong credential"), "{err}");
+    change(true, "remove", "arm", &cred, &[]);
     let status: serde_json::Value =
         serde_json::from_str(&srv.env.ok(&["status", "--namespace", n, "--json"])).unwrap();
     assert_eq!(status["robots"].as_array().unwrap().len(), 0);
@@ -286,7 +304,9 @@ fn bad_batches_are_rejected_whole_and_the_daemon_keeps_serving() {
         other => panic!("expected a rejection, got {other:?}"),
     }
     // A wrong joint count.
-    let wrong = client.robot_with_joints("r1", 3);
+    let wrong = client
+        .robot_with_joints("r1", 3)
+        .with_credential(robot.credential());
     match wrong.push(&good[..2]) {
         Err(ClientError::Rejected { code, message, .. }) => {
             assert_eq!(code, ErrorCode::JointCount);
@@ -358,7 +378,7 @@ fn the_sample_bound_is_reported_when_hit() {
 #[test]
 fn kill_9_during_ingest_loses_no_acknowledged_sample_and_duplicates_none() {
     let mut srv = Served::start("crash", &[]);
-    let (v1, model_v1) = {
+    let (v1, model_v1, cred) = {
         let client = srv.client();
         let robot = client
             .register_robot("r1", &builtin::puma560_nominal())
@@ -367,14 +387,14 @@ fn kill_9_during_ingest_loses_no_acknowledged_sample_and_duplicates_none() {
         let got = robot
             .calibrate(&CalibrateOptions::default(), |_, _| {})
             .unwrap();
-        (got.version, got.model)
+        (got.version, got.model, robot.credential())
     };
     let acked = std::sync::atomic::AtomicU64::new(0);
     let batches = 60u64;
     std::thread::scope(|s| {
         let pusher = s.spawn(|| {
             let client = connect(&srv.ns);
-            let robot = client.robot("r1").unwrap();
+            let robot = client.robot("r1").unwrap().with_credential(cred);
             let data = paper_dataset(5 * batches as usize, 9).samples;
             for chunk in data.chunks(5) {
                 // Blocks across the crash: retransmitted until the new daemon acknowledges.
@@ -615,7 +635,7 @@ fn helper_client_process() {
         .register_robot("crasher", &builtin::puma560_nominal())
         .unwrap();
     robot.push(&paper_dataset(5, 1).samples).unwrap();
-    println!("ready {:x}", client.id());
+    println!("ready {:x} {}", client.id(), robot.credential());
     use std::io::Write;
     std::io::stdout().flush().unwrap();
     loop {
@@ -646,7 +666,9 @@ fn a_killed_client_is_dropped_and_its_resources_cleaned() {
         line.clear();
         assert!(out.read_line(&mut line).unwrap() > 0, "helper exited early");
     }
-    let id = u64::from_str_radix(line.trim().trim_start_matches("ready "), 16).unwrap();
+    let mut words = line.split_whitespace().skip(1);
+    let id = u64::from_str_radix(words.next().unwrap(), 16).unwrap();
+    let cred: poe_calib_client::Credential = words.next().unwrap().parse().unwrap();
     assert_eq!(client.status().unwrap().clients, 2);
     child.kill().unwrap();
     child.wait().unwrap();
@@ -676,7 +698,7 @@ fn a_killed_client_is_dropped_and_its_resources_cleaned() {
         std::thread::sleep(Duration::from_millis(100));
     }
     // Others are unaffected.
-    let robot = client.robot("crasher").unwrap();
+    let robot = client.robot("crasher").unwrap().with_credential(cred);
     robot.push(&paper_dataset(3, 2).samples).unwrap();
     assert_eq!(robot.status().unwrap().samples, 8);
 }

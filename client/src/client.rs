@@ -16,7 +16,7 @@ use iceoryx2::prelude::*;
 use poe_calib_proto::formats::{model_to_json, parse_model};
 use poe_calib_proto::services::{self, BatchService, BytesService, EventService};
 use poe_calib_proto::wire::{
-    self, codec, BatchHeader, CalibrateOptions, Envelope, ErrorCode, Namespace, Reply,
+    self, codec, BatchHeader, CalibrateOptions, Credential, Envelope, ErrorCode, Namespace, Reply,
     ReplyEnvelope, Request, SampleRecord, Status, VersionInfo, PROTOCOL_VERSION,
 };
 use poe_calib_proto::{PoeModel, Sample};
@@ -103,6 +103,7 @@ pub struct Calibrated {
 
 struct PendingBatch {
     robot: String,
+    credential: Credential,
     n_joints: usize,
     samples: Vec<Sample>,
     sent_at: Option<Instant>,
@@ -166,11 +167,14 @@ pub struct Client {
     inner: RefCell<Inner>,
 }
 
-/// A handle on one registered robot.
+/// A handle on one registered robot. It carries the robot's [`Credential`] when it has one
+/// (from [`Client::register_robot`] or [`Robot::with_credential`]); without it, reads work and
+/// the daemon refuses changes ([`ErrorCode::Unauthorized`]).
 pub struct Robot<'a> {
     client: &'a Client,
     name: String,
     n_joints: usize,
+    credential: Credential,
 }
 
 fn ipc_err<E: std::fmt::Debug>(what: &'static str) -> impl FnOnce(E) -> ClientError {
@@ -272,30 +276,52 @@ impl Client {
         self.inner.borrow().id
     }
 
-    /// Registers a robot with its nominal model (idempotent for the same model).
+    /// Registers a robot with its nominal model under a fresh random [`Credential`]
+    /// ([`Robot::credential`]): keep it to change the robot from another process later.
     pub fn register_robot(&self, name: &str, nominal: &PoeModel) -> Result<Robot<'_>, ClientError> {
+        self.register_robot_with(name, nominal, Credential::random())
+    }
+
+    /// Registers a robot under a credential of the caller's choice. Idempotent: registering
+    /// again with the same model and credential succeeds; another credential is refused
+    /// ([`ErrorCode::Unauthorized`]), another model too ([`ErrorCode::InvalidModel`]).
+    pub fn register_robot_with(
+        &self,
+        name: &str,
+        nominal: &PoeModel,
+        credential: Credential,
+    ) -> Result<Robot<'_>, ClientError> {
         wire::check_robot_name(name).map_err(ClientError::Invalid)?;
         nominal
             .validate()
             .map_err(|e| ClientError::Invalid(format!("model: {e}")))?;
+        if credential.is_none() {
+            return Err(ClientError::Invalid(
+                "the credential must not be all zeros".into(),
+            ));
+        }
         let req = Request::Register {
             robot: name.to_string(),
             model: model_to_json(nominal),
+            credential,
         };
         self.expect_done(req)?;
         Ok(Robot {
             client: self,
             name: name.to_string(),
             n_joints: nominal.dof(),
+            credential,
         })
     }
 
-    /// A handle on an already registered robot (its nominal model is fetched).
+    /// A handle on an already registered robot (its nominal model is fetched), without a
+    /// credential: add it with [`Robot::with_credential`] to change the robot.
     pub fn robot(&self, name: &str) -> Result<Robot<'_>, ClientError> {
         let mut r = Robot {
             client: self,
             name: name.to_string(),
             n_joints: 0,
+            credential: Credential::NONE,
         };
         let (_, nominal) = r.model(Some(0))?;
         r.n_joints = nominal.dof();
@@ -309,6 +335,7 @@ impl Client {
             client: self,
             name: name.to_string(),
             n_joints,
+            credential: Credential::NONE,
         }
     }
 
@@ -615,7 +642,8 @@ impl Inner {
             .batch
             .loan_slice_uninit(p.samples.len())
             .map_err(ipc_err("batch loan"))?;
-        *loan.user_header_mut() = BatchHeader::new(&p.robot, p.n_joints, seq, p.samples.len());
+        *loan.user_header_mut() =
+            BatchHeader::new(&p.robot, p.credential, p.n_joints, seq, p.samples.len());
         let n = loan
             .write_from_fn(|i| SampleRecord::from_sample(&p.samples[i]))
             .send()
@@ -642,6 +670,18 @@ impl Robot<'_> {
     /// The robot's name.
     pub fn name(&self) -> &str {
         &self.name
+    }
+
+    /// The robot's credential ([`Credential::NONE`] if this handle has none).
+    pub fn credential(&self) -> Credential {
+        self.credential
+    }
+
+    /// This handle with the robot's credential, so that it may push, calibrate, roll back and
+    /// remove.
+    pub fn with_credential(mut self, credential: Credential) -> Self {
+        self.credential = credential;
+        self
     }
 
     /// The robot's joint count (of its nominal model).
@@ -706,6 +746,7 @@ impl Robot<'_> {
                 seq,
                 PendingBatch {
                     robot: self.name.clone(),
+                    credential: self.credential,
                     n_joints: self.n_joints,
                     samples: chunk.to_vec(),
                     sent_at: None,
@@ -741,6 +782,7 @@ impl Robot<'_> {
         let req = Request::Calibrate {
             robot: self.name.clone(),
             options: options.clone(),
+            credential: self.credential,
         };
         match self
             .client
@@ -799,6 +841,7 @@ impl Robot<'_> {
         self.client.expect_done(Request::Rollback {
             robot: self.name.clone(),
             version,
+            credential: self.credential,
         })
     }
 
@@ -819,6 +862,7 @@ impl Robot<'_> {
     pub fn remove(self) -> Result<(), ClientError> {
         self.client.expect_done(Request::Remove {
             robot: self.name.clone(),
+            credential: self.credential,
         })
     }
 }

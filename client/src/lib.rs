@@ -7,4 +7,5 @@ pub mod load;
 pub mod sim;
 
 pub use client::{BatchAck, Calibrated, Client, ClientError, ClientOptions, Robot};
+pub use poe_calib_proto::wire::Credential;
 pub use sim::{paper_dataset, perturb, simulate, Noise, SimConfig, Simulator};

@@ -14,7 +14,7 @@ use nalgebra::{Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
 
 /// Protocol version, in every batch header and control envelope. Bumped on any layout change.
-pub const PROTOCOL_VERSION: u32 = 1;
+pub const PROTOCOL_VERSION: u32 = 2;
 
 /// Most samples in one batch (the batch service's largest slice).
 pub const MAX_BATCH_SAMPLES: usize = 4096;
@@ -153,6 +153,76 @@ pub fn check_robot_name(name: &str) -> Result<(), String> {
     Ok(())
 }
 
+/// A robot's credential: 128 random bits chosen by the process that registers the robot. Every
+/// request that changes a robot (its batches, calibrations, rollbacks, its removal) must carry
+/// it, so one robot's process cannot change another robot's data or model, by mistake or by
+/// design. Reading (models, history, status) needs none. It is a capability, not a password
+/// hash: whoever holds it may write the robot; keep it as you keep the robot's configuration.
+/// The all-zero value is "none" and never authorises anything.
+#[derive(Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct Credential(pub [u8; 16]);
+
+impl Credential {
+    /// The empty credential (authorises nothing).
+    pub const NONE: Credential = Credential([0; 16]);
+
+    /// A fresh credential from the operating system's random source.
+    pub fn random() -> Credential {
+        let mut b = [0u8; 16];
+        getrandom::fill(&mut b).expect("the operating system's random source");
+        Credential(b)
+    }
+
+    /// Whether this is [`Credential::NONE`].
+    pub fn is_none(&self) -> bool {
+        self.0 == [0; 16]
+    }
+
+    /// Whether `other` is this credential, compared in constant time (and never for NONE).
+    pub fn authorises(&self, other: &Credential) -> bool {
+        let diff = self
+            .0
+            .iter()
+            .zip(&other.0)
+            .fold(0u8, |d, (a, b)| d | (a ^ b));
+        diff == 0 && !self.is_none()
+    }
+}
+
+impl std::fmt::Display for Credential {
+    /// 32 lower-case hexadecimal digits.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        self.0.iter().try_for_each(|b| write!(f, "{b:02x}"))
+    }
+}
+
+impl std::fmt::Debug for Credential {
+    /// Never prints the secret (logs and panics show `Credential(..)`).
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(if self.is_none() {
+            "Credential(none)"
+        } else {
+            "Credential(..)"
+        })
+    }
+}
+
+impl std::str::FromStr for Credential {
+    type Err = String;
+    /// 32 hexadecimal digits.
+    fn from_str(s: &str) -> Result<Self, String> {
+        let s = s.trim();
+        if s.len() != 32 || !s.bytes().all(|b| b.is_ascii_hexdigit()) {
+            return Err("a credential is 32 hexadecimal digits".into());
+        }
+        let mut b = [0u8; 16];
+        for (i, x) in b.iter_mut().enumerate() {
+            *x = u8::from_str_radix(&s[2 * i..2 * i + 2], 16).expect("hex digits");
+        }
+        Ok(Credential(b))
+    }
+}
+
 /// The user header of every batch: which robot, which batch, how many samples.
 #[derive(Debug, Clone, Copy, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
 #[repr(C)]
@@ -173,6 +243,8 @@ pub struct BatchHeader {
     pub robot_len: u32,
     /// Reserved, zero.
     pub reserved: u32,
+    /// The robot's [`Credential`], as given at registration.
+    pub credential: [u8; 16],
     /// The robot's name, ASCII, `robot_len` bytes, zero-padded.
     pub robot: [u8; 64],
 }
@@ -187,19 +259,28 @@ impl Default for BatchHeader {
             flags: 0,
             robot_len: 0,
             reserved: 0,
+            credential: [0; 16],
             robot: [0; 64],
         }
     }
 }
 
 impl BatchHeader {
-    /// A header for `count` samples of `robot` (the name must pass [`check_robot_name`]).
-    pub fn new(robot: &str, n_joints: usize, sequence: u64, count: usize) -> Self {
+    /// A header for `count` samples of `robot` (the name must pass [`check_robot_name`]),
+    /// carrying the robot's credential.
+    pub fn new(
+        robot: &str,
+        credential: Credential,
+        n_joints: usize,
+        sequence: u64,
+        count: usize,
+    ) -> Self {
         let mut h = BatchHeader {
             n_joints: n_joints as u32,
             sequence,
             count: count as u32,
             robot_len: robot.len().min(64) as u32,
+            credential: credential.0,
             ..Default::default()
         };
         h.robot[..h.robot_len as usize].copy_from_slice(&robot.as_bytes()[..h.robot_len as usize]);
@@ -409,6 +490,9 @@ pub enum Request {
         robot: String,
         /// Nominal model, `poe-model/1` JSON.
         model: String,
+        /// The robot's credential from now on (not [`Credential::NONE`]). Registering again
+        /// with the same model and credential succeeds; with another credential it fails.
+        credential: Credential,
     },
     /// Calibrates the robot from its stored samples, starting from its nominal model.
     Calibrate {
@@ -416,6 +500,8 @@ pub enum Request {
         robot: String,
         /// Solver options.
         options: CalibrateOptions,
+        /// The robot's credential.
+        credential: Credential,
     },
     /// Asks for a model: the current one, or a given version (0 is the nominal).
     GetModel {
@@ -435,11 +521,15 @@ pub enum Request {
         robot: String,
         /// Version to make current (0 is the nominal).
         version: u32,
+        /// The robot's credential.
+        credential: Credential,
     },
     /// Removes the robot, its models and its samples.
     Remove {
         /// Robot name.
         robot: String,
+        /// The robot's credential.
+        credential: Credential,
     },
     /// Asks for the daemon's status.
     Status,
@@ -510,6 +600,8 @@ error_codes! {
     Limit = 12,
     /// Invalid request arguments (robot name, options).
     InvalidArgument = 13,
+    /// The request or batch does not carry the robot's credential; nothing was changed.
+    Unauthorized = 14,
 }
 
 impl From<ErrorCode> for u32 {
@@ -744,7 +836,7 @@ mod tests {
         assert_eq!(
             codec::encode(&env).unwrap(),
             [
-                1, // version
+                2, // version
                 253, 8, 7, 6, 5, 4, 3, 2, 1, // client: u64 marker + little-endian
                 7, // request
                 4, // variant GetModel
@@ -761,8 +853,8 @@ mod tests {
                 message: "x".into(),
             },
         };
-        assert_eq!(codec::encode(&reply).unwrap(), [1, 0, 2, 3, 5, 1, b'x']);
-        assert!(codec::decode::<ReplyEnvelope>(&[1, 0, 2, 3, 99, 1, b'x'])
+        assert_eq!(codec::encode(&reply).unwrap(), [2, 0, 2, 3, 5, 1, b'x']);
+        assert!(codec::decode::<ReplyEnvelope>(&[2, 0, 2, 3, 99, 1, b'x'])
             .unwrap_err()
             .contains("unknown error code 99"));
     }
@@ -770,10 +862,43 @@ mod tests {
     #[test]
     fn header_names_and_layout_are_stable() {
         assert_eq!(std::mem::size_of::<SampleRecord>(), 272);
-        assert_eq!(std::mem::size_of::<BatchHeader>(), 96);
-        let h = BatchHeader::new("robot-1", 6, 5, 20);
+        assert_eq!(std::mem::size_of::<BatchHeader>(), 112);
+        let c = Credential::random();
+        let h = BatchHeader::new("robot-1", c, 6, 5, 20);
+        assert_eq!(Credential(h.credential), c);
         assert_eq!(h.robot().unwrap(), "robot-1");
         assert!(Namespace::new("a/b").is_err());
         assert!(check_robot_name("").is_err());
+    }
+
+    #[test]
+    fn credentials_print_parse_and_authorise_only_themselves() {
+        let a = Credential::random();
+        let b = Credential::random();
+        assert_ne!(a, b);
+        let text = a.to_string();
+        assert_eq!(text.len(), 32);
+        assert_eq!(text.parse::<Credential>().unwrap(), a);
+        assert!("xyz".parse::<Credential>().is_err());
+        assert!(format!("{:032}", 0)
+            .parse::<Credential>()
+            .unwrap()
+            .is_none());
+        assert!(a.authorises(&a) && !a.authorises(&b));
+        assert!(!Credential::NONE.authorises(&Credential::NONE));
+        assert_eq!(format!("{a:?}"), "Credential(..)");
+        // The secret is 16 raw bytes on the wire.
+        let env = Envelope {
+            version: PROTOCOL_VERSION,
+            client: 1,
+            request: 1,
+            body: Request::Remove {
+                robot: "r".into(),
+                credential: a,
+            },
+        };
+        let bytes = codec::encode(&env).unwrap();
+        assert_eq!(&bytes[bytes.len() - 16..], &a.0);
+        assert_eq!(codec::decode::<Envelope>(&bytes).unwrap(), env);
     }
 }

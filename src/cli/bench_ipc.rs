@@ -492,9 +492,11 @@ pub fn memory() -> Result<Memory> {
     let nominal = builtin::puma560_nominal();
     let mut rss = Vec::new();
     let mut registered = 0;
+    let mut first = None;
     for target in [1usize, 100, 1000] {
         while registered < target {
-            client.register_robot(&format!("mem-{registered}"), &nominal)?;
+            let r = client.register_robot(&format!("mem-{registered}"), &nominal)?;
+            first.get_or_insert(r.credential());
             registered += 1;
         }
         std::thread::sleep(Duration::from_millis(200));
@@ -502,7 +504,9 @@ pub fn memory() -> Result<Memory> {
     }
     // Per stored sample: the growth from 100000 to 1100000 samples, so that the transport's
     // shared memory (mapped once the first batches flow) is not counted as storage.
-    let robot = client.robot("mem-0")?;
+    let robot = client
+        .robot("mem-0")?
+        .with_credential(first.expect("a robot is registered"));
     let samples = paper_dataset(4000, 3).samples;
     let push = |n: usize| -> Result<()> {
         for _ in 0..n / samples.len() {

@@ -4,7 +4,7 @@
 use super::serve::namespace;
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
-use poe_calib_client::Client;
+use poe_calib_client::{Client, Credential};
 use poe_calib_proto::formats::{self, model_to_json};
 use poe_calib_proto::wire::CalibrateOptions;
 use poe_calib_proto::Sigma;
@@ -17,6 +17,15 @@ pub struct Ns {
     /// Namespace of the daemon; default $POE_CALIB_NAMESPACE, else "default".
     #[arg(long)]
     namespace: Option<String>,
+}
+
+/// The credential argument of every verb that changes a robot.
+#[derive(clap::Args, Debug)]
+pub struct Cred {
+    /// The robot's credential (32 hex digits, printed by `register`); default
+    /// $POE_CALIB_CREDENTIAL.
+    #[arg(long, env = "POE_CALIB_CREDENTIAL", hide_env_values = true)]
+    credential: Credential,
 }
 
 fn connect(ns: &Ns) -> Result<Client> {
@@ -36,14 +45,34 @@ pub struct RegisterArgs {
     /// Nominal model: poe-model/1 file or built-in name.
     #[arg(long)]
     model: String,
+    /// The robot's credential (32 hex digits); default $POE_CALIB_CREDENTIAL, else a fresh
+    /// random one. Registering again with the same model and credential succeeds.
+    #[arg(long, env = "POE_CALIB_CREDENTIAL", hide_env_values = true)]
+    credential: Option<Credential>,
+    /// Print the robot, its joint count and its credential as JSON.
+    #[arg(long)]
+    json: bool,
 }
 
-/// Runs `register`.
+/// Runs `register`; prints the robot's credential, which every later change needs.
 pub fn register(a: RegisterArgs) -> Result<()> {
     let model = super::load_model(&a.model)?;
     let c = connect(&a.ns)?;
-    c.register_robot(&a.robot, &model)?;
-    println!("registered {} ({} joints)", a.robot, model.dof());
+    let credential = a.credential.unwrap_or_else(Credential::random);
+    c.register_robot_with(&a.robot, &model, credential)?;
+    if a.json {
+        println!(
+            "{}",
+            serde_json::json!({"robot": a.robot, "joints": model.dof(), "credential": credential.to_string()})
+        );
+    } else {
+        println!("registered {} ({} joints)", a.robot, model.dof());
+        println!("credential {credential}");
+        eprintln!(
+            "keep the credential: push, calibrate, rollback and remove need it \
+             (--credential or $POE_CALIB_CREDENTIAL)"
+        );
+    }
     Ok(())
 }
 
@@ -55,6 +84,8 @@ pub struct PushArgs {
     /// Robot name.
     #[arg(long)]
     robot: String,
+    #[command(flatten)]
+    cred: Cred,
     /// poe-measurements/1 file.
     #[arg(long)]
     data: PathBuf,
@@ -66,7 +97,7 @@ pub struct PushArgs {
 /// Runs `push`: exits 0 only when every sample is acknowledged durable.
 pub fn push(a: PushArgs) -> Result<()> {
     let c = connect(&a.ns)?;
-    let robot = c.robot(&a.robot)?;
+    let robot = c.robot(&a.robot)?.with_credential(a.cred.credential);
     // Checked here against the robot's joint count, so errors name the file, sample and field.
     let set = formats::load_measurements(&a.data, Some(robot.n_joints()))?;
     let mut samples = set.samples.clone();
@@ -103,6 +134,8 @@ pub struct CalibrateArgs {
     /// Robot name.
     #[arg(long)]
     robot: String,
+    #[command(flatten)]
+    cred: Cred,
     /// Write the calibrated poe-model/1 here.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -129,7 +162,7 @@ pub struct CalibrateArgs {
 /// Runs `calibrate`, with a progress line on a terminal.
 pub fn calibrate(a: CalibrateArgs) -> Result<()> {
     let c = connect(&a.ns)?;
-    let robot = c.robot(&a.robot)?;
+    let robot = c.robot(&a.robot)?.with_credential(a.cred.credential);
     let options = CalibrateOptions {
         method: a.method,
         residual: a.residual,
@@ -265,6 +298,8 @@ pub struct RollbackArgs {
     /// Robot name.
     #[arg(long)]
     robot: String,
+    #[command(flatten)]
+    cred: Cred,
     /// Version to make current (0 is the nominal).
     #[arg(long)]
     version: u32,
@@ -273,7 +308,9 @@ pub struct RollbackArgs {
 /// Runs `rollback`.
 pub fn rollback(a: RollbackArgs) -> Result<()> {
     let c = connect(&a.ns)?;
-    c.robot(&a.robot)?.rollback(a.version)?;
+    c.robot(&a.robot)?
+        .with_credential(a.cred.credential)
+        .rollback(a.version)?;
     println!("{}: version {} is current", a.robot, a.version);
     Ok(())
 }
@@ -286,12 +323,16 @@ pub struct RemoveArgs {
     /// Robot name.
     #[arg(long)]
     robot: String,
+    #[command(flatten)]
+    cred: Cred,
 }
 
 /// Runs `remove`.
 pub fn remove(a: RemoveArgs) -> Result<()> {
     let c = connect(&a.ns)?;
-    c.robot(&a.robot)?.remove()?;
+    c.robot(&a.robot)?
+        .with_credential(a.cred.credential)
+        .remove()?;
     println!("{}: removed", a.robot);
     Ok(())
 }

@@ -45,7 +45,7 @@ use poe_calib_proto::services::{
     self, open_batch_service, open_control, open_reply_event, open_reply_service, open_wake,
 };
 use poe_calib_proto::wire::{
-    self, codec, BatchHeader, CalibrateOptions, Envelope, ErrorCode, Namespace, Reply,
+    self, codec, BatchHeader, CalibrateOptions, Credential, Envelope, ErrorCode, Namespace, Reply,
     ReplyEnvelope, Request, RobotStatus, SampleRecord, Status, PROTOCOL_VERSION,
 };
 use poe_calib_proto::{MeasurementSet, PoeModel};
@@ -624,9 +624,19 @@ impl Daemon {
                 self.order.retain(|&c| c != client);
                 tracing::info!(client = format!("{client:016x}"), "client left");
             }
-            Request::Register { robot, model } => self.register(client, request, robot, model),
-            Request::Calibrate { robot, options } => {
-                self.calibrate(client, request, robot, options)
+            Request::Register {
+                robot,
+                model,
+                credential,
+            } => self.register(client, request, robot, model, credential),
+            Request::Calibrate {
+                robot,
+                options,
+                credential,
+            } => {
+                if self.authorised(client, request, &robot, &credential) {
+                    self.calibrate(client, request, robot, options)
+                }
             }
             Request::GetModel { robot, version } => {
                 let Some(r) = self.store.robots.get(&robot) else {
@@ -656,7 +666,14 @@ impl Daemon {
                 }
                 None => self.unknown_robot(client, request, &robot),
             },
-            Request::Rollback { robot, version } => {
+            Request::Rollback {
+                robot,
+                version,
+                credential,
+            } => {
+                if !self.authorised(client, request, &robot, &credential) {
+                    return;
+                }
                 let Some(r) = self.store.robots.get_mut(&robot) else {
                     return self.unknown_robot(client, request, &robot);
                 };
@@ -675,7 +692,10 @@ impl Daemon {
                     vec![(client, request, Reply::Done)],
                 );
             }
-            Request::Remove { robot } => {
+            Request::Remove { robot, credential } => {
+                if !self.authorised(client, request, &robot, &credential) {
+                    return;
+                }
                 if self
                     .solving
                     .get(&robot)
@@ -702,6 +722,36 @@ impl Daemon {
                 self.reply(client, request, Reply::Status(status))
             }
         }
+    }
+
+    /// Whether `credential` is the robot's; if not, answers the request (unknown robot or
+    /// unauthorised) and returns `false`.
+    fn authorised(
+        &mut self,
+        client: u64,
+        request: u64,
+        robot: &str,
+        credential: &Credential,
+    ) -> bool {
+        let Some(r) = self.store.robots.get(robot) else {
+            self.unknown_robot(client, request, robot);
+            return false;
+        };
+        if r.credential.authorises(credential) {
+            return true;
+        }
+        tracing::warn!(
+            client = format!("{client:016x}"),
+            robot,
+            "request refused: wrong credential"
+        );
+        self.error(
+            client,
+            request,
+            ErrorCode::Unauthorized,
+            unauthorised_message(robot, credential),
+        );
+        false
     }
 
     fn unknown_robot(&mut self, client: u64, request: u64, robot: &str) {
@@ -804,15 +854,42 @@ impl Daemon {
         })
     }
 
-    fn register(&mut self, client: u64, request: u64, robot: String, model: String) {
+    fn register(
+        &mut self,
+        client: u64,
+        request: u64,
+        robot: String,
+        model: String,
+        credential: Credential,
+    ) {
         if let Err(e) = wire::check_robot_name(&robot) {
             return self.error(client, request, ErrorCode::InvalidArgument, e);
+        }
+        if credential.is_none() {
+            return self.error(
+                client,
+                request,
+                ErrorCode::InvalidArgument,
+                format!("register {robot:?}: the credential must not be all zeros"),
+            );
         }
         let nominal = match parse_model(&model, &format!("register {robot}: model")) {
             Ok(m) => m,
             Err(e) => return self.error(client, request, ErrorCode::InvalidModel, e.to_string()),
         };
         if let Some(r) = self.store.robots.get(&robot) {
+            if !r.credential.authorises(&credential) {
+                // Checked before the model, so a caller without the credential learns nothing
+                // of the robot but that it exists.
+                return self.error(
+                    client,
+                    request,
+                    ErrorCode::Unauthorized,
+                    format!(
+                        "robot {robot:?} is already registered by another process (its credential differs)"
+                    ),
+                );
+            }
             if model_to_json(&r.nominal) == model_to_json(&nominal) {
                 return self.reply(client, request, Reply::Done);
             }
@@ -836,7 +913,7 @@ impl Daemon {
                 ),
             );
         }
-        match self.store.register(&robot, &nominal) {
+        match self.store.register(&robot, &nominal, credential) {
             Ok(()) => {
                 tracing::info!(robot = %robot, joints = nominal.dof(), "robot registered");
                 self.reply(client, request, Reply::Done)
@@ -1121,6 +1198,18 @@ impl Daemon {
             *self.rejected.entry(robot.clone()).or_default() += 1;
             reject(code, message)
         };
+        let given = Credential(h.credential);
+        if !r.credential.authorises(&given) {
+            tracing::warn!(
+                client = format!("{client:016x}"),
+                robot = %robot,
+                "batch refused: wrong credential"
+            );
+            return count_reject(
+                ErrorCode::Unauthorized,
+                format!("batch {sequence}: {}", unauthorised_message(&robot, &given)),
+            );
+        }
         if h.n_joints as usize != r.nominal.dof() {
             return count_reject(
                 ErrorCode::JointCount,
@@ -1202,5 +1291,17 @@ impl Daemon {
                 "dead iceoryx2 nodes"
             );
         }
+    }
+}
+
+/// Why a change to `robot` was refused, for the client.
+fn unauthorised_message(robot: &str, given: &Credential) -> String {
+    if given.is_none() {
+        format!(
+            "robot {robot:?}: this change needs the robot's credential (chosen at registration; \
+             `poe-calib register` prints it); nothing was changed"
+        )
+    } else {
+        format!("robot {robot:?}: wrong credential; nothing was changed")
     }
 }

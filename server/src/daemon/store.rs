@@ -19,7 +19,7 @@
 //! that is short or fails its checksum: a torn tail is removed, never half-read.
 
 use poe_calib_proto::formats::{model_to_json, parse_model};
-use poe_calib_proto::wire::{SampleRecord, VersionInfo};
+use poe_calib_proto::wire::{Credential, SampleRecord, VersionInfo};
 use poe_calib_proto::{PoeModel, Sample};
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
@@ -29,7 +29,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 const MAGIC: u32 = 0x314a_4350; // "PCJ1"
-const REGISTRY_FORMAT: &str = "poe-calib-registry/2";
+const REGISTRY_FORMAT: &str = "poe-calib-registry/3";
 const KIND_BATCH: u8 = 1;
 const KIND_VERSION: u8 = 2;
 const KIND_CURRENT: u8 = 3;
@@ -160,6 +160,8 @@ struct RegistryEntry {
     incarnation: u64,
     registered_unix: u64,
     nominal: String,
+    /// The robot's credential, 32 hex digits (the file is the owner's only, mode 0600).
+    credential: String,
 }
 
 #[derive(Serialize, Deserialize)]
@@ -173,6 +175,8 @@ struct RegistryFile {
 pub struct RobotStore {
     /// Robot name.
     pub name: String,
+    /// The credential every change to the robot must carry.
+    pub credential: Credential,
     incarnation: u64,
     registered_unix: u64,
     /// The nominal model (version 0).
@@ -319,10 +323,16 @@ fn now_unix() -> u64 {
 }
 
 impl RobotStore {
-    fn new(e: &RegistryEntry, nominal: PoeModel, max_versions: usize) -> Self {
+    fn new(
+        e: &RegistryEntry,
+        credential: Credential,
+        nominal: PoeModel,
+        max_versions: usize,
+    ) -> Self {
         let n_joints = nominal.dof();
         RobotStore {
             name: e.name.clone(),
+            credential,
             incarnation: e.incarnation,
             registered_unix: e.registered_unix,
             nominal,
@@ -543,7 +553,13 @@ impl Store {
                 &format!("{} (robot {})", reg_path.display(), e.name),
             )
             .map_err(|err| corrupt(&reg_path, err.to_string()))?;
-            robots.insert(e.name.clone(), RobotStore::new(e, nominal, max_versions));
+            let credential: Credential = e.credential.parse().map_err(|err| {
+                corrupt(&reg_path, format!("robot {}: credential: {err}", e.name))
+            })?;
+            robots.insert(
+                e.name.clone(),
+                RobotStore::new(e, credential, nominal, max_versions),
+            );
         }
         let mut rec = Recovery::default();
         let mut open_log = |name: &str| -> Result<(File, PathBuf), StoreError> {
@@ -620,6 +636,7 @@ impl Store {
                 incarnation: r.incarnation,
                 registered_unix: r.registered_unix,
                 nominal: r.nominal_text.clone(),
+                credential: r.credential.to_string(),
             })
             .collect();
         robots.sort_by(|a, b| a.name.cmp(&b.name));
@@ -633,16 +650,22 @@ impl Store {
     }
 
     /// Registers a robot with its nominal model; durable on return.
-    pub fn register(&mut self, name: &str, nominal: &PoeModel) -> Result<(), StoreError> {
+    pub fn register(
+        &mut self,
+        name: &str,
+        nominal: &PoeModel,
+        credential: Credential,
+    ) -> Result<(), StoreError> {
         let e = RegistryEntry {
             name: name.to_string(),
             incarnation: self.next_incarnation,
             registered_unix: now_unix(),
             nominal: model_to_json(nominal),
+            credential: credential.to_string(),
         };
         self.robots.insert(
             name.to_string(),
-            RobotStore::new(&e, nominal.clone(), self.max_versions),
+            RobotStore::new(&e, credential, nominal.clone(), self.max_versions),
         );
         if let Err(err) = self.persist_registry(self.next_incarnation + 1) {
             self.robots.remove(name);
@@ -828,7 +851,9 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let data = dir.path().join("data");
         let (mut st, _) = Store::open(&data, 10).unwrap();
-        st.register("r1", &builtin::puma560_nominal()).unwrap();
+        let credential = Credential::random();
+        st.register("r1", &builtin::puma560_nominal(), credential)
+            .unwrap();
         let second = Store::open(&data, 10)
             .err()
             .expect("a second open must fail");
@@ -853,7 +878,10 @@ mod tests {
         )
         .unwrap();
         let (st, _) = Store::open(&data, 10).unwrap();
-        assert!(st.robots.contains_key("r1"));
+        assert_eq!(
+            st.robots["r1"].credential, credential,
+            "the credential is durable"
+        );
         assert_eq!(mode(&data), 0o700);
         assert_eq!(mode(&data.join("journal.log")), 0o600);
     }
@@ -908,8 +936,8 @@ mod tests {
         let nominal = builtin::puma560_nominal();
         {
             let (mut st, _) = Store::open(dir.path(), 10).unwrap();
-            st.register("r1", &nominal).unwrap();
-            st.register("r2", &nominal).unwrap();
+            st.register("r1", &nominal, Credential::random()).unwrap();
+            st.register("r2", &nominal, Credential::random()).unwrap();
             let recs = records(5);
             assert!(push(&mut st, "r1", 9, 1, &recs));
             assert!(
@@ -974,7 +1002,8 @@ mod tests {
     fn a_late_batch_behind_a_later_one_is_stored() {
         let dir = tempfile::tempdir().unwrap();
         let (mut st, _) = Store::open(dir.path(), 10).unwrap();
-        st.register("r1", &builtin::puma560_nominal()).unwrap();
+        st.register("r1", &builtin::puma560_nominal(), Credential::random())
+            .unwrap();
         let recs = records(3);
         assert!(push(&mut st, "r1", 9, 2, &recs[..1]));
         assert!(
@@ -995,8 +1024,8 @@ mod tests {
         let actual = builtin::puma560_actual();
         {
             let (mut st, _) = Store::open(dir.path(), 3).unwrap();
-            st.register("r1", &nominal).unwrap();
-            st.register("gone", &nominal).unwrap();
+            st.register("r1", &nominal, Credential::random()).unwrap();
+            st.register("gone", &nominal, Credential::random()).unwrap();
             let mut recs = Vec::new();
             let r = st.robots.get_mut("r1").unwrap();
             for _ in 0..5 {
@@ -1011,7 +1040,7 @@ mod tests {
             st.sync().unwrap();
             assert!(st.remove("gone").unwrap());
             // Registered again: a new incarnation that does not inherit the old records.
-            st.register("gone", &actual).unwrap();
+            st.register("gone", &actual, Credential::random()).unwrap();
         }
         let (st, rec) = Store::open(dir.path(), 3).unwrap();
         let r = &st.robots["r1"];
