@@ -96,3 +96,170 @@ fn one_robots_process_cannot_change_another_robot() {
     assert_eq!(r1.status().unwrap().model_version, 0);
     own.push(&paper_dataset(3, 4).samples).unwrap();
 }
+
+/// The sled-style crash test: SIGKILL the daemon at random moments while one client streams
+/// batches and another calibrates (model writes), 50 times, and check after every restart that
+/// nothing acknowledged was lost, nothing was stored twice and the model history is intact.
+#[test]
+fn fifty_sigkills_during_ingest_and_calibration_lose_and_duplicate_nothing() {
+    use crate::daemon::connect;
+    use poe_calib_client::{paper_dataset, Client, ClientOptions};
+    use poe_calib_proto::builtin;
+    use poe_calib_proto::wire::CalibrateOptions;
+    use rand::{Rng, SeedableRng};
+    use std::sync::atomic::{AtomicBool, AtomicU64, Ordering::SeqCst};
+    use std::sync::Mutex;
+    use std::time::Duration;
+
+    const KILLS: usize = 50;
+    const CHUNK: usize = 20;
+    let mut srv = Served::start("sigkill", &["--max-versions", "10000"]);
+    let cred = {
+        let c = srv.client();
+        let r = c.register_robot("r1", &builtin::puma560_nominal()).unwrap();
+        r.push(&paper_dataset(20, 1).samples).unwrap();
+        r.credential()
+    };
+    let acked = AtomicU64::new(20);
+    let stop = AtomicBool::new(false);
+    let versions: Mutex<Vec<u32>> = Mutex::new(Vec::new());
+    let calibrating = AtomicBool::new(false);
+    let (mut kills_mid_solve, mut torn_tails) = (0, 0);
+    let seed: u64 = std::env::var("POE_CALIB_CRASH_SEED")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| rand::rng().random());
+    eprintln!("crash test seed {seed} (POE_CALIB_CRASH_SEED reproduces the kill times)");
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    std::thread::scope(|s| {
+        let ns = &srv.ns;
+        s.spawn(|| {
+            let client = connect(ns);
+            let robot = client.robot("r1").unwrap().with_credential(cred);
+            let data = paper_dataset(2000, 9).samples;
+            for chunk in data.chunks(CHUNK).cycle() {
+                if stop.load(SeqCst) {
+                    break;
+                }
+                // Blocks across crashes: retransmitted until a daemon acknowledges it.
+                robot.push(chunk).unwrap();
+                acked.fetch_add(chunk.len() as u64, SeqCst);
+                // About 1000 samples a second: the solves stay short.
+                std::thread::sleep(Duration::from_millis(20));
+            }
+        });
+        s.spawn(|| {
+            let client = Client::connect_with(
+                &ns.ns,
+                ClientOptions {
+                    timeout: Duration::from_secs(30),
+                    retransmit_after: Duration::from_millis(300),
+                },
+            )
+            .unwrap();
+            let robot = client.robot("r1").unwrap().with_credential(cred);
+            while !stop.load(SeqCst) {
+                calibrating.store(true, SeqCst);
+                // A solve cut short by a kill has no answer: its outcome is unknown, so it
+                // counts only if it was answered.
+                let r = robot.calibrate_within(
+                    &CalibrateOptions::default(),
+                    Duration::from_secs(2),
+                    |_, _| {},
+                );
+                calibrating.store(false, SeqCst);
+                if let Ok(c) = r {
+                    versions.lock().unwrap().push(c.version);
+                }
+                std::thread::sleep(Duration::from_millis(5));
+            }
+        });
+        // Quick to notice the new daemon: its first request may go to the killed one's queue.
+        let checker = Client::connect_with(
+            &ns.ns,
+            ClientOptions {
+                timeout: Duration::from_secs(30),
+                retransmit_after: Duration::from_millis(100),
+            },
+        )
+        .unwrap();
+        for kill in 0..KILLS {
+            std::thread::sleep(Duration::from_millis(rng.random_range(10..120)));
+            let at_kill = acked.load(SeqCst);
+            let answered: Vec<u32> = versions.lock().unwrap().clone();
+            kills_mid_solve += usize::from(calibrating.load(SeqCst));
+            let t = std::time::Instant::now();
+            srv.d.restart();
+            let st = checker.robot("r1").unwrap().status().unwrap();
+            let up = t.elapsed();
+            let after = acked.load(SeqCst);
+            assert!(
+                st.samples >= at_kill,
+                "kill {kill}: {} stored but {at_kill} were acknowledged before it",
+                st.samples
+            );
+            assert!(
+                st.samples <= after + CHUNK as u64,
+                "kill {kill}: {} stored, more than the {after} acknowledged plus one batch",
+                st.samples
+            );
+            let h = checker.robot("r1").unwrap().history().unwrap();
+            let listed: Vec<u32> = h.iter().map(|v| v.version).collect();
+            assert!(
+                listed[0] == 0 && listed.windows(2).all(|w| w[0] < w[1]),
+                "kill {kill}: history {listed:?}"
+            );
+            for v in &answered {
+                assert!(
+                    listed.contains(v),
+                    "kill {kill}: answered version {v} lost: {listed:?}"
+                );
+            }
+            assert_eq!(h.iter().filter(|v| v.current).count(), 1, "kill {kill}");
+            let (current, _model) = checker.robot("r1").unwrap().model(None).unwrap();
+            assert_eq!(Some(current), listed.last().copied(), "kill {kill}");
+            let log = srv.d.log();
+            let last = log
+                .lines()
+                .rev()
+                .find(|l| l.contains("store recovered"))
+                .unwrap();
+            torn_tails += usize::from(!last.contains("cut_bytes=0"));
+            eprintln!(
+                "kill {kill}: back in {up:?}, checked in {:?}; {} samples",
+                t.elapsed(),
+                st.samples
+            );
+        }
+        stop.store(true, SeqCst);
+    });
+    // A clean stop, then a cold start: everything acknowledged is there exactly once, and the
+    // logs end on a whole record.
+    assert!(srv.d.terminate());
+    srv.d.restart();
+    let client = srv.client();
+    let robot = client.robot("r1").unwrap();
+    assert_eq!(
+        robot.status().unwrap().samples,
+        acked.load(SeqCst),
+        "every acknowledged sample exactly once"
+    );
+    let log = srv.d.log();
+    let recovered: Vec<&str> = log
+        .lines()
+        .filter(|l| l.contains("store recovered"))
+        .collect();
+    assert_eq!(recovered.len(), KILLS + 2, "one recovery per start");
+    assert!(
+        recovered.last().unwrap().contains("cut_bytes=0"),
+        "{}",
+        recovered.last().unwrap()
+    );
+    let answered = versions.lock().unwrap().len();
+    eprintln!(
+        "{KILLS} kills: {kills_mid_solve} during a calibration, {torn_tails} left a torn tail; \
+         {} samples and {answered} calibrations acknowledged",
+        acked.load(SeqCst)
+    );
+    assert!(answered > 0, "some calibrations were answered");
+}
