@@ -131,7 +131,15 @@ fn fifty_sigkills_during_ingest_and_calibration_lose_and_duplicate_nothing() {
         .unwrap_or_else(|| rand::rng().random());
     eprintln!("crash test seed {seed} (POE_CALIB_CRASH_SEED reproduces the kill times)");
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    /// Stops the client threads however the checks end (a failed check must not hang).
+    struct StopOnDrop<'a>(&'a AtomicBool);
+    impl Drop for StopOnDrop<'_> {
+        fn drop(&mut self) {
+            self.0.store(true, SeqCst);
+        }
+    }
     std::thread::scope(|s| {
+        let _stop = StopOnDrop(&stop);
         let ns = &srv.ns;
         s.spawn(|| {
             let client = connect(ns);
@@ -215,9 +223,15 @@ fn fifty_sigkills_during_ingest_and_calibration_lose_and_duplicate_nothing() {
                     "kill {kill}: answered version {v} lost: {listed:?}"
                 );
             }
-            assert_eq!(h.iter().filter(|v| v.current).count(), 1, "kill {kill}");
-            let (current, _model) = checker.robot("r1").unwrap().model(None).unwrap();
-            assert_eq!(Some(current), listed.last().copied(), "kill {kill}");
+            // With no rollbacks the newest version is the current one, and it loads.
+            let current: Vec<u32> = h.iter().filter(|v| v.current).map(|v| v.version).collect();
+            assert_eq!(current, [*listed.last().unwrap()], "kill {kill}: {h:?}");
+            let (_, model) = checker
+                .robot("r1")
+                .unwrap()
+                .model(Some(current[0]))
+                .unwrap();
+            assert!(model.validate().is_ok(), "kill {kill}");
             let log = srv.d.log();
             let last = log
                 .lines()
@@ -262,4 +276,89 @@ fn fifty_sigkills_during_ingest_and_calibration_lose_and_duplicate_nothing() {
         acked.load(SeqCst)
     );
     assert!(answered > 0, "some calibrations were answered");
+}
+
+/// A full disk (injected: journal writes fail with ENOSPC after writing part of a record): the
+/// error is clear, nothing unstored is acknowledged or kept, reads go on, and ingest resumes
+/// when space returns.
+#[test]
+fn a_full_disk_refuses_clearly_keeps_reads_and_resumes_when_space_returns() {
+    use poe_calib_client::{paper_dataset, ClientError};
+    use poe_calib_proto::builtin;
+    use poe_calib_proto::wire::{CalibrateOptions, ErrorCode};
+    let env = crate::util::TestEnv::new("diskfull");
+    let full = env.path("disk-full");
+    let full_arg = full.display().to_string();
+    let mut srv = Served::start("diskfull", &["--fault-disk-full-file", &full_arg]);
+    let client = srv.client();
+    let nominal = builtin::puma560_nominal();
+    let r1 = client.register_robot("r1", &nominal).unwrap();
+    let r2 = client.register_robot("r2", &nominal).unwrap();
+    r1.push(&paper_dataset(20, 1).samples).unwrap();
+    r2.push(&paper_dataset(20, 2).samples).unwrap();
+
+    std::fs::write(&full, b"").unwrap(); // the disk fills up
+    let storage = |what: &str, r: Result<(), ClientError>| match r {
+        Err(ClientError::Rejected { code, message, .. })
+        | Err(ClientError::Daemon { code, message }) => {
+            assert_eq!(code, ErrorCode::Storage, "{what}: {message}");
+            assert!(
+                message.contains("No space left on device") && message.contains("journal"),
+                "{what}: {message}"
+            );
+        }
+        other => panic!("{what}: expected a storage error, got {other:?}"),
+    };
+    for k in 0..3 {
+        storage(
+            "push",
+            r1.push(&paper_dataset(5, 10 + k).samples).map(|_| ()),
+        );
+    }
+    storage(
+        "calibrate",
+        r1.calibrate(&CalibrateOptions::default(), |_, _| {})
+            .map(|_| ()),
+    );
+    storage(
+        "push to r2",
+        r2.push(&paper_dataset(5, 20).samples).map(|_| ()),
+    );
+    // Nothing of it is held, and reads keep working, for every robot.
+    for r in [&r1, &r2] {
+        assert_eq!(r.status().unwrap().samples, 20, "{}", r.name());
+        assert_eq!(r.history().unwrap().len(), 1);
+        assert_eq!(r.model(None).unwrap().0, 0);
+    }
+    assert_eq!(client.status().unwrap().robots.len(), 2);
+
+    std::fs::remove_file(&full).unwrap(); // space returns
+    r1.push(&paper_dataset(5, 30).samples).unwrap();
+    let got = r1
+        .calibrate(&CalibrateOptions::default(), |_, _| {})
+        .unwrap();
+    assert_eq!(
+        got.version, 1,
+        "the failed calibration's number is given back"
+    );
+    r2.push(&paper_dataset(5, 31).samples).unwrap();
+    // And so it is on disk: a cold start finds exactly what was acknowledged, no torn tail.
+    srv.d.restart();
+    let client = srv.client();
+    let st = client.status().unwrap();
+    let samples: Vec<u64> = st.robots.iter().map(|r| r.samples).collect();
+    assert_eq!(samples, vec![25, 25]);
+    let h = client.robot("r1").unwrap().history().unwrap();
+    assert_eq!(h.iter().map(|v| v.version).collect::<Vec<_>>(), vec![0, 1]);
+    let log = srv.d.log();
+    let recovered = log
+        .lines()
+        .rev()
+        .find(|l| l.contains("store recovered"))
+        .unwrap();
+    assert!(recovered.contains("cut_bytes=0"), "{recovered}");
+    assert!(
+        log.contains("injected fault"),
+        "the daemon logs the failed writes"
+    );
 }

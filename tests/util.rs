@@ -133,6 +133,8 @@ pub struct Daemon {
     ns: String,
     data_dir: PathBuf,
     log: PathBuf,
+    /// The `serve` flags it was started with (a restart keeps them).
+    extra: Vec<String>,
 }
 
 impl Daemon {
@@ -143,12 +145,13 @@ impl Daemon {
             ns: ns.name().to_string(),
             data_dir: data_dir.to_path_buf(),
             log: data_dir.with_extension("log"),
+            extra: extra.iter().map(|s| s.to_string()).collect(),
         };
-        d.spawn(extra);
+        d.spawn();
         d
     }
 
-    fn spawn(&mut self, extra: &[&str]) {
+    fn spawn(&mut self) {
         let log = std::fs::OpenOptions::new()
             .create(true)
             .append(true)
@@ -157,7 +160,7 @@ impl Daemon {
         let child = Command::new(env!("CARGO_BIN_EXE_poe-calib"))
             .args(["serve", "--namespace", &self.ns, "--data-dir"])
             .arg(&self.data_dir)
-            .args(extra)
+            .args(&self.extra)
             .env("RUST_LOG", "info")
             .stdin(Stdio::null())
             .stdout(Stdio::null())
@@ -202,15 +205,25 @@ impl Daemon {
         }
     }
 
-    /// Starts the daemon again on the same namespace and data directory.
+    /// Starts the daemon again on the same namespace, data directory and flags.
     pub fn restart(&mut self) {
         self.kill9();
-        self.spawn(&[]);
+        self.spawn();
     }
 
     /// The daemon's log so far.
     pub fn log(&self) -> String {
         std::fs::read_to_string(&self.log).unwrap_or_default()
+    }
+
+    /// The log line of the latest start's recovery (robots, samples, `cut_bytes`, ...).
+    pub fn last_recovery(&self) -> String {
+        let log = self.log();
+        log.lines()
+            .rev()
+            .find(|l| l.contains("store recovered"))
+            .expect("the daemon logged its recovery")
+            .to_string()
     }
 }
 

@@ -25,6 +25,9 @@ pub struct Args {
     /// Solver threads (default: one per core).
     #[arg(long)]
     solver_threads: Option<usize>,
+    /// Fault injection for tests: while FILE exists, journal writes fail as on a full disk.
+    #[arg(long, value_name = "FILE", hide = true)]
+    fault_disk_full_file: Option<PathBuf>,
 }
 
 /// The namespace of a verb's `--namespace`.
@@ -47,6 +50,7 @@ pub fn run(a: Args) -> Result<()> {
     let mut cfg = DaemonConfig::new(ns.clone(), data_dir.clone());
     cfg.max_samples_per_robot = a.max_samples;
     cfg.max_versions = a.max_versions;
+    cfg.fault_disk_full = a.fault_disk_full_file;
     if let Some(t) = a.solver_threads {
         cfg.solver_threads = t.max(1);
     }

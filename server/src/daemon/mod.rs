@@ -54,7 +54,7 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{mpsc, Arc, Mutex};
 use std::time::{Duration, Instant};
-use store::Store;
+use store::{Store, StoredVersion};
 
 /// Daemon configuration. Every field states its unit; [`DaemonConfig::new`] gives the defaults.
 #[derive(Clone, Debug)]
@@ -76,6 +76,10 @@ pub struct DaemonConfig {
     /// Interval of housekeeping, in milliseconds: clients whose process is gone are dropped
     /// every interval, dead iceoryx2 nodes cleaned every ten (and whenever a client died).
     pub sweep_interval_ms: u64,
+    /// Fault injection, for tests of a full disk: while this file exists, every journal write
+    /// fails as a full disk does (`ENOSPC`) after writing part of its first record. `None` in
+    /// production.
+    pub fault_disk_full: Option<PathBuf>,
 }
 
 impl DaemonConfig {
@@ -90,6 +94,7 @@ impl DaemonConfig {
             solver_threads: std::thread::available_parallelism().map_or(2, |n| n.get()),
             batch_budget: 4,
             sweep_interval_ms: 1000,
+            fault_disk_full: None,
         }
     }
 }
@@ -165,6 +170,29 @@ struct Daemon {
     /// Per lane, replies waiting for their generation to be durable: (generation, client,
     /// request, reply).
     pending_acks: [VecDeque<(u64, u64, u64, Reply)>; 2],
+    /// Per lane, changes waiting for their generation: applied to the in-memory state once
+    /// durable, dropped if the write failed, so that memory never holds what the disk lacks.
+    staged: [VecDeque<(u64, Change)>; 2],
+    /// Replies to retransmissions of batches still being written, with that write's generation.
+    late_acks: Vec<(u64, u64, u64, Reply)>,
+}
+
+/// One change to a robot that takes effect once its journal record is durable.
+struct Change {
+    robot: String,
+    /// The registration it belongs to (a robot removed and registered again is another).
+    incarnation: u64,
+    record: Arc<Vec<u8>>,
+    kind: ChangeKind,
+}
+
+enum ChangeKind {
+    /// A batch of `count` samples.
+    Batch { client: u64, sequence: u64, count: usize },
+    /// A calibrated version (becomes current).
+    Version(StoredVersion),
+    /// A rollback to a version.
+    Current(u32),
 }
 
 /// Which journal (and writer thread) a commit goes to.
@@ -179,7 +207,7 @@ enum Lane {
 /// Journal records of one drain pass (or one model change), to be made durable together.
 struct SyncJob {
     gen: u64,
-    records: Vec<Vec<u8>>,
+    records: Vec<Arc<Vec<u8>>>,
 }
 
 /// Every generation of `lane` up to `gen` is durable, or `error` says why not.
@@ -201,6 +229,7 @@ fn writer(
     out: mpsc::Sender<SyncDone>,
     icfg: Config,
     wake_name: ServiceName,
+    fault_disk_full: Option<PathBuf>,
 ) {
     let (file, path) = journal;
     let wake = waker(&icfg, &wake_name);
@@ -210,19 +239,40 @@ fn writer(
     while let Ok(first) = jobs.recv() {
         let mut gen = first.gen;
         let mut error = None;
+        // Where this group starts: a group that fails is cut off whole, so that the journal
+        // never holds a record that was answered as not stored.
+        let start = file.metadata().map(|m| m.len());
         let mut job = Some(first);
         while let Some(j) = job.take().or_else(|| jobs.try_recv().ok()) {
             gen = gen.max(j.gen);
+            if error.is_none() && fault_disk_full.as_ref().is_some_and(|f| f.exists()) {
+                // The injected fault: part of a record reaches the file, then the disk is full.
+                let part = j.records.first().map_or(&[][..], |r| &r[..r.len() / 2]);
+                let _ = store::append(&file, &path, [part]);
+                let e = std::io::Error::from_raw_os_error(28);
+                tracing::error!(error = %e, "journal write failed (injected fault)");
+                error = Some(format!("{}: {e}", path.display()));
+            }
             if error.is_none() {
-                if let Err(e) = store::append(&file, &path, &j.records) {
+                if let Err(e) = store::append(&file, &path, j.records.iter().map(|r| r.as_slice())) {
                     tracing::error!(error = %e, "journal write failed");
                     error = Some(e.to_string());
                 }
             }
         }
-        if let Err(e) = file.sync_data() {
-            tracing::error!(file = %path.display(), error = %e, "journal sync failed");
-            error = Some(format!("{}: {e}", path.display()));
+        if error.is_none() {
+            if let Err(e) = file.sync_data() {
+                tracing::error!(file = %path.display(), error = %e, "journal sync failed");
+                error = Some(format!("{}: {e}", path.display()));
+            }
+        }
+        if error.is_some() {
+            let cut = start
+                .and_then(|len| file.set_len(len))
+                .and_then(|()| file.sync_data());
+            if let Err(e) = cut {
+                tracing::error!(file = %path.display(), error = %e, "could not cut a failed group off the journal");
+            }
         }
         if out.send(SyncDone { lane, gen, error }).is_err() {
             return;
@@ -342,11 +392,14 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
     ] {
         let (tx, rx) = mpsc::channel::<SyncJob>();
         let (icfg, done) = (icfg.clone(), synced_tx.clone());
+        let fault = cfg.fault_disk_full.clone();
         syncs.push(tx);
         sync_threads.push(
             std::thread::Builder::new()
                 .name(name.into())
-                .spawn(move || writer(lane as usize, file, rx, done, icfg, control_name))
+                .spawn(move || {
+                    writer(lane as usize, file, rx, done, icfg, control_name, fault)
+                })
                 .map_err(|e| DaemonError::Ipc(format!("{name} thread: {e}")))?,
         );
     }
@@ -367,6 +420,8 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
         synced: synced_rx,
         next_gen: [1, 1],
         pending_acks: [VecDeque::new(), VecDeque::new()],
+        staged: [VecDeque::new(), VecDeque::new()],
+        late_acks: Vec::new(),
     };
     tracing::info!(namespace = d.cfg.namespace.name(), "serving");
     let mut last_sweep = Instant::now();
@@ -677,7 +732,8 @@ impl Daemon {
                 let Some(r) = self.store.robots.get_mut(&robot) else {
                     return self.unknown_robot(client, request, &robot);
                 };
-                let Some(rec) = r.rollback(version) else {
+                let incarnation = r.incarnation();
+                let Some(rec) = r.prepare_rollback(version) else {
                     return self.error(
                         client,
                         request,
@@ -685,10 +741,16 @@ impl Daemon {
                         format!("robot {robot:?} has no version {version}"),
                     );
                 };
-                // Answered once the change is durable.
+                // Takes effect, and is answered, once durable.
+                let change = Change {
+                    robot: robot.clone(),
+                    incarnation,
+                    record: Arc::new(rec),
+                    kind: ChangeKind::Current(version),
+                };
                 self.commit(
                     Lane::Models,
-                    vec![rec],
+                    vec![change],
                     vec![(client, request, Reply::Done)],
                 );
             }
@@ -1010,19 +1072,26 @@ impl Daemon {
                         }
                         let report = serde_json::to_string(&cal.report).expect("report serialises");
                         let rms = Some(cal.report.after.position_rms);
-                        let (version, rec) = r.add_version(&cal.model, &report, samples, rms);
-                        tracing::info!(robot = %robot, version, samples, "calibration stored");
+                        let (stored, rec) = r.prepare_version(&cal.model, &report, samples, rms);
+                        let version = stored.version;
+                        let change = Change {
+                            robot: robot.clone(),
+                            incarnation: r.incarnation(),
+                            record: Arc::new(rec),
+                            kind: ChangeKind::Version(stored),
+                        };
+                        tracing::info!(robot = %robot, version, samples, "calibration done; storing it");
                         let body = Reply::Calibrated {
                             version,
                             model: model_to_json(&cal.model),
                             report,
                         };
-                        // Answered once the new version is durable (one group commit).
+                        // In the history, and answered, once durable (one group commit).
                         let replies = waiters
                             .into_iter()
                             .map(|(c, q)| (c, q, body.clone()))
                             .collect();
-                        self.commit(Lane::Models, vec![rec], replies);
+                        self.commit(Lane::Models, vec![change], replies);
                     }
                     (result, _) => {
                         let (code, msg) = match result {
@@ -1054,7 +1123,7 @@ impl Daemon {
         workers: &mpsc::Receiver<WorkerMsg>,
     ) -> bool {
         let mut answers: Vec<(u64, Reply)> = Vec::new();
-        let mut touched: Vec<Vec<u8>> = Vec::new();
+        let mut touched: Vec<Change> = Vec::new();
         let mut any = false;
         let ids: Vec<u64> = self.order.iter().copied().collect();
         for (k, id) in ids.into_iter().enumerate() {
@@ -1079,9 +1148,14 @@ impl Daemon {
                 };
                 any = true;
                 let header = *sample.user_header();
-                let reply = self.ingest(id, &header, sample.payload(), &mut touched);
+                let (reply, pending) = self.ingest(id, &header, sample.payload(), &mut touched);
                 drop(sample);
-                answers.push((id, reply));
+                match pending {
+                    // A retransmission of a batch still being written: answered with that
+                    // write (acknowledged if it succeeds, rejected if it fails).
+                    Some(gen) => self.late_acks.push((gen, id, 0, reply)),
+                    None => answers.push((id, reply)),
+                }
             }
         }
         // Durable before acknowledged: the pass's logs go to the syncer as one generation, and
@@ -1108,13 +1182,15 @@ impl Daemon {
 
     /// Hands journal records to a lane's writer as one generation; `replies` are sent once it
     /// is durable.
-    fn commit(&mut self, lane: Lane, records: Vec<Vec<u8>>, replies: Vec<(u64, u64, Reply)>) {
+    fn commit(&mut self, lane: Lane, changes: Vec<Change>, replies: Vec<(u64, u64, Reply)>) {
         let l = lane as usize;
         let gen = self.next_gen[l];
         self.next_gen[l] += 1;
         for (c, q, r) in replies {
             self.pending_acks[l].push_back((gen, c, q, r));
         }
+        let records = changes.iter().map(|c| c.record.clone()).collect();
+        self.staged[l].extend(changes.into_iter().map(|c| (gen, c)));
         if self.syncs[l].send(SyncJob { gen, records }).is_err() {
             tracing::error!(?lane, "a writer is gone; nothing more can be made durable");
         }
@@ -1125,22 +1201,44 @@ impl Daemon {
         let mut any = false;
         while let Ok(done) = self.synced.try_recv() {
             any = true;
+            // The changes first, so that every reply released below sees them.
+            while self.staged[done.lane]
+                .front()
+                .is_some_and(|(g, _)| *g <= done.gen)
+            {
+                let (_, change) = self.staged[done.lane].pop_front().expect("front exists");
+                self.settle(change, done.error.is_none());
+            }
+            let mut ready = Vec::new();
             while self.pending_acks[done.lane]
                 .front()
                 .is_some_and(|(g, ..)| *g <= done.gen)
             {
-                let (_, id, request, reply) = self.pending_acks[done.lane]
-                    .pop_front()
-                    .expect("front exists");
+                ready.push(self.pending_acks[done.lane].pop_front().expect("front exists"));
+            }
+            // Retransmissions answered with an earlier write are queued out of order.
+            if done.lane == Lane::Batches as usize && !self.late_acks.is_empty() {
+                let (now, later) = std::mem::take(&mut self.late_acks)
+                    .into_iter()
+                    .partition(|(g, ..)| *g <= done.gen);
+                self.late_acks = later;
+                ready.extend(now);
+            }
+            for (_, id, request, reply) in ready {
                 let reply = match (&done.error, reply) {
                     (Some(e), Reply::BatchAck { sequence, .. }) => Reply::BatchRejected {
                         sequence,
                         code: ErrorCode::Storage,
-                        message: format!("not durable: {e}"),
+                        message: format!(
+                            "batch {sequence}: not stored, the journal write failed ({e}); \
+                             nothing of the batch was stored: send it again later"
+                        ),
                     },
                     (Some(e), Reply::Done | Reply::Calibrated { .. }) => Reply::Error {
                         code: ErrorCode::Storage,
-                        message: format!("not durable: {e}"),
+                        message: format!(
+                            "not stored, the model journal write failed ({e}); nothing was changed"
+                        ),
                     },
                     (_, r) => r,
                 };
@@ -1150,53 +1248,97 @@ impl Daemon {
         any
     }
 
+    /// Applies a change whose record is durable (`ok`), or drops it.
+    fn settle(&mut self, change: Change, ok: bool) {
+        let Some(r) = self
+            .store
+            .robots
+            .get_mut(&change.robot)
+            .filter(|r| r.incarnation() == change.incarnation)
+        else {
+            return; // removed meanwhile
+        };
+        match change.kind {
+            ChangeKind::Batch {
+                client,
+                sequence,
+                count,
+            } => {
+                if ok {
+                    r.commit_batch(client, sequence, &change.record, count);
+                } else {
+                    r.abandon_batch(client, sequence, count);
+                }
+            }
+            ChangeKind::Version(v) if ok => r.commit_version(v),
+            ChangeKind::Version(v) => r.abandon_version(&v),
+            ChangeKind::Current(v) if ok => r.commit_current(v),
+            ChangeKind::Current(_) => {}
+        }
+    }
+
     fn ingest(
         &mut self,
         client: u64,
         h: &BatchHeader,
         records: &[SampleRecord],
-        touched: &mut Vec<Vec<u8>>,
-    ) -> Reply {
+        touched: &mut Vec<Change>,
+    ) -> (Reply, Option<u64>) {
         let sequence = h.sequence;
         let reject = |code, message: String| Reply::BatchRejected {
             sequence,
             code,
             message,
         };
+        let gen = self.next_gen[Lane::Batches as usize];
         if h.version != PROTOCOL_VERSION {
-            return reject(
-                ErrorCode::UnsupportedVersion,
-                format!(
-                    "batch {sequence}: protocol version {} (daemon speaks {PROTOCOL_VERSION})",
-                    h.version
+            return (
+                reject(
+                    ErrorCode::UnsupportedVersion,
+                    format!(
+                        "batch {sequence}: protocol version {} (daemon speaks {PROTOCOL_VERSION})",
+                        h.version
+                    ),
                 ),
+                None,
             );
         }
         let robot = match h.robot() {
             Ok(r) => r.to_string(),
-            Err(e) => return reject(ErrorCode::Malformed, format!("batch {sequence}: {e}")),
+            Err(e) => {
+                return (
+                    reject(ErrorCode::Malformed, format!("batch {sequence}: {e}")),
+                    None,
+                )
+            }
         };
         if h.count as usize != records.len() || records.len() > wire::MAX_BATCH_SAMPLES {
-            return reject(
-                ErrorCode::Malformed,
-                format!(
-                    "batch {sequence}: header count {} but {} records (at most {})",
-                    h.count,
-                    records.len(),
-                    wire::MAX_BATCH_SAMPLES
+            return (
+                reject(
+                    ErrorCode::Malformed,
+                    format!(
+                        "batch {sequence}: header count {} but {} records (at most {})",
+                        h.count,
+                        records.len(),
+                        wire::MAX_BATCH_SAMPLES
+                    ),
                 ),
+                None,
             );
         }
         let max = self.cfg.max_samples_per_robot;
         let Some(r) = self.store.robots.get_mut(&robot) else {
-            return reject(
-                ErrorCode::UnknownRobot,
-                format!("batch {sequence}: no robot named {robot:?} is registered"),
+            return (
+                reject(
+                    ErrorCode::UnknownRobot,
+                    format!("batch {sequence}: no robot named {robot:?} is registered"),
+                ),
+                None,
             );
         };
         let mut count_reject = |code, message| {
             *self.rejected.entry(robot.clone()).or_default() += 1;
-            reject(code, message)
+            (reject(code, message), None)
         };
         let given = Credential(h.credential);
         if !r.credential.authorises(&given) {
@@ -1220,13 +1362,20 @@ impl Daemon {
                 ),
             );
         }
+        // A retransmission: stored already (acknowledged now), or still being written
+        // (answered with that write).
+        let total = (r.samples.len() + r.pending_samples) as u64;
+        let duplicate = Reply::BatchAck {
+            sequence,
+            stored: h.count,
+            total,
+            duplicate: true,
+        };
         if r.is_duplicate(client, sequence) {
-            return Reply::BatchAck {
-                sequence,
-                stored: h.count,
-                total: r.samples.len() as u64,
-                duplicate: true,
-            };
+            return (duplicate, None);
+        }
+        if let Some(g) = r.pending_gen(client, sequence) {
+            return (duplicate, Some(g));
         }
         // Every record is checked before any is stored (the decoded samples are not kept: the
         // store holds the compact records).
@@ -1241,25 +1390,38 @@ impl Daemon {
                 }
             }
         }
-        if r.samples.len() + records.len() > max {
+        let held = r.samples.len() + r.pending_samples;
+        if held + records.len() > max {
             return count_reject(
                 ErrorCode::StoreFull,
                 format!(
-                    "batch {sequence}: robot {robot:?} holds {} samples and its bound is {max}; nothing of the batch was stored",
-                    r.samples.len()
+                    "batch {sequence}: robot {robot:?} holds {held} samples and its bound is {max}; nothing of the batch was stored",
                 ),
             );
         }
-        match r.stage(client, sequence, h.n_joints as usize, records) {
-            Some(rec) => touched.push(rec),
-            None => unreachable!("duplicates were answered above"),
-        }
-        Reply::BatchAck {
-            sequence,
-            stored: h.count,
-            total: r.samples.len() as u64,
-            duplicate: false,
-        }
+        let incarnation = r.incarnation();
+        let Some(record) = r.stage(client, sequence, h.n_joints as usize, records, gen) else {
+            unreachable!("stored and pending batches were answered above")
+        };
+        touched.push(Change {
+            robot,
+            incarnation,
+            record: Arc::new(record),
+            kind: ChangeKind::Batch {
+                client,
+                sequence,
+                count: records.len(),
+            },
+        });
+        (
+            Reply::BatchAck {
+                sequence,
+                stored: h.count,
+                total: total + records.len() as u64,
+                duplicate: false,
+            },
+            None,
+        )
     }
 
     /// Housekeeping: forget clients whose process is gone, and clean dead iceoryx2 nodes.

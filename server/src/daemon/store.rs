@@ -88,7 +88,11 @@ fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), StoreError> {
 
 /// Appends encoded records to the journal; a failed write is cut back so that no partial
 /// record is left for the next one to follow.
-pub fn append(journal: &File, path: &Path, records: &[Vec<u8>]) -> Result<(), StoreError> {
+pub fn append<'a>(
+    journal: &File,
+    path: &Path,
+    records: impl IntoIterator<Item = &'a [u8]>,
+) -> Result<(), StoreError> {
     let mut f = journal;
     let start = f.seek(SeekFrom::End(0)).map_err(io(path))?;
     for r in records {
@@ -193,6 +197,11 @@ pub struct RobotStore {
     pub batches: u64,
     /// The sequences stored per client (deduplication of retransmissions).
     stored_sequences: HashMap<u64, Sequences>,
+    /// Batches staged but not yet durable, by (client, sequence): the generation of the commit
+    /// that carries them. They join `samples` only once durable ([`RobotStore::commit_batch`]).
+    pending: HashMap<(u64, u64), u64>,
+    /// Samples of the pending batches (counted against the robot's bound).
+    pub pending_samples: usize,
     max_versions: usize,
 }
 
@@ -352,6 +361,8 @@ impl RobotStore {
             },
             batches: 0,
             stored_sequences: HashMap::new(),
+            pending: HashMap::new(),
+            pending_samples: 0,
             max_versions,
         }
     }
@@ -363,16 +374,30 @@ impl RobotStore {
             .is_some_and(|q| q.contains(sequence))
     }
 
-    /// Takes a batch into memory and returns its journal record (the caller appends it and
-    /// syncs before acknowledging); `None` for a retransmission already stored.
+    /// The generation of the commit carrying `(client, sequence)`, if it is staged and not yet
+    /// durable.
+    pub fn pending_gen(&self, client: u64, sequence: u64) -> Option<u64> {
+        self.pending.get(&(client, sequence)).copied()
+    }
+
+    /// This registration's incarnation number.
+    pub fn incarnation(&self) -> u64 {
+        self.incarnation
+    }
+
+    /// Stages a batch for the commit of generation `gen` and returns its journal record; the
+    /// batch joins the robot's samples only when [`RobotStore::commit_batch`] says the record
+    /// is durable, and never if [`RobotStore::abandon_batch`] says it failed. `None` for a
+    /// batch already stored or staged.
     pub fn stage(
         &mut self,
         client: u64,
         sequence: u64,
         n_joints: usize,
         records: &[SampleRecord],
+        gen: u64,
     ) -> Option<Vec<u8>> {
-        if self.is_duplicate(client, sequence) {
+        if self.is_duplicate(client, sequence) || self.pending.contains_key(&(client, sequence)) {
             return None;
         }
         let n = n_joints.min(poe_calib_proto::MAX_JOINTS);
@@ -386,9 +411,29 @@ impl RobotStore {
                 encode_compact(r, n, b);
             }
         });
-        // The compact records follow the frame (12), kind and incarnation (9) and batch header (24).
-        self.apply_batch(client, sequence, &rec[12 + 9 + 24..], records.len());
+        self.pending.insert((client, sequence), gen);
+        self.pending_samples += records.len();
         Some(rec)
+    }
+
+    /// A staged batch's record is durable: its samples join the robot's.
+    pub fn commit_batch(&mut self, client: u64, sequence: u64, rec: &[u8], count: usize) {
+        if self.pending.remove(&(client, sequence)).is_some() {
+            self.pending_samples -= count;
+        }
+        if !self.is_duplicate(client, sequence) {
+            // The compact records follow the frame (12), kind and incarnation (9) and the
+            // batch header (24).
+            self.apply_batch(client, sequence, &rec[12 + 9 + 24..], count);
+        }
+    }
+
+    /// A staged batch's record could not be made durable: it is dropped, and a retransmission
+    /// of it is a new batch.
+    pub fn abandon_batch(&mut self, client: u64, sequence: u64, count: usize) {
+        if self.pending.remove(&(client, sequence)).is_some() {
+            self.pending_samples -= count;
+        }
     }
 
     fn apply_batch(&mut self, client: u64, sequence: u64, compact: &[u8], count: usize) {
@@ -405,16 +450,16 @@ impl RobotStore {
         self.versions.iter().find(|v| v.version == version)
     }
 
-    /// Adds a calibrated version and makes it current; returns it and its journal record.
-    /// At most `max_versions` are kept (the oldest calibrated versions that are not current are
-    /// dropped; version 0 always stays).
-    pub fn add_version(
+    /// Numbers a calibrated version and returns it with its journal record; it joins the
+    /// history (as the current version) when [`RobotStore::commit_version`] says the record is
+    /// durable. A number is never reused, even if its record fails.
+    pub fn prepare_version(
         &mut self,
         model: &PoeModel,
         report: &str,
         samples: u64,
         rms_position: Option<f64>,
-    ) -> (u32, Vec<u8>) {
+    ) -> (StoredVersion, Vec<u8>) {
         let v = StoredVersion {
             version: self.next_version,
             created_unix: now_unix(),
@@ -437,9 +482,22 @@ impl RobotStore {
                 b.extend_from_slice(report.as_bytes());
             },
         );
-        let version = v.version;
-        self.apply_version(v);
-        (version, rec)
+        self.next_version = v.version + 1;
+        (v, rec)
+    }
+
+    /// A prepared version is durable: it becomes current. At most `max_versions` are kept (the
+    /// oldest calibrated versions that are not current are dropped; version 0 always stays).
+    pub fn commit_version(&mut self, v: StoredVersion) {
+        self.apply_version(v)
+    }
+
+    /// A prepared version could not be made durable: its number is given back if no later
+    /// one was taken meanwhile.
+    pub fn abandon_version(&mut self, v: &StoredVersion) {
+        if self.next_version == v.version + 1 {
+            self.next_version = v.version;
+        }
     }
 
     fn apply_version(&mut self, v: StoredVersion) {
@@ -461,13 +519,20 @@ impl RobotStore {
         }
     }
 
-    /// Makes `version` current; returns its journal record, or `None` if it is not kept.
-    pub fn rollback(&mut self, version: u32) -> Option<Vec<u8>> {
+    /// The journal record that makes `version` current, or `None` if it is not kept; it takes
+    /// effect with [`RobotStore::commit_current`] once durable.
+    pub fn prepare_rollback(&self, version: u32) -> Option<Vec<u8>> {
         self.version(version)?;
-        self.current = version;
         Some(frame(KIND_CURRENT, self.incarnation, 4, |b| {
             b.extend_from_slice(&version.to_le_bytes())
         }))
+    }
+
+    /// A rollback's record is durable: `version` is current (if it is still kept).
+    pub fn commit_current(&mut self, version: u32) {
+        if self.version(version).is_some() {
+            self.current = version;
+        }
     }
 
     /// The history as the protocol reports it.
@@ -796,7 +861,9 @@ fn replay(data: &[u8], robots: &mut HashMap<u64, &mut RobotStore>, rec: &mut Rec
                     }
                 }
                 if ok && off == end {
-                    robot.apply_batch(client, sequence, &data[p + 24..end], count);
+                    if !robot.is_duplicate(client, sequence) {
+                        robot.apply_batch(client, sequence, &data[p + 24..end], count);
+                    }
                     true
                 } else {
                     false
@@ -920,10 +987,15 @@ mod tests {
 
     fn push(st: &mut Store, robot: &str, client: u64, seq: u64, recs: &[SampleRecord]) -> bool {
         let r = st.robots.get_mut(robot).unwrap();
-        match r.stage(client, seq, 6, recs) {
+        match r.stage(client, seq, 6, recs, 0) {
             Some(rec) => {
+                assert_eq!(r.pending_gen(client, seq), Some(0));
                 let (j, p) = st.journal();
-                append(&j, &p, &[rec]).unwrap();
+                append(&j, &p, [&rec[..]]).unwrap();
+                st.robots
+                    .get_mut(robot)
+                    .unwrap()
+                    .commit_batch(client, seq, &rec, recs.len());
                 true
             }
             None => false,
@@ -1029,14 +1101,21 @@ mod tests {
             let mut recs = Vec::new();
             let r = st.robots.get_mut("r1").unwrap();
             for _ in 0..5 {
-                recs.push(r.add_version(&actual, "{}", 3, Some(0.1)).1);
+                let (v, rec) = r.prepare_version(&actual, "{}", 3, Some(0.1));
+                assert!(r.version(v.version).is_none(), "not in the history before durable");
+                r.commit_version(v);
+                recs.push(rec);
             }
-            recs.push(r.rollback(4).unwrap());
-            assert!(r.rollback(2).is_none(), "version 2 was pruned");
+            recs.push(r.prepare_rollback(4).unwrap());
+            assert_eq!(r.current, 5, "a rollback takes effect once durable");
+            r.commit_current(4);
+            assert!(r.prepare_rollback(2).is_none(), "version 2 was pruned");
             let g = st.robots.get_mut("gone").unwrap();
-            recs.push(g.add_version(&actual, "{}", 1, None).1);
+            let (v, rec) = g.prepare_version(&actual, "{}", 1, None);
+            g.commit_version(v);
+            recs.push(rec);
             let (j, p) = st.models();
-            append(&j, &p, &recs).unwrap();
+            append(&j, &p, recs.iter().map(Vec::as_slice)).unwrap();
             st.sync().unwrap();
             assert!(st.remove("gone").unwrap());
             // Registered again: a new incarnation that does not inherit the old records.
