@@ -232,13 +232,7 @@ fn fifty_sigkills_during_ingest_and_calibration_lose_and_duplicate_nothing() {
                 .model(Some(current[0]))
                 .unwrap();
             assert!(model.validate().is_ok(), "kill {kill}");
-            let log = srv.d.log();
-            let last = log
-                .lines()
-                .rev()
-                .find(|l| l.contains("store recovered"))
-                .unwrap();
-            torn_tails += usize::from(!last.contains("cut_bytes=0"));
+            torn_tails += usize::from(!srv.d.last_recovery().contains("cut_bytes=0"));
             eprintln!(
                 "kill {kill}: back in {up:?}, checked in {:?}; {} samples",
                 t.elapsed(),
@@ -350,15 +344,10 @@ fn a_full_disk_refuses_clearly_keeps_reads_and_resumes_when_space_returns() {
     assert_eq!(samples, vec![25, 25]);
     let h = client.robot("r1").unwrap().history().unwrap();
     assert_eq!(h.iter().map(|v| v.version).collect::<Vec<_>>(), vec![0, 1]);
-    let log = srv.d.log();
-    let recovered = log
-        .lines()
-        .rev()
-        .find(|l| l.contains("store recovered"))
-        .unwrap();
+    let recovered = srv.d.last_recovery();
     assert!(recovered.contains("cut_bytes=0"), "{recovered}");
     assert!(
-        log.contains("injected fault"),
+        srv.d.log().contains("injected fault"),
         "the daemon logs the failed writes"
     );
 }
