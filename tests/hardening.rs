@@ -351,3 +351,254 @@ fn a_full_disk_refuses_clearly_keeps_reads_and_resumes_when_space_returns() {
         "the daemon logs the failed writes"
     );
 }
+
+/// Reads a process's resident set, in KiB.
+fn rss_kib(pid: u32) -> u64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .and_then(|v| v.split_whitespace().next()?.parse().ok())
+        .unwrap_or(0)
+}
+
+/// Garbage on every service the daemon listens on, with the names and types a real client uses
+/// (and a raw `[u8]` publisher where the type differs): the daemon answers what it can with a
+/// typed error, drops the rest, never dies, stays within its memory, and keeps serving a good
+/// client throughout.
+#[test]
+fn garbage_on_every_service_is_refused_and_good_clients_keep_being_served() {
+    use iceoryx2::prelude::*;
+    use poe_calib_client::paper_dataset;
+    use poe_calib_proto::builtin;
+    use poe_calib_proto::services;
+    use poe_calib_proto::wire::{
+        self, codec, BatchHeader, CalibrateOptions, Credential, Envelope, Reply, ReplyEnvelope,
+        Request, SampleRecord, PROTOCOL_VERSION,
+    };
+    use rand::{Rng, SeedableRng};
+    use std::collections::BTreeMap;
+    use std::time::{Duration, Instant};
+
+    let srv = Served::start("garbage", &[]);
+    let good = srv.client();
+    let robot = good
+        .register_robot("r1", &builtin::puma560_nominal())
+        .unwrap();
+    robot.push(&paper_dataset(20, 1).samples).unwrap();
+    // The hostile (or buggy) process has a robot of its own, so its batches get past the
+    // credential check to the header and record checks.
+    let evil = good
+        .register_robot("evil", &builtin::puma560_nominal())
+        .unwrap()
+        .credential();
+    let rss_before = rss_kib(srv.d.pid());
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+
+    let cfg = srv.ns.ns.config().unwrap();
+    let node = NodeBuilder::new()
+        .config(&cfg)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .unwrap();
+    let control_name = services::name(wire::CONTROL_SERVICE).unwrap();
+    let control_svc = services::open_control(&node, &control_name).unwrap();
+    let control = control_svc
+        .publisher_builder()
+        .initial_max_slice_len(1 << 16)
+        .allocation_strategy(AllocationStrategy::PowerOfTwo)
+        .backpressure_strategy(BackpressureStrategy::DiscardData)
+        .create()
+        .unwrap();
+    let wake_svc = services::open_wake(&node, &control_name).unwrap();
+    let wake = wake_svc.notifier_builder().create().unwrap();
+    let send = |bytes: &[u8]| {
+        let s = control.loan_slice_uninit(bytes.len()).unwrap();
+        s.write_from_slice(bytes).send().unwrap();
+        let _ = wake.notify();
+    };
+
+    // The hostile process also makes itself a client, so that its batches are read.
+    let id: u64 = 0x5eed_0000_0000_0001;
+    let batch_name = services::name(&wire::batch_service(id)).unwrap();
+    let reply_name = services::name(&wire::reply_service(id)).unwrap();
+    let batch_svc = services::open_batch_service(&node, &batch_name, true).unwrap();
+    let reply_svc = services::open_reply_service(&node, &reply_name, true).unwrap();
+    let _reply_ev = services::open_reply_event(&node, &reply_name, true).unwrap();
+    let replies = reply_svc
+        .subscriber_builder()
+        .buffer_size(wire::REPLY_BUFFER)
+        .create()
+        .unwrap();
+    let batch = batch_svc
+        .publisher_builder()
+        .initial_max_slice_len(64)
+        .allocation_strategy(AllocationStrategy::PowerOfTwo)
+        .backpressure_strategy(BackpressureStrategy::DiscardData)
+        .create()
+        .unwrap();
+    let envelope = |request: u64, body: Request| Envelope {
+        version: PROTOCOL_VERSION,
+        client: id,
+        request,
+        body,
+    };
+    send(
+        &codec::encode(&envelope(
+            0,
+            Request::Hello {
+                pid: std::process::id(),
+            },
+        ))
+        .unwrap(),
+    );
+
+    let mut codes: BTreeMap<String, usize> = BTreeMap::new();
+    let drain = |codes: &mut BTreeMap<String, usize>| {
+        while let Ok(Some(s)) = replies.receive() {
+            let r: ReplyEnvelope = codec::decode(s.payload()).expect("the daemon's replies decode");
+            let key = match r.body {
+                Reply::BatchRejected { code, .. } | Reply::Error { code, .. } => {
+                    format!("{code:?}")
+                }
+                other => format!("{other:?}")
+                    .split([' ', '{', '('])
+                    .next()
+                    .unwrap()
+                    .to_string(),
+            };
+            *codes.entry(key).or_default() += 1;
+        }
+    };
+    let valid = codec::encode(&envelope(
+        9,
+        Request::GetModel {
+            robot: "r1".into(),
+            version: None,
+        },
+    ))
+    .unwrap();
+    let mut sent = BTreeMap::<&str, usize>::new();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    for round in 0..40 {
+        // Control: random bytes, truncations, wrong versions, huge length prefixes, requests
+        // for robots it has no credential of, and messages claiming another client's id.
+        for _ in 0..25 {
+            let n = rng.random_range(0..600);
+            let junk: Vec<u8> = (0..n).map(|_| rng.random()).collect();
+            send(&junk);
+            let cut = rng.random_range(0..valid.len());
+            send(&valid[..cut]);
+            let mut wrong = valid.clone();
+            wrong[0] = rng.random_range(3..250);
+            send(&wrong);
+            // GetModel with the robot's length claiming up to 2^56 bytes.
+            let mut huge = valid[..4].to_vec();
+            huge.push(253);
+            huge.extend_from_slice(&rng.random::<u64>().to_le_bytes()[..7]);
+            huge.push(0);
+            send(&huge);
+            let remove = Request::Remove {
+                robot: "r1".into(),
+                credential: Credential::random(),
+            };
+            send(&codec::encode(&envelope(10, remove)).unwrap());
+            let mut spoof = envelope(11, Request::Status);
+            spoof.client = rng.random();
+            send(&codec::encode(&spoof).unwrap());
+            *sent.entry("control").or_default() += 6;
+            let _ = wake.notify_with_custom_event_id(EventId::new(rng.random_range(0..4096)));
+        }
+        // Batches: random header fields and random record bits (NaN, infinities, denormals).
+        for _ in 0..8 {
+            let count = rng.random_range(0..48usize);
+            let Ok(loan) = batch.loan_slice_uninit(count) else {
+                continue;
+            };
+            let mut loan = loan;
+            let mut h = BatchHeader::new("evil", evil, 6, rng.random(), count);
+            // One header field in ten is random; the other batches reach the record checks.
+            match rng.random_range(0..10) {
+                0 => h.version = rng.random(),
+                1 => h.n_joints = rng.random(),
+                2 => h.count = rng.random(),
+                3 => h.robot_len = rng.random(),
+                4 => h.robot = std::array::from_fn(|_| rng.random()),
+                5 => h.flags = rng.random(),
+                6 => h.credential = rng.random(),
+                _ => {}
+            }
+            *loan.user_header_mut() = h;
+            let seed: u64 = rng.random();
+            let loan = loan.write_from_fn(|i| {
+                let mut r = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ i as u64);
+                let mut x = || f64::from_bits(r.random());
+                SampleRecord {
+                    q: std::array::from_fn(|_| x()),
+                    kind: (seed % 4) as u32,
+                    flags: (seed >> 8) as u32 % 3,
+                    rotation: std::array::from_fn(|_| x()),
+                    translation: std::array::from_fn(|_| x()),
+                    point: std::array::from_fn(|_| x()),
+                    sigma: std::array::from_fn(|_| x()),
+                }
+            });
+            if loan.send().is_ok() {
+                *sent.entry("batch").or_default() += 1;
+            }
+            let _ = wake.notify();
+        }
+        std::thread::sleep(Duration::from_millis(5));
+        drain(&mut codes);
+        // The good client is served all along.
+        if round % 5 == 0 {
+            assert_eq!(robot.status().unwrap().samples, 20 + 4 * (round / 5));
+            robot.push(&paper_dataset(4, round).samples).unwrap();
+        }
+        assert!(Instant::now() < deadline, "too slow");
+    }
+    std::thread::sleep(Duration::from_millis(200));
+    drain(&mut codes);
+
+    // A raw [u8] publisher on a batch service is refused by iceoryx2 itself (type mismatch).
+    let raw = node
+        .service_builder(&batch_name)
+        .publish_subscribe::<[u8]>()
+        .open();
+    assert!(raw.is_err(), "a [u8] port opened the batch service");
+
+    let st = robot.status().unwrap();
+    assert_eq!(st.samples, 20 + 4 * 8, "the good robot's samples, exactly");
+    robot
+        .calibrate(&CalibrateOptions::default(), |_, _| {})
+        .unwrap();
+    let robots = good.status().unwrap().robots;
+    assert_eq!(robots.len(), 2, "nothing was registered or removed");
+    assert_eq!(robots[0].name, "evil");
+    assert_eq!(robots[0].samples, 0, "no garbage record was stored");
+    let rss_after = rss_kib(srv.d.pid());
+    eprintln!("sent {sent:?}; answers {codes:?}; daemon RSS {rss_before} -> {rss_after} KiB");
+    assert!(
+        rss_after < rss_before + 64 * 1024,
+        "the daemon grew from {rss_before} to {rss_after} KiB"
+    );
+    // What reached the daemon and could be attributed was answered with a typed error (queues
+    // are bounded: a flood loses its own messages and replies, never anyone else's).
+    for (code, at_least) in [
+        ("Unauthorized", 100),
+        ("UnsupportedVersion", 100),
+        ("Malformed", 30),
+        ("InvalidSample", 30),
+        ("JointCount", 10),
+    ] {
+        assert!(
+            codes.get(code).copied().unwrap_or(0) >= at_least,
+            "{code}: {codes:?}"
+        );
+    }
+    assert!(
+        !codes.contains_key("BatchAck"),
+        "a garbage batch was stored: {codes:?}"
+    );
+    assert!(srv.d.log().contains("undecodable") || srv.d.log().contains("dropped"));
+}

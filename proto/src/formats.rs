@@ -164,13 +164,22 @@ pub fn as_rotation(r: &Matrix3<f64>) -> Matrix3<f64> {
     }
 }
 
+/// Every value finite and within [`crate::model::MAX_LENGTH`] in magnitude (1e9: a joint value,
+/// a coordinate in mm, a screw entry beyond it is a unit or encoding error, and would overflow
+/// the solver's squares).
 fn check_finite(file: &str, field: &str, values: &[f64]) -> Result<(), LoadError> {
-    if let Some((i, x)) = values.iter().enumerate().find(|(_, x)| !x.is_finite()) {
-        return Err(LoadError::invalid(
-            file,
-            format!("{field}[{i}]"),
-            format!("non-finite number {x}"),
-        ));
+    let bound = crate::model::MAX_LENGTH;
+    if let Some((i, x)) = values
+        .iter()
+        .enumerate()
+        .find(|(_, x)| !(x.is_finite() && x.abs() <= bound))
+    {
+        let what = if x.is_finite() {
+            format!("{x:e} is out of range (|x| <= {bound:e})")
+        } else {
+            format!("non-finite number {x}")
+        };
+        return Err(LoadError::invalid(file, format!("{field}[{i}]"), what));
     }
     Ok(())
 }
@@ -408,7 +417,9 @@ pub fn model_to_json(m: &PoeModel) -> String {
                 w: [w.x, w.y, w.z],
                 v: [v.x, v.y, v.z],
                 offset: j.offset,
-                limits: (j.limits != default_limits).then_some(j.limits),
+                // A prismatic joint has no default travel: its limits are always written.
+                limits: (j.kind == JointKind::Prismatic || j.limits != default_limits)
+                    .then_some(j.limits),
             }
         })
         .collect();
@@ -718,7 +729,10 @@ mod tests {
             "d.json",
             None,
         ));
-        assert!(t.contains("samples[0].sigma") && t.contains("> 0"), "{t}");
+        assert!(
+            t.contains("samples[0].sigma") && t.contains("between 1e-9"),
+            "{t}"
+        );
         // JSON has no NaN or infinity: an overflowing literal is caught by the parser, and the
         // message names the sample and the position in the file.
         let ok = r#"{"q":[0,0],"position":[1,2,3]}"#;

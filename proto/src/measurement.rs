@@ -34,14 +34,23 @@ impl Default for Sigma {
 impl Sigma {
     /// Checks that both sigmas are finite and positive.
     pub fn check(&self) -> Result<(), String> {
+        // Bounded away from 0 and infinity, so that the weight 1 / sigma (and its square) is a
+        // finite, normal number.
         for (name, x) in [("position", self.position), ("rotation", self.rotation)] {
-            if !(x.is_finite() && x > 0.0) {
-                return Err(format!("sigma.{name} must be finite and > 0, got {x}"));
+            if !(x.is_finite() && (SIGMA_MIN..=SIGMA_MAX).contains(&x)) {
+                return Err(format!(
+                    "sigma.{name} must be between {SIGMA_MIN:e} and {SIGMA_MAX:e}, got {x}"
+                ));
             }
         }
         Ok(())
     }
 }
+
+/// Smallest sigma accepted (position: length unit; rotation: rad).
+pub const SIGMA_MIN: f64 = 1e-9;
+/// Largest sigma accepted.
+pub const SIGMA_MAX: f64 = 1e9;
 
 /// What was measured at a configuration.
 #[derive(Clone, Copy, Debug, PartialEq)]

@@ -17,6 +17,11 @@ pub const MAX_JOINTS: usize = 16;
 pub const MAX_ROTATION_LIMIT: f64 = 2000.0 * std::f64::consts::PI;
 /// Largest joint travel accepted for prismatic joints (length unit).
 pub const MAX_TRANSLATION_LIMIT: f64 = 1e9;
+/// Largest joint gain `|w|` accepted.
+pub const MAX_GAIN: f64 = 1e3;
+/// Largest `|v|` of a screw and length of the home translation accepted (length unit): with the
+/// limits' bounds, forward kinematics stays finite for every configuration within the limits.
+pub const MAX_LENGTH: f64 = 1e9;
 
 /// Tolerance on the revolute constraint: `|w . v| <= REVOLUTE_TOLERANCE * |w| * max(|v|, 1)`.
 /// Within it a loaded screw is projected onto the constraint exactly; beyond it loading fails.
@@ -133,6 +138,15 @@ impl Joint {
             return Err(format!("limits [{lo}, {hi}] exceed +-{bound:e}"));
         }
         let (w, v) = (self.w(), self.v());
+        // Bounded so that forward kinematics stays finite everywhere within the limits.
+        if w.norm() > MAX_GAIN || v.norm() > MAX_LENGTH || self.offset.abs() > bound {
+            return Err(format!(
+                "|w| = {:e}, |v| = {:e} or offset {:e} out of range (|w| <= {MAX_GAIN:e}, |v| <= {MAX_LENGTH:e}, |offset| <= {bound:e})",
+                w.norm(),
+                v.norm(),
+                self.offset
+            ));
+        }
         match self.kind {
             JointKind::Revolute => {
                 if w.norm() < 1e-9 {
@@ -232,6 +246,12 @@ impl PoeModel {
         }
         if !(self.home.rot.iter().chain(self.home.trans.iter())).all(|x| x.is_finite()) {
             return Err(ModelError::Home("non-finite entry".into()));
+        }
+        if self.home.trans.norm() > MAX_LENGTH {
+            return Err(ModelError::Home(format!(
+                "translation of length {:e} exceeds {MAX_LENGTH:e}",
+                self.home.trans.norm()
+            )));
         }
         let e = Se3::orthonormality_error(&self.home.rot);
         if e > 1e-6 || self.home.rot.determinant() < 0.0 {

@@ -8,7 +8,7 @@
 
 use crate::lie::Se3;
 use crate::measurement::{Sample, Sigma, Target};
-use crate::model::MAX_JOINTS;
+use crate::model::{MAX_JOINTS, MAX_LENGTH};
 use iceoryx2::prelude::*;
 use nalgebra::{Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
@@ -395,8 +395,16 @@ impl SampleRecord {
             field,
             reason: reason.to_string(),
         };
+        // Finite, and within the file formats' range (|x| <= 1e9, see `model::MAX_LENGTH`).
         let finite = |name: &str, xs: &[f64]| -> Result<(), RecordError> {
-            match xs.iter().position(|x| !x.is_finite()) {
+            match xs
+                .iter()
+                .position(|x| !(x.is_finite() && x.abs() <= MAX_LENGTH))
+            {
+                Some(k) if xs[k].is_finite() => Err(err(
+                    format!("{name}[{k}]"),
+                    &format!("{:e} is out of range (|x| <= {MAX_LENGTH:e})", xs[k]),
+                )),
                 Some(k) => Err(err(format!("{name}[{k}]"), "not a finite number")),
                 None => Ok(()),
             }
@@ -745,14 +753,25 @@ pub mod codec {
         bincode::config::standard().with_limit::<MAX_CONTROL_BYTES>()
     }
 
-    /// Encodes a message.
-    pub fn encode<T: Serialize>(msg: &T) -> Result<Vec<u8>, String> {
+    /// Encodes a message, and refuses one the other side could not decode. The decode limit
+    /// counts each integer and length at its in-memory size (up to 8 bytes for a one-byte
+    /// varint), so a message of more than an eighth of the limit is decoded once here to be
+    /// sure it fits.
+    pub fn encode<T: Serialize + DeserializeOwned>(msg: &T) -> Result<Vec<u8>, String> {
         let v = bincode::serde::encode_to_vec(msg, config()).map_err(|e| e.to_string())?;
         if v.len() > MAX_CONTROL_BYTES {
             return Err(format!(
                 "message of {} bytes exceeds the {MAX_CONTROL_BYTES}-byte limit",
                 v.len()
             ));
+        }
+        if v.len() > MAX_CONTROL_BYTES / 8 {
+            decode::<T>(&v).map_err(|e| {
+                format!(
+                    "message of {} bytes does not decode within the {MAX_CONTROL_BYTES}-byte limit: {e}",
+                    v.len()
+                )
+            })?;
         }
         Ok(v)
     }

@@ -188,7 +188,11 @@ struct Change {
 
 enum ChangeKind {
     /// A batch of `count` samples.
-    Batch { client: u64, sequence: u64, count: usize },
+    Batch {
+        client: u64,
+        sequence: u64,
+        count: usize,
+    },
     /// A calibrated version (becomes current).
     Version(StoredVersion),
     /// A rollback to a version.
@@ -254,7 +258,8 @@ fn writer(
                 error = Some(format!("{}: {e}", path.display()));
             }
             if error.is_none() {
-                if let Err(e) = store::append(&file, &path, j.records.iter().map(|r| r.as_slice())) {
+                if let Err(e) = store::append(&file, &path, j.records.iter().map(|r| r.as_slice()))
+                {
                     tracing::error!(error = %e, "journal write failed");
                     error = Some(e.to_string());
                 }
@@ -397,9 +402,7 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
         sync_threads.push(
             std::thread::Builder::new()
                 .name(name.into())
-                .spawn(move || {
-                    writer(lane as usize, file, rx, done, icfg, control_name, fault)
-                })
+                .spawn(move || writer(lane as usize, file, rx, done, icfg, control_name, fault))
                 .map_err(|e| DaemonError::Ipc(format!("{name} thread: {e}")))?,
         );
     }
@@ -590,8 +593,20 @@ impl Daemon {
         let bytes = match codec::encode(&msg) {
             Ok(b) => b,
             Err(e) => {
+                // Too large for the protocol: the client gets an error instead of silence.
                 tracing::error!(error = %e, "reply does not encode");
-                return;
+                let fallback = ReplyEnvelope {
+                    version: PROTOCOL_VERSION,
+                    request,
+                    body: Reply::Error {
+                        code: ErrorCode::Limit,
+                        message: format!("the reply is too large for the protocol: {e}"),
+                    },
+                };
+                match codec::encode(&fallback) {
+                    Ok(b) => b,
+                    Err(_) => return,
+                }
             }
         };
         let sent = c
@@ -1214,7 +1229,11 @@ impl Daemon {
                 .front()
                 .is_some_and(|(g, ..)| *g <= done.gen)
             {
-                ready.push(self.pending_acks[done.lane].pop_front().expect("front exists"));
+                ready.push(
+                    self.pending_acks[done.lane]
+                        .pop_front()
+                        .expect("front exists"),
+                );
             }
             // Retransmissions answered with an earlier write are queued out of order.
             if done.lane == Lane::Batches as usize && !self.late_acks.is_empty() {
@@ -1303,6 +1322,18 @@ impl Daemon {
                 None,
             );
         }
+        if h.flags != 0 || h.reserved != 0 {
+            return (
+                reject(
+                    ErrorCode::Malformed,
+                    format!(
+                        "batch {sequence}: header flags {:#x} / reserved {:#x} must be 0",
+                        h.flags, h.reserved
+                    ),
+                ),
+                None,
+            );
+        }
         let robot = match h.robot() {
             Ok(r) => r.to_string(),
             Err(e) => {
@@ -1312,12 +1343,15 @@ impl Daemon {
                 )
             }
         };
-        if h.count as usize != records.len() || records.len() > wire::MAX_BATCH_SAMPLES {
+        if h.count as usize != records.len()
+            || records.is_empty()
+            || records.len() > wire::MAX_BATCH_SAMPLES
+        {
             return (
                 reject(
                     ErrorCode::Malformed,
                     format!(
-                        "batch {sequence}: header count {} but {} records (at most {})",
+                        "batch {sequence}: header count {} but {} records (1 to {})",
                         h.count,
                         records.len(),
                         wire::MAX_BATCH_SAMPLES

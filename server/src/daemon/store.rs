@@ -1102,7 +1102,10 @@ mod tests {
             let r = st.robots.get_mut("r1").unwrap();
             for _ in 0..5 {
                 let (v, rec) = r.prepare_version(&actual, "{}", 3, Some(0.1));
-                assert!(r.version(v.version).is_none(), "not in the history before durable");
+                assert!(
+                    r.version(v.version).is_none(),
+                    "not in the history before durable"
+                );
                 r.commit_version(v);
                 recs.push(rec);
             }

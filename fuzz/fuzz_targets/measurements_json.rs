@@ -1,0 +1,6 @@
+//! Fuzzes `formats::parse_measurements` (`poe-measurements/1`); the invariants are in `src/lib.rs`.
+#![no_main]
+
+use libfuzzer_sys::fuzz_target;
+
+fuzz_target!(|data: &[u8]| poe_calib_fuzz::check_measurements_json(data));
