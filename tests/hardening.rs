@@ -602,3 +602,143 @@ fn garbage_on_every_service_is_refused_and_good_clients_keep_being_served() {
     );
     assert!(srv.d.log().contains("undecodable") || srv.d.log().contains("dropped"));
 }
+
+const CRASH_NS_ENV: &str = "POE_CALIB_TEST_CRASH_NS";
+const CRASH_CRED_ENV: &str = "POE_CALIB_TEST_CRASH_CREDENTIAL";
+const CRASH_WAIT_ENV: &str = "POE_CALIB_TEST_CRASH_WAIT";
+
+/// Not a test of its own: one client process of
+/// `a_thousand_crashing_clients_leak_nothing`. It connects, pushes (waiting for the
+/// acknowledgement, or with the batch still in flight), then dies by SIGKILL: no Goodbye, no
+/// destructor, its iceoryx2 resources left behind.
+#[test]
+#[ignore = "a helper process, started by another test"]
+fn helper_crashing_client() {
+    let Ok(ns) = std::env::var(CRASH_NS_ENV) else {
+        return;
+    };
+    let ns = poe_calib_proto::wire::Namespace::new(&ns).unwrap();
+    let credential = std::env::var(CRASH_CRED_ENV).unwrap().parse().unwrap();
+    let client = poe_calib_client::Client::connect(&ns).unwrap();
+    let robot = client
+        .robot_with_joints("victim", 6)
+        .with_credential(credential);
+    let data = poe_calib_client::paper_dataset(3, std::process::id() as u64).samples;
+    if std::env::var(CRASH_WAIT_ENV).is_ok_and(|v| v == "1") {
+        robot.push(&data).unwrap();
+    } else {
+        robot.push_pipelined(&data).unwrap();
+    }
+    unsafe extern "C" {
+        fn kill(pid: i32, sig: i32) -> i32;
+    }
+    // SAFETY: signals this very process; SIGKILL (9) does not return.
+    unsafe { kill(std::process::id() as i32, 9) };
+    unreachable!("SIGKILL");
+}
+
+/// Files the namespace holds in /dev/shm and under its root directory.
+fn namespace_files(ns: &crate::util::TestNs) -> usize {
+    fn count(dir: &std::path::Path) -> usize {
+        std::fs::read_dir(dir).map_or(0, |rd| {
+            rd.flatten()
+                .map(|e| match e.file_type() {
+                    Ok(t) if t.is_dir() => count(&e.path()),
+                    _ => 1,
+                })
+                .sum()
+        })
+    }
+    let prefix = ns.ns.prefix();
+    let shm = std::fs::read_dir("/dev/shm").map_or(0, |rd| {
+        rd.flatten()
+            .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
+            .count()
+    });
+    shm + count(&ns.ns.root_path())
+}
+
+#[test]
+fn a_thousand_crashing_clients_leak_nothing() {
+    use std::os::unix::process::ExitStatusExt;
+    use std::time::{Duration, Instant};
+    const CRASHES: usize = 1000;
+    const AT_ONCE: usize = 4;
+    let srv = Served::start("crashers", &[]);
+    let client = srv.client();
+    let victim = client
+        .register_robot("victim", &poe_calib_proto::builtin::puma560_nominal())
+        .unwrap();
+    let pid = srv.d.pid();
+    let fds = || {
+        std::fs::read_dir(format!("/proc/{pid}/fd"))
+            .unwrap()
+            .count()
+    };
+    let (files0, fds0, rss0) = (namespace_files(&srv.ns), fds(), rss_kib(pid));
+    let exe = std::env::current_exe().unwrap();
+    let mut killed = 0;
+    let mut rss_half = 0;
+    let t = Instant::now();
+    for round in 0..CRASHES / AT_ONCE {
+        if round == CRASHES / AT_ONCE / 2 {
+            rss_half = rss_kib(pid);
+        }
+        let children: Vec<_> = (0..AT_ONCE)
+            .map(|k| {
+                std::process::Command::new(&exe)
+                    .args(["--exact", "hardening::helper_crashing_client", "--ignored"])
+                    .env(CRASH_NS_ENV, srv.ns.name())
+                    .env(CRASH_CRED_ENV, victim.credential().to_string())
+                    .env(CRASH_WAIT_ENV, if k % 2 == 0 { "1" } else { "0" })
+                    .stdout(std::process::Stdio::null())
+                    .stderr(std::process::Stdio::null())
+                    .spawn()
+                    .unwrap()
+            })
+            .collect();
+        for mut c in children {
+            killed += usize::from(c.wait().unwrap().signal() == Some(9));
+        }
+    }
+    let crashed_in = t.elapsed();
+    assert_eq!(killed, CRASHES, "every helper got as far as its crash");
+    // The daemon notices each dead process and cleans its nodes and services.
+    let t = Instant::now();
+    loop {
+        let (clients, files) = (client.status().unwrap().clients, namespace_files(&srv.ns));
+        if clients == 1 && files <= files0 {
+            break;
+        }
+        assert!(
+            t.elapsed() < Duration::from_secs(30),
+            "after {CRASHES} crashes: {clients} clients, {files} files (from {files0})"
+        );
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let (fds1, rss1) = (fds(), rss_kib(pid));
+    let samples = victim.status().unwrap().samples;
+    eprintln!(
+        "{CRASHES} crashed clients in {crashed_in:?}, cleaned in {:?}: files {files0} -> {}, \
+         fds {fds0} -> {fds1}, RSS {rss0} -> {rss_half} (half-way) -> {rss1} KiB, \
+         {samples} samples stored",
+        t.elapsed(),
+        namespace_files(&srv.ns)
+    );
+    assert!(fds1 <= fds0 + 4, "file descriptors {fds0} -> {fds1}");
+    // The heap's high-water mark is reached within the first crashes (freed memory stays with
+    // the allocator); the second 500 must not add to it.
+    assert!(
+        rss1 < rss_half + 8 * 1024,
+        "RSS {rss0} -> {rss_half} (half-way) -> {rss1} KiB"
+    );
+    // Acknowledged pushes (every other helper waited for its acknowledgement) are stored.
+    assert!(
+        samples >= 3 * (CRASHES as u64 / 2) && samples <= 3 * CRASHES as u64,
+        "{samples}"
+    );
+    // And the daemon still serves.
+    victim
+        .push(&poe_calib_client::paper_dataset(3, 1).samples)
+        .unwrap();
+}

@@ -67,6 +67,103 @@ fn ipc<E: std::fmt::Debug>(e: E) -> anyhow::Error {
     anyhow::anyhow!("{e:?}")
 }
 
+/// Arguments of the hidden `bench-flood` verb: the misbehaving client of `bench`.
+#[derive(clap::Args, Debug)]
+pub struct FloodArgs {
+    /// Namespace of the daemon.
+    #[arg(long)]
+    namespace: String,
+    /// How long to flood, in seconds.
+    #[arg(long)]
+    seconds: f64,
+}
+
+/// Runs `bench-flood`: a client (its own batch and reply services, a `Hello`) that sends
+/// `Status` requests and rejected batches as fast as it can and never reads a reply. Prints
+/// `requests batches` sent.
+pub fn flood(a: FloodArgs) -> Result<()> {
+    use poe_calib_proto::services;
+    use poe_calib_proto::wire::{self, codec, BatchHeader, Credential, Envelope, Request};
+    let ns = Namespace::new(&a.namespace).map_err(anyhow::Error::msg)?;
+    let n = node(&ns)?;
+    let id: u64 = 0xf100_d000_0000_0001 | u64::from(std::process::id()) << 8;
+    let name = |s: &str| services::name(s).map_err(anyhow::Error::msg);
+    let control_name = name(wire::CONTROL_SERVICE)?;
+    let control_svc = services::open_control(&n, &control_name).map_err(anyhow::Error::msg)?;
+    let wake_svc = services::open_wake(&n, &control_name).map_err(anyhow::Error::msg)?;
+    let (batch_name, reply_name) = (
+        name(&wire::batch_service(id))?,
+        name(&wire::reply_service(id))?,
+    );
+    let batch_svc =
+        services::open_batch_service(&n, &batch_name, true).map_err(anyhow::Error::msg)?;
+    let reply_svc =
+        services::open_reply_service(&n, &reply_name, true).map_err(anyhow::Error::msg)?;
+    let _reply_ev =
+        services::open_reply_event(&n, &reply_name, true).map_err(anyhow::Error::msg)?;
+    // Subscribed (so the daemon has somewhere to answer) but never read.
+    let _replies = reply_svc.subscriber_builder().create().map_err(ipc)?;
+    let control = control_svc
+        .publisher_builder()
+        .initial_max_slice_len(256)
+        .backpressure_strategy(BackpressureStrategy::DiscardData)
+        .create()
+        .map_err(ipc)?;
+    let batch = batch_svc
+        .publisher_builder()
+        .initial_max_slice_len(64)
+        .backpressure_strategy(BackpressureStrategy::DiscardData)
+        .create()
+        .map_err(ipc)?;
+    let wake = wake_svc.notifier_builder().create().map_err(ipc)?;
+    let envelope = |request: u64, body: Request| {
+        codec::encode(&Envelope {
+            version: wire::PROTOCOL_VERSION,
+            client: id,
+            request,
+            body,
+        })
+        .map_err(anyhow::Error::msg)
+    };
+    let send = |bytes: &[u8]| -> Result<()> {
+        control
+            .loan_slice_uninit(bytes.len())
+            .map_err(ipc)?
+            .write_from_slice(bytes)
+            .send()
+            .map_err(ipc)?;
+        let _ = wake.notify();
+        Ok(())
+    };
+    send(&envelope(
+        0,
+        Request::Hello {
+            pid: std::process::id(),
+        },
+    )?)?;
+    println!("ready");
+    let status = envelope(1, Request::Status)?;
+    let (mut requests, mut batches) = (0u64, 0u64);
+    let end = Instant::now() + Duration::from_secs_f64(a.seconds);
+    while Instant::now() < end {
+        for _ in 0..16 {
+            send(&status)?;
+            requests += 1;
+        }
+        // A batch for a robot it has no credential of: rejected, never stored.
+        let mut loan = batch.loan_slice_uninit(4).map_err(ipc)?;
+        *loan.user_header_mut() =
+            BatchHeader::new("bench-m20", Credential::NONE, 6, batches + 1, 4);
+        loan.write_from_fn(|_| Default::default())
+            .send()
+            .map_err(ipc)?;
+        let _ = wake.notify();
+        batches += 1;
+    }
+    println!("{requests} {batches}");
+    Ok(())
+}
+
 /// Runs `bench-peer`: echoes every ping as a pong and drains the bulk service, reading every
 /// byte; an empty bulk message ends it, and it prints `messages bytes checksum`.
 pub fn peer(a: PeerArgs) -> Result<()> {
@@ -332,6 +429,9 @@ pub struct RoundTrips {
     daemon_status_us: Percentiles,
     daemon_overhead_p50: f64,
     daemon_overhead_p99: f64,
+    daemon_status_beside_a_flooder_us: Percentiles,
+    flooder_requests_per_s: f64,
+    flooder_batches_per_s: f64,
     calibrate_m20_us: Percentiles,
     calibrate_m20_under_load_us: Percentiles,
     load_during_calibrations_per_s: f64,
@@ -410,6 +510,33 @@ pub fn round_trips(n: usize, load_robots: usize, load_secs: f64) -> Result<Round
     raw_ns.remove_leftovers();
     let robot = client.register_robot("bench-m20", &builtin::puma560_nominal())?;
     robot.push(&paper_dataset(20, 1).samples)?;
+    // The same status round trips beside a client that floods requests and rejected batches
+    // and never reads its replies.
+    let flood_secs = 3.0;
+    let mut flooder = Command::new(std::env::current_exe()?)
+        .args(["bench-flood", "--namespace", d.ns.name(), "--seconds"])
+        .arg(flood_secs.to_string())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()?;
+    let mut out = std::io::BufReader::new(flooder.stdout.take().context("flooder stdout")?).lines();
+    match out.next() {
+        Some(Ok(l)) if l == "ready" => {}
+        other => bail!("bench-flood did not start: {other:?}"),
+    }
+    let (flooded, flood_counts) = {
+        let mut lat = Vec::new();
+        let t0 = Instant::now();
+        while t0.elapsed() < Duration::from_secs_f64(flood_secs - 0.5) {
+            let t = Instant::now();
+            client.status()?;
+            lat.push(t.elapsed().as_micros() as u32);
+        }
+        let line = out.next().context("bench-flood result")??;
+        let _ = flooder.wait();
+        let counts: Vec<f64> = line.split(' ').filter_map(|x| x.parse().ok()).collect();
+        (Percentiles::of(&mut lat), counts)
+    };
     let calib = |reps: usize| -> Result<Percentiles> {
         let mut lat = Vec::with_capacity(reps);
         for _ in 0..reps {
@@ -445,6 +572,9 @@ pub fn round_trips(n: usize, load_robots: usize, load_secs: f64) -> Result<Round
         daemon_overhead_p99: status.p99 as f64 / raw.p99.max(1) as f64,
         raw_iceoryx2_us: raw,
         daemon_status_us: status,
+        daemon_status_beside_a_flooder_us: flooded,
+        flooder_requests_per_s: flood_counts.first().copied().unwrap_or(0.0) / flood_secs,
+        flooder_batches_per_s: flood_counts.get(1).copied().unwrap_or(0.0) / flood_secs,
         calibrate_m20_us: idle_cal,
         calibrate_m20_under_load_us: loaded_cal,
         load_during_calibrations_per_s: load.ingest_per_s(),

@@ -68,6 +68,9 @@ enum Command {
     /// The raw iceoryx2 peer of `bench` (started by `bench`).
     #[command(hide = true)]
     BenchPeer(bench_ipc::PeerArgs),
+    /// A client that floods the daemon and never reads its replies (started by `bench`).
+    #[command(hide = true)]
+    BenchFlood(bench_ipc::FloodArgs),
 }
 
 /// Runs the parsed command.
@@ -91,6 +94,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Load(a) => load::run(a),
         Command::LoadRobot(a) => load::robot(a),
         Command::BenchPeer(a) => bench_ipc::peer(a),
+        Command::BenchFlood(a) => bench_ipc::flood(a),
     }
 }
 

@@ -215,7 +215,16 @@ pub struct RobotStore {
 struct Sequences {
     through: u64,
     above: std::collections::BTreeSet<u64>,
+    /// When this client last stored a batch of the robot (the robot's own counter).
+    touched: u64,
 }
+
+/// Clients whose sequences a robot remembers: the ones that stored a batch most recently. A
+/// client is forgotten only after this many others have written the same robot since its last
+/// batch; its retransmissions (which come within seconds) are long over by then, so the bound
+/// costs no exactness in practice and keeps a long-running daemon's memory flat however many
+/// client processes come and go.
+pub const MAX_DEDUP_CLIENTS: usize = 1024;
 
 impl Sequences {
     const WINDOW: u64 = 4096;
@@ -439,10 +448,24 @@ impl RobotStore {
     fn apply_batch(&mut self, client: u64, sequence: u64, compact: &[u8], count: usize) {
         self.samples.extend(compact, count);
         self.batches += 1;
-        self.stored_sequences
-            .entry(client)
-            .or_default()
-            .insert(sequence);
+        let seqs = self.stored_sequences.entry(client).or_default();
+        seqs.insert(sequence);
+        seqs.touched = self.batches;
+        if self.stored_sequences.len() > MAX_DEDUP_CLIENTS {
+            let oldest = self
+                .stored_sequences
+                .iter()
+                .min_by_key(|(_, s)| s.touched)
+                .map(|(&c, _)| c)
+                .expect("not empty");
+            self.stored_sequences.remove(&oldest);
+        }
+    }
+
+    /// Clients whose sequences are remembered (at most [`MAX_DEDUP_CLIENTS`]).
+    #[cfg(test)]
+    pub fn dedup_clients(&self) -> usize {
+        self.stored_sequences.len()
     }
 
     /// The model of `version`, if kept.
@@ -911,6 +934,24 @@ fn replay(data: &[u8], robots: &mut HashMap<u64, &mut RobotStore>, rec: &mut Rec
 mod tests {
     use super::*;
     use poe_calib_proto::builtin;
+
+    #[test]
+    fn remembered_clients_are_bounded_and_the_recent_ones_kept() {
+        let dir = tempfile::tempdir().unwrap();
+        let (mut st, _) = Store::open(dir.path(), 10).unwrap();
+        st.register("r1", &builtin::puma560_nominal(), Credential::random())
+            .unwrap();
+        let recs = records(1);
+        let n = MAX_DEDUP_CLIENTS as u64 + 100;
+        for client in 1..=n {
+            assert!(push(&mut st, "r1", client, 1, &recs));
+        }
+        let r = &st.robots["r1"];
+        assert_eq!(r.dedup_clients(), MAX_DEDUP_CLIENTS);
+        assert_eq!(r.samples.len() as u64, n);
+        assert!(r.is_duplicate(n, 1), "the latest client is remembered");
+        assert!(!r.is_duplicate(1, 1), "the oldest was forgotten");
+    }
 
     #[test]
     fn the_data_directory_is_locked_and_private() {
