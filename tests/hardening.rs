@@ -373,8 +373,8 @@ fn garbage_on_every_service_is_refused_and_good_clients_keep_being_served() {
     use poe_calib_proto::builtin;
     use poe_calib_proto::services;
     use poe_calib_proto::wire::{
-        self, codec, BatchHeader, CalibrateOptions, Credential, Envelope, Reply, ReplyEnvelope,
-        Request, SampleRecord, PROTOCOL_VERSION,
+        self, codec, BatchHeader, CalibrateOptions, Credential, Reply, ReplyEnvelope, Request,
+        SampleRecord,
     };
     use rand::{Rng, SeedableRng};
     use std::collections::BTreeMap;
@@ -395,63 +395,15 @@ fn garbage_on_every_service_is_refused_and_good_clients_keep_being_served() {
     let rss_before = rss_kib(srv.d.pid());
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
 
-    let cfg = srv.ns.ns.config().unwrap();
-    let node = NodeBuilder::new()
-        .config(&cfg)
-        .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<ipc::Service>()
-        .unwrap();
-    let control_name = services::name(wire::CONTROL_SERVICE).unwrap();
-    let control_svc = services::open_control(&node, &control_name).unwrap();
-    let control = control_svc
-        .publisher_builder()
-        .initial_max_slice_len(1 << 16)
-        .allocation_strategy(AllocationStrategy::PowerOfTwo)
-        .backpressure_strategy(BackpressureStrategy::DiscardData)
-        .create()
-        .unwrap();
-    let wake_svc = services::open_wake(&node, &control_name).unwrap();
-    let wake = wake_svc.notifier_builder().create().unwrap();
-    let send = |bytes: &[u8]| {
-        let s = control.loan_slice_uninit(bytes.len()).unwrap();
-        s.write_from_slice(bytes).send().unwrap();
-        let _ = wake.notify();
-    };
-
     // The hostile process also makes itself a client, so that its batches are read.
     let id: u64 = 0x5eed_0000_0000_0001;
+    let raw = RawClient::new(&srv.ns, id);
+    let (replies, batch) = (&raw.replies, &raw.batch);
+    let send = |bytes: &[u8]| raw.send(bytes);
+    let wake = &raw.wake;
+    let envelope = |request: u64, body: Request| raw.envelope(request, body);
     let batch_name = services::name(&wire::batch_service(id)).unwrap();
-    let reply_name = services::name(&wire::reply_service(id)).unwrap();
-    let batch_svc = services::open_batch_service(&node, &batch_name, true).unwrap();
-    let reply_svc = services::open_reply_service(&node, &reply_name, true).unwrap();
-    let _reply_ev = services::open_reply_event(&node, &reply_name, true).unwrap();
-    let replies = reply_svc
-        .subscriber_builder()
-        .buffer_size(wire::REPLY_BUFFER)
-        .create()
-        .unwrap();
-    let batch = batch_svc
-        .publisher_builder()
-        .initial_max_slice_len(64)
-        .allocation_strategy(AllocationStrategy::PowerOfTwo)
-        .backpressure_strategy(BackpressureStrategy::DiscardData)
-        .create()
-        .unwrap();
-    let envelope = |request: u64, body: Request| Envelope {
-        version: PROTOCOL_VERSION,
-        client: id,
-        request,
-        body,
-    };
-    send(
-        &codec::encode(&envelope(
-            0,
-            Request::Hello {
-                pid: std::process::id(),
-            },
-        ))
-        .unwrap(),
-    );
+    let node = &raw.node;
 
     let mut codes: BTreeMap<String, usize> = BTreeMap::new();
     let drain = |codes: &mut BTreeMap<String, usize>| {
@@ -741,4 +693,146 @@ fn a_thousand_crashing_clients_leak_nothing() {
     victim
         .push(&poe_calib_client::paper_dataset(3, 1).samples)
         .unwrap();
+}
+
+/// A client made by hand from the protocol's services (as another language's client would be):
+/// for sending what the client library never sends.
+struct RawClient {
+    node: iceoryx2::prelude::Node<iceoryx2::prelude::ipc::Service>,
+    id: u64,
+    control: iceoryx2::port::publisher::Publisher<iceoryx2::prelude::ipc::Service, [u8], ()>,
+    wake: iceoryx2::port::notifier::Notifier<iceoryx2::prelude::ipc::Service>,
+    batch: iceoryx2::port::publisher::Publisher<
+        iceoryx2::prelude::ipc::Service,
+        [poe_calib_proto::wire::SampleRecord],
+        poe_calib_proto::wire::BatchHeader,
+    >,
+    replies: iceoryx2::port::subscriber::Subscriber<iceoryx2::prelude::ipc::Service, [u8], ()>,
+    _services: (
+        poe_calib_proto::services::BytesService,
+        poe_calib_proto::services::EventService,
+        poe_calib_proto::services::BatchService,
+        poe_calib_proto::services::BytesService,
+        poe_calib_proto::services::EventService,
+    ),
+}
+
+impl RawClient {
+    /// Opens the control service and this client's own services, and says `Hello`.
+    fn new(ns: &crate::util::TestNs, id: u64) -> RawClient {
+        use iceoryx2::prelude::*;
+        use poe_calib_proto::{services, wire};
+        let cfg = ns.ns.config().unwrap();
+        let node = NodeBuilder::new()
+            .config(&cfg)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<ipc::Service>()
+            .unwrap();
+        let control_name = services::name(wire::CONTROL_SERVICE).unwrap();
+        let control_svc = services::open_control(&node, &control_name).unwrap();
+        let wake_svc = services::open_wake(&node, &control_name).unwrap();
+        let batch_name = services::name(&wire::batch_service(id)).unwrap();
+        let reply_name = services::name(&wire::reply_service(id)).unwrap();
+        let batch_svc = services::open_batch_service(&node, &batch_name, true).unwrap();
+        let reply_svc = services::open_reply_service(&node, &reply_name, true).unwrap();
+        let reply_ev = services::open_reply_event(&node, &reply_name, true).unwrap();
+        let replies = reply_svc
+            .subscriber_builder()
+            .buffer_size(wire::REPLY_BUFFER)
+            .create()
+            .unwrap();
+        let control = control_svc
+            .publisher_builder()
+            .initial_max_slice_len(1 << 16)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .backpressure_strategy(BackpressureStrategy::DiscardData)
+            .create()
+            .unwrap();
+        let batch = batch_svc
+            .publisher_builder()
+            .initial_max_slice_len(64)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .backpressure_strategy(BackpressureStrategy::DiscardData)
+            .create()
+            .unwrap();
+        let wake = wake_svc.notifier_builder().create().unwrap();
+        let raw = RawClient {
+            node,
+            id,
+            control,
+            wake,
+            batch,
+            replies,
+            _services: (control_svc, wake_svc, batch_svc, reply_svc, reply_ev),
+        };
+        let hello = poe_calib_proto::wire::Request::Hello {
+            pid: std::process::id(),
+        };
+        raw.send(&poe_calib_proto::wire::codec::encode(&raw.envelope(0, hello)).unwrap());
+        raw
+    }
+
+    fn envelope(
+        &self,
+        request: u64,
+        body: poe_calib_proto::wire::Request,
+    ) -> poe_calib_proto::wire::Envelope {
+        poe_calib_proto::wire::Envelope {
+            version: poe_calib_proto::wire::PROTOCOL_VERSION,
+            client: self.id,
+            request,
+            body,
+        }
+    }
+
+    /// Sends bytes on the control service and wakes the daemon.
+    fn send(&self, bytes: &[u8]) {
+        let s = self.control.loan_slice_uninit(bytes.len()).unwrap();
+        s.write_from_slice(bytes).send().unwrap();
+        let _ = self.wake.notify();
+    }
+}
+
+/// A client that floods requests: past its rate it is told so (`Limit`), its excess is dropped,
+/// and another client is served all along.
+#[test]
+fn a_flooding_client_is_limited_and_told_and_slows_nobody() {
+    use poe_calib_proto::wire::{codec, ErrorCode, Reply, ReplyEnvelope, Request};
+    let srv = Served::start("flood", &[]);
+    let good = srv.client();
+    let raw = RawClient::new(&srv.ns, 0xf100_d000_0000_0003);
+    let status = codec::encode(&raw.envelope(1, Request::Status)).unwrap();
+    let (mut answered, mut limited, mut served) = (0, Vec::new(), 0);
+    let t = std::time::Instant::now();
+    while t.elapsed() < std::time::Duration::from_secs(2) {
+        for _ in 0..500 {
+            raw.send(&status);
+        }
+        while let Ok(Some(s)) = raw.replies.receive() {
+            match codec::decode::<ReplyEnvelope>(s.payload()).unwrap().body {
+                Reply::Status(_) => answered += 1,
+                Reply::Error { code, message } => {
+                    assert_eq!(code, ErrorCode::Limit, "{message}");
+                    limited.push(message);
+                }
+                other => panic!("{other:?}"),
+            }
+        }
+        good.status()
+            .expect("the good client is served during the flood");
+        served += 1;
+    }
+    eprintln!(
+        "flood: {answered} answered, {} told to slow down ({:?}), good client served {served} times",
+        limited.len(),
+        limited.first()
+    );
+    assert!(!limited.is_empty(), "the flooder was never told");
+    assert!(limited[0].contains("too many requests"), "{}", limited[0]);
+    assert!(
+        limited.len() <= 3,
+        "told at most once a second: {}",
+        limited.len()
+    );
+    assert!(served > 10);
 }

@@ -150,6 +150,60 @@ struct ClientPorts {
     batch: Subscriber<ipc::Service, [SampleRecord], BatchHeader>,
     reply: Publisher<ipc::Service, [u8], ()>,
     reply_notifier: Notifier<ipc::Service>,
+    limiter: RequestLimiter,
+}
+
+/// Control requests a client may send: a token bucket of [`RequestLimiter::BURST`] refilled at
+/// [`RequestLimiter::RATE`] a second. Past it requests are dropped, and the client is told so
+/// (with `Limit`, at most once a second), so that a flooding client costs the daemon little and
+/// learns why it gets no answers.
+struct RequestLimiter {
+    tokens: f64,
+    at: Instant,
+    warned: Option<Instant>,
+    dropped: u64,
+}
+
+impl RequestLimiter {
+    /// Requests per second, sustained (a status round trip takes about 20 us, so a client that
+    /// waits for its answers stays far below).
+    const RATE: f64 = 50_000.0;
+    /// Requests at once.
+    const BURST: f64 = 5_000.0;
+
+    fn new() -> Self {
+        RequestLimiter {
+            tokens: Self::BURST,
+            at: Instant::now(),
+            warned: None,
+            dropped: 0,
+        }
+    }
+
+    /// Takes a token; `false` if there is none.
+    fn take(&mut self, now: Instant) -> bool {
+        let dt = now.saturating_duration_since(self.at).as_secs_f64();
+        self.at = now;
+        self.tokens = (self.tokens + dt * Self::RATE).min(Self::BURST);
+        if self.tokens >= 1.0 {
+            self.tokens -= 1.0;
+            true
+        } else {
+            self.dropped += 1;
+            false
+        }
+    }
+
+    /// Whether to tell the client (once a second at most).
+    fn should_warn(&mut self, now: Instant) -> bool {
+        let due = self
+            .warned
+            .is_none_or(|w| now.duration_since(w) >= Duration::from_secs(1));
+        if due {
+            self.warned = Some(now);
+        }
+        due
+    }
 }
 
 struct Daemon {
@@ -678,6 +732,33 @@ impl Daemon {
             );
             return;
         }
+        if !matches!(env.body, Request::Hello { .. }) {
+            if let Some(c) = self.clients.get_mut(&client) {
+                let now = Instant::now();
+                if !c.limiter.take(now) {
+                    if c.limiter.should_warn(now) {
+                        let dropped = c.limiter.dropped;
+                        tracing::warn!(
+                            client = format!("{client:016x}"),
+                            dropped,
+                            "client over its request rate; dropping"
+                        );
+                        self.error(
+                            client,
+                            request,
+                            ErrorCode::Limit,
+                            format!(
+                                "too many requests: at most {} a second per client (bursts of {}); \
+                                 {dropped} dropped so far, this one among them",
+                                RequestLimiter::RATE,
+                                RequestLimiter::BURST
+                            ),
+                        );
+                    }
+                    return;
+                }
+            }
+        }
         if self.shutting_down {
             self.error(
                 client,
@@ -928,6 +1009,7 @@ impl Daemon {
             batch,
             reply,
             reply_notifier,
+            limiter: RequestLimiter::new(),
         })
     }
 
