@@ -836,3 +836,87 @@ fn a_flooding_client_is_limited_and_told_and_slows_nobody() {
     );
     assert!(served > 10);
 }
+
+/// Numerically hostile data through the daemon: repeated poses, gross outliers, and values the
+/// boundary refuses. Every calibration either fails with a clear reason or stores and returns a
+/// finite model with a report that says what it could not identify.
+#[test]
+fn hostile_data_gives_a_diagnostic_and_never_a_non_finite_model() {
+    use poe_calib_client::{paper_dataset, ClientError};
+    use poe_calib_proto::wire::{CalibrateOptions, ErrorCode};
+    use poe_calib_proto::{builtin, Target};
+    let srv = Served::start("hostile", &[]);
+    let client = srv.client();
+    let nominal = builtin::puma560_nominal();
+    let finite = |m: &poe_calib_proto::PoeModel| {
+        m.validate().is_ok()
+            && m.joints
+                .iter()
+                .all(|j| j.screw.iter().all(|x| x.is_finite()))
+            && m.home.trans.iter().all(|x| x.is_finite())
+    };
+
+    // One pose, repeated 30 times: nothing beyond it can be identified.
+    let same = client.register_robot("same", &nominal).unwrap();
+    let one = paper_dataset(1, 3).samples[0];
+    same.push(&vec![one; 30]).unwrap();
+    let got = same
+        .calibrate(&CalibrateOptions::default(), |_, _| {})
+        .unwrap();
+    assert!(finite(&got.model));
+    assert_eq!(
+        got.report["termination"], "rank_deficient",
+        "{}",
+        got.report["message"]
+    );
+    assert!(got.report["unidentifiable"]
+        .as_array()
+        .is_some_and(|u| !u.is_empty()));
+
+    // Gross outliers among good data: flagged, and the model stays finite.
+    let out = client.register_robot("outliers", &nominal).unwrap();
+    let mut data = paper_dataset(40, 4).samples;
+    for s in data.iter_mut().step_by(10) {
+        if let Target::Pose(p) = &mut s.target {
+            p.trans.x += 5e4;
+        }
+    }
+    out.push(&data).unwrap();
+    let got = out
+        .calibrate(&CalibrateOptions::default(), |_, _| {})
+        .unwrap();
+    assert!(finite(&got.model));
+    let flagged = got.report["outliers"].as_array().map_or(0, |o| o.len());
+    assert!(flagged >= 4, "{} outliers flagged", flagged);
+
+    // Values the boundary refuses, naming sample and field; nothing of the batch is stored.
+    let mut bad = paper_dataset(3, 5).samples;
+    bad[1].q[0] = 1e300;
+    match out.push(&bad) {
+        Err(ClientError::Rejected { code, message, .. }) => {
+            assert_eq!(code, ErrorCode::InvalidSample);
+            assert!(
+                message.contains("sample 1")
+                    && message.contains("q[0]")
+                    && message.contains("out of range"),
+                "{message}"
+            );
+        }
+        other => panic!("{other:?}"),
+    }
+    assert_eq!(out.status().unwrap().samples, 40);
+    // No samples at all: a clear failure, and the history is untouched.
+    let empty = client.register_robot("empty", &nominal).unwrap();
+    match empty.calibrate(&CalibrateOptions::default(), |_, _| {}) {
+        Err(ClientError::Daemon { code, message }) => {
+            assert_eq!(code, ErrorCode::CalibrationFailed, "{message}");
+        }
+        other => panic!("{:?}", other.map(|c| c.version)),
+    }
+    assert_eq!(empty.history().unwrap().len(), 1);
+    // Everything stored is finite.
+    for name in ["same", "outliers"] {
+        let (_, m) = client.robot(name).unwrap().model(None).unwrap();
+        assert!(finite(&m), "{name}");
+    }
+}

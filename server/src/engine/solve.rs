@@ -852,9 +852,41 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
     let cov_p = &jp * &c_red * jp.transpose();
     let tool_position_std = (!moves_zero).then(|| [0, 1, 2].map(|k| cov_p[(k, k)].max(0.0).sqrt()));
 
-    // Outliers at the solution, against the effective sigma.
+    // Outliers at the solution, against the effective sigma. With no sigma given, that sigma is
+    // estimated from the residuals themselves, robustly: the variance factor (a mean of squares)
+    // is inflated by the very outliers it should expose (a few gross errors among 40 samples
+    // hide each other below 5 sigma), so the scale is the median standardised error over the
+    // median of its distribution under Gaussian noise, chi with 3 degrees of freedom (1.538),
+    // once there are at least 10 samples to take a median of.
+    let robust = |xs: Vec<f64>, classical: Option<f64>| -> f64 {
+        let classical = classical.unwrap_or(1.0).sqrt();
+        if xs.len() < 10 {
+            return classical;
+        }
+        let mut xs = xs;
+        xs.sort_by(f64::total_cmp);
+        let median = xs[xs.len() / 2];
+        let scale = median / 1.538;
+        if scale.is_finite() && scale > 0.0 {
+            scale
+        } else {
+            classical
+        }
+    };
     let (sp_scale, sr_scale) = if defaulted {
-        (f_pos.unwrap_or(1.0).sqrt(), f_rot.unwrap_or(1.0).sqrt())
+        let pos: Vec<f64> = normal
+            .errors
+            .iter()
+            .zip(weights)
+            .map(|(&(ep, _), w)| ep * w.pos)
+            .collect();
+        let rot: Vec<f64> = normal
+            .errors
+            .iter()
+            .zip(weights)
+            .filter_map(|(&(_, er), w)| er.map(|e| e * w.rot))
+            .collect();
+        (robust(pos, f_pos), robust(rot, f_rot))
     } else {
         (1.0, 1.0)
     };
