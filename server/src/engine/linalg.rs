@@ -55,14 +55,15 @@ pub(crate) fn pivoted_cholesky(
     for (k, p) in perm.iter_mut().enumerate().take(n) {
         *p = k;
     }
-    // The trailing diagonal, down-dated as columns are formed, lives on L's own diagonal slots.
-    for j in 0..n {
-        work[j * n + j] = a[j * n + j];
+    // The trailing diagonal, down-dated as columns are formed, in a contiguous array of its own.
+    let mut diag_buf = [0.0f64; super::jacobian::MAX_DIM];
+    let diag = &mut diag_buf[..n];
+    for (j, d) in diag.iter_mut().enumerate() {
+        *d = a[j * n + j];
     }
     for k in 0..n {
-        let (mut best, mut best_val) = (k, work[k * n + k]);
-        for j in k + 1..n {
-            let v = work[j * n + j];
+        let (mut best, mut best_val) = (k, diag[k]);
+        for (j, &v) in diag.iter().enumerate().skip(k + 1) {
             if v > best_val {
                 best = j;
                 best_val = v;
@@ -74,13 +75,13 @@ pub(crate) fn pivoted_cholesky(
         }
         if best != k {
             perm.swap(k, best);
-            work.swap(k * n + k, best * n + best);
+            diag.swap(k, best);
             // Rows k and best of the columns formed so far.
             for p in 0..k {
                 work.swap(p * n + k, p * n + best);
             }
         }
-        let d = work[k * n + k].sqrt();
+        let d = diag[k].sqrt();
         let (head, tail) = work.split_at_mut(k * n);
         tail[k] = d;
         let pk = perm[k];
@@ -93,9 +94,8 @@ pub(crate) fn pivoted_cholesky(
             let l = tail[i] * inv;
             tail[i] = l;
         }
-        for i in k + 1..n {
-            let l = tail[i];
-            tail[(i - k) * n + i] -= l * l;
+        for (dg, &l) in diag[k + 1..].iter_mut().zip(&tail[k + 1..n]) {
+            *dg -= l * l;
         }
     }
     n
@@ -166,17 +166,17 @@ pub(crate) fn spd_inverse(a: &[f64], n: usize) -> Option<Vec<f64>> {
     }
     // Columns of L^-1 by forward substitution (lower triangular, column-major).
     let mut li = vec![0.0; n * n];
+    let inv_diag: Vec<f64> = (0..n).map(|k| 1.0 / l[k * n + k]).collect();
     for c in 0..n {
         let col = &mut li[c * n..c * n + n];
-        col[c] = 1.0 / l[c * n + c];
+        col[c] = inv_diag[c];
         for k in c..n {
-            let xk = col[k];
             if k > c {
-                col[k] = xk / l[k * n + k];
+                col[k] *= inv_diag[k];
             }
             let xk = col[k];
-            for i in k + 1..n {
-                col[i] -= l[k * n + i] * xk;
+            for (x, &lik) in col[k + 1..].iter_mut().zip(&l[k * n + k + 1..k * n + n]) {
+                *x -= lik * xk;
             }
         }
     }
@@ -368,8 +368,9 @@ fn tridiagonal_eigenvalues(d: &mut [f64], e: &mut [f64]) -> bool {
                     e2[i + 1] = s * r;
                 }
                 let oldc = c;
-                c = p / r;
-                s = bb / r;
+                let inv_r = 1.0 / r;
+                c = p * inv_r;
+                s = bb * inv_r;
                 let oldgam = gamma;
                 let alpha = d[i];
                 gamma = c * (alpha - sigma) - s * oldgam;
