@@ -5,7 +5,25 @@ use crate::util::{read_json, TestEnv};
 #[test]
 fn every_verb_has_help() {
     let env = TestEnv::new("help");
-    for verb in ["builtin", "simulate", "solve", "reproduce", "bench"] {
+    for verb in [
+        "builtin",
+        "simulate",
+        "solve",
+        "reproduce",
+        "bench",
+        "plan",
+        "serve",
+        "register",
+        "push",
+        "calibrate",
+        "model",
+        "history",
+        "rollback",
+        "remove",
+        "status",
+        "demo",
+        "load",
+    ] {
         let out = env.ok(&[verb, "--help"]);
         assert!(out.contains("Usage: poe-calib"), "{verb}: {out}");
     }
@@ -322,4 +340,50 @@ fn bench_measures_the_transport_floor_and_ingest_with_real_processes() {
     assert_eq!(ing["n_robots_lost"], 0, "{ing}");
     assert!(ing["raw_iceoryx2_samples_per_s"].as_f64().unwrap() > 0.0);
     assert!(ing["n_robots_samples_per_s"].as_f64().unwrap() > 0.0);
+}
+
+#[test]
+fn plan_chooses_configurations_that_promise_more_than_random_ones() {
+    let env = TestEnv::new("plan");
+    let out = env.path("poses.json").display().to_string();
+    let r: serde_json::Value = serde_json::from_str(&env.ok(&[
+        "plan",
+        "--model",
+        "puma560-nominal",
+        "--count",
+        "8",
+        "--candidates",
+        "400",
+        "--out",
+        &out,
+        "--json",
+    ]))
+    .unwrap();
+    let (p, q) = (&r["planned"], &r["random"]);
+    assert_eq!(p["rank"], 36);
+    let oi = |v: &serde_json::Value| v["observability_index"].as_f64().unwrap();
+    assert!(oi(p) > oi(q), "{r}");
+    let std = |v: &serde_json::Value| v["median_parameter_std"].as_f64().unwrap();
+    assert!(std(p) < std(q), "{r}");
+    let poses = crate::util::read_json(std::path::Path::new(&out));
+    assert_eq!(poses["format"], "poe-poses/1");
+    assert_eq!(poses["q"].as_array().unwrap().len(), 8);
+    assert_eq!(poses["q"][0].as_array().unwrap().len(), 6);
+    // Position-only planning with three tracker targets, and a clear refusal of a bad count.
+    let r: serde_json::Value = serde_json::from_str(&env.ok(&[
+        "plan",
+        "--model",
+        "puma560-nominal",
+        "--count",
+        "6",
+        "--candidates",
+        "200",
+        "--tool-points",
+        "0,0,0;100,0,0;0,100,0",
+        "--json",
+    ]))
+    .unwrap();
+    assert!(oi(&r["planned"]) > oi(&r["random"]), "{r}");
+    let err = env.fails(&["plan", "--model", "puma560-nominal", "--count", "0"]);
+    assert!(err.contains("--count"), "{err}");
 }

@@ -5,6 +5,7 @@ mod bench_ipc;
 mod builtin;
 mod demo;
 mod load;
+mod plan;
 mod remote;
 mod reproduce;
 mod serve;
@@ -58,6 +59,8 @@ enum Command {
     Remove(remote::RemoveArgs),
     /// Show the daemon's robots and clients.
     Status(remote::StatusArgs),
+    /// Choose the configurations to measure (greedy D-optimal) and compare them with random ones.
+    Plan(plan::Args),
     /// Run an embedded daemon with simulated robots and print their before/after accuracy.
     Demo(demo::Args),
     /// Load-test a daemon with simulated robots (processes or threads); report rates, latencies, loss.
@@ -90,6 +93,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Rollback(a) => remote::rollback(a),
         Command::Remove(a) => remote::remove(a),
         Command::Status(a) => remote::status(a),
+        Command::Plan(a) => plan::run(a),
         Command::Demo(a) => demo::run(a),
         Command::Load(a) => load::run(a),
         Command::LoadRobot(a) => load::robot(a),
@@ -112,6 +116,19 @@ pub fn load_model(arg: &str) -> Result<PoeModel> {
         "{arg}: no such file, and not a built-in model (built-ins: {})",
         names.join(", ")
     )
+}
+
+/// A spinner with `msg` on stderr when it is a terminal (hidden otherwise).
+pub fn spinner(msg: &str) -> indicatif::ProgressBar {
+    if std::io::IsTerminal::is_terminal(&std::io::stderr()) {
+        let b = indicatif::ProgressBar::new_spinner();
+        b.set_style(indicatif::ProgressStyle::with_template("{spinner} {msg}").expect("template"));
+        b.set_message(msg.to_string());
+        b.enable_steady_tick(std::time::Duration::from_millis(100));
+        b
+    } else {
+        indicatif::ProgressBar::hidden()
+    }
 }
 
 /// Writes `text` to `path` atomically, with the path in any error.

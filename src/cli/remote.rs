@@ -3,12 +3,10 @@
 
 use super::serve::namespace;
 use anyhow::{Context, Result};
-use indicatif::{ProgressBar, ProgressStyle};
 use poe_calib_client::{Client, Credential};
 use poe_calib_proto::formats::{self, model_to_json};
 use poe_calib_proto::wire::CalibrateOptions;
 use poe_calib_proto::Sigma;
-use std::io::IsTerminal;
 use std::path::PathBuf;
 
 /// The namespace argument every client verb takes.
@@ -173,15 +171,7 @@ pub fn calibrate(a: CalibrateArgs) -> Result<()> {
         estimate_offsets: false,
         max_iterations: a.max_iterations,
     };
-    let bar = if std::io::stderr().is_terminal() {
-        let b = ProgressBar::new_spinner();
-        b.set_style(ProgressStyle::with_template("{spinner} {msg}").expect("template"));
-        b.set_message(format!("calibrating {}", a.robot));
-        b.enable_steady_tick(std::time::Duration::from_millis(100));
-        b
-    } else {
-        ProgressBar::hidden()
-    };
+    let bar = super::spinner(&format!("calibrating {}", a.robot));
     let result = robot.calibrate(&options, |it, cost| {
         bar.set_message(format!(
             "calibrating {}: iteration {it}, cost {cost:.4e}",

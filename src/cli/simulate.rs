@@ -79,9 +79,9 @@ pub fn run(a: Args) -> Result<()> {
 
 /// Parsed `--tool-points`.
 #[derive(Clone, Debug)]
-struct Points(Vec<nalgebra::Vector3<f64>>);
+pub(crate) struct Points(pub Vec<nalgebra::Vector3<f64>>);
 
-fn parse_points(s: &str) -> Result<Points, String> {
+pub(crate) fn parse_points(s: &str) -> Result<Points, String> {
     let points = s
         .split(';')
         .filter(|p| !p.trim().is_empty())

@@ -19,12 +19,14 @@
 mod jacobian;
 mod linalg;
 mod params;
+mod plan;
 mod report;
 mod solve;
 #[cfg(test)]
 mod tests;
 
 pub use jacobian::ResidualKind;
+pub use plan::{plan, Plan, PlanOptions};
 pub use report::{
     ErrorStats, Identifiability, IterationRecord, Method, Outlier, ParameterEstimate, ProblemSize,
     SolveReport, Termination, Validation, VarianceFactors, WeightsUsed,

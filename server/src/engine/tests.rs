@@ -521,3 +521,77 @@ fn progress_sees_every_iteration() {
     assert_eq!(seen, cal.report.history);
     assert!(cal.report.final_cost < cal.report.initial_cost);
 }
+
+/// The planner's promise: the same number of measurements, chosen by D-optimal selection from
+/// random candidates, calibrates better than random ones.
+#[test]
+fn planned_poses_calibrate_better_than_random_ones() {
+    use poe_calib_client::Simulator;
+    let (nominal, truth) = (builtin::puma560_nominal(), builtin::puma560_actual());
+    let paper = Sigma {
+        position: 1.0,
+        rotation: 0.01,
+    };
+    let k = 8;
+    let (mut planned, mut random) = (Vec::new(), Vec::new());
+    for seed in 1..=9u64 {
+        // Candidates drawn within the limits, as `poe-calib plan` draws them.
+        let mut draw = Simulator::new(&nominal, Noise::None, seed, false);
+        let candidates: Vec<Vec<f64>> = (0..1000)
+            .map(|_| {
+                let mut q = vec![0.0; 6];
+                draw.configuration(&mut q);
+                q
+            })
+            .collect();
+        let opts = PlanOptions {
+            count: k,
+            sigma: paper,
+            tool_points: vec![],
+        };
+        let p = plan(&nominal, &candidates, &opts).unwrap();
+        assert_eq!(p.chosen.len(), k);
+        assert!(
+            p.log_det.windows(2).all(|w| w[1] >= w[0]),
+            "{:?}",
+            p.log_det
+        );
+        let error = |idx: &[usize]| {
+            let mut meas = Simulator::new(
+                &truth,
+                Noise::Paper {
+                    pos: 1.0,
+                    rot: 0.01,
+                },
+                100 + seed,
+                false,
+            );
+            let samples = idx
+                .iter()
+                .map(|&i| {
+                    let t = meas.measure(&candidates[i], &nalgebra::Vector3::zeros());
+                    poe_calib_proto::Sample::new(&candidates[i], t, None)
+                })
+                .collect();
+            let data = MeasurementSet {
+                robot: "puma".into(),
+                n_joints: 6,
+                sigma: None,
+                samples,
+            };
+            calibrate(&nominal, &data, &SolveOptions::default())
+                .unwrap()
+                .model
+                .zero_pose_distance(&truth)
+        };
+        planned.push(error(&p.chosen));
+        random.push(error(&(0..k).collect::<Vec<_>>()));
+    }
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let (mp, mr) = (median(&mut planned), median(&mut random));
+    eprintln!("m = {k}: median zero-pose distance, planned {mp:.3}, random {mr:.3}");
+    assert!(mp < mr, "planned {mp} vs random {mr}");
+}

@@ -1,0 +1,204 @@
+//! `poe-calib plan`: which configurations to measure. Greedy D-optimal selection
+//! ([`poe_calib_server::engine::plan`]) among random candidates within the joint limits, and
+//! what it buys against as many random configurations: the observability index and the
+//! predicted standard deviations of the calibration (the solver's own covariance, at the model,
+//! with the given noise).
+
+use super::simulate::{parse_points, Points};
+use anyhow::{Context, Result};
+use poe_calib_client::{Noise, Simulator};
+use poe_calib_proto::{MeasurementSet, PoeModel, Sample, Sigma};
+use poe_calib_server::engine::{calibrate, plan, PlanOptions, SolveOptions};
+use serde::Serialize;
+use std::path::PathBuf;
+
+/// Arguments of `plan`.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// The model to plan for (file or built-in name), usually the nominal.
+    #[arg(long)]
+    model: String,
+    /// Random candidate configurations, uniform within the model's joint limits.
+    #[arg(long, default_value_t = 1000)]
+    candidates: usize,
+    /// Configurations to choose.
+    #[arg(long)]
+    count: usize,
+    /// RNG seed of the candidates (and of the random comparison set).
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Position noise sigma (length unit).
+    #[arg(long, default_value_t = 1.0)]
+    sigma_pos: f64,
+    /// Rotation noise sigma (rad).
+    #[arg(long, default_value_t = 0.01)]
+    sigma_rot: f64,
+    /// Plan for position-only measurements (laser tracker) of these targets in the tool frame,
+    /// "x,y,z;x,y,z;..." (default for full poses: none).
+    #[arg(long, value_parser = parse_points)]
+    tool_points: Option<Points>,
+    /// Write the chosen configurations here (poe-poses/1 JSON).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Print the comparison as JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+/// What a set of configurations promises.
+#[derive(Serialize, Debug)]
+struct Promise {
+    configurations: usize,
+    rank: usize,
+    parameters: usize,
+    observability_index: f64,
+    condition_number: f64,
+    median_parameter_std: Option<f64>,
+    max_parameter_std: Option<f64>,
+    tool_position_std: Option<[f64; 3]>,
+}
+
+/// The predicted calibration from `qs`: the solver's report on exact measurements of `model`
+/// (zero residual: nothing moves, the covariance is that of the noise given).
+fn promise(
+    model: &PoeModel,
+    qs: &[&Vec<f64>],
+    sigma: Sigma,
+    points: &[nalgebra::Vector3<f64>],
+) -> Result<Promise> {
+    let mut exact = Simulator::new(model, Noise::None, 0, !points.is_empty());
+    let origin = [nalgebra::Vector3::zeros()];
+    let targets = if points.is_empty() {
+        &origin[..]
+    } else {
+        points
+    };
+    let samples = qs
+        .iter()
+        .flat_map(|q| targets.iter().map(|p| (*q, *p)).collect::<Vec<_>>())
+        .map(|(q, p)| Sample::new(q, exact.measure(q, &p), None))
+        .collect();
+    let data = MeasurementSet {
+        robot: model.name.clone(),
+        n_joints: model.dof(),
+        sigma: Some(sigma),
+        samples,
+    };
+    let r = calibrate(model, &data, &SolveOptions::default())?.report;
+    let mut stds: Vec<f64> = r.parameters.iter().filter_map(|p| p.std).collect();
+    stds.sort_by(f64::total_cmp);
+    Ok(Promise {
+        configurations: qs.len(),
+        rank: r.problem.rank,
+        parameters: r.problem.free,
+        observability_index: r.identifiability.observability_index,
+        condition_number: r.identifiability.condition_number,
+        median_parameter_std: stds.get(stds.len() / 2).copied(),
+        max_parameter_std: stds.last().copied(),
+        tool_position_std: r.tool_position_std,
+    })
+}
+
+/// Runs `plan`.
+pub fn run(a: Args) -> Result<()> {
+    let model = super::load_model(&a.model)?;
+    anyhow::ensure!(a.count > 0, "--count must be at least 1");
+    anyhow::ensure!(
+        a.candidates >= a.count,
+        "--candidates must be at least --count"
+    );
+    let sigma = Sigma {
+        position: a.sigma_pos,
+        rotation: a.sigma_rot,
+    };
+    sigma.check().map_err(anyhow::Error::msg)?;
+    let points = a.tool_points.map(|p| p.0).unwrap_or_default();
+    let mut draw = Simulator::new(&model, Noise::None, a.seed, false);
+    let candidates: Vec<Vec<f64>> = (0..a.candidates)
+        .map(|_| {
+            let mut q = vec![0.0; model.dof()];
+            draw.configuration(&mut q);
+            q
+        })
+        .collect();
+    let opts = PlanOptions {
+        count: a.count,
+        sigma,
+        tool_points: points.clone(),
+    };
+    let bar = super::spinner(&format!(
+        "choosing {} of {} configurations",
+        a.count, a.candidates
+    ));
+    let p = plan(&model, &candidates, &opts).map_err(anyhow::Error::msg)?;
+    bar.finish_and_clear();
+    let chosen: Vec<&Vec<f64>> = p.chosen.iter().map(|&i| &candidates[i]).collect();
+    // The random comparison: as many candidates, in the order drawn.
+    let random: Vec<&Vec<f64>> = candidates.iter().take(a.count).collect();
+    let planned = promise(&model, &chosen, sigma, &points).context("predicting the planned set")?;
+    let random = promise(&model, &random, sigma, &points).context("predicting the random set")?;
+    if let Some(out) = &a.out {
+        let doc = serde_json::json!({
+            "format": "poe-poses/1",
+            "robot": model.name,
+            "q": chosen,
+        });
+        super::write_file(out, &serde_json::to_string_pretty(&doc)?)?;
+    }
+    if a.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&serde_json::json!({
+                "chosen": p.chosen, "planned": planned, "random": random,
+            }))?
+        );
+        return Ok(());
+    }
+    let f = |x: Option<f64>| x.map_or("unidentifiable".to_string(), |v| format!("{v:.4}"));
+    println!(
+        "{} configurations of {} ({} candidates, seed {}), sigma {} / {} rad",
+        a.count, model.name, a.candidates, a.seed, a.sigma_pos, a.sigma_rot
+    );
+    println!("{:<28} {:>14} {:>14}", "", "planned", "random");
+    println!(
+        "{:<28} {:>14} {:>14}",
+        "rank",
+        format!("{} / {}", planned.rank, planned.parameters),
+        format!("{} / {}", random.rank, random.parameters)
+    );
+    println!(
+        "{:<28} {:>14.4} {:>14.4}",
+        "observability index", planned.observability_index, random.observability_index
+    );
+    println!(
+        "{:<28} {:>14.3e} {:>14.3e}",
+        "condition number", planned.condition_number, random.condition_number
+    );
+    println!(
+        "{:<28} {:>14} {:>14}",
+        "median parameter std",
+        f(planned.median_parameter_std),
+        f(random.median_parameter_std)
+    );
+    println!(
+        "{:<28} {:>14} {:>14}",
+        "max parameter std",
+        f(planned.max_parameter_std),
+        f(random.max_parameter_std)
+    );
+    let tool = |t: Option<[f64; 3]>| {
+        t.map_or("unidentifiable".into(), |t| {
+            format!("{:.4}", (t[0] * t[0] + t[1] * t[1] + t[2] * t[2]).sqrt())
+        })
+    };
+    println!(
+        "{:<28} {:>14} {:>14}",
+        "tool position std (norm)",
+        tool(planned.tool_position_std),
+        tool(random.tool_position_std)
+    );
+    if let Some(out) = &a.out {
+        eprintln!("wrote the {} configurations to {}", a.count, out.display());
+    }
+    Ok(())
+}
