@@ -387,3 +387,20 @@ fn plan_chooses_configurations_that_promise_more_than_random_ones() {
     let err = env.fails(&["plan", "--model", "puma560-nominal", "--count", "0"]);
     assert!(err.contains("--count"), "{err}");
 }
+
+#[test]
+fn a_dh_table_is_a_model_argument_and_calibrates_like_the_builtin() {
+    let env = TestEnv::new("dh");
+    let dh = concat!(env!("CARGO_MANIFEST_DIR"), "/examples/puma560-dh.json");
+    let data = env.simulate("d.json", "puma560-actual", 20, &["--noise", "none"]);
+    let a = env.solve_json(dh, &data, &["--truth", "puma560-actual"]);
+    let b = env.solve_json("puma560-nominal", &data, &["--truth", "puma560-actual"]);
+    let zpd = |r: &serde_json::Value, k: &str| r["zero_pose_distance"][k].as_f64().unwrap();
+    // The DH table is the built-in nominal: same starting error, same recovery.
+    assert!(
+        (zpd(&a, "initial") - zpd(&b, "initial")).abs() < 1e-9,
+        "{a}"
+    );
+    assert!(zpd(&a, "calibrated") < 1e-9, "{a}");
+    assert_eq!(a["iterations"], b["iterations"]);
+}

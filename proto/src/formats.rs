@@ -80,7 +80,11 @@ struct FormatProbe {
     format: Option<serde_json::Value>,
 }
 
-fn check_format(text: &str, file: &str, expected: &'static str) -> Result<(), LoadError> {
+pub(crate) fn check_format(
+    text: &str,
+    file: &str,
+    expected: &'static str,
+) -> Result<(), LoadError> {
     // A document that does not even parse is left to the full decoder, whose error names the
     // element (`samples[3]: ...`) the syntax error sits in.
     let Ok(probe) = serde_json::from_str::<FormatProbe>(text) else {
@@ -104,7 +108,7 @@ fn check_format(text: &str, file: &str, expected: &'static str) -> Result<(), Lo
     }
 }
 
-fn read(path: &Path) -> Result<String, LoadError> {
+pub(crate) fn read(path: &Path) -> Result<String, LoadError> {
     std::fs::read_to_string(path).map_err(|source| LoadError::Io {
         file: path.display().to_string(),
         source,
@@ -167,7 +171,7 @@ pub fn as_rotation(r: &Matrix3<f64>) -> Matrix3<f64> {
 /// Every value finite and within [`crate::model::MAX_LENGTH`] in magnitude (1e9: a joint value,
 /// a coordinate in mm, a screw entry beyond it is a unit or encoding error, and would overflow
 /// the solver's squares).
-fn check_finite(file: &str, field: &str, values: &[f64]) -> Result<(), LoadError> {
+pub(crate) fn check_finite(file: &str, field: &str, values: &[f64]) -> Result<(), LoadError> {
     let bound = crate::model::MAX_LENGTH;
     if let Some((i, x)) = values
         .iter()
@@ -185,7 +189,7 @@ fn check_finite(file: &str, field: &str, values: &[f64]) -> Result<(), LoadError
 }
 
 /// Checks a 4x4 homogeneous matrix and returns it as a rigid transform.
-fn parse_pose(file: &str, field: &str, rows: &[[f64; 4]; 4]) -> Result<Se3, LoadError> {
+pub(crate) fn parse_pose(file: &str, field: &str, rows: &[[f64; 4]; 4]) -> Result<Se3, LoadError> {
     for (r, row) in rows.iter().enumerate() {
         check_finite(file, &format!("{field}[{r}]"), row)?;
     }
@@ -283,7 +287,7 @@ impl<'de, T: Deserialize<'de> + Named> Deserialize<'de> for Indexed<T> {
 
 /// Maps a serde error to [`LoadError::Syntax`], taking the element (`samples[3]`) out of the
 /// message when [`Indexed`] put it there.
-fn syntax(file: &str, e: serde_json::Error) -> LoadError {
+pub(crate) fn syntax(file: &str, e: serde_json::Error) -> LoadError {
     let text = e.to_string();
     let (field, message) = match text.split_once("]: ") {
         Some((head, rest)) if head.starts_with("samples[") || head.starts_with("joints[") => {

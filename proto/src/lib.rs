@@ -6,6 +6,7 @@
 #![warn(missing_docs)]
 
 pub mod builtin;
+pub mod dh;
 pub mod formats;
 pub mod lie;
 pub mod measurement;

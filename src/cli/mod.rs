@@ -102,10 +102,17 @@ pub fn run(cli: Cli) -> Result<()> {
     }
 }
 
-/// Resolves a MODEL argument: an existing file is loaded, otherwise a built-in name is looked up.
+/// Resolves a MODEL argument: an existing file (a `poe-model/1` model or a `poe-dh/1` DH table)
+/// is loaded, otherwise a built-in name is looked up.
 pub fn load_model(arg: &str) -> Result<PoeModel> {
     let path = Path::new(arg);
     if path.exists() {
+        // A DH table (`poe-dh/1`) is converted on load; anything else is read as a model.
+        let head =
+            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        if head.contains(poe_calib_proto::dh::DH_FORMAT) {
+            return Ok(poe_calib_proto::dh::load_dh(path)?);
+        }
         return Ok(formats::load_model(path)?);
     }
     if let Some(m) = models::builtin(arg) {
