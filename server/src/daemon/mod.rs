@@ -524,7 +524,9 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
     }
     // Answer what is already written once it is durable, then sync everything once more.
     let deadline = Instant::now() + Duration::from_secs(10);
-    while d.pending_acks.iter().any(|q| !q.is_empty()) && Instant::now() < deadline {
+    while (d.pending_acks.iter().any(|q| !q.is_empty()) || !d.late_acks.is_empty())
+        && Instant::now() < deadline
+    {
         if !d.release_acks() {
             std::thread::sleep(Duration::from_millis(1));
         }
