@@ -627,7 +627,23 @@ fn a_thousand_crashing_clients_leak_nothing() {
             .unwrap()
             .count()
     };
-    let (files0, fds0, rss0) = (namespace_files(&srv.ns), fds(), rss_kib(pid));
+    // The baseline in the steady state: the daemon's writer and solver threads open their own
+    // iceoryx2 nodes as they start, which on a loaded machine can be after the first answer. So
+    // push once, and wait until the count holds still.
+    victim
+        .push(&poe_calib_client::paper_dataset(3, 2).samples)
+        .unwrap();
+    let settle = Instant::now();
+    let mut files0 = namespace_files(&srv.ns);
+    loop {
+        std::thread::sleep(Duration::from_millis(300));
+        let now = namespace_files(&srv.ns);
+        if now == files0 || settle.elapsed() > Duration::from_secs(10) {
+            break;
+        }
+        files0 = now;
+    }
+    let (fds0, rss0) = (fds(), rss_kib(pid));
     let exe = std::env::current_exe().unwrap();
     let mut killed = 0;
     let mut rss_half = 0;
@@ -679,14 +695,15 @@ fn a_thousand_crashing_clients_leak_nothing() {
     );
     assert!(fds1 <= fds0 + 4, "file descriptors {fds0} -> {fds1}");
     // The heap's high-water mark is reached within the first crashes (freed memory stays with
-    // the allocator); the second 500 must not add to it.
+    // the allocator, and moves a few MB either way); the second 500 must not grow it by more
+    // than 16 MB, which a leak of 32 KiB per client would.
     assert!(
-        rss1 < rss_half + 8 * 1024,
+        rss1 < rss_half + 16 * 1024,
         "RSS {rss0} -> {rss_half} (half-way) -> {rss1} KiB"
     );
     // Acknowledged pushes (every other helper waited for its acknowledgement) are stored.
     assert!(
-        samples >= 3 * (CRASHES as u64 / 2) && samples <= 3 * CRASHES as u64,
+        samples >= 3 + 3 * (CRASHES as u64 / 2) && samples <= 3 + 3 * CRASHES as u64,
         "{samples}"
     );
     // And the daemon still serves.
