@@ -815,7 +815,8 @@ impl RawClient {
 #[test]
 fn a_flooding_client_is_limited_and_told_and_slows_nobody() {
     use poe_calib_proto::wire::{codec, ErrorCode, Reply, ReplyEnvelope, Request};
-    let srv = Served::start("flood", &[]);
+    // A low limit, so that the flood passes it however fast this machine drains it.
+    let srv = Served::start("flood", &["--max-requests-per-second", "5000"]);
     let good = srv.client();
     let raw = RawClient::new(&srv.ns, 0xf100_d000_0000_0003);
     let status = codec::encode(&raw.envelope(1, Request::Status)).unwrap();
@@ -835,9 +836,21 @@ fn a_flooding_client_is_limited_and_told_and_slows_nobody() {
                 other => panic!("{other:?}"),
             }
         }
-        good.status()
-            .expect("the good client is served during the flood");
+        if let Err(e) = good.status() {
+            panic!(
+                "the good client ({:016x}) is not served during the flood: {e}\n{}",
+                good.id(),
+                srv.d
+                    .log()
+                    .lines()
+                    .filter(|l| l.contains("request rate"))
+                    .collect::<Vec<_>>()
+                    .join("\n")
+            );
+        }
         served += 1;
+        // A well-behaved client: a request every millisecond or so, far below the limit.
+        std::thread::sleep(std::time::Duration::from_millis(1));
     }
     eprintln!(
         "flood: {answered} answered, {} told to slow down ({:?}), good client served {served} times",
@@ -845,7 +858,12 @@ fn a_flooding_client_is_limited_and_told_and_slows_nobody() {
         limited.first()
     );
     assert!(!limited.is_empty(), "the flooder was never told");
-    assert!(limited[0].contains("too many requests"), "{}", limited[0]);
+    assert!(
+        limited[0].contains("too many requests: at most 5000 a second"),
+        "{}",
+        limited[0]
+    );
+    assert!(answered <= 5000 * 3, "{answered} answered in 2 s");
     assert!(
         limited.len() <= 3,
         "told at most once a second: {}",

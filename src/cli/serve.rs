@@ -25,6 +25,10 @@ pub struct Args {
     /// Solver threads (default: one per core).
     #[arg(long)]
     solver_threads: Option<usize>,
+    /// Control requests a client may send per second (bursts of a tenth); past it they are
+    /// dropped and the client is told.
+    #[arg(long, default_value_t = 50_000.0)]
+    max_requests_per_second: f64,
     /// Fault injection for tests: while FILE exists, journal writes fail as on a full disk.
     #[arg(long, value_name = "FILE", hide = true)]
     fault_disk_full_file: Option<PathBuf>,
@@ -51,6 +55,11 @@ pub fn run(a: Args) -> Result<()> {
     cfg.max_samples_per_robot = a.max_samples;
     cfg.max_versions = a.max_versions;
     cfg.fault_disk_full = a.fault_disk_full_file;
+    anyhow::ensure!(
+        a.max_requests_per_second.is_finite() && a.max_requests_per_second >= 1.0,
+        "--max-requests-per-second must be at least 1"
+    );
+    cfg.max_requests_per_s = a.max_requests_per_second;
     if let Some(t) = a.solver_threads {
         cfg.solver_threads = t.max(1);
     }

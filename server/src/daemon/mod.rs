@@ -80,6 +80,9 @@ pub struct DaemonConfig {
     /// fails as a full disk does (`ENOSPC`) after writing part of its first record. `None` in
     /// production.
     pub fault_disk_full: Option<PathBuf>,
+    /// Control requests a client may send per second, sustained; bursts of a tenth of it. Past
+    /// it requests are dropped and the client is told (`Limit`).
+    pub max_requests_per_s: f64,
 }
 
 impl DaemonConfig {
@@ -95,6 +98,7 @@ impl DaemonConfig {
             batch_budget: 4,
             sweep_interval_ms: 1000,
             fault_disk_full: None,
+            max_requests_per_s: 50_000.0,
         }
     }
 }
@@ -153,11 +157,14 @@ struct ClientPorts {
     limiter: RequestLimiter,
 }
 
-/// Control requests a client may send: a token bucket of [`RequestLimiter::BURST`] refilled at
-/// [`RequestLimiter::RATE`] a second. Past it requests are dropped, and the client is told so
-/// (with `Limit`, at most once a second), so that a flooding client costs the daemon little and
-/// learns why it gets no answers.
+/// Control requests a client may send: a token bucket of `burst` refilled at `rate` a second
+/// ([`DaemonConfig::max_requests_per_s`], bursts of a tenth of it; by default 50,000 a second,
+/// while a status round trip takes about 20 us, so a client that waits for its answers stays far
+/// below). Past it requests are dropped, and the client is told so (with `Limit`, at most once a
+/// second), so that a flooding client costs the daemon little and learns why it gets no answers.
 struct RequestLimiter {
+    rate: f64,
+    burst: f64,
     tokens: f64,
     at: Instant,
     warned: Option<Instant>,
@@ -165,15 +172,12 @@ struct RequestLimiter {
 }
 
 impl RequestLimiter {
-    /// Requests per second, sustained (a status round trip takes about 20 us, so a client that
-    /// waits for its answers stays far below).
-    const RATE: f64 = 50_000.0;
-    /// Requests at once.
-    const BURST: f64 = 5_000.0;
-
-    fn new() -> Self {
+    fn new(rate: f64) -> Self {
+        let burst = (rate / 10.0).max(1.0);
         RequestLimiter {
-            tokens: Self::BURST,
+            rate,
+            burst,
+            tokens: burst,
             at: Instant::now(),
             warned: None,
             dropped: 0,
@@ -184,7 +188,7 @@ impl RequestLimiter {
     fn take(&mut self, now: Instant) -> bool {
         let dt = now.saturating_duration_since(self.at).as_secs_f64();
         self.at = now;
-        self.tokens = (self.tokens + dt * Self::RATE).min(Self::BURST);
+        self.tokens = (self.tokens + dt * self.rate).min(self.burst);
         if self.tokens >= 1.0 {
             self.tokens -= 1.0;
             true
@@ -739,7 +743,8 @@ impl Daemon {
                 let now = Instant::now();
                 if !c.limiter.take(now) {
                     if c.limiter.should_warn(now) {
-                        let dropped = c.limiter.dropped;
+                        let (dropped, rate, burst) =
+                            (c.limiter.dropped, c.limiter.rate, c.limiter.burst);
                         tracing::warn!(
                             client = format!("{client:016x}"),
                             dropped,
@@ -750,10 +755,8 @@ impl Daemon {
                             request,
                             ErrorCode::Limit,
                             format!(
-                                "too many requests: at most {} a second per client (bursts of {}); \
-                                 {dropped} dropped so far, this one among them",
-                                RequestLimiter::RATE,
-                                RequestLimiter::BURST
+                                "too many requests: at most {rate} a second per client (bursts of {burst}); \
+                                 {dropped} dropped so far, this one among them"
                             ),
                         );
                     }
@@ -1011,7 +1014,7 @@ impl Daemon {
             batch,
             reply,
             reply_notifier,
-            limiter: RequestLimiter::new(),
+            limiter: RequestLimiter::new(self.cfg.max_requests_per_s),
         })
     }
 
