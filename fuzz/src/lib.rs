@@ -4,93 +4,29 @@
 //! bound, or returns Ok for input it must refuse (or Err for input it must take).
 
 use nalgebra::Matrix3;
-use poe_calib_proto::formats::{self, LoadError, ORTHONORMAL_TOLERANCE};
+use poe_calib_proto::formats::{self, LoadError};
 use poe_calib_proto::lie::Se3;
 use poe_calib_proto::model::{PoeModel, MAX_JOINTS};
 use poe_calib_proto::wire::{
     self, codec, BatchHeader, Envelope, ReplyEnvelope, SampleRecord, FLAG_SIGMA, KIND_POSE,
-    KIND_POSITION, MAX_CONTROL_BYTES,
+    KIND_POSITION,
 };
 use poe_calib_proto::{MeasurementSet, Sample, Target};
 use serde::de::DeserializeOwned;
 use serde::Serialize;
 use std::fmt::Debug;
 
-// ---------------------------------------------------------------------------------------------
-// Heap metering (as in proto/tests/decoders.rs): the peak of bytes the current thread holds.
+// The specification the property tests check too (one copy, in proto/tests/common).
+#[path = "../../proto/tests/common/spec.rs"]
+mod spec;
+use spec::{decode_heap_bound, meter, record_faults};
 
-mod meter {
-    use std::alloc::{GlobalAlloc, Layout, System};
-    use std::cell::Cell;
-
-    pub struct Meter;
-
-    thread_local! {
-        static ON: Cell<bool> = const { Cell::new(false) };
-        static LIVE: Cell<isize> = const { Cell::new(0) };
-        static PEAK: Cell<isize> = const { Cell::new(0) };
-    }
-
-    fn note(delta: isize) {
-        let _ = ON.try_with(|on| {
-            if on.get() {
-                let live = LIVE.get() + delta;
-                LIVE.set(live);
-                if live > PEAK.get() {
-                    PEAK.set(live);
-                }
-            }
-        });
-    }
-
-    unsafe impl GlobalAlloc for Meter {
-        unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-            let p = unsafe { System.alloc(l) };
-            if !p.is_null() {
-                note(l.size() as isize);
-            }
-            p
-        }
-        unsafe fn alloc_zeroed(&self, l: Layout) -> *mut u8 {
-            let p = unsafe { System.alloc_zeroed(l) };
-            if !p.is_null() {
-                note(l.size() as isize);
-            }
-            p
-        }
-        unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-            unsafe { System.dealloc(p, l) };
-            note(-(l.size() as isize));
-        }
-        unsafe fn realloc(&self, p: *mut u8, l: Layout, new: usize) -> *mut u8 {
-            let q = unsafe { System.realloc(p, l, new) };
-            if !q.is_null() {
-                note(new as isize - l.size() as isize);
-            }
-            q
-        }
-    }
-
-    pub fn peak<R>(f: impl FnOnce() -> R) -> (R, usize) {
-        LIVE.set(0);
-        PEAK.set(0);
-        ON.set(true);
-        let r = f();
-        ON.set(false);
-        (r, PEAK.get().max(0) as usize)
-    }
-}
-
+// Heap metering: the peak of bytes the current thread holds (`spec::meter`).
 #[global_allocator]
 static METER: meter::Meter = meter::Meter;
 
 // ---------------------------------------------------------------------------------------------
 // Control codec
-
-/// The most heap a decode of `len` bytes may hold (see `decode_heap_bound` in decoders.rs).
-fn decode_heap_bound(len: usize) -> usize {
-    MAX_CONTROL_BYTES + (1 << 20) + 32 * len + (64 << 10)
-}
 
 /// Decodes as `T`: bounded heap; an Ok value's canonical encoding is no longer than the input
 /// and decodes to itself; the input less its last byte does not decode, nor does the input with
@@ -154,71 +90,6 @@ pub fn check_reply(data: &[u8]) {
 const HEADER: usize = 112;
 const CREDENTIAL_AT: usize = 32;
 const ROBOT_AT: usize = 48;
-
-/// `|R^T R - I|` (max-abs), as docs/PROTOCOL.md §3 defines it.
-fn orthonormality(r: &Matrix3<f64>) -> f64 {
-    let mut worst: f64 = 0.0;
-    for i in 0..3 {
-        for j in 0..3 {
-            let dot: f64 = (0..3).map(|k| r[(k, i)] * r[(k, j)]).sum();
-            let d = (dot - if i == j { 1.0 } else { 0.0 }).abs();
-            if d.is_nan() {
-                return f64::INFINITY;
-            }
-            worst = worst.max(d);
-        }
-    }
-    worst
-}
-
-/// The fields that make `r` invalid with `n` joints (the specification, written out).
-fn record_faults(r: &SampleRecord, n: usize) -> Vec<String> {
-    if n > MAX_JOINTS {
-        return vec!["n_joints".into()];
-    }
-    let mut faults = vec![];
-    let mut finite = |name: &str, xs: &[f64]| {
-        let mut all = true;
-        for (k, x) in xs.iter().enumerate() {
-            if !(x.is_finite() && x.abs() <= poe_calib_proto::model::MAX_LENGTH) {
-                faults.push(format!("{name}[{k}]"));
-                all = false;
-            }
-        }
-        all
-    };
-    finite("q", &r.q[..n]);
-    let mut rest = vec![];
-    if r.flags & !FLAG_SIGMA != 0 {
-        rest.push("flags".to_string());
-    }
-    if r.flags & FLAG_SIGMA != 0
-        && finite("sigma", &r.sigma)
-        && !r.sigma.iter().all(|x| {
-            (poe_calib_proto::measurement::SIGMA_MIN..=poe_calib_proto::measurement::SIGMA_MAX)
-                .contains(x)
-        })
-    {
-        rest.push("sigma".into());
-    }
-    match r.kind {
-        KIND_POSE => {
-            let rot_ok = finite("rotation", &r.rotation);
-            finite("translation", &r.translation);
-            let m = Matrix3::from_row_slice(&r.rotation);
-            if rot_ok && (orthonormality(&m) > ORTHONORMAL_TOLERANCE || m.determinant() < 0.0) {
-                rest.push("rotation".into());
-            }
-        }
-        KIND_POSITION => {
-            finite("translation", &r.translation);
-            finite("point", &r.point);
-        }
-        _ => rest.push("kind".into()),
-    }
-    faults.extend(rest);
-    faults
-}
 
 /// `to_sample` against the specification; an Ok sample round-trips through its record.
 fn check_record(r: &SampleRecord, index: usize, n: usize) {

@@ -15,7 +15,7 @@
 //! the `cargo fuzz` targets that check the same invariants for longer.
 
 use nalgebra::{Matrix3, Vector3};
-use poe_calib_proto::formats::{self, LoadError, ORTHONORMAL_TOLERANCE};
+use poe_calib_proto::formats::{self, LoadError};
 use poe_calib_proto::lie::{self, Se3};
 use poe_calib_proto::model::{Joint, JointKind, PoeModel, MAX_JOINTS};
 use poe_calib_proto::wire::{
@@ -32,75 +32,13 @@ use serde_json::Value;
 use std::f64::consts::PI;
 use std::fmt::Debug;
 
+#[path = "common/spec.rs"]
+mod spec;
+use spec::{decode_heap_bound, meter, orthonormality, record_faults};
+
 // ---------------------------------------------------------------------------------------------
 // Heap metering: the peak of bytes allocated and not yet freed by the current thread while a
 // closure runs. Each proptest case runs on its test's thread, so parallel tests do not mix.
-
-mod meter {
-    use std::alloc::{GlobalAlloc, Layout, System};
-    use std::cell::Cell;
-
-    pub struct Meter;
-
-    thread_local! {
-        static ON: Cell<bool> = const { Cell::new(false) };
-        static LIVE: Cell<isize> = const { Cell::new(0) };
-        static PEAK: Cell<isize> = const { Cell::new(0) };
-    }
-
-    fn note(delta: isize) {
-        // `try_with`: the thread-locals are const-initialised and have no destructor, so this
-        // never allocates; during thread teardown it just does nothing.
-        let _ = ON.try_with(|on| {
-            if on.get() {
-                let live = LIVE.get() + delta;
-                LIVE.set(live);
-                if live > PEAK.get() {
-                    PEAK.set(live);
-                }
-            }
-        });
-    }
-
-    unsafe impl GlobalAlloc for Meter {
-        unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-            let p = unsafe { System.alloc(l) };
-            if !p.is_null() {
-                note(l.size() as isize);
-            }
-            p
-        }
-        unsafe fn alloc_zeroed(&self, l: Layout) -> *mut u8 {
-            let p = unsafe { System.alloc_zeroed(l) };
-            if !p.is_null() {
-                note(l.size() as isize);
-            }
-            p
-        }
-        unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-            unsafe { System.dealloc(p, l) };
-            note(-(l.size() as isize));
-        }
-        unsafe fn realloc(&self, p: *mut u8, l: Layout, new: usize) -> *mut u8 {
-            let q = unsafe { System.realloc(p, l, new) };
-            if !q.is_null() {
-                note(new as isize - l.size() as isize);
-            }
-            q
-        }
-    }
-
-    /// Runs `f`; returns its result and the peak heap bytes this thread held during it (the
-    /// result included).
-    pub fn peak<R>(f: impl FnOnce() -> R) -> (R, usize) {
-        LIVE.set(0);
-        PEAK.set(0);
-        ON.set(true);
-        let r = f();
-        ON.set(false);
-        (r, PEAK.get().max(0) as usize)
-    }
-}
 
 #[global_allocator]
 static METER: meter::Meter = meter::Meter;
@@ -178,14 +116,6 @@ fn varint(v: u64) -> Vec<u8> {
 const LIMIT: usize = MAX_CONTROL_BYTES;
 const KIB: usize = 1 << 10;
 const MIB: usize = 1 << 20;
-
-/// The most heap a decode of `len` input bytes may hold: one string claimed (up to the limit)
-/// but absent from the input, serde's 1 MiB cap on pre-allocating a sequence, and a constant
-/// factor of the input for what the input really holds (a 5-byte `VersionInfo` is 40 bytes in
-/// memory, and a `Vec` grows by doubling).
-fn decode_heap_bound(len: usize) -> usize {
-    LIMIT + MIB + 32 * len + 64 * KIB
-}
 
 /// Decodes `bytes` as `T` and checks what every decode must satisfy: bounded heap, and an Ok
 /// value whose (canonical) encoding is no longer than the input and decodes back to itself.
@@ -925,71 +855,6 @@ fn record_case() -> impl Strategy<Value = (SampleRecord, usize)> {
                 (r, n)
             }),
     ]
-}
-
-/// `|R^T R - I|` (max-abs), as docs/PROTOCOL.md §3 defines it.
-fn orthonormality(r: &Matrix3<f64>) -> f64 {
-    let mut worst: f64 = 0.0;
-    for i in 0..3 {
-        for j in 0..3 {
-            let dot: f64 = (0..3).map(|k| r[(k, i)] * r[(k, j)]).sum();
-            let d = (dot - if i == j { 1.0 } else { 0.0 }).abs();
-            if d.is_nan() {
-                return f64::INFINITY;
-            }
-            worst = worst.max(d);
-        }
-    }
-    worst
-}
-
-/// The fields of `r` that make it invalid with `n` joints (the specification, written out).
-fn record_faults(r: &SampleRecord, n: usize) -> Vec<String> {
-    if n > MAX_JOINTS {
-        return vec!["n_joints".into()];
-    }
-    let mut faults = vec![];
-    let mut finite = |name: &str, xs: &[f64]| {
-        let mut all = true;
-        for (k, x) in xs.iter().enumerate() {
-            if !(x.is_finite() && x.abs() <= poe_calib_proto::model::MAX_LENGTH) {
-                faults.push(format!("{name}[{k}]"));
-                all = false;
-            }
-        }
-        all
-    };
-    finite("q", &r.q[..n]);
-    let mut rest = vec![];
-    if r.flags & !FLAG_SIGMA != 0 {
-        rest.push("flags".to_string());
-    }
-    if r.flags & FLAG_SIGMA != 0
-        && finite("sigma", &r.sigma)
-        && !r.sigma.iter().all(|x| {
-            (poe_calib_proto::measurement::SIGMA_MIN..=poe_calib_proto::measurement::SIGMA_MAX)
-                .contains(x)
-        })
-    {
-        rest.push("sigma".into());
-    }
-    match r.kind {
-        KIND_POSE => {
-            let rot_ok = finite("rotation", &r.rotation);
-            finite("translation", &r.translation);
-            let m = Matrix3::from_row_slice(&r.rotation);
-            if rot_ok && (orthonormality(&m) > ORTHONORMAL_TOLERANCE || m.determinant() < 0.0) {
-                rest.push("rotation".into());
-            }
-        }
-        KIND_POSITION => {
-            finite("translation", &r.translation);
-            finite("point", &r.point);
-        }
-        _ => rest.push("kind".into()),
-    }
-    faults.extend(rest);
-    faults
 }
 
 /// Checks `to_sample` against the specification; returns the sample when valid.
