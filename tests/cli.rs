@@ -301,12 +301,14 @@ fn bench_reports_json_and_allocations_do_not_grow_with_the_samples() {
     let rows = b["solver"].as_array().unwrap();
     assert_eq!(rows.len(), 2);
     assert!(rows[0]["median_us"].as_f64().unwrap() > 0.0);
-    // "Nothing is allocated per sample": 20x the samples, (almost) the same allocation count.
+    // "Nothing is allocated per sample": 20x the samples, the same allocation count (up to the
+    // outlier list, which grows with the outliers found). A tolerance of 20 once hid a filtered
+    // collect that grew by doubling with m.
     let a: Vec<i64> = rows
         .iter()
         .map(|r| r["allocations_per_solve"].as_i64().unwrap())
         .collect();
-    assert!(a[0] > 0 && (a[0] - a[1]).abs() <= 20, "allocations {a:?}");
+    assert!(a[0] > 0 && (a[0] - a[1]).abs() <= 2, "allocations {a:?}");
     let err = env.fails(&["bench", "--min-reps", "0"]);
     assert!(err.contains("--min-reps"), "{err}");
     let err = env.fails(&["bench", "--sections", "solver,nope"]);

@@ -166,7 +166,11 @@ pub(crate) fn spd_inverse(a: &[f64], n: usize) -> Option<Vec<f64>> {
     }
     // Columns of L^-1 by forward substitution (lower triangular, column-major).
     let mut li = vec![0.0; n * n];
-    let inv_diag: Vec<f64> = (0..n).map(|k| 1.0 / l[k * n + k]).collect();
+    let mut inv_buf = [0.0f64; super::jacobian::MAX_DIM];
+    let inv_diag = &mut inv_buf[..n];
+    for (k, x) in inv_diag.iter_mut().enumerate() {
+        *x = 1.0 / l[k * n + k];
+    }
     for c in 0..n {
         let col = &mut li[c * n..c * n + n];
         col[c] = inv_diag[c];

@@ -51,7 +51,7 @@ pub fn plan(model: &PoeModel, candidates: &[Vec<f64>], opts: &PlanOptions) -> Re
             model.dof()
         ));
     }
-    sigma_ok(&opts.sigma)?;
+    opts.sigma.check()?;
     let mut m = model.clone();
     m.project();
     let layout = Layout::new(&m, false);
@@ -138,8 +138,4 @@ pub fn plan(model: &PoeModel, candidates: &[Vec<f64>], opts: &PlanOptions) -> Re
         log_det.push(ld);
     }
     Ok(Plan { chosen, log_det })
-}
-
-fn sigma_ok(s: &Sigma) -> Result<(), String> {
-    s.check()
 }

@@ -864,8 +864,9 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
             return classical;
         }
         let mut xs = xs;
-        xs.sort_by(f64::total_cmp);
-        let median = xs[xs.len() / 2];
+        let mid = xs.len() / 2;
+        // Selection, not a sort: no scratch buffer, linear time.
+        let (_, &mut median, _) = xs.select_nth_unstable_by(mid, f64::total_cmp);
         let scale = median / 1.538;
         if scale.is_finite() && scale > 0.0 {
             scale
@@ -880,12 +881,15 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
             .zip(weights)
             .map(|(&(ep, _), w)| ep * w.pos)
             .collect();
-        let rot: Vec<f64> = normal
-            .errors
-            .iter()
-            .zip(weights)
-            .filter_map(|(&(_, er), w)| er.map(|e| e * w.rot))
-            .collect();
+        // Sized up front: a filtered collect would grow by doubling, more often the larger m.
+        let mut rot = Vec::with_capacity(normal.errors.len());
+        rot.extend(
+            normal
+                .errors
+                .iter()
+                .zip(weights)
+                .filter_map(|(&(_, er), w)| er.map(|e| e * w.rot)),
+        );
         (robust(pos, f_pos), robust(rot, f_rot))
     } else {
         (1.0, 1.0)
