@@ -305,13 +305,19 @@ pub(crate) fn eval_sample(
 const CHUNK_ROWS: usize = 64;
 
 /// Accumulates `[J r]^T [J r]` over samples: a chunk of rows is gathered, then folded in with one
-/// symmetric rank-k update (blocked four rows at a time), which runs far faster than per-row
-/// rank-1 updates. Allocated once per solve; nothing is allocated per sample.
+/// symmetric rank-k update ([`super::linalg::syrk_lower`], register-tiled), which runs far faster
+/// than per-row rank-1 updates. Rows and the Gram matrix are stored with a leading dimension
+/// `ld` padded to a multiple of 8 (the kernel's tile width), the padding zero. Allocated once per
+/// solve; nothing is allocated per sample.
 pub(crate) struct Accumulator {
     cols: usize,
+    /// Row stride of `chunk` and of `gram`: `cols` rounded up to a multiple of 8.
+    pub ld: usize,
     chunk: Vec<f64>,
     used: usize,
-    /// Lower triangle, row-major, of the `(dim+1) x (dim+1)` `[[J^T J, J^T r], [r^T J, r^T r]]`.
+    /// Lower triangle, row-major with stride `ld`, of the `(dim+1) x (dim+1)`
+    /// `[[J^T J, J^T r], [r^T J, r^T r]]`. Entries above the diagonal and in the padding are
+    /// scratch of the kernel and meaningless.
     pub gram: Vec<f64>,
 }
 
@@ -320,11 +326,13 @@ impl Accumulator {
     /// the chunk so that small problems do not allocate a full one.
     pub fn new(dim: usize, max_rows: usize) -> Self {
         let cols = dim + 1;
+        let ld = cols.div_ceil(8) * 8;
         Accumulator {
             cols,
-            chunk: vec![0.0; CHUNK_ROWS.min(max_rows.max(1)) * cols],
+            ld,
+            chunk: vec![0.0; CHUNK_ROWS.min(max_rows.max(1)) * ld],
             used: 0,
-            gram: vec![0.0; cols * cols],
+            gram: vec![0.0; ld * ld],
         }
     }
 
@@ -335,10 +343,11 @@ impl Accumulator {
 
     #[inline]
     pub fn push(&mut self, row: &[f64]) {
-        if self.used * self.cols == self.chunk.len() {
+        if self.used * self.ld == self.chunk.len() {
             self.flush();
         }
-        let u = self.used * self.cols;
+        // The padding columns of the chunk were zeroed at allocation and are never written.
+        let u = self.used * self.ld;
         self.chunk[u..u + self.cols].copy_from_slice(&row[..self.cols]);
         self.used += 1;
     }
@@ -347,7 +356,7 @@ impl Accumulator {
         if self.used == 0 {
             return;
         }
-        super::linalg::syrk_lower(&self.chunk, self.used, self.cols, &mut self.gram);
+        super::linalg::syrk_lower(&self.chunk, self.used, self.ld, &mut self.gram);
         self.used = 0;
     }
 
@@ -355,18 +364,18 @@ impl Accumulator {
     #[inline]
     pub fn a(&self, i: usize, j: usize) -> f64 {
         let (hi, lo) = if i >= j { (i, j) } else { (j, i) };
-        self.gram[hi * self.cols + lo]
+        self.gram[hi * self.ld + lo]
     }
 
     /// `J^T r` entry: row `dim` of the lower triangle.
     #[inline]
     pub fn g(&self, i: usize) -> f64 {
-        self.gram[(self.cols - 1) * self.cols + i]
+        self.gram[(self.cols - 1) * self.ld + i]
     }
 
     /// `r^T r`.
     pub fn cost(&self) -> f64 {
-        self.gram[self.cols * self.cols - 1]
+        self.gram[(self.cols - 1) * self.ld + self.cols - 1]
     }
 }
 

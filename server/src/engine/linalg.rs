@@ -156,7 +156,6 @@ pub(crate) fn cholesky_in_place(a: &mut [f64], n: usize) -> bool {
 }
 }
 
-multiversion! {
 /// The inverse of a symmetric positive-definite matrix (column-major, `n x n`) by Cholesky:
 /// `A^-1 = L^-T L^-1`. Returns `None` if `a` is not positive definite.
 pub(crate) fn spd_inverse(a: &[f64], n: usize) -> Option<Vec<f64>> {
@@ -164,37 +163,56 @@ pub(crate) fn spd_inverse(a: &[f64], n: usize) -> Option<Vec<f64>> {
     if !cholesky_in_place(&mut l, n) {
         return None;
     }
-    // Columns of L^-1 by forward substitution (lower triangular, column-major).
-    let mut li = vec![0.0; n * n];
+    Some(inverse_from_cholesky(&l, n, n))
+}
+
+multiversion! {
+/// `(L L^T)^-1 = L^-T L^-1` from the lower triangle `L` of `l` (column-major, leading dimension
+/// `ld`, the leading `n x n` block), as a full column-major `n x n` matrix.
+///
+/// `X = L^-1` comes by right-looking forward substitution, four columns of `X` at a time (one
+/// vector per row of `X`, rows padded to a multiple of 8), so that `X^T X` is then one
+/// register-tiled [`syrk_lower`].
+pub(crate) fn inverse_from_cholesky(l: &[f64], ld: usize, n: usize) -> Vec<f64> {
+    let xl = n.div_ceil(8) * 8;
     let mut inv_buf = [0.0f64; super::jacobian::MAX_DIM];
     let inv_diag = &mut inv_buf[..n];
     for (k, x) in inv_diag.iter_mut().enumerate() {
-        *x = 1.0 / l[k * n + k];
+        *x = 1.0 / l[k * ld + k];
     }
-    for c in 0..n {
-        let col = &mut li[c * n..c * n + n];
-        col[c] = inv_diag[c];
-        for k in c..n {
-            if k > c {
-                col[k] *= inv_diag[k];
-            }
-            let xk = col[k];
-            for (x, &lik) in col[k + 1..].iter_mut().zip(&l[k * n + k + 1..k * n + n]) {
-                *x -= lik * xk;
+    // X[k][j] = (L^-1)_kj, row-major with stride xl; X starts as the identity.
+    let mut x = vec![0.0; xl * xl];
+    for k in 0..n {
+        x[k * xl + k] = 1.0;
+    }
+    for c0 in (0..n).step_by(4) {
+        for k in c0..n {
+            // Row k of this block is final once scaled; eliminate it from the rows below.
+            let (head, tail) = x.split_at_mut((k + 1) * xl);
+            let xk: &mut [f64; 4] = (&mut head[k * xl + c0..k * xl + c0 + 4]).try_into().unwrap();
+            xk.iter_mut().for_each(|v| *v *= inv_diag[k]);
+            let xk = *xk;
+            let lcol = &l[k * ld + k + 1..k * ld + n];
+            for (row, &lik) in tail.chunks_exact_mut(xl).zip(lcol) {
+                let xi: &mut [f64; 4] = (&mut row[c0..c0 + 4]).try_into().unwrap();
+                for q in 0..4 {
+                    xi[q] -= lik * xk[q];
+                }
             }
         }
     }
-    // A^-1 = (L^-1)^T L^-1: entry (i, j) is the dot of columns i and j of L^-1.
-    let mut inv = vec![0.0; n * n];
+    let mut g = vec![0.0; xl * xl];
+    syrk_lower(&x, n, xl, &mut g);
+    // Mirror the lower triangle into a full column-major matrix.
+    let mut li = vec![0.0; n * n];
     for j in 0..n {
         for i in j..n {
-            let (ci, cj) = (&li[i * n..i * n + n], &li[j * n..j * n + n]);
-            let v = dot(&ci[i..], &cj[i..]);
-            inv[j * n + i] = v;
-            inv[i * n + j] = v;
+            let v = g[i * xl + j];
+            li[j * n + i] = v;
+            li[i * n + j] = v;
         }
     }
-    Some(inv)
+    li
 }
 }
 
@@ -323,6 +341,31 @@ pub(crate) fn symmetric_eigenvalues(a: &[f64], n: usize) -> Option<Vec<f64>> {
 /// divisions, with 2 x 2 blocks solved in closed form. Returns `false` if some eigenvalue takes
 /// more than 60 sweeps.
 fn tridiagonal_eigenvalues(d: &mut [f64], e: &mut [f64]) -> bool {
+    // The iteration works on squares, so it needs the entries near 1 (as dsterf scales them):
+    // scale by a power of two (exactly) to a largest entry in [1, 2), and back at the end.
+    let anorm = d
+        .iter()
+        .chain(e.iter().skip(1))
+        .fold(0.0f64, |m, x| m.max(x.abs()));
+    if !anorm.is_finite() {
+        return false;
+    }
+    if anorm == 0.0 {
+        return true;
+    }
+    let exp = anorm.log2().floor() as i32;
+    let (down, up) = (2f64.powi(-exp), 2f64.powi(exp));
+    if !(down.is_normal() && up.is_normal()) {
+        return false;
+    }
+    d.iter_mut().chain(e.iter_mut()).for_each(|x| *x *= down);
+    let converged = tridiagonal_eigenvalues_scaled(d, e);
+    d.iter_mut().for_each(|x| *x *= up);
+    converged
+}
+
+/// [`tridiagonal_eigenvalues`] on entries scaled near 1.
+fn tridiagonal_eigenvalues_scaled(d: &mut [f64], e: &mut [f64]) -> bool {
     let n = d.len();
     // e2[i] = e_i^2 couples d[i] and d[i + 1].
     for i in 1..n {
@@ -372,18 +415,35 @@ fn tridiagonal_eigenvalues(d: &mut [f64], e: &mut [f64]) -> bool {
                     e2[i + 1] = s * r;
                 }
                 let oldc = c;
-                let inv_r = 1.0 / r;
-                c = p * inv_r;
-                s = bb * inv_r;
                 let oldgam = gamma;
                 let alpha = d[i];
-                gamma = c * (alpha - sigma) - s * oldgam;
-                d[i + 1] = oldgam + (alpha - gamma);
-                p = if c != 0.0 {
-                    gamma * gamma / c
+                // dsterf's step is c = p / r, s = bb / r, gamma = c (alpha - sigma) - s oldgam
+                // and p' = gamma^2 / c: two divisions in a row on the chain from p to p'. With
+                // u = p (alpha - sigma) - bb oldgam it is gamma = u / r and p' = u^2 / (r p),
+                // and one reciprocal of r p gives every quotient, so the chain holds a single
+                // division (the loop is latency-bound). Where r p is not a normal number (p = 0,
+                // or an under/overflow) the step is taken as dsterf writes it.
+                let rp = r * p;
+                if rp.is_normal() {
+                    let inv_rp = 1.0 / rp;
+                    let u = p * (alpha - sigma) - bb * oldgam;
+                    let inv_r = p * inv_rp;
+                    c = p * inv_r;
+                    s = bb * inv_r;
+                    gamma = u * inv_r;
+                    p = u * u * inv_rp;
                 } else {
-                    oldc * bb
-                };
+                    let inv_r = 1.0 / r;
+                    c = p * inv_r;
+                    s = bb * inv_r;
+                    gamma = c * (alpha - sigma) - s * oldgam;
+                    p = if c != 0.0 {
+                        gamma * gamma / c
+                    } else {
+                        oldc * bb
+                    };
+                }
+                d[i + 1] = oldgam + (alpha - gamma);
             }
             e2[l] = s * p;
             d[l] = sigma + gamma;
@@ -410,74 +470,109 @@ fn eigenvalues_2x2(a: f64, b: f64, c: f64) -> (f64, f64) {
     (rt1, rt2)
 }
 
-/// `gram += X^T X` on the lower triangle (row-major `gram[i * c + j]`, `j <= i`), for the
-/// row-major `rows x c` matrix `x`. A symmetric rank-k update: half the work of a general
-/// product, no packing buffers and so no allocation. Four rows are folded per sweep so each
-/// `gram` entry is loaded and stored once per four rows; the inner loop runs over contiguous
-/// `j` and vectorises. Compiled twice, and the AVX2+FMA copy is chosen at run time where the
-/// processor has it.
-pub(crate) fn syrk_lower(x: &[f64], rows: usize, c: usize, gram: &mut [f64]) {
+/// `gram += X^T X` on the lower triangle (row-major `gram[i * ld + j]`, `j <= i`), for the
+/// row-major `rows x ld` matrix `x`. A symmetric rank-k update: half the work of a general
+/// product, no packing buffers and so no allocation.
+///
+/// Where the processor has AVX2 and FMA and `ld` is a multiple of 8, the update is register
+/// tiled: each 4 x 8 tile of `gram` on or below the diagonal is accumulated over all `rows` in
+/// eight vector registers and added to memory once, so the loop is bound by the FMA units, not
+/// by loads and stores of `gram`. Tiles on the diagonal also write above it (and columns in the
+/// padding of `ld` are zero in `x`): the upper triangle is scratch. Elsewhere a portable loop
+/// folds four rows per sweep.
+pub(crate) fn syrk_lower(x: &[f64], rows: usize, ld: usize, gram: &mut [f64]) {
+    assert!(x.len() >= rows * ld && gram.len() >= ld * ld);
     #[cfg(target_arch = "x86_64")]
     {
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        if ld.is_multiple_of(8)
+            && std::arch::is_x86_feature_detected!("avx2")
+            && std::arch::is_x86_feature_detected!("fma")
         {
-            // SAFETY: the features it was compiled for were just detected.
-            unsafe { syrk_lower_avx2(x, rows, c, gram) };
+            // SAFETY: the features it was compiled for were just detected, `ld` is a multiple of
+            // 8 and the slices hold `rows * ld` and `ld * ld` entries (asserted above).
+            unsafe { syrk_lower_avx2(x, rows, ld, gram) };
             return;
         }
     }
-    syrk_lower_generic(x, rows, c, gram)
+    syrk_lower_generic(x, rows, ld, gram)
 }
 
+/// The register-tiled kernel of [`syrk_lower`].
+///
+/// # Safety
+/// The processor must have AVX2 and FMA, `ld % 8 == 0`, `x.len() >= rows * ld` and
+/// `gram.len() >= ld * ld`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn syrk_lower_avx2(x: &[f64], rows: usize, c: usize, gram: &mut [f64]) {
-    // With FMA the update is fused explicitly (Rust never fuses `a * b + c` on its own).
-    syrk_body!(x, rows, c, gram, |g: f64, a: f64, y: f64| a.mul_add(y, g))
+unsafe fn syrk_lower_avx2(x: &[f64], rows: usize, ld: usize, gram: &mut [f64]) {
+    use std::arch::x86_64::*;
+    let xp = x.as_ptr();
+    let gp = gram.as_mut_ptr();
+    let mut i0 = 0;
+    while i0 < ld {
+        // Column tiles that reach the diagonal of rows i0..i0 + 4; j0 <= i0 + 3 < ld, so
+        // j0 + 8 <= ld.
+        let mut j0 = 0;
+        while j0 <= i0 + 3 {
+            // SAFETY (whole block): every row k < rows starts at k * ld and the reads are at
+            // columns i0..i0 + 4 and j0..j0 + 8, all below ld; gram rows i0..i0 + 4 < ld.
+            unsafe {
+                let mut acc = [_mm256_setzero_pd(); 8];
+                for k in 0..rows {
+                    let row = xp.add(k * ld);
+                    let b0 = _mm256_loadu_pd(row.add(j0));
+                    let b1 = _mm256_loadu_pd(row.add(j0 + 4));
+                    for r in 0..4 {
+                        let a = _mm256_broadcast_sd(&*row.add(i0 + r));
+                        acc[2 * r] = _mm256_fmadd_pd(a, b0, acc[2 * r]);
+                        acc[2 * r + 1] = _mm256_fmadd_pd(a, b1, acc[2 * r + 1]);
+                    }
+                }
+                for r in 0..4 {
+                    let g = gp.add((i0 + r) * ld + j0);
+                    _mm256_storeu_pd(g, _mm256_add_pd(_mm256_loadu_pd(g), acc[2 * r]));
+                    let g = g.add(4);
+                    _mm256_storeu_pd(g, _mm256_add_pd(_mm256_loadu_pd(g), acc[2 * r + 1]));
+                }
+            }
+            j0 += 8;
+        }
+        i0 += 4;
+    }
 }
 
+/// The portable [`syrk_lower`]: four rows folded per sweep, so each `gram` entry is loaded and
+/// stored once per four rows; the inner loop runs over contiguous `j` and vectorises.
 fn syrk_lower_generic(x: &[f64], rows: usize, c: usize, gram: &mut [f64]) {
-    syrk_body!(x, rows, c, gram, |g: f64, a: f64, y: f64| g + a * y)
-}
-
-/// The body of the rank-k update, with `madd(g, a, y) = g + a y` supplied by the caller so that
-/// the FMA copy fuses and the portable copy does not call a software `fma`.
-macro_rules! syrk_body {
-    ($x:expr, $rows:expr, $c:expr, $gram:expr, $madd:expr) => {{
-        let (x, rows, c, gram) = ($x, $rows, $c, $gram);
-        let madd = $madd;
-        assert!(x.len() >= rows * c && gram.len() >= c * c);
-        let mut r = 0;
-        while r + 4 <= rows {
-            let x0 = &x[r * c..(r + 1) * c];
-            let x1 = &x[(r + 1) * c..(r + 2) * c];
-            let x2 = &x[(r + 2) * c..(r + 3) * c];
-            let x3 = &x[(r + 3) * c..(r + 4) * c];
-            for i in 0..c {
-                let (a0, a1, a2, a3) = (x0[i], x1[i], x2[i], x3[i]);
-                let g = &mut gram[i * c..i * c + i + 1];
-                // Equal-length slices and zips: no bounds checks, so the loop vectorises.
-                let (b0, b1, b2, b3) = (&x0[..=i], &x1[..=i], &x2[..=i], &x3[..=i]);
-                for ((((gj, &y0), &y1), &y2), &y3) in g.iter_mut().zip(b0).zip(b1).zip(b2).zip(b3) {
-                    *gj = madd(madd(madd(madd(*gj, a0, y0), a1, y1), a2, y2), a3, y3);
-                }
+    let mut r = 0;
+    while r + 4 <= rows {
+        let x0 = &x[r * c..(r + 1) * c];
+        let x1 = &x[(r + 1) * c..(r + 2) * c];
+        let x2 = &x[(r + 2) * c..(r + 3) * c];
+        let x3 = &x[(r + 3) * c..(r + 4) * c];
+        for i in 0..c {
+            let (a0, a1, a2, a3) = (x0[i], x1[i], x2[i], x3[i]);
+            let g = &mut gram[i * c..i * c + i + 1];
+            // Equal-length slices and zips: no bounds checks, so the loop vectorises.
+            let (b0, b1, b2, b3) = (&x0[..=i], &x1[..=i], &x2[..=i], &x3[..=i]);
+            for ((((gj, &y0), &y1), &y2), &y3) in g.iter_mut().zip(b0).zip(b1).zip(b2).zip(b3) {
+                *gj += (a0 * y0 + a1 * y1) + (a2 * y2 + a3 * y3);
             }
-            r += 4;
         }
-        while r < rows {
-            let x0 = &x[r * c..(r + 1) * c];
-            for i in 0..c {
-                let a0 = x0[i];
-                let g = &mut gram[i * c..i * c + i + 1];
-                for (gj, &y0) in g.iter_mut().zip(&x0[..=i]) {
-                    *gj = madd(*gj, a0, y0);
-                }
+        r += 4;
+    }
+    while r < rows {
+        let x0 = &x[r * c..(r + 1) * c];
+        for i in 0..c {
+            let a0 = x0[i];
+            let g = &mut gram[i * c..i * c + i + 1];
+            for (gj, &y0) in g.iter_mut().zip(&x0[..=i]) {
+                *gj += a0 * y0;
             }
-            r += 1;
         }
-    }};
+        r += 1;
+    }
 }
-use syrk_body;
 
 #[cfg(test)]
 mod tests {
@@ -541,6 +636,26 @@ mod tests {
                 assert!((g - w).abs() <= 1e-13 * 8.0, "{want:?}: got {got:?}");
             }
         }
+        // Far from 1 in scale the QL step's product r p under- or overflows and the step falls
+        // back to dsterf's own form: the spectrum must still come out exactly, relative to it.
+        for scale in [1e-170, 1e150] {
+            let want = [0.5, 1.0, 2.0, 3.0, 7.0, 11.0];
+            let n = want.len();
+            let b = DMatrix::from_fn(n, n, |i, j| ((i * 5 + j * 11 + 2) as f64 * 0.37).sin());
+            let q = b.qr().q();
+            let a = &q
+                * DMatrix::from_diagonal(&nalgebra::DVector::from_row_slice(&want))
+                * q.transpose()
+                * scale;
+            let mut got = symmetric_eigenvalues(a.as_slice(), n).unwrap();
+            got.sort_by(f64::total_cmp);
+            for (g, w) in got.iter().zip(want) {
+                assert!(
+                    (g / scale - w).abs() <= 1e-12 * 11.0,
+                    "scale {scale}: {got:?}"
+                );
+            }
+        }
         assert_eq!(eigenvalues_2x2(3.0, 0.0, -1.0), (3.0, -1.0));
         let (r1, r2) = eigenvalues_2x2(2.0, 1.0, 2.0);
         assert!((r1 - 3.0).abs() < 1e-15 && (r2 - 1.0).abs() < 1e-15);
@@ -548,22 +663,31 @@ mod tests {
 
     #[test]
     fn syrk_matches_a_dense_product() {
-        for rows in [0, 1, 3, 4, 7, 13] {
-            let c = 9;
-            let x = DMatrix::from_fn(rows, c, |i, j| ((i * 31 + j * 7) as f64 * 0.37).sin());
-            let xr: Vec<f64> = (0..rows)
-                .flat_map(|i| (0..c).map(move |j| (i, j)))
-                .map(|(i, j)| x[(i, j)])
-                .collect();
-            let mut g = vec![1.0; c * c];
-            syrk_lower(&xr, rows, c, &mut g);
-            let want = x.transpose() * &x;
-            for i in 0..c {
-                for j in 0..=i {
-                    assert!(
-                        (g[i * c + j] - 1.0 - want[(i, j)]).abs() < 1e-12,
-                        "rows {rows} ({i},{j})"
-                    );
+        // Both kernels: ld = 16 (tiled where the processor has AVX2) and ld = c = 9 (portable),
+        // and the portable one directly with the padded stride.
+        type Kernel = fn(&[f64], usize, usize, &mut [f64]);
+        let kernels: [(Kernel, usize); 3] =
+            [(syrk_lower, 16), (syrk_lower, 9), (syrk_lower_generic, 16)];
+        for (kernel, ld) in kernels {
+            for rows in [0, 1, 3, 4, 7, 13, 64] {
+                let c = 9;
+                let x = DMatrix::from_fn(rows, c, |i, j| ((i * 31 + j * 7) as f64 * 0.37).sin());
+                let mut xr = vec![0.0; rows * ld];
+                for i in 0..rows {
+                    for j in 0..c {
+                        xr[i * ld + j] = x[(i, j)];
+                    }
+                }
+                let mut g = vec![1.0; ld * ld];
+                kernel(&xr, rows, ld, &mut g);
+                let want = x.transpose() * &x;
+                for i in 0..c {
+                    for j in 0..=i {
+                        assert!(
+                            (g[i * ld + j] - 1.0 - want[(i, j)]).abs() < 1e-12,
+                            "ld {ld} rows {rows} ({i},{j})"
+                        );
+                    }
                 }
             }
         }

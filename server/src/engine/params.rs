@@ -10,7 +10,9 @@
 
 use nalgebra::Matrix6;
 use poe_calib_proto::lie::{self, Twist};
-use poe_calib_proto::{JointKind, PoeModel};
+use poe_calib_proto::{JointKind, PoeModel, MAX_JOINTS};
+use std::borrow::Cow;
+use std::sync::OnceLock;
 
 /// A block of reduced coordinates and the physical parameters it moves.
 // The screw variant carries its 6x6 basis inline: blocks are few and read in the hot loop.
@@ -56,6 +58,29 @@ fn complement_basis(c: &Twist) -> Matrix6<f64> {
     }
     out.set_column(5, &h.column(0));
     out
+}
+
+/// Every physical parameter name a model can have, formatted once per process.
+struct NameTable {
+    screw: Vec<[String; 6]>,
+    home: [String; 6],
+    offset: Vec<String>,
+}
+
+fn name_table() -> &'static NameTable {
+    static TABLE: OnceLock<NameTable> = OnceLock::new();
+    TABLE.get_or_init(|| {
+        let comp = ["w.x", "w.y", "w.z", "v.x", "v.y", "v.z"];
+        NameTable {
+            screw: (1..=MAX_JOINTS)
+                .map(|i| comp.map(|c| format!("joint{i}.{c}")))
+                .collect(),
+            home: comp.map(|c| format!("home.{c}")),
+            offset: (1..=MAX_JOINTS)
+                .map(|i| format!("joint{i}.offset"))
+                .collect(),
+        }
+    })
 }
 
 /// The layout for one model and one choice of estimated parameters.
@@ -186,15 +211,53 @@ impl Layout {
     }
 
     /// Names of the physical parameters, in [`Self::physical_values`] order.
-    pub fn physical_names(&self, model: &PoeModel) -> Vec<String> {
+    pub fn physical_names(&self, model: &PoeModel) -> Vec<Cow<'static, str>> {
+        let t = name_table();
         let mut out = Vec::with_capacity(self.physical);
-        let comp = ["w.x", "w.y", "w.z", "v.x", "v.y", "v.z"];
-        for i in 0..model.dof() {
-            out.extend(comp.iter().map(|c| format!("joint{}.{c}", i + 1)));
+        for joint in &t.screw[..model.dof()] {
+            out.extend(joint.iter().map(|s| Cow::Borrowed(s.as_str())));
         }
-        out.extend(comp.iter().map(|c| format!("home.{c}")));
+        out.extend(t.home.iter().map(|s| Cow::Borrowed(s.as_str())));
         if self.physical > 6 * model.dof() + 6 {
-            out.extend((0..model.dof()).map(|i| format!("joint{}.offset", i + 1)));
+            out.extend(
+                t.offset[..model.dof()]
+                    .iter()
+                    .map(|s| Cow::Borrowed(s.as_str())),
+            );
+        }
+        out
+    }
+
+    /// `diag(T C T^T)` for a reduced covariance `C` (`dim x dim`, column-major), `T` the map of
+    /// [`Self::reduced_to_physical`]: the variances of the physical parameters. Each physical
+    /// parameter depends only on its own block's reduced coordinates, so this reads only the
+    /// blocks of `C` on its diagonal.
+    pub fn physical_variances(&self, n_joints: usize, c: &[f64]) -> Vec<f64> {
+        let n = self.dim;
+        let at = |i: usize, j: usize| c[j * n + i];
+        let mut out = vec![0.0; self.physical];
+        for (b, &s) in self.blocks.iter().zip(&self.starts) {
+            match b {
+                Block::Screw { joint, dim, basis } => {
+                    for r in 0..6 {
+                        let mut v = 0.0;
+                        for k in 0..*dim {
+                            let mut row = 0.0;
+                            for l in 0..*dim {
+                                row += at(s + k, s + l) * basis[(r, l)];
+                            }
+                            v += basis[(r, k)] * row;
+                        }
+                        out[6 * joint + r] = v;
+                    }
+                }
+                Block::Home => {
+                    for r in 0..6 {
+                        out[6 * n_joints + r] = at(s + r, s + r);
+                    }
+                }
+                Block::Offset { joint } => out[6 * n_joints + 6 + joint] = at(s, s),
+            }
         }
         out
     }
@@ -269,5 +332,22 @@ mod tests {
         }
         assert!(m.validate().is_ok());
         assert_eq!(l.physical_values(&m).len(), l.physical_names(&m).len());
+    }
+
+    #[test]
+    fn physical_variances_are_the_diagonal_of_t_c_t_transpose() {
+        let m = builtin::puma560_actual();
+        let l = Layout::new(&m, true);
+        let n = l.dim;
+        // A dense SPD reduced covariance, coupling every pair of blocks.
+        let b = nalgebra::DMatrix::from_fn(n + 3, n, |i, j| ((i * 17 + j * 5) as f64 * 0.31).sin());
+        let c = b.transpose() * b;
+        let t = l.reduced_to_physical(m.dof());
+        let want = (&t * &c * t.transpose()).diagonal();
+        let got = l.physical_variances(m.dof(), c.as_slice());
+        assert_eq!(got.len(), want.len());
+        for (g, w) in got.iter().zip(want.iter()) {
+            assert!((g - w).abs() <= 1e-12 * w.abs().max(1.0), "{g} vs {w}");
+        }
     }
 }

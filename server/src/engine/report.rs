@@ -118,8 +118,9 @@ pub struct Identifiability {
 /// One physical parameter's estimate.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ParameterEstimate {
-    /// `joint3.v.x`, `home.w.z` (a component of `Gamma = log M`), `joint2.offset`, ...
-    pub name: String,
+    /// `joint3.v.x`, `home.w.z` (a component of `Gamma = log M`), `joint2.offset`, ... (borrowed
+    /// from a table built once, so a solve allocates no names).
+    pub name: std::borrow::Cow<'static, str>,
     /// Initial value.
     pub initial: f64,
     /// Estimated value.

@@ -13,7 +13,8 @@ use super::jacobian::{
     MAX_DIM,
 };
 use super::linalg::{
-    cholesky_in_place, cholesky_solve, dot, pivoted_cholesky, spd_inverse, symmetric_eigenvalues,
+    cholesky_in_place, cholesky_solve, dot, inverse_from_cholesky, pivoted_cholesky, spd_inverse,
+    symmetric_eigenvalues,
 };
 use super::params::Layout;
 use super::report::*;
@@ -304,17 +305,23 @@ fn scale(acc: &Normal, n: usize, d: &mut [f64], a_s: &mut [f64], g_s: &mut [f64]
             d[j] = 1.0;
         }
     }
-    // Walk the accumulators' lower triangles (row-major, `n + 1` wide) once, mirroring.
-    let c = n + 1;
+    // Walk the accumulators' lower triangles (row-major, stride `ld`) once, mirroring.
+    let c = acc.pos.ld;
     let (gp, gr) = (&acc.pos.gram, &acc.rot.gram);
+    let mut inv_buf = [0.0f64; MAX_DIM];
+    let inv_d = &mut inv_buf[..n];
+    for (x, dj) in inv_d.iter_mut().zip(&d[..n]) {
+        *x = 1.0 / dj;
+    }
     for i in 0..n {
         let (rp, rr) = (&gp[i * c..i * c + i + 1], &gr[i * c..i * c + i + 1]);
+        let di = inv_d[i];
         for j in 0..=i {
-            let v = (rp[j] + rr[j]) / (d[i] * d[j]);
+            let v = (rp[j] + rr[j]) * (di * inv_d[j]);
             a_s[j * n + i] = v;
             a_s[i * n + j] = v;
         }
-        g_s[i] = acc.g(i) / d[i];
+        g_s[i] = acc.g(i) * di;
     }
 }
 
@@ -409,27 +416,47 @@ pub fn calibrate_with_progress(
         // Pivots are squared singular-value scales: threshold them relative to the largest.
         let pivot_tol = rank_tol * (0..n).fold(0.0f64, |m, j| m.max(a_s[j * n + j]));
         rank = pivoted_cholesky(&a_s, n, pivot_tol, &mut chol, &mut perm);
-        for k in 0..rank {
-            y[k] = -g_s[perm[k]];
+        let mut solved = false;
+        if lam != 0.0 && rank == n {
+            // Every column is identifiable: (A + lambda I) s = -g needs no permutation, and the
+            // matrix is copied whole instead of gathered.
+            sub.copy_from_slice(&a_s);
+            for j in 0..n {
+                sub[j * n + j] += lam;
+            }
+            if cholesky_in_place(&mut sub, n) {
+                for (x, g) in step_s.iter_mut().zip(&g_s) {
+                    *x = -g;
+                }
+                cholesky_solve(&sub, n, n, &mut step_s);
+                solved = true;
+            }
         }
-        if lam == 0.0 {
-            cholesky_solve(&chol, n, rank, &mut y);
-        } else {
-            for c in 0..rank {
-                for r in 0..rank {
-                    sub[c * rank + r] = a_s[perm[c] * n + perm[r]] + if r == c { lam } else { 0.0 };
+        if !solved {
+            for k in 0..rank {
+                y[k] = -g_s[perm[k]];
+            }
+            if lam == 0.0 {
+                cholesky_solve(&chol, n, rank, &mut y);
+            } else {
+                for c in 0..rank {
+                    for r in 0..rank {
+                        sub[c * rank + r] =
+                            a_s[perm[c] * n + perm[r]] + if r == c { lam } else { 0.0 };
+                    }
+                }
+                if cholesky_in_place(&mut sub[..rank * rank], rank) {
+                    cholesky_solve(&sub, rank, rank, &mut y);
+                } else {
+                    // Pivots above the threshold plus lambda are positive: only rounding gets
+                    // here.
+                    cholesky_solve(&chol, n, rank, &mut y);
                 }
             }
-            if cholesky_in_place(&mut sub[..rank * rank], rank) {
-                cholesky_solve(&sub, rank, rank, &mut y);
-            } else {
-                // Pivots above the threshold plus lambda are positive: only rounding gets here.
-                cholesky_solve(&chol, n, rank, &mut y);
+            step_s.iter_mut().for_each(|x| *x = 0.0);
+            for k in 0..rank {
+                step_s[perm[k]] = y[k];
             }
-        }
-        step_s.iter_mut().for_each(|x| *x = 0.0);
-        for k in 0..rank {
-            step_s[perm[k]] = y[k];
         }
         let step_norm = step_s.iter().map(|x| x * x).sum::<f64>().sqrt();
         // Predicted cost reduction of the linear model: -(2 s.g + s^T A s).
@@ -600,20 +627,37 @@ struct Diagnosis<'a> {
     before: ErrorStats,
 }
 
-/// The `n x n` sum of the accumulators' `J^T J` blocks (row-major lower triangles, `n + 1` wide),
-/// scaled to `A_ij / (d_i d_j)`, as a full symmetric matrix.
-fn gram_matrix(grams: &[&[f64]], n: usize, d: &[f64]) -> DMatrix<f64> {
-    let c = n + 1;
+/// The `n x n` weighted sum `sum_g w_g A_g` of accumulators' `J^T J` blocks (row-major lower
+/// triangles with stride `c`), scaled to `A_ij / (d_i d_j)`, as a full symmetric matrix.
+fn gram_matrix(grams: &[(&[f64], f64)], c: usize, n: usize, d: &[f64]) -> DMatrix<f64> {
+    let inv_d: Vec<f64> = d.iter().map(|x| 1.0 / x).collect();
     let mut a = DMatrix::zeros(n, n);
     let s = a.as_mut_slice();
     for i in 0..n {
         for j in 0..=i {
-            let v = grams.iter().map(|g| g[i * c + j]).sum::<f64>() / (d[i] * d[j]);
+            let v =
+                grams.iter().map(|(g, w)| w * g[i * c + j]).sum::<f64>() * (inv_d[i] * inv_d[j]);
             s[j * n + i] = v;
             s[i * n + j] = v;
         }
     }
     a
+}
+
+/// `trace(C A)` for the symmetric `C` and the scaled Gram block `A_ij = g_ij inv_d_i inv_d_j`
+/// (`g` a row-major lower triangle with stride `c`), without forming `A`.
+fn trace_of_product(cm: &DMatrix<f64>, g: &[f64], c: usize, inv_d: &[f64]) -> f64 {
+    let n = cm.nrows();
+    let cs = cm.as_slice();
+    let mut t = 0.0;
+    for i in 0..n {
+        let mut row = 0.0;
+        for j in 0..i {
+            row += cs[j * n + i] * g[i * c + j] * inv_d[j];
+        }
+        t += (2.0 * row + cs[i * n + i] * g[i * c + i] * inv_d[i]) * inv_d[i];
+    }
+    t
 }
 
 /// A symmetric eigen-decomposition with eigenvalues sorted descending (vectors alike).
@@ -675,11 +719,12 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
     let mut rows: Rows = [[0.0; MAX_DIM + 1]; 6];
     let (acc_pos, acc_rot, n_pos, n_rot) = (&normal.pos, &normal.rot, normal.n_pos, normal.n_rot);
     let final_cost = normal.cost();
-    let ones = vec![1.0; n];
-    let a = gram_matrix(&[&acc_pos.gram, &acc_rot.gram], n, &ones);
+    let ld = acc_pos.ld;
+    let (gp, gr) = (&acc_pos.gram[..], &acc_rot.gram[..]);
+    // Column scales: the column norms of the weighted Jacobian (zero columns get 1).
     let dsc: Vec<f64> = (0..n)
         .map(|j| {
-            let c = a[(j, j)].max(0.0).sqrt();
+            let c = (gp[j * ld + j] + gr[j * ld + j]).max(0.0).sqrt();
             if c > 0.0 {
                 c
             } else {
@@ -687,18 +732,25 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
             }
         })
         .collect();
-    let a_s = gram_matrix(&[&acc_pos.gram, &acc_rot.gram], n, &dsc);
+    let a_s = gram_matrix(&[(gp, 1.0), (gr, 1.0)], ld, n, &dsc);
     let eig_tol = opts.rank_threshold * opts.rank_threshold;
     let sv = singular_values(&a_s);
     let smax = sv.first().copied().unwrap_or(0.0);
     // The rank is decided exactly as the solver decides it (diagonally pivoted Cholesky of the
     // scaled normal matrix, pivots above rank_threshold^2 of the largest), so that report and
-    // steps agree; the spectrum is reported beside it.
+    // steps agree; the spectrum is reported beside it. With full rank the factor also gives
+    // the inverse below.
+    let mut factor_l = vec![0.0; n * n];
+    let mut perm = vec![0usize; n];
     let rank = {
-        let mut work = vec![0.0; n * n];
-        let mut perm = vec![0usize; n];
         let maxdiag = (0..n).fold(0.0f64, |m, j| m.max(a_s[(j, j)]));
-        pivoted_cholesky(a_s.as_slice(), n, eig_tol * maxdiag, &mut work, &mut perm)
+        pivoted_cholesky(
+            a_s.as_slice(),
+            n,
+            eig_tol * maxdiag,
+            &mut factor_l,
+            &mut perm,
+        )
     };
     let condition_number = if rank > 0 {
         smax / sv[rank - 1]
@@ -722,7 +774,7 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
     let log_product = if rank == n {
         dsc.iter().map(|d| d.ln()).sum::<f64>() + sv.iter().map(|s| s.max(1e-300).ln()).sum::<f64>()
     } else {
-        let svu = singular_values(&a);
+        let svu = singular_values(&gram_matrix(&[(gp, 1.0), (gr, 1.0)], ld, n, &vec![1.0; n]));
         svu[..rank.max(1)]
             .iter()
             .map(|s| s.max(1e-300).ln())
@@ -733,41 +785,53 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
     // Covariance (scaled), redundancies and variance factors.
     let c0 = match &eig {
         Some(e) => pinv(e, rank),
-        None => inverse(a_s.clone()),
+        None => {
+            // P^T A_s P = L L^T, so A_s^-1 = P (L L^T)^-1 P^T.
+            let y = inverse_from_cholesky(&factor_l, n, n);
+            let mut c = DMatrix::zeros(n, n);
+            for j in 0..n {
+                for i in 0..n {
+                    c[(perm[i], perm[j])] = y[j * n + i];
+                }
+            }
+            c
+        }
     };
-    let a_pos = gram_matrix(&[&acc_pos.gram], n, &dsc);
-    let a_rot = gram_matrix(&[&acc_rot.gram], n, &dsc);
-    let factor = |rows: usize, cost: f64, a_g: &DMatrix<f64>| -> Option<f64> {
-        // trace(C A_g), C and A_g symmetric.
-        let redundancy = rows as f64 - dot(c0.as_slice(), a_g.as_slice());
+    let inv_dsc: Vec<f64> = dsc.iter().map(|d| 1.0 / d).collect();
+    let factor = |rows: usize, cost: f64, g: &[f64]| -> Option<f64> {
+        // The group's redundancy rows - trace(C A_g), C and A_g symmetric.
+        let redundancy = rows as f64 - trace_of_product(&c0, g, ld, &inv_dsc);
         (rows > 0 && redundancy > 0.5).then(|| cost / redundancy)
     };
-    let f_pos = factor(n_pos, acc_pos.cost(), &a_pos);
-    let f_rot = factor(n_rot, acc_rot.cost(), &a_rot);
+    let f_pos = factor(n_pos, acc_pos.cost(), gp);
+    let f_rot = factor(n_rot, acc_rot.cost(), gr);
     let c_scaled = if defaulted && (f_pos.is_some() || f_rot.is_some()) {
         let fp = f_pos.unwrap_or(1.0).max(1e-300);
         let fr = f_rot.unwrap_or(1.0).max(1e-300);
-        inverse(&a_pos / fp + &a_rot / fr)
+        inverse(gram_matrix(&[(gp, 1.0 / fp), (gr, 1.0 / fr)], ld, n, &dsc))
     } else {
         c0
     };
     let mut c_red = c_scaled;
     for (j, col) in c_red.column_iter_mut().enumerate() {
-        for (x, di) in col.into_iter().zip(&dsc) {
-            *x /= di * dsc[j];
+        for (x, di) in col.into_iter().zip(&inv_dsc) {
+            *x *= di * inv_dsc[j];
         }
     }
 
     // Unidentifiable directions (in physical coordinates).
-    let t = layout.reduced_to_physical(model.dof());
     let names = layout.physical_names(model);
+    // The reduced-to-physical map, needed only to express unidentifiable directions.
+    let t = eig
+        .as_ref()
+        .map(|_| layout.reduced_to_physical(model.dof()));
     let mut null_dirs = Vec::new();
-    if let Some(eig) = &eig {
+    if let (Some(eig), Some(t)) = (&eig, &t) {
         // The n - rank weakest directions (eigenvalues sorted descending).
         for k in rank..n {
             let u = eig.eigenvectors.column(k);
             let red = DMatrix::from_fn(n, 1, |i, _| u[i] / dsc[i]);
-            let phys = &t * red;
+            let phys = t * red;
             let norm = phys.norm();
             if norm > 0.0 {
                 null_dirs.push(phys / norm);
@@ -799,23 +863,16 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
         ));
     }
 
-    // diag(T C T^T): each physical parameter depends on a handful of reduced coordinates (its
-    // own block), so the rows of T are sparse.
-    let cov_diag: Vec<f64> = (0..layout.physical)
-        .map(|i| {
-            let row = t.row(i);
-            let nz = || (0..n).filter(|&k| row[k] != 0.0);
-            nz().map(|k| row[k] * nz().map(|l| c_red[(k, l)] * row[l]).sum::<f64>())
-                .sum()
-        })
-        .collect();
+    let cov_diag = layout.physical_variances(model.dof(), c_red.as_slice());
     let init_vals = layout.physical_values(initial);
     let vals = layout.physical_values(model);
-    let parameters = (0..layout.physical)
-        .map(|i| {
+    let parameters = names
+        .into_iter()
+        .enumerate()
+        .map(|(i, name)| {
             let free = null_dirs.iter().all(|d| d[i].abs() < 1e-6);
             ParameterEstimate {
-                name: names[i].clone(),
+                name,
                 initial: init_vals[i],
                 value: vals[i],
                 std: free.then(|| cov_diag[i].max(0.0).sqrt()),
@@ -843,14 +900,25 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
         &mut rows,
     )
     .rows;
-    let jp = DMatrix::from_fn(nr, n, |r, c| rows[r][c]);
-    let moves_zero = null_dirs.iter().any(|dir| {
-        // Map the physical null direction back to reduced coordinates (T has orthonormal columns).
-        let red = t.transpose() * dir;
-        (&jp * red).norm() > 1e-9 * jp.norm()
+    let moves_zero = t.as_ref().is_some_and(|t| {
+        let jp = DMatrix::from_fn(nr, n, |r, c| rows[r][c]);
+        null_dirs.iter().any(|dir| {
+            // The physical null direction back in reduced coordinates (T has orthonormal columns).
+            let red = t.transpose() * dir;
+            (&jp * red).norm() > 1e-9 * jp.norm()
+        })
     });
-    let cov_p = &jp * &c_red * jp.transpose();
-    let tool_position_std = (!moves_zero).then(|| [0, 1, 2].map(|k| cov_p[(k, k)].max(0.0).sqrt()));
+    // diag(J_p C J_p^T), row by row: C is symmetric, so (C j)_i is a contiguous column dot.
+    let tool_position_std = (!moves_zero).then(|| {
+        let cs = c_red.as_slice();
+        [0, 1, 2].map(|k| {
+            let row = &rows[k][..n];
+            let var: f64 = (0..n)
+                .map(|i| row[i] * dot(&cs[i * n..i * n + n], row))
+                .sum();
+            var.max(0.0).sqrt()
+        })
+    });
 
     // Outliers at the solution, against the effective sigma. With no sigma given, that sigma is
     // estimated from the residuals themselves, robustly: the variance factor (a mean of squares)
