@@ -320,9 +320,10 @@ pub fn se3_log(tf: &Se3) -> Twist {
 /// The SE(3) coefficient functions of angle `t`: `(a, b, c, c2, c3)` with the SO(3) ones
 /// `a = sin t / t`, `b = (1 - cos t) / t^2`, `c = (t - sin t) / t^3` and Barfoot's
 /// `c2 = (t^2 + 2 cos t - 2) / (2 t^4)`, `c3 = (2 t - 3 sin t + t cos t) / (2 t^5)`,
-/// from one `sin_cos`.
+/// from one `sin_cos`, with series below a small angle. Exposed for batched evaluators that build
+/// the exponential and its left Jacobian from these five numbers themselves.
 #[inline]
-fn se3_coefficients(t: f64) -> [f64; 5] {
+pub fn se3_coefficients(t: f64) -> [f64; 5] {
     let t2 = t * t;
     if t < SERIES_THRESHOLD {
         let (a, b, c) = so3_coefficients(t);

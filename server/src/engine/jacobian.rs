@@ -58,11 +58,11 @@ pub(crate) fn row_group(rows: usize, k: usize) -> Group {
 
 /// The model in the form the per-sample loop wants, rebuilt once per evaluation.
 pub(crate) struct ModelCache {
-    n: usize,
-    screws: [Twist; MAX_JOINTS],
-    offsets: [f64; MAX_JOINTS],
-    home: Se3,
-    home_jl: Matrix6<f64>,
+    pub n: usize,
+    pub screws: [Twist; MAX_JOINTS],
+    pub offsets: [f64; MAX_JOINTS],
+    pub home: Se3,
+    pub home_jl: Matrix6<f64>,
 }
 
 impl ModelCache {
@@ -93,6 +93,8 @@ pub(crate) struct Scratch {
     prev: [Se3; MAX_JOINTS + 1],
     y: Rows,
     z: Rows,
+    /// The batched pass's ([`super::batch`]) constants and scratch.
+    pub batch: Box<super::batch::BatchScratch>,
 }
 
 impl Scratch {
@@ -101,6 +103,7 @@ impl Scratch {
             prev: [Se3::IDENTITY; MAX_JOINTS + 1],
             y: [[0.0; MAX_DIM + 1]; 6],
             z: [[0.0; MAX_DIM + 1]; 6],
+            batch: super::batch::BatchScratch::new(),
         })
     }
 }
@@ -330,7 +333,8 @@ impl Accumulator {
         Accumulator {
             cols,
             ld,
-            chunk: vec![0.0; CHUNK_ROWS.min(max_rows.max(1)) * ld],
+            // At least one batch's rows (see `rows_mut`).
+            chunk: vec![0.0; CHUNK_ROWS.min(max_rows.max(3 * super::batch::LANES)) * ld],
             used: 0,
             gram: vec![0.0; ld * ld],
         }
@@ -350,6 +354,22 @@ impl Accumulator {
         let u = self.used * self.ld;
         self.chunk[u..u + self.cols].copy_from_slice(&row[..self.cols]);
         self.used += 1;
+    }
+
+    /// The next `count` rows of the chunk (stride `ld`), to be written whole by the caller
+    /// (columns `0..=dim`; the padding stays zero); flushes first if they do not fit.
+    #[inline]
+    pub fn rows_mut(&mut self, count: usize) -> &mut [f64] {
+        assert!(
+            count * self.ld <= self.chunk.len(),
+            "a batch wider than the chunk"
+        );
+        if (self.used + count) * self.ld > self.chunk.len() {
+            self.flush();
+        }
+        let u = self.used * self.ld;
+        self.used += count;
+        &mut self.chunk[u..u + count * self.ld]
     }
 
     pub fn flush(&mut self) {

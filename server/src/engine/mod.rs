@@ -16,6 +16,7 @@
 // Numeric kernels index several arrays in step; iterator chains would hide that.
 #![allow(clippy::needless_range_loop)]
 
+mod batch;
 mod jacobian;
 mod linalg;
 mod params;

@@ -8,6 +8,7 @@
 //! the identifiable columns `S` only: unidentifiable directions are held where they are, so no
 //! singular matrix is ever inverted. Cost and step are in units of the measurement sigma.
 
+use super::batch::{eval_batch, LANES};
 use super::jacobian::{
     eval_sample, row_group, Accumulator, Group, ModelCache, ResidualKind, Rows, Scratch, Weights,
     MAX_DIM,
@@ -203,9 +204,37 @@ fn evaluate(
     normal.n_pos = 0;
     normal.n_rot = 0;
     let cache = ModelCache::new(model);
+    scratch.batch.load(&cache, layout);
     let mut rows: Rows = [[0.0; MAX_DIM + 1]; 6];
     let mut bad = None;
-    for (i, (s, &w)) in data.samples.iter().zip(weights).enumerate() {
+    let samples = &data.samples;
+    let is_pose = |s: &Sample| matches!(s.target, Target::Pose(_));
+    let mut i = 0;
+    while i < samples.len() {
+        // Four full-pose samples in a row go through the batched pass.
+        if i + LANES <= samples.len() && samples[i..i + LANES].iter().all(is_pose) {
+            let batch: [&Sample; LANES] = std::array::from_fn(|l| &samples[i + l]);
+            let w: [Weights; LANES] = std::array::from_fn(|l| weights[i + l]);
+            let evs = eval_batch(
+                batch,
+                w,
+                kind,
+                &mut scratch.batch,
+                &mut normal.rot,
+                &mut normal.pos,
+            );
+            for (l, (ev, finite)) in evs.into_iter().enumerate() {
+                normal.errors[i + l] = ev.errors;
+                if bad.is_none() && !finite {
+                    bad = Some(i + l);
+                }
+            }
+            normal.n_rot += 3 * LANES;
+            normal.n_pos += 3 * LANES;
+            i += LANES;
+            continue;
+        }
+        let (s, w) = (&samples[i], weights[i]);
         let ev = eval_sample(&cache, layout, s, w, kind, true, scratch, &mut rows);
         let nr = ev.rows;
         normal.errors[i] = ev.errors;
@@ -229,6 +258,7 @@ fn evaluate(
                 }
             }
         }
+        i += 1;
     }
     normal.pos.flush();
     normal.rot.flush();
