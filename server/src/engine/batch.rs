@@ -330,6 +330,7 @@ fn column(s: &Pose4, map: &[[[F4; 3]; 3]; 3], y: [F4; 6]) -> [F4; 6] {
     out
 }
 
+multiversion! {
 /// Evaluates four full-pose samples, pushing their weighted rows into `rot` (rows 0..3 of each
 /// sample) and `pos` (rows 3..6), in sample order. Returns what `eval_sample` returns per
 /// sample, and whether each sample's residual is finite.
@@ -342,27 +343,8 @@ pub(crate) fn eval_batch(
     rot: &mut Accumulator,
     pos: &mut Accumulator,
 ) -> [(Evaluated, bool); LANES] {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
-            #[target_feature(enable = "avx2,fma")]
-            #[allow(clippy::too_many_arguments)]
-            unsafe fn fast(
-                samples: [&Sample; LANES],
-                w: [Weights; LANES],
-                kind: ResidualKind,
-                scratch: &mut BatchScratch,
-                rot: &mut Accumulator,
-                pos: &mut Accumulator,
-            ) -> [(Evaluated, bool); LANES] {
-                eval_batch_body(samples, w, kind, scratch, rot, pos)
-            }
-            // SAFETY: the features `fast` was compiled for were just detected.
-            return unsafe { fast(samples, w, kind, scratch, rot, pos) };
-        }
-    }
     eval_batch_body(samples, w, kind, scratch, rot, pos)
+}
 }
 
 #[inline(always)]

@@ -6,33 +6,6 @@
 //! inverts a singular matrix: it factors only the pivoted leading block whose pivots clear the
 //! threshold.
 
-/// Defines `fn` twice, as written and as an AVX2+FMA copy chosen at run time where the processor
-/// has it (detection is cached by `std`). The kernels here are small dense loops; the wider
-/// vectors of the second copy are what the portable `x86_64` baseline lacks.
-macro_rules! multiversion {
-    ($(#[$m:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) -> $ret:ty $body:block) => {
-        $(#[$m])*
-        $vis fn $name($($arg: $ty),*) -> $ret {
-            #[inline(always)]
-            fn body($($arg: $ty),*) -> $ret $body
-            #[cfg(target_arch = "x86_64")]
-            {
-                #[target_feature(enable = "avx2,fma")]
-                unsafe fn fast($($arg: $ty),*) -> $ret {
-                    body($($arg),*)
-                }
-                if std::arch::is_x86_feature_detected!("avx2")
-                    && std::arch::is_x86_feature_detected!("fma")
-                {
-                    // SAFETY: the features `fast` was compiled for were just detected.
-                    return unsafe { fast($($arg),*) };
-                }
-            }
-            body($($arg),*)
-        }
-    };
-}
-
 multiversion! {
 /// Factors the symmetric positive semi-definite `n x n` matrix `a` (column-major, only the lower
 /// triangle is read) as `P^T A P = L L^T`, stopping at the first pivot `<= tol`.
