@@ -56,17 +56,18 @@ pub(crate) fn pivoted_cholesky(
         }
         let d = diag[k].sqrt();
         let (head, tail) = work.split_at_mut(k * n);
-        tail[k] = d;
         let pk = perm[k];
         for i in k + 1..n {
             tail[i] = lower(perm[i], pk);
         }
-        update_column(head, n, k, k, &mut tail[k + 1..n], k + 1);
+        // Rows from the multiple of 4 at or below k + 1 (full vectors): the rows above the
+        // diagonal take garbage, which nothing reads, and the diagonal is written after.
+        update_column(head, n, k, k, &mut tail[..n], k + 1);
         let inv = 1.0 / d;
-        for i in k + 1..n {
-            let l = tail[i] * inv;
-            tail[i] = l;
+        for x in &mut tail[(k + 1) & !3..n] {
+            *x *= inv;
         }
+        tail[k] = d;
         for (dg, &l) in diag[k + 1..].iter_mut().zip(&tail[k + 1..n]) {
             *dg -= l * l;
         }
@@ -75,14 +76,17 @@ pub(crate) fn pivoted_cholesky(
 }
 }
 
-/// `out[r] -= sum_{p < k} L[row0 + r, p] L[c, p]` for the columns `0..k` of the column-major `l`
-/// (leading dimension `ld`), `c` the row whose entries are the coefficients. Four columns are
-/// folded per sweep, so `out` is loaded and stored once per four columns, and the inner loop
-/// runs down contiguous columns and vectorises.
+/// `col[r] -= sum_{p < k} L[r, p] L[c, p]` for the rows `r` from `row0 & !3` (rounded down to a
+/// multiple of 4, so that every vector is full; the caller tolerates the rows below `row0`
+/// changing) to the end of `col`, over the columns `0..k` of the column-major `l` (leading
+/// dimension `ld`), `c` the row whose entries are the coefficients. Four columns are folded per
+/// sweep, so `col` is loaded and stored once per four columns.
 #[inline(always)]
-fn update_column(l: &[f64], ld: usize, k: usize, c: usize, out: &mut [f64], row0: usize) {
+fn update_column(l: &[f64], ld: usize, k: usize, c: usize, col: &mut [f64], row0: usize) {
+    let s = row0 & !3;
+    let out = &mut col[s..];
     let len = out.len();
-    let col = |p: usize| &l[p * ld + row0..p * ld + row0 + len];
+    let x = |p: usize| &l[p * ld + s..p * ld + s + len];
     let mut p = 0;
     while p + 4 <= k {
         let (c0, c1, c2, c3) = (
@@ -91,7 +95,7 @@ fn update_column(l: &[f64], ld: usize, k: usize, c: usize, out: &mut [f64], row0
             l[(p + 2) * ld + c],
             l[(p + 3) * ld + c],
         );
-        let (x0, x1, x2, x3) = (col(p), col(p + 1), col(p + 2), col(p + 3));
+        let (x0, x1, x2, x3) = (x(p), x(p + 1), x(p + 2), x(p + 3));
         for ((((o, &y0), &y1), &y2), &y3) in out.iter_mut().zip(x0).zip(x1).zip(x2).zip(x3) {
             *o -= (y0 * c0 + y1 * c1) + (y2 * c2 + y3 * c3);
         }
@@ -99,7 +103,7 @@ fn update_column(l: &[f64], ld: usize, k: usize, c: usize, out: &mut [f64], row0
     }
     while p < k {
         let c0 = l[p * ld + c];
-        for (o, &y0) in out.iter_mut().zip(col(p)) {
+        for (o, &y0) in out.iter_mut().zip(x(p)) {
             *o -= y0 * c0;
         }
         p += 1;
@@ -113,17 +117,19 @@ multiversion! {
 pub(crate) fn cholesky_in_place(a: &mut [f64], n: usize) -> bool {
     for k in 0..n {
         let (head, tail) = a.split_at_mut(k * n);
-        update_column(head, n, k, k, &mut tail[k..n], k);
+        // Rows from the multiple of 4 at or below k (full vectors): the rows above the diagonal
+        // take garbage, which nothing reads.
+        update_column(head, n, k, k, &mut tail[..n], k);
         let d = tail[k];
         if d <= 0.0 || d.is_nan() {
             return false;
         }
         let d = d.sqrt();
-        tail[k] = d;
         let inv = 1.0 / d;
-        for x in &mut tail[k + 1..n] {
+        for x in &mut tail[k & !3..n] {
             *x *= inv;
         }
+        tail[k] = d;
     }
     true
 }
