@@ -12,6 +12,7 @@ pub mod lie;
 pub mod measurement;
 pub mod model;
 pub mod services;
+pub mod urdf;
 pub mod wire;
 
 pub use lie::{Se3, Twist};

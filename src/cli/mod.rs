@@ -11,6 +11,7 @@ mod reproduce;
 mod serve;
 mod simulate;
 mod solve;
+mod urdf;
 
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
@@ -59,6 +60,11 @@ enum Command {
     Remove(remote::RemoveArgs),
     /// Show the daemon's robots and clients.
     Status(remote::StatusArgs),
+    /// Import a robot description (URDF chain or DH table) as a poe-model/1 file.
+    Import(urdf::ImportArgs),
+    /// Write a (calibrated) model as URDF: corrected joint origins in the nominal URDF, plus an
+    /// overlay of the joint gains and offsets URDF cannot hold.
+    Export(urdf::ExportArgs),
     /// Choose the configurations to measure (greedy D-optimal) and compare them with random ones.
     Plan(plan::Args),
     /// Run an embedded daemon with simulated robots and print their before/after accuracy.
@@ -93,6 +99,8 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Rollback(a) => remote::rollback(a),
         Command::Remove(a) => remote::remove(a),
         Command::Status(a) => remote::status(a),
+        Command::Import(a) => urdf::import(a),
+        Command::Export(a) => urdf::export(a),
         Command::Plan(a) => plan::run(a),
         Command::Demo(a) => demo::run(a),
         Command::Load(a) => load::run(a),
@@ -102,7 +110,8 @@ pub fn run(cli: Cli) -> Result<()> {
     }
 }
 
-/// Resolves a MODEL argument: an existing file (a `poe-model/1` model or a `poe-dh/1` DH table)
+/// Resolves a MODEL argument: an existing file (a `poe-model/1` model, a `poe-dh/1` DH table or a
+/// URDF)
 /// is loaded, otherwise a built-in name is looked up.
 pub fn load_model(arg: &str) -> Result<PoeModel> {
     let path = Path::new(arg);
@@ -112,6 +121,11 @@ pub fn load_model(arg: &str) -> Result<PoeModel> {
             std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
         if head.contains(poe_calib_proto::dh::DH_FORMAT) {
             return Ok(poe_calib_proto::dh::load_dh(path)?);
+        }
+        // A URDF: its root-to-leaf chain in metres (`poe-calib import` chooses base, tip, unit).
+        if head.trim_start().starts_with('<') {
+            let opts = poe_calib_proto::urdf::UrdfOptions::default();
+            return Ok(poe_calib_proto::urdf::load_urdf(path, &opts)?.0);
         }
         return Ok(formats::load_model(path)?);
     }

@@ -1,0 +1,204 @@
+//! `poe-calib import` and `poe-calib export`: robot descriptions (URDF, DH tables) in, corrected
+//! URDF out. The conversions live in `poe_calib_proto::urdf` and `poe_calib_proto::dh`.
+
+use anyhow::{bail, Context, Result};
+use poe_calib_proto::urdf::{self, UrdfOptions};
+use poe_calib_proto::{dh, formats};
+use std::path::PathBuf;
+
+/// Which chain of a URDF, and in which length unit.
+#[derive(clap::Args, Debug, Clone)]
+pub struct ChainArgs {
+    /// The chain's base link (default: the URDF's root link).
+    #[arg(long)]
+    base: Option<String>,
+    /// The chain's tip link (default: the only leaf below the base).
+    #[arg(long)]
+    tip: Option<String>,
+    /// Length unit of the POE model: URDF lengths (metres) are scaled to it (m, cm, mm).
+    #[arg(long, default_value = "m")]
+    length_unit: String,
+}
+
+impl ChainArgs {
+    fn options(&self) -> UrdfOptions {
+        UrdfOptions {
+            base: self.base.clone(),
+            tip: self.tip.clone(),
+            length_unit: Some(self.length_unit.clone()),
+        }
+    }
+}
+
+/// Arguments of `import`.
+#[derive(clap::Args, Debug)]
+pub struct ImportArgs {
+    /// A URDF file: the serial chain from --base to --tip becomes the POE model (revolute,
+    /// continuous and prismatic joints; fixed joints folded in; joint limits kept).
+    #[arg(long, conflicts_with = "dh", required_unless_present = "dh")]
+    urdf: Option<PathBuf>,
+    /// A poe-dh/1 DH table (standard or modified convention).
+    #[arg(long)]
+    dh: Option<PathBuf>,
+    #[command(flatten)]
+    chain: ChainArgs,
+    /// The poe-model/1 file to write.
+    #[arg(long)]
+    out: PathBuf,
+    /// Print a JSON summary instead of text.
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn import(a: ImportArgs) -> Result<()> {
+    let (model, source, chain) = match (&a.urdf, &a.dh) {
+        (Some(p), _) => {
+            let (m, c) = urdf::load_urdf(p, &a.chain.options())?;
+            (m, p.display().to_string(), Some(c))
+        }
+        (None, Some(p)) => (dh::load_dh(p)?, p.display().to_string(), None),
+        (None, None) => bail!("pass --urdf FILE or --dh FILE"),
+    };
+    super::write_file(&a.out, &formats::model_to_json(&model))?;
+    let joints: Vec<serde_json::Value> = model
+        .joints
+        .iter()
+        .enumerate()
+        .map(|(i, j)| {
+            let name = chain.as_ref().map_or(format!("joint{}", i + 1), |c| {
+                c.joints
+                    .iter()
+                    .filter(|cj| cj.kind != "fixed")
+                    .nth(i)
+                    .unwrap()
+                    .name
+                    .clone()
+            });
+            serde_json::json!({"name": name, "kind": j.kind, "limits": j.limits})
+        })
+        .collect();
+    if a.json {
+        let summary = serde_json::json!({
+            "source": source, "out": a.out, "name": model.name, "length_unit": model.length_unit,
+            "base": chain.as_ref().map(|c| c.base.clone()), "tip": chain.as_ref().map(|c| c.tip.clone()),
+            "fixed_joints_folded": chain.as_ref().map(|c| c.joints.iter().filter(|j| j.kind == "fixed").count()),
+            "joints": joints,
+        });
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    } else {
+        match &chain {
+            Some(c) => println!(
+                "{source}: chain {} -> {}: {} joints ({} fixed joints folded in), lengths in {}",
+                c.base,
+                c.tip,
+                model.dof(),
+                c.joints.iter().filter(|j| j.kind == "fixed").count(),
+                model.length_unit
+            ),
+            None => println!(
+                "{source}: {} joints, lengths in {}",
+                model.dof(),
+                model.length_unit
+            ),
+        }
+        for j in &joints {
+            println!(
+                "  {:<16} {:<10} limits [{}, {}]",
+                j["name"].as_str().unwrap_or(""),
+                j["kind"].as_str().unwrap_or(""),
+                j["limits"][0],
+                j["limits"][1]
+            );
+        }
+        println!("wrote {}", a.out.display());
+    }
+    Ok(())
+}
+
+/// Arguments of `export`.
+#[derive(clap::Args, Debug)]
+pub struct ExportArgs {
+    /// The (calibrated) model: a poe-model/1 file or a built-in name.
+    #[arg(long)]
+    model: String,
+    /// The nominal URDF the model was imported from: its joint origins are corrected in place
+    /// and everything else is kept. Without it, a plain URDF is generated for the model.
+    #[arg(long)]
+    urdf: Option<PathBuf>,
+    #[command(flatten)]
+    chain: ChainArgs,
+    /// The URDF to write.
+    #[arg(long)]
+    out: PathBuf,
+    /// Where to write the joint gains and offsets URDF cannot hold (poe-urdf-overlay/1;
+    /// default: OUT with the extension .overlay.json).
+    #[arg(long)]
+    overlay: Option<PathBuf>,
+    /// Print a JSON summary instead of text.
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn export(a: ExportArgs) -> Result<()> {
+    let model = super::load_model(&a.model).context("--model")?;
+    let Some(nominal) = &a.urdf else {
+        let text = urdf::model_to_urdf(&model)?;
+        super::write_file(&a.out, &text)?;
+        if a.json {
+            println!("{}", serde_json::json!({"out": a.out, "generated": true}));
+        } else {
+            println!(
+                "wrote {} (generated from the model; gains and offsets are not in a plain URDF: export into it again with --urdf to get the overlay)",
+                a.out.display()
+            );
+        }
+        return Ok(());
+    };
+    let mut opts = a.chain.options();
+    if a.chain.length_unit == "m" && model.length_unit != "m" {
+        // The model says its unit; read the URDF in it unless told otherwise.
+        opts.length_unit = Some(model.length_unit.clone());
+    }
+    let text = std::fs::read_to_string(nominal)
+        .with_context(|| format!("reading {}", nominal.display()))?;
+    let (_, chain) = urdf::parse_urdf(&text, &nominal.display().to_string(), &opts)?;
+    let out = urdf::export_urdf(&text, &chain, &model)
+        .with_context(|| format!("writing {} into {}", a.model, nominal.display()))?;
+    let overlay_path = a
+        .overlay
+        .clone()
+        .unwrap_or_else(|| a.out.with_extension("overlay.json"));
+    super::write_file(&a.out, &out.urdf)?;
+    super::write_file(
+        &overlay_path,
+        &(serde_json::to_string_pretty(&out.overlay)? + "\n"),
+    )?;
+    if a.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&serde_json::json!({
+                "out": a.out, "overlay": overlay_path, "tool_link": out.overlay.tool_link,
+                "joints": out.overlay.joints,
+                "error_without_overlay": out.error_without_overlay, "length_unit": model.length_unit,
+            }))?
+        );
+    } else {
+        println!(
+            "wrote {} (joint origins corrected, tool frame on link {}) and {}",
+            a.out.display(),
+            out.overlay.tool_link,
+            overlay_path.display()
+        );
+        for j in &out.overlay.joints {
+            println!(
+                "  {:<16} gain {:.6}  offset {:+.3e}",
+                j.name, j.gain, j.offset
+            );
+        }
+        println!(
+            "without the overlay (unit gains, no offsets) the corrected URDF is off by up to {:.4} {} in tool position",
+            out.error_without_overlay, model.length_unit
+        );
+    }
+    Ok(())
+}
