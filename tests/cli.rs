@@ -12,6 +12,9 @@ fn every_verb_has_help() {
         "reproduce",
         "bench",
         "plan",
+        "import",
+        "export",
+        "report",
         "serve",
         "register",
         "push",
@@ -405,4 +408,173 @@ fn a_dh_table_is_a_model_argument_and_calibrates_like_the_builtin() {
     );
     assert!(zpd(&a, "calibrated") < 1e-9, "{a}");
     assert_eq!(a["iterations"], b["iterations"]);
+}
+
+/// Issue 6's flow end to end from the command line: URDF in, simulated measurements,
+/// calibration, corrected URDF and overlay out, the re-imported URDF's kinematics equal to the
+/// calibrated model's, and an HTML report that renders in headless Chromium.
+#[test]
+fn the_urdf_flow_runs_end_to_end_from_the_cli() {
+    let env = TestEnv::new("urdf-flow");
+    let urdf = concat!(env!("CARGO_MANIFEST_DIR"), "/examples/puma560.urdf");
+    let p = |f: &str| env.path(f).display().to_string();
+    let imported: serde_json::Value = serde_json::from_str(&env.ok(&[
+        "import",
+        "--urdf",
+        urdf,
+        "--length-unit",
+        "mm",
+        "--out",
+        &p("nominal.json"),
+        "--json",
+    ]))
+    .unwrap();
+    assert_eq!(
+        imported["joints"].as_array().unwrap().len(),
+        6,
+        "{imported}"
+    );
+    assert_eq!(imported["base"], "base_link");
+    assert_eq!(imported["tip"], "tool0");
+    let data = env.simulate("data.json", "puma560-actual", 30, &["--seed", "4"]);
+    let val = env.simulate("val.json", "puma560-actual", 15, &["--seed", "5"]);
+    // Measure two held-out configurations twice more (new noise on the same joint values), so
+    // that the report has a repeatability figure.
+    let mut v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&val).unwrap()).unwrap();
+    let samples = v["samples"].as_array_mut().unwrap();
+    for k in 0..2 {
+        for d in [0.3, -0.2] {
+            let mut s = samples[k].clone();
+            let t = &mut s["pose"][0][3];
+            *t = serde_json::json!(t.as_f64().unwrap() + d);
+            samples.push(s);
+        }
+    }
+    std::fs::write(&val, serde_json::to_string(&v).unwrap()).unwrap();
+    env.ok(&[
+        "solve",
+        "--model",
+        &p("nominal.json"),
+        "--data",
+        &data,
+        "--out",
+        &p("cal.json"),
+    ]);
+    let exported: serde_json::Value = serde_json::from_str(&env.ok(&[
+        "export",
+        "--model",
+        &p("cal.json"),
+        "--urdf",
+        urdf,
+        "--out",
+        &p("corrected.urdf"),
+        "--json",
+    ]))
+    .unwrap();
+    assert_eq!(exported["tool_link"], "tool0");
+    // The Puma's actual gains are off 1 by several percent: without the overlay the URDF is
+    // centimetres off, and the export says so.
+    assert!(
+        exported["error_without_overlay"].as_f64().unwrap() > 1.0,
+        "{exported}"
+    );
+    let overlay = exported["overlay"].as_str().unwrap().to_string();
+    // The corrected URDF imported with its overlay, and without.
+    let reimport = |out: &str, extra: &[&str]| {
+        let corrected = p("corrected.urdf");
+        let mut args = vec!["import", "--urdf", &corrected, "--length-unit", "mm"];
+        args.extend_from_slice(extra);
+        let out = p(out);
+        args.extend_from_slice(&["--out", &out]);
+        env.ok(&args);
+        poe_calib_proto::formats::load_model(std::path::Path::new(&out)).unwrap()
+    };
+    let back = reimport("back.json", &["--overlay", &overlay]);
+    let plain_back = reimport("plain.json", &[]);
+    let cal = poe_calib_proto::formats::load_model(&env.path("cal.json")).unwrap();
+    let mut worst: f64 = 0.0;
+    let mut worst_plain: f64 = 0.0;
+    for k in 0..200 {
+        let q: Vec<f64> = (0..6)
+            .map(|i| ((k * 7 + i * 13) as f64 * 0.71).sin() * 3.0)
+            .collect();
+        let (a, b) = (cal.forward(&q), back.forward(&q));
+        worst = worst.max((a.trans - b.trans).norm() + 1e3 * (a.rot - b.rot).abs().max());
+        worst_plain = worst_plain.max((a.trans - plain_back.forward(&q).trans).norm());
+    }
+    assert!(
+        worst < 1e-8,
+        "re-imported URDF + overlay vs calibrated model: {worst:e} mm"
+    );
+    assert!(worst_plain > 1.0, "the overlay matters here: {worst_plain}");
+    // The corrected URDF keeps the nominal's other lines (the generator's comment among them).
+    let text = std::fs::read_to_string(env.path("corrected.urdf")).unwrap();
+    assert!(text.contains("written by poe-calib from the POE model"));
+
+    let html = p("report.html");
+    let r: serde_json::Value = serde_json::from_str(&env.ok(&[
+        "report",
+        "--model",
+        &p("nominal.json"),
+        "--calibrated",
+        &p("cal.json"),
+        "--data",
+        &data,
+        "--validate",
+        &val,
+        "--out",
+        &html,
+        "--json",
+    ]))
+    .unwrap();
+    assert_eq!(r["rank"], 36, "{r}");
+    let held = &r["held_out"];
+    assert!(
+        held["calibrated"]["mean_position_error"].as_f64().unwrap()
+            < 0.1 * held["nominal"]["mean_position_error"].as_f64().unwrap(),
+        "{r}"
+    );
+    assert_eq!(held["calibrated"]["repeated_configurations"], 2, "{r}");
+    assert!(held["calibrated"]["repeatability"].as_f64().unwrap() > 0.0);
+    let page = std::fs::read_to_string(&html).unwrap();
+    for section in [
+        "Held-out accuracy (ISO 9283 terms)",
+        "Tool position error per sample",
+        "Position errors, calibrated",
+        "<h2>Parameters</h2>",
+        "Correlated parameter pairs",
+        "Singular values",
+        "condition number",
+    ] {
+        assert!(page.contains(section), "the report lacks {section:?}");
+    }
+    assert!(page.matches("<svg").count() >= 4, "inline SVG charts");
+    // Self-contained: nothing to fetch.
+    for needle in ["src=\"http", "href=\"http", "<script", "@import", "url("] {
+        assert!(!page.contains(needle), "the report references {needle:?}");
+    }
+    // Render it in a real headless browser where one is installed (.ci/run installs Debian's
+    // chromium); the screenshot must hold a page, not a blank.
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/render-report.sh");
+    let has_chromium = std::process::Command::new("sh")
+        .args(["-c", "command -v chromium"])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if has_chromium {
+        let png = p("report.png");
+        let out = std::process::Command::new(script)
+            .args([&html, &png, "1000x3000"])
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let size = std::fs::metadata(&png).unwrap().len();
+        assert!(size > 50_000, "a {size}-byte screenshot is a blank page");
+    } else {
+        eprintln!("skipped the headless render: chromium is not installed (scripts/render-report.sh installs it as root)");
+    }
 }

@@ -7,6 +7,7 @@ mod demo;
 mod load;
 mod plan;
 mod remote;
+mod report;
 mod reproduce;
 mod serve;
 mod simulate;
@@ -65,6 +66,9 @@ enum Command {
     /// Write a (calibrated) model as URDF: corrected joint origins in the nominal URDF, plus an
     /// overlay of the joint gains and offsets URDF cannot hold.
     Export(urdf::ExportArgs),
+    /// Write a self-contained HTML report of a calibration (residuals, parameters, correlations,
+    /// rank, held-out ISO 9283 accuracy).
+    Report(report::Args),
     /// Choose the configurations to measure (greedy D-optimal) and compare them with random ones.
     Plan(plan::Args),
     /// Run an embedded daemon with simulated robots and print their before/after accuracy.
@@ -101,6 +105,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Status(a) => remote::status(a),
         Command::Import(a) => urdf::import(a),
         Command::Export(a) => urdf::export(a),
+        Command::Report(a) => report::run(a),
         Command::Plan(a) => plan::run(a),
         Command::Demo(a) => demo::run(a),
         Command::Load(a) => load::run(a),

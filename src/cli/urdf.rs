@@ -42,6 +42,11 @@ pub struct ImportArgs {
     dh: Option<PathBuf>,
     #[command(flatten)]
     chain: ChainArgs,
+    /// A poe-urdf-overlay/1 file (written by `export`): its joint gains and offsets are put back
+    /// on the imported model, so that a corrected URDF and its overlay import to the calibrated
+    /// model.
+    #[arg(long, requires = "urdf")]
+    overlay: Option<PathBuf>,
     /// The poe-model/1 file to write.
     #[arg(long)]
     out: PathBuf,
@@ -53,7 +58,38 @@ pub struct ImportArgs {
 pub fn import(a: ImportArgs) -> Result<()> {
     let (model, source, chain) = match (&a.urdf, &a.dh) {
         (Some(p), _) => {
-            let (m, c) = urdf::load_urdf(p, &a.chain.options())?;
+            let (mut m, c) = urdf::load_urdf(p, &a.chain.options())?;
+            if let Some(op) = &a.overlay {
+                let text = std::fs::read_to_string(op)
+                    .with_context(|| format!("reading {}", op.display()))?;
+                let ov: urdf::UrdfOverlay = serde_json::from_str(&text)
+                    .with_context(|| format!("{}: not a poe-urdf-overlay/1 file", op.display()))?;
+                if ov.format != urdf::OVERLAY_FORMAT {
+                    bail!(
+                        "{}: format: {:?}, expected {:?}",
+                        op.display(),
+                        ov.format,
+                        urdf::OVERLAY_FORMAT
+                    );
+                }
+                let names: Vec<&str> = c
+                    .joints
+                    .iter()
+                    .filter(|j| j.kind != "fixed")
+                    .map(|j| j.name.as_str())
+                    .collect();
+                let theirs: Vec<&str> = ov.joints.iter().map(|j| j.name.as_str()).collect();
+                if names != theirs {
+                    bail!(
+                        "{}: joints {theirs:?} do not match the chain's {names:?}",
+                        op.display()
+                    );
+                }
+                urdf::apply_overlay(&mut m, &ov, c.scale);
+                m.validate().with_context(|| {
+                    format!("{}: the overlay gives an invalid model", op.display())
+                })?;
+            }
             (m, p.display().to_string(), Some(c))
         }
         (None, Some(p)) => (dh::load_dh(p)?, p.display().to_string(), None),

@@ -58,10 +58,10 @@ mod tests;
 pub use jacobian::ResidualKind;
 pub use plan::{plan, Plan, PlanOptions};
 pub use report::{
-    ErrorStats, Identifiability, IterationRecord, Method, Outlier, ParameterEstimate, ProblemSize,
-    SolveReport, Termination, Validation, VarianceFactors, WeightsUsed,
+    Correlation, ErrorStats, Identifiability, IterationRecord, Method, Outlier, ParameterEstimate,
+    ProblemSize, SolveReport, Termination, Validation, VarianceFactors, WeightsUsed,
 };
 pub use solve::{
-    calibrate, calibrate_with_progress, error_stats, validate, Calibration, SolveError,
+    assess, calibrate, calibrate_with_progress, error_stats, validate, Calibration, SolveError,
     SolveOptions,
 };

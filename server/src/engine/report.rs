@@ -209,4 +209,20 @@ pub struct SolveReport {
     pub outliers: Vec<Outlier>,
     /// Held-out validation, when requested.
     pub validation: Option<Validation>,
+    /// Strongly correlated parameter pairs, strongest first, when requested
+    /// ([`super::SolveOptions::correlation_threshold`]).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub correlations: Vec<Correlation>,
+}
+
+/// Two physical parameters whose estimates are correlated (from the covariance of the
+/// constrained problem).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Correlation {
+    /// The parameters' names.
+    pub a: std::borrow::Cow<'static, str>,
+    /// The second parameter.
+    pub b: std::borrow::Cow<'static, str>,
+    /// The correlation coefficient, in [-1, 1].
+    pub rho: f64,
 }

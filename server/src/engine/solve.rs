@@ -50,6 +50,9 @@ pub struct SolveOptions {
     pub rank_threshold: f64,
     /// A sample is an outlier when its position or rotation error exceeds this many sigmas.
     pub outlier_threshold: f64,
+    /// Report the parameter pairs whose correlation exceeds this in magnitude (at most 25,
+    /// strongest first); `None` (the default) skips the full physical covariance it needs.
+    pub correlation_threshold: Option<f64>,
 }
 
 impl Default for SolveOptions {
@@ -65,6 +68,7 @@ impl Default for SolveOptions {
             gradient_tolerance: 1e-10,
             rank_threshold: 1e-6,
             outlier_threshold: 5.0,
+            correlation_threshold: None,
         }
     }
 }
@@ -101,6 +105,21 @@ pub struct Calibration {
     pub model: PoeModel,
     /// Diagnostics.
     pub report: SolveReport,
+}
+
+/// The report of `model` as it stands against `data`: residuals, rank, spectrum, covariance,
+/// variance factors and outliers at `model`, with no step taken (so `termination` reads
+/// `max_iterations` and the iteration history is empty).
+pub fn assess(
+    model: &PoeModel,
+    data: &MeasurementSet,
+    opts: &SolveOptions,
+) -> Result<SolveReport, SolveError> {
+    let opts = SolveOptions {
+        max_iterations: 0,
+        ..opts.clone()
+    };
+    Ok(calibrate(model, data, &opts)?.report)
 }
 
 /// Calibrates `initial` against `data`.
@@ -894,6 +913,35 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
     }
 
     let cov_diag = layout.physical_variances(model.dof(), c_red.as_slice());
+    let correlations = match opts.correlation_threshold {
+        Some(th) => {
+            // P = T C T^T over the physical parameters; pairs of free ones above the threshold.
+            let t = t
+                .clone()
+                .unwrap_or_else(|| layout.reduced_to_physical(model.dof()));
+            let p = &t * &c_red * t.transpose();
+            let free = |i: usize| null_dirs.iter().all(|d| d[i].abs() < 1e-6) && p[(i, i)] > 0.0;
+            let mut pairs = Vec::new();
+            for i in 0..layout.physical {
+                for j in i + 1..layout.physical {
+                    if free(i) && free(j) {
+                        let rho = p[(i, j)] / (p[(i, i)] * p[(j, j)]).sqrt();
+                        if rho.abs() >= th {
+                            pairs.push(Correlation {
+                                a: names[i].clone(),
+                                b: names[j].clone(),
+                                rho: rho.clamp(-1.0, 1.0),
+                            });
+                        }
+                    }
+                }
+            }
+            pairs.sort_by(|x, y| y.rho.abs().total_cmp(&x.rho.abs()));
+            pairs.truncate(25);
+            pairs
+        }
+        None => Vec::new(),
+    };
     let init_vals = layout.physical_values(initial);
     let vals = layout.physical_values(model);
     let parameters = names
@@ -1094,5 +1142,6 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
         outlier_threshold: opts.outlier_threshold,
         outliers,
         validation: None,
+        correlations,
     }
 }
