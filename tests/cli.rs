@@ -578,3 +578,57 @@ fn the_urdf_flow_runs_end_to_end_from_the_cli() {
         eprintln!("skipped the headless render: chromium is not installed (scripts/render-report.sh installs it as root)");
     }
 }
+
+#[test]
+fn plan_draws_candidates_within_the_given_limits() {
+    let env = TestEnv::new("plan-limits");
+    let out = env.path("poses.json").display().to_string();
+    let limits = "0:0.5,-1:-0.5,-3:3,-3:3,-3:3,-3:3";
+    env.ok(&[
+        "plan",
+        "--model",
+        "puma560-nominal",
+        "--count",
+        "6",
+        "--candidates",
+        "200",
+        "--limits",
+        limits,
+        "--out",
+        &out,
+        "--json",
+    ]);
+    let poses: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    for q in poses["q"].as_array().unwrap() {
+        let q0 = q[0].as_f64().unwrap();
+        let q1 = q[1].as_f64().unwrap();
+        assert!(
+            (0.0..=0.5).contains(&q0) && (-1.0..=-0.5).contains(&q1),
+            "{q}"
+        );
+    }
+    let err = env.fails(&[
+        "plan",
+        "--model",
+        "puma560-nominal",
+        "--count",
+        "6",
+        "--limits",
+        "0:1",
+    ]);
+    assert!(
+        err.contains("--limits: 1 ranges for a model with 6 joints"),
+        "{err}"
+    );
+    let err = env.fails(&[
+        "plan",
+        "--model",
+        "puma560-nominal",
+        "--count",
+        "6",
+        "--limits",
+        "1:0",
+    ]);
+    assert!(err.contains("joint 1: 1:0 is not a range"), "{err}");
+}

@@ -38,6 +38,11 @@ pub struct Args {
     #[arg(long, value_parser = parse_points)]
     tool_points: Option<Points>,
     /// Write the chosen configurations here (poe-poses/1 JSON).
+    /// Joint ranges to draw candidates in, one `LO:HI` per joint separated by commas (e.g.
+    /// `-1.5:1.5,-2:0.5,...`; rad, or the length unit for a prismatic joint). Default: the
+    /// model's joint limits.
+    #[arg(long, value_parser = parse_limits)]
+    limits: Option<Limits>,
     #[arg(long)]
     out: Option<PathBuf>,
     /// Print the comparison as JSON.
@@ -99,9 +104,46 @@ fn promise(
     })
 }
 
+/// `--limits`: one `[lo, hi]` per joint.
+#[derive(Clone, Debug)]
+struct Limits(Vec<[f64; 2]>);
+
+fn parse_limits(s: &str) -> Result<Limits, String> {
+    s.split(',')
+        .enumerate()
+        .map(|(i, r)| {
+            let (lo, hi) = r
+                .split_once(':')
+                .ok_or_else(|| format!("joint {}: {r:?} is not LO:HI", i + 1))?;
+            let parse = |x: &str| {
+                x.trim()
+                    .parse::<f64>()
+                    .map_err(|e| format!("joint {}: {x:?}: {e}", i + 1))
+            };
+            let (lo, hi) = (parse(lo)?, parse(hi)?);
+            if !(lo.is_finite() && hi.is_finite() && lo < hi) {
+                return Err(format!("joint {}: {lo}:{hi} is not a range", i + 1));
+            }
+            Ok([lo, hi])
+        })
+        .collect::<Result<Vec<_>, _>>()
+        .map(Limits)
+}
+
 /// Runs `plan`.
 pub fn run(a: Args) -> Result<()> {
-    let model = super::load_model(&a.model)?;
+    let mut model = super::load_model(&a.model)?;
+    if let Some(Limits(l)) = &a.limits {
+        anyhow::ensure!(
+            l.len() == model.dof(),
+            "--limits: {} ranges for a model with {} joints",
+            l.len(),
+            model.dof()
+        );
+        for (j, r) in model.joints.iter_mut().zip(l) {
+            j.limits = *r;
+        }
+    }
     anyhow::ensure!(a.count > 0, "--count must be at least 1");
     anyhow::ensure!(
         a.candidates >= a.count,
