@@ -347,23 +347,28 @@ fn bench_measures_the_transport_floor_and_ingest_with_real_processes() {
     assert!(ing["n_robots_samples_per_s"].as_f64().unwrap() > 0.0);
 }
 
-#[test]
-fn plan_chooses_configurations_that_promise_more_than_random_ones() {
-    let env = TestEnv::new("plan");
-    let out = env.path("poses.json").display().to_string();
-    let r: serde_json::Value = serde_json::from_str(&env.ok(&[
+/// `poe-calib plan --model puma560-nominal --count K --candidates N EXTRA.. --json`.
+fn plan_json(env: &TestEnv, count: usize, candidates: usize, extra: &[&str]) -> serde_json::Value {
+    let (k, n) = (count.to_string(), candidates.to_string());
+    let mut args = vec![
         "plan",
         "--model",
         "puma560-nominal",
         "--count",
-        "8",
+        &k,
         "--candidates",
-        "400",
-        "--out",
-        &out,
-        "--json",
-    ]))
-    .unwrap();
+        &n,
+    ];
+    args.extend_from_slice(extra);
+    args.push("--json");
+    serde_json::from_str(&env.ok(&args)).unwrap()
+}
+
+#[test]
+fn plan_chooses_configurations_that_promise_more_than_random_ones() {
+    let env = TestEnv::new("plan");
+    let out = env.path("poses.json").display().to_string();
+    let r = plan_json(&env, 8, 400, &["--out", &out]);
     let (p, q) = (&r["planned"], &r["random"]);
     assert_eq!(p["rank"], 36);
     let oi = |v: &serde_json::Value| v["observability_index"].as_f64().unwrap();
@@ -375,19 +380,7 @@ fn plan_chooses_configurations_that_promise_more_than_random_ones() {
     assert_eq!(poses["q"].as_array().unwrap().len(), 8);
     assert_eq!(poses["q"][0].as_array().unwrap().len(), 6);
     // Position-only planning with three tracker targets, and a clear refusal of a bad count.
-    let r: serde_json::Value = serde_json::from_str(&env.ok(&[
-        "plan",
-        "--model",
-        "puma560-nominal",
-        "--count",
-        "6",
-        "--candidates",
-        "200",
-        "--tool-points",
-        "0,0,0;100,0,0;0,100,0",
-        "--json",
-    ]))
-    .unwrap();
+    let r = plan_json(&env, 6, 200, &["--tool-points", "0,0,0;100,0,0;0,100,0"]);
     assert!(oi(&r["planned"]) > oi(&r["random"]), "{r}");
     let err = env.fails(&["plan", "--model", "puma560-nominal", "--count", "0"]);
     assert!(err.contains("--count"), "{err}");
@@ -584,20 +577,7 @@ fn plan_draws_candidates_within_the_given_limits() {
     let env = TestEnv::new("plan-limits");
     let out = env.path("poses.json").display().to_string();
     let limits = "0:0.5,-1:-0.5,-3:3,-3:3,-3:3,-3:3";
-    env.ok(&[
-        "plan",
-        "--model",
-        "puma560-nominal",
-        "--count",
-        "6",
-        "--candidates",
-        "200",
-        "--limits",
-        limits,
-        "--out",
-        &out,
-        "--json",
-    ]);
+    plan_json(&env, 6, 200, &["--limits", limits, "--out", &out]);
     let poses: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
     for q in poses["q"].as_array().unwrap() {
