@@ -172,6 +172,37 @@ fn cli_verbs_against_a_daemon() {
     assert_eq!(report["version"], 1);
     let cal = load_model(std::path::Path::new(&out)).unwrap();
     assert!(cal.zero_pose_distance(&builtin::puma560_actual()) < 2.0);
+    // The robot's current model straight from the daemon into the nominal URDF; with its
+    // overlay, the corrected URDF imports back to that model.
+    let urdf = concat!(env!("CARGO_MANIFEST_DIR"), "/examples/puma560.urdf");
+    let corrected = srv.env.path("corrected.urdf").display().to_string();
+    let back = srv.env.path("back.json").display().to_string();
+    srv.env.ok(&[
+        "export",
+        "--namespace",
+        n,
+        "--robot",
+        "arm",
+        "--urdf",
+        urdf,
+        "--out",
+        &corrected,
+    ]);
+    let overlay = srv.env.path("corrected.overlay.json").display().to_string();
+    srv.env.ok(&[
+        "import",
+        "--urdf",
+        &corrected,
+        "--length-unit",
+        "mm",
+        "--overlay",
+        &overlay,
+        "--out",
+        &back,
+    ]);
+    let back = load_model(std::path::Path::new(&back)).unwrap();
+    let q = [0.3, -0.7, 1.1, 0.2, -0.4, 2.0];
+    assert!((back.forward(&q).trans - cal.forward(&q).trans).norm() < 1e-8);
     let status: serde_json::Value =
         serde_json::from_str(&srv.env.ok(&["status", "--namespace", n, "--json"])).unwrap();
     assert_eq!(status["robots"][0]["name"], "arm");

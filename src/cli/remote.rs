@@ -26,7 +26,7 @@ pub struct Cred {
     credential: Credential,
 }
 
-fn connect(ns: &Ns) -> Result<Client> {
+pub(super) fn connect(ns: &Ns) -> Result<Client> {
     let ns = namespace(&ns.namespace)?;
     Client::connect(&ns)
         .with_context(|| format!("connecting to the daemon in namespace {:?}", ns.name()))

@@ -155,8 +155,17 @@ pub fn import(a: ImportArgs) -> Result<()> {
 #[derive(clap::Args, Debug)]
 pub struct ExportArgs {
     /// The (calibrated) model: a poe-model/1 file or a built-in name.
+    #[arg(long, conflicts_with = "robot", required_unless_present = "robot")]
+    model: Option<String>,
+    /// Instead of --model: this robot's model from the daemon (its current version, or
+    /// --version).
     #[arg(long)]
-    model: String,
+    robot: Option<String>,
+    /// With --robot: the model version (0 is the nominal).
+    #[arg(long, requires = "robot")]
+    version: Option<u32>,
+    #[command(flatten)]
+    ns: super::remote::Ns,
     /// The nominal URDF the model was imported from: its joint origins are corrected in place
     /// and everything else is kept. Without it, a plain URDF is generated for the model.
     #[arg(long)]
@@ -176,7 +185,15 @@ pub struct ExportArgs {
 }
 
 pub fn export(a: ExportArgs) -> Result<()> {
-    let model = super::load_model(&a.model).context("--model")?;
+    let (model, what) = match (&a.model, &a.robot) {
+        (Some(m), _) => (super::load_model(m).context("--model")?, m.clone()),
+        (None, Some(r)) => {
+            let c = super::remote::connect(&a.ns)?;
+            let (v, m) = c.robot(r)?.model(a.version)?;
+            (m, format!("robot {r} version {v}"))
+        }
+        (None, None) => bail!("pass --model MODEL or --robot NAME"),
+    };
     let Some(nominal) = &a.urdf else {
         let text = urdf::model_to_urdf(&model)?;
         super::write_file(&a.out, &text)?;
@@ -199,7 +216,7 @@ pub fn export(a: ExportArgs) -> Result<()> {
         .with_context(|| format!("reading {}", nominal.display()))?;
     let (_, chain) = urdf::parse_urdf(&text, &nominal.display().to_string(), &opts)?;
     let out = urdf::export_urdf(&text, &chain, &model)
-        .with_context(|| format!("writing {} into {}", a.model, nominal.display()))?;
+        .with_context(|| format!("writing {what} into {}", nominal.display()))?;
     let overlay_path = a
         .overlay
         .clone()
