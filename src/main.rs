@@ -3,6 +3,7 @@
 
 mod alloc_count;
 mod cli;
+mod iox_log;
 
 #[global_allocator]
 static ALLOCATOR: alloc_count::Counting = alloc_count::Counting;
@@ -12,6 +13,7 @@ use std::process::ExitCode;
 
 fn main() -> ExitCode {
     alloc_count::tune_malloc();
+    iox_log::install();
     let args = cli::Cli::parse();
     // RUST_LOG filters (POE_CALIB_LOG is an older alias); iceoryx2 logs through tracing too,
     // behind its own gate IOX2_LOG_LEVEL (default warn: its info level dumps configurations).

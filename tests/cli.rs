@@ -15,6 +15,7 @@ fn every_verb_has_help() {
         "import",
         "export",
         "report",
+        "link",
         "serve",
         "register",
         "push",

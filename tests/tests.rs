@@ -3,4 +3,5 @@
 mod cli;
 mod daemon;
 mod hardening;
+mod link;
 mod util;

@@ -16,6 +16,10 @@ fn err<E: std::fmt::Debug>(what: &'static str) -> impl FnOnce(E) -> String {
     move |e| format!("{what}: {e:?}")
 }
 
+/// Ports of each kind a client's own services admit: the client's and the daemon's, plus room for
+/// an iceoryx2 link that bridges the service to another host (it adds a port on each side).
+pub const PER_CLIENT_PORTS: usize = 4;
+
 /// A service name.
 pub fn name(s: &str) -> Result<ServiceName, String> {
     ServiceName::new(s).map_err(err("service name"))
@@ -55,9 +59,9 @@ pub fn open_batch_service(
         .service_builder(name)
         .publish_subscribe::<[SampleRecord]>()
         .user_header::<BatchHeader>()
-        .max_publishers(1)
-        .max_subscribers(2)
-        .max_nodes(4)
+        .max_publishers(PER_CLIENT_PORTS)
+        .max_subscribers(PER_CLIENT_PORTS)
+        .max_nodes(2 * PER_CLIENT_PORTS)
         .subscriber_max_buffer_size(wire::BATCH_BUFFER)
         .enable_safe_overflow(false);
     if create {
@@ -76,14 +80,20 @@ pub fn open_reply_service(
     let b = node
         .service_builder(name)
         .publish_subscribe::<[u8]>()
-        .max_publishers(2)
-        .max_subscribers(1)
-        .max_nodes(4)
-        .subscriber_max_buffer_size(wire::REPLY_BUFFER)
-        .enable_safe_overflow(true);
+        .max_publishers(PER_CLIENT_PORTS)
+        .max_subscribers(PER_CLIENT_PORTS)
+        .max_nodes(2 * PER_CLIENT_PORTS)
+        .subscriber_max_buffer_size(wire::REPLY_BUFFER);
     if create {
-        b.open_or_create().map_err(err("reply service"))
+        // The client's replies overwrite the oldest when it does not read: a stalled client
+        // never holds the daemon up.
+        b.enable_safe_overflow(true)
+            .open_or_create()
+            .map_err(err("reply service"))
     } else {
+        // The daemon does not insist on the overflow mode: a mirror of the service made by an
+        // iceoryx2 link (another host's client) has the link's defaults, and the daemon's reply
+        // publisher discards rather than waits either way.
         b.open().map_err(err("reply service"))
     }
 }
@@ -97,9 +107,9 @@ pub fn open_reply_event(
     let b = node
         .service_builder(name)
         .event()
-        .max_notifiers(2)
-        .max_listeners(1)
-        .max_nodes(4);
+        .max_notifiers(PER_CLIENT_PORTS)
+        .max_listeners(PER_CLIENT_PORTS)
+        .max_nodes(2 * PER_CLIENT_PORTS);
     if create {
         b.open_or_create().map_err(err("reply event"))
     } else {

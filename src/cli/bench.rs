@@ -87,9 +87,9 @@ pub fn run(a: Args) -> Result<()> {
         );
     }
     for sct in &a.sections {
-        if !["solver", "transport", "ingest", "memory", "scaling"].contains(&sct.as_str()) {
+        if !["solver", "transport", "ingest", "memory", "scaling", "link"].contains(&sct.as_str()) {
             bail!(
-                "--sections: unknown section {sct:?} (solver, transport, ingest, memory, scaling)"
+                "--sections: unknown section {sct:?} (solver, transport, ingest, memory, scaling, link)"
             );
         }
     }
@@ -165,9 +165,15 @@ pub fn run(a: Args) -> Result<()> {
     } else {
         None
     };
+    let link = if on("link") {
+        eprintln!("bench: through poe-calib link (Zenoh over loopback TCP) beside local");
+        Some(bench_ipc::link(2000, 20_000)?)
+    } else {
+        None
+    };
     let all = serde_json::json!({
         "solver": rows, "round_trips": transport, "ingest": ingest, "memory": memory,
-        "scaling": scaling,
+        "scaling": scaling, "link": link,
     });
     if a.json {
         println!("{}", serde_json::to_string_pretty(&all)?);
@@ -176,7 +182,7 @@ pub fn run(a: Args) -> Result<()> {
     if !rows.is_empty() {
         print_solver(&rows);
     }
-    for key in ["round_trips", "ingest", "memory", "scaling"] {
+    for key in ["round_trips", "ingest", "memory", "scaling", "link"] {
         if !all[key].is_null() {
             println!("\n{key}:\n{}", serde_json::to_string_pretty(&all[key])?);
         }

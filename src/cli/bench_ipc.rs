@@ -766,3 +766,91 @@ fn scaling_panel<'a, 'b>(
         .draw()?;
     Ok(c)
 }
+
+/// Section `link`: the daemon reached through `poe-calib link` (two iceoryx2 namespaces, a link
+/// in each, Zenoh over loopback TCP) beside the same daemon reached locally.
+#[derive(Debug, Serialize)]
+pub struct LinkBench {
+    /// Status round trips, alternating local and through the link (us).
+    pub local_status_us: Percentiles,
+    pub link_status_us: Percentiles,
+    /// Samples pushed per robot, in batches of the client's size, acknowledged durable.
+    pub samples: usize,
+    pub local_ingest_samples_per_s: f64,
+    pub link_ingest_samples_per_s: f64,
+}
+
+/// Child processes killed on drop.
+struct Children(Vec<Child>);
+
+impl Drop for Children {
+    fn drop(&mut self) {
+        for c in &mut self.0 {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+pub fn link(n: usize, samples: usize) -> Result<LinkBench> {
+    let d = ServeChild::start("bench-lka")?;
+    let remote_ns =
+        Namespace::new(&format!("bench-lkb-{}", std::process::id())).map_err(anyhow::Error::msg)?;
+    remote_ns.remove_leftovers();
+    let port = std::net::TcpListener::bind("127.0.0.1:0")?
+        .local_addr()?
+        .port();
+    let ep = format!("tcp/127.0.0.1:{port}");
+    let spawn = |ns: &str, flag: &str| -> Result<Child> {
+        Ok(Command::new(std::env::current_exe()?)
+            .args(["link", "--namespace", ns, flag, &ep])
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()?)
+    };
+    let _links = Children(vec![
+        spawn(d.ns.name(), "--listen")?,
+        spawn(remote_ns.name(), "--connect")?,
+    ]);
+    let local = Client::connect(&d.ns)?;
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let remote = loop {
+        match Client::connect(&remote_ns).and_then(|c| c.status().map(|_| c)) {
+            Ok(c) => break c,
+            Err(e) if Instant::now() > deadline => bail!("the link never came up: {e}"),
+            Err(_) => std::thread::sleep(Duration::from_millis(100)),
+        }
+    };
+    let (mut l, mut r) = (Vec::with_capacity(n), Vec::with_capacity(n));
+    for k in 0..n + n / 10 {
+        let t = Instant::now();
+        local.status()?;
+        let a = t.elapsed().as_micros() as u32;
+        let t = Instant::now();
+        remote.status()?;
+        let b = t.elapsed().as_micros() as u32;
+        if k >= n / 10 {
+            l.push(a);
+            r.push(b);
+        }
+    }
+    let data = paper_dataset(samples, 3).samples;
+    let ingest = |c: &Client, robot: &str| -> Result<f64> {
+        let robot = c.register_robot(robot, &builtin::puma560_nominal())?;
+        let t = Instant::now();
+        robot.push(&data)?;
+        Ok(samples as f64 / t.elapsed().as_secs_f64())
+    };
+    let local_rate = ingest(&local, "bench-link-local")?;
+    let link_rate = ingest(&remote, "bench-link-remote")?;
+    drop(remote);
+    remote_ns.remove_leftovers();
+    Ok(LinkBench {
+        local_status_us: Percentiles::of(&mut l),
+        link_status_us: Percentiles::of(&mut r),
+        samples,
+        local_ingest_samples_per_s: local_rate,
+        link_ingest_samples_per_s: link_rate,
+    })
+}

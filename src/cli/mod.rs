@@ -4,6 +4,7 @@ mod bench;
 mod bench_ipc;
 mod builtin;
 mod demo;
+mod link;
 mod load;
 mod plan;
 mod remote;
@@ -43,6 +44,8 @@ enum Command {
     Bench(bench::Args),
     /// Run the calibration daemon in a namespace until SIGINT/SIGTERM.
     Serve(serve::Args),
+    /// Run the iceoryx2 Zenoh link for a namespace: robots on other hosts reach the daemon.
+    Link(link::Args),
     /// Register a robot with its nominal model.
     Register(remote::RegisterArgs),
     /// Push a measurement file; exits 0 only once every sample is acknowledged durable.
@@ -95,6 +98,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Reproduce(a) => reproduce::run(a),
         Command::Bench(a) => bench::run(a),
         Command::Serve(a) => serve::run(a),
+        Command::Link(a) => link::run(a),
         Command::Register(a) => remote::register(a),
         Command::Push(a) => remote::push(a),
         Command::Calibrate(a) => remote::calibrate(a),

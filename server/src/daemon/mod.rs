@@ -1002,6 +1002,8 @@ impl Daemon {
             .publisher_builder()
             .initial_max_slice_len(4096)
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            // Never wait on a client (or on a link carrying its replies to another host).
+            .backpressure_strategy(iceoryx2::prelude::BackpressureStrategy::DiscardData)
             .create()
             .map_err(ipc("reply publisher"))?;
         let reply_ev = open_reply_event(&self.node, &reply_name, false)?;

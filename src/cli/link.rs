@@ -1,0 +1,260 @@
+//! `poe-calib link`: the iceoryx2 Zenoh link for one namespace, so that robot processes on other
+//! hosts reach the daemon with the unchanged client library.
+//!
+//! Each host runs a link for its local namespace; the links find each other over Zenoh and
+//! mirror each other's poe-calib services: a remote client's control messages, batches and
+//! wake-ups appear on the daemon's host as if local, and the daemon's replies go back. The link
+//! is upstream's (`iceoryx2-link` with the Zenoh carrier, a prototype in iceoryx2 0.10). It carries
+//! publish-subscribe and events, which is all the protocol uses.
+//!
+//! Mirrors of another host's services take the local iceoryx2 defaults, so the link sets those
+//! to what every poe-calib service asks for (the control service's 516 publishers among them).
+//! Only services whose names start with one of `services` (default `poe-calib/`) are carried.
+
+use anyhow::{bail, Context, Result};
+use iceoryx2::prelude::*;
+use iceoryx2_integrations_zenoh_link_carrier::ZenohCarrier;
+use iceoryx2_link::Link;
+use iceoryx2_link_tunnel::Tunnel;
+use poe_calib_proto::wire::{self, Namespace};
+use serde::Deserialize;
+use std::path::PathBuf;
+use std::time::Duration;
+
+/// How often the link lists the local namespace for services to bridge.
+const DISCOVERY_PERIOD: Duration = Duration::from_millis(20);
+
+/// Arguments of `link`.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// The local namespace to link (default $POE_CALIB_NAMESPACE, else "default").
+    #[arg(long)]
+    namespace: Option<String>,
+    /// A TOML file with any of: mode, listen, connect, multicast_scouting, services (the
+    /// command-line options override it).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Zenoh mode: peer (default), client or router.
+    #[arg(long)]
+    mode: Option<String>,
+    /// Zenoh endpoints to listen on, e.g. tcp/10.0.0.1:7447 (repeatable).
+    #[arg(long)]
+    listen: Vec<String>,
+    /// Zenoh endpoints to connect to, e.g. tcp/10.0.0.1:7447 (repeatable).
+    #[arg(long)]
+    connect: Vec<String>,
+    /// Find peers by UDP multicast too (off by default: name the endpoints).
+    #[arg(long)]
+    multicast_scouting: bool,
+    /// Service-name prefixes to carry (repeatable; default poe-calib/).
+    #[arg(long)]
+    services: Vec<String>,
+}
+
+/// The TOML file of `--config`.
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct LinkFile {
+    mode: Option<String>,
+    #[serde(default)]
+    listen: Vec<String>,
+    #[serde(default)]
+    connect: Vec<String>,
+    multicast_scouting: Option<bool>,
+    #[serde(default)]
+    services: Vec<String>,
+}
+
+/// The link's settings after the file and the command line.
+#[derive(Debug, PartialEq)]
+struct Settings {
+    mode: String,
+    listen: Vec<String>,
+    connect: Vec<String>,
+    multicast_scouting: bool,
+    services: Vec<String>,
+}
+
+fn settings(a: &Args) -> Result<Settings> {
+    let file = match &a.config {
+        Some(p) => {
+            let text =
+                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            toml::from_str::<LinkFile>(&text).with_context(|| format!("{}", p.display()))?
+        }
+        None => LinkFile::default(),
+    };
+    let pick = |cli: &Vec<String>, file: &Vec<String>| {
+        if cli.is_empty() {
+            file.clone()
+        } else {
+            cli.clone()
+        }
+    };
+    let s = Settings {
+        mode: a
+            .mode
+            .clone()
+            .or(file.mode)
+            .unwrap_or_else(|| "peer".into()),
+        listen: pick(&a.listen, &file.listen),
+        connect: pick(&a.connect, &file.connect),
+        multicast_scouting: a.multicast_scouting || file.multicast_scouting.unwrap_or(false),
+        services: {
+            let s = pick(&a.services, &file.services);
+            if s.is_empty() {
+                vec!["poe-calib/".into()]
+            } else {
+                s
+            }
+        },
+    };
+    if !["peer", "client", "router"].contains(&s.mode.as_str()) {
+        bail!("mode {:?}: use peer, client or router", s.mode);
+    }
+    if s.listen.is_empty() && s.connect.is_empty() && !s.multicast_scouting {
+        bail!("the link reaches nobody: give --listen, --connect or --multicast-scouting");
+    }
+    Ok(s)
+}
+
+fn zenoh_config(s: &Settings) -> Result<zenoh::Config> {
+    let mut zc = zenoh::Config::default();
+    let json = |v: &Vec<String>| serde_json::to_string(v).unwrap();
+    let set = |zc: &mut zenoh::Config, key: &str, value: String| {
+        zc.insert_json5(key, &value)
+            .map_err(|e| anyhow::anyhow!("zenoh configuration {key} = {value}: {e}"))
+    };
+    set(&mut zc, "mode", format!("{:?}", s.mode))?;
+    set(&mut zc, "listen/endpoints", json(&s.listen))?;
+    set(&mut zc, "connect/endpoints", json(&s.connect))?;
+    set(
+        &mut zc,
+        "scouting/multicast/enabled",
+        s.multicast_scouting.to_string(),
+    )?;
+    Ok(zc)
+}
+
+/// The namespace's iceoryx2 configuration with defaults that admit every poe-calib service, so
+/// that the mirrors the link creates (which take the defaults) open for clients and daemon.
+fn link_config(ns: &Namespace) -> Result<iceoryx2::config::Config> {
+    let mut c = ns.config().map_err(anyhow::Error::msg)?;
+    let ps = &mut c.defaults.publish_subscribe;
+    ps.max_publishers = wire::MAX_CLIENTS + 4;
+    ps.max_subscribers = 8;
+    ps.max_nodes = wire::MAX_CLIENTS + 72;
+    ps.subscriber_max_buffer_size = wire::CONTROL_BUFFER
+        .max(wire::REPLY_BUFFER)
+        .max(wire::BATCH_BUFFER);
+    ps.enable_safe_overflow = false;
+    let ev = &mut c.defaults.event;
+    ev.max_notifiers = wire::MAX_CLIENTS + 64;
+    ev.max_listeners = 8;
+    ev.max_nodes = wire::MAX_CLIENTS + 72;
+    Ok(c)
+}
+
+/// Runs the link until SIGINT/SIGTERM.
+pub fn run(a: Args) -> Result<()> {
+    let s = settings(&a)?;
+    let ns = Namespace::resolve(a.namespace.as_deref()).map_err(anyhow::Error::msg)?;
+    let config = link_config(&ns)?;
+    let node = NodeBuilder::new()
+        .config(&config)
+        .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+        .create::<ipc::Service>()
+        .map_err(|e| anyhow::anyhow!("iceoryx2 node: {e:?}"))?;
+    let carrier = ZenohCarrier::create(zenoh_config(&s)?)
+        .map_err(|e| anyhow::anyhow!("zenoh session: {e:?}"))?;
+    let tunnel = Tunnel::new(carrier, &config);
+    let prefixes = s.services.clone();
+    let mut link = Link::new(node, tunnel)
+        .with_filter(move |n: &ServiceName| prefixes.iter().any(|p| n.as_str().starts_with(p)));
+    let listener = link
+        .listener()
+        .map_err(|e| anyhow::anyhow!("link wake listener: {e:?}"))?;
+    tracing::info!(
+        namespace = ns.name(),
+        mode = %s.mode,
+        listen = ?s.listen,
+        connect = ?s.connect,
+        services = ?s.services,
+        "link up"
+    );
+    eprintln!(
+        "poe-calib link: namespace {} ({}), listening on {:?}, connecting to {:?}, carrying {:?}",
+        ns.name(),
+        s.mode,
+        s.listen,
+        s.connect,
+        s.services
+    );
+    let mut bridging = false;
+    let mut last_discovery = std::time::Instant::now() - DISCOVERY_PERIOD;
+    loop {
+        // Woken by the carrier (offers, data from the other side); local samples wake nothing,
+        // so the link also polls every millisecond, and looks for new local services every
+        // DISCOVERY_PERIOD (a listing of the namespace is far dearer than a propagation).
+        listener
+            .timed_wait(|_| {}, Duration::from_millis(1))
+            .map_err(|e| anyhow::anyhow!("link wait: {e:?}"))?;
+        if last_discovery.elapsed() >= DISCOVERY_PERIOD {
+            last_discovery = std::time::Instant::now();
+            if let Err(e) = link.discover() {
+                tracing::warn!("link discovery: {e:?}");
+            }
+        }
+        if let Err(e) = link.propagate() {
+            tracing::warn!("link propagation: {e:?}");
+        }
+        let now = !link.bridges().empty();
+        if now != bridging {
+            tracing::info!(bridging = now, "services bridged with the other side");
+            bridging = now;
+        }
+        if link.node().wait(Duration::ZERO).is_err() {
+            tracing::info!("link stopping (signal)");
+            return Ok(());
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn args(config: Option<PathBuf>, listen: &[&str]) -> Args {
+        Args {
+            namespace: None,
+            config,
+            mode: None,
+            listen: listen.iter().map(|s| s.to_string()).collect(),
+            connect: vec![],
+            multicast_scouting: false,
+            services: vec![],
+        }
+    }
+
+    #[test]
+    fn the_file_is_read_and_the_command_line_wins() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("link.toml");
+        std::fs::write(
+            &p,
+            "mode = \"client\"\nconnect = [\"tcp/10.0.0.1:7447\"]\nservices = [\"poe-calib/v1/\"]\n",
+        )
+        .unwrap();
+        let s = settings(&args(Some(p.clone()), &[])).unwrap();
+        assert_eq!(s.mode, "client");
+        assert_eq!(s.connect, vec!["tcp/10.0.0.1:7447"]);
+        assert_eq!(s.services, vec!["poe-calib/v1/"]);
+        let s = settings(&args(Some(p.clone()), &["tcp/0.0.0.0:1"])).unwrap();
+        assert_eq!(s.listen, vec!["tcp/0.0.0.0:1"]);
+        std::fs::write(&p, "mode = \"peer\"\nlistn = []\n").unwrap();
+        let e = format!("{:#}", settings(&args(Some(p), &[])).unwrap_err());
+        assert!(e.contains("unknown field `listn`"), "{e}");
+        let e = settings(&args(None, &[])).unwrap_err().to_string();
+        assert!(e.contains("reaches nobody"), "{e}");
+    }
+}

@@ -1,0 +1,347 @@
+//! Robots on another host, through `poe-calib link` (the iceoryx2 Zenoh link), on one machine:
+//! two Linux network namespaces joined by a veth pair play the daemon's host and a robot's host,
+//! each with its own iceoryx2 namespace. Traffic stays on the veth. Where network namespaces
+//! cannot be made (not root, no CAP_NET_ADMIN), the tests say they skipped; scripts/link-netns.sh
+//! runs the same scenario by hand.
+
+use crate::util::TestEnv;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+const BIN: &str = env!("CARGO_BIN_EXE_poe-calib");
+
+fn ip(args: &[&str]) -> bool {
+    Command::new("ip")
+        .args(args)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success())
+}
+
+/// Two hosts: `a` (the daemon's) and `b` (a robot's), a veth between them, a daemon and a link
+/// on `a`, a link on `b`. Everything is torn down on drop.
+struct Lab {
+    env: TestEnv,
+    a: String,
+    b: String,
+    veth_b: String,
+    addr_a: String,
+    ns_a: String,
+    ns_b: String,
+    children: Vec<Child>,
+}
+
+impl Lab {
+    /// `None` (and a note on stderr) where network namespaces cannot be made here.
+    fn start(tag: &str) -> Option<Lab> {
+        let id = std::process::id() % 100_000;
+        let (a, b) = (format!("poe{tag}{id}a"), format!("poe{tag}{id}b"));
+        if !ip(&["netns", "add", &a]) {
+            eprintln!("skipped: cannot create network namespaces here (needs root or CAP_NET_ADMIN); scripts/link-netns.sh runs this scenario by hand");
+            return None;
+        }
+        assert!(ip(&["netns", "add", &b]));
+        let (va, vb) = (format!("pv{tag}{id}a"), format!("pv{tag}{id}b"));
+        // A /30 of its own per test process, so parallel tests never share addresses.
+        let net = format!("10.{}.{}", 100 + (id % 100), (id / 100) % 250);
+        let (addr_a, addr_b) = (format!("{net}.1"), format!("{net}.2"));
+        assert!(ip(&[
+            "link", "add", &va, "type", "veth", "peer", "name", &vb
+        ]));
+        assert!(ip(&["link", "set", &va, "netns", &a]));
+        assert!(ip(&["link", "set", &vb, "netns", &b]));
+        assert!(ip(&[
+            "-n",
+            &a,
+            "addr",
+            "add",
+            &format!("{addr_a}/24"),
+            "dev",
+            &va
+        ]));
+        assert!(ip(&[
+            "-n",
+            &b,
+            "addr",
+            "add",
+            &format!("{addr_b}/24"),
+            "dev",
+            &vb
+        ]));
+        for (n, v) in [(&a, &va), (&b, &vb)] {
+            assert!(ip(&["-n", n, "link", "set", "lo", "up"]));
+            assert!(ip(&["-n", n, "link", "set", v, "up"]));
+        }
+        let env = TestEnv::new(&format!("link-{tag}"));
+        let mut lab = Lab {
+            ns_a: format!("lk{tag}{id}a"),
+            ns_b: format!("lk{tag}{id}b"),
+            env,
+            a,
+            b,
+            veth_b: vb,
+            addr_a,
+            children: Vec::new(),
+        };
+        let data = lab.env.path("data").display().to_string();
+        let (na, nb) = (lab.ns_a.clone(), lab.ns_b.clone());
+        let (ha, hb) = (lab.a.clone(), lab.b.clone());
+        lab.spawn(
+            &ha,
+            &["serve", "--namespace", &na, "--data-dir", &data],
+            "serve.log",
+        );
+        let listen = format!("tcp/{}:7447", lab.addr_a);
+        lab.spawn(
+            &ha,
+            &["link", "--namespace", &na, "--listen", &listen],
+            "link-a.log",
+        );
+        lab.spawn(
+            &hb,
+            &["link", "--namespace", &nb, "--connect", &listen],
+            "link-b.log",
+        );
+        Some(lab)
+    }
+
+    fn cmd(&self, host: &str, args: &[&str]) -> Command {
+        let mut c = Command::new("ip");
+        c.args(["netns", "exec", host, BIN])
+            .args(args)
+            .env("POE_CALIB_RUNTIME_DIR", self.env.path("runtime"))
+            .env_remove("RUST_LOG")
+            .current_dir(self.env.path(""));
+        c
+    }
+
+    fn spawn(&mut self, host: &str, args: &[&str], log: &str) {
+        let f = std::fs::File::create(self.env.path(log)).unwrap();
+        let child = self
+            .cmd(host, args)
+            .stdout(Stdio::null())
+            .stderr(f)
+            .spawn()
+            .expect("spawn");
+        self.children.push(child);
+    }
+
+    /// Runs a verb on host `b` (the robot's) and requires success; returns stdout.
+    fn on_b(&self, args: &[&str]) -> String {
+        let mut a = args.to_vec();
+        a.splice(1..1, ["--namespace", self.ns_b.as_str()]);
+        let out = self.cmd(&self.b, &a).output().unwrap();
+        assert!(
+            out.status.success(),
+            "{args:?} on the robot's host failed: {}\nlink logs: {}",
+            String::from_utf8_lossy(&out.stderr),
+            self.logs()
+        );
+        String::from_utf8(out.stdout).unwrap()
+    }
+
+    /// `status --json` on host `a`, the daemon's own view.
+    fn status_a(&self) -> serde_json::Value {
+        let out = self
+            .cmd(&self.a, &["status", "--namespace", &self.ns_a, "--json"])
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        serde_json::from_slice(&out.stdout).unwrap()
+    }
+
+    /// Waits until the robot's host sees the daemon through the links.
+    fn wait_linked(&self) {
+        let deadline = Instant::now() + Duration::from_secs(30);
+        loop {
+            let out = self
+                .cmd(&self.b, &["status", "--namespace", &self.ns_b])
+                .output()
+                .unwrap();
+            if out.status.success() {
+                return;
+            }
+            assert!(Instant::now() < deadline, "never linked: {}", self.logs());
+            std::thread::sleep(Duration::from_millis(200));
+        }
+    }
+
+    fn logs(&self) -> String {
+        ["serve.log", "link-a.log", "link-b.log"]
+            .iter()
+            .map(|f| {
+                let t = std::fs::read_to_string(self.env.path(f)).unwrap_or_default();
+                format!("--- {f}\n{}", &t[t.len().saturating_sub(2000)..])
+            })
+            .collect::<Vec<_>>()
+            .join("\n")
+    }
+}
+
+impl Drop for Lab {
+    fn drop(&mut self) {
+        for c in &mut self.children {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+        ip(&["netns", "del", &self.a]);
+        ip(&["netns", "del", &self.b]);
+        for ns in [&self.ns_a, &self.ns_b] {
+            let prefix = format!("poe_{ns}_");
+            if let Ok(rd) = std::fs::read_dir("/dev/shm") {
+                for e in rd.flatten() {
+                    if e.file_name().to_string_lossy().starts_with(&prefix) {
+                        let _ = std::fs::remove_file(e.path());
+                    }
+                }
+            }
+        }
+    }
+}
+
+impl Lab {
+    /// Registers robot `arm` (the nominal Puma) from the robot's host; returns its credential.
+    fn register_arm(&self) -> String {
+        let reg = self.on_b(&[
+            "register",
+            "--robot",
+            "arm",
+            "--model",
+            "puma560-nominal",
+            "--json",
+        ]);
+        let v: serde_json::Value = serde_json::from_str(&reg).unwrap();
+        v["credential"].as_str().unwrap().to_string()
+    }
+}
+
+#[test]
+fn a_robot_on_another_host_registers_pushes_calibrates_and_reads_back() {
+    let Some(lab) = Lab::start("e") else { return };
+    lab.wait_linked();
+    let data = lab
+        .env
+        .simulate("d.json", "puma560-actual", 40, &["--seed", "7"]);
+    let cred = lab.register_arm();
+    let pushed: serde_json::Value = serde_json::from_str(&lab.on_b(&[
+        "push",
+        "--robot",
+        "arm",
+        "--credential",
+        &cred,
+        "--data",
+        &data,
+        "--json",
+    ]))
+    .unwrap();
+    assert_eq!(pushed["total"], 40, "{pushed}");
+    let cal = lab.env.path("cal.json").display().to_string();
+    let report: serde_json::Value = serde_json::from_str(&lab.on_b(&[
+        "calibrate",
+        "--robot",
+        "arm",
+        "--credential",
+        &cred,
+        "--out",
+        &cal,
+        "--json",
+    ]))
+    .unwrap();
+    assert_eq!(report["version"], 1, "{report}");
+    // Read back from the remote side: the same model the daemon keeps.
+    let back = lab.env.path("back.json").display().to_string();
+    lab.on_b(&["model", "--robot", "arm", "--out", &back]);
+    let (c, b) = (
+        poe_calib_proto::formats::load_model(std::path::Path::new(&cal)).unwrap(),
+        poe_calib_proto::formats::load_model(std::path::Path::new(&back)).unwrap(),
+    );
+    assert_eq!(
+        poe_calib_proto::formats::model_to_json(&c),
+        poe_calib_proto::formats::model_to_json(&b)
+    );
+    assert!(c.zero_pose_distance(&poe_calib_proto::builtin::puma560_actual()) < 2.0);
+    let st = lab.status_a();
+    assert_eq!(st["robots"][0]["samples"], 40, "{st}");
+    assert_eq!(st["robots"][0]["model_version"], 1, "{st}");
+}
+
+#[test]
+fn a_link_that_drops_during_a_push_loses_nothing_acknowledged() {
+    let Some(lab) = Lab::start("d") else { return };
+    lab.wait_linked();
+    let cred = lab.register_arm();
+    // Four files pushed back to back while the veth goes down for 2 s and comes back.
+    let files: Vec<String> = (0..4)
+        .map(|k| {
+            let seed = (10 + k).to_string();
+            lab.env.simulate(
+                &format!("d{k}.json"),
+                "puma560-actual",
+                1500,
+                &["--seed", &seed],
+            )
+        })
+        .collect();
+    let pusher = {
+        let ns_b = lab.ns_b.clone();
+        let cmds: Vec<Command> = files
+            .iter()
+            .map(|f| {
+                let mut c = lab.cmd(
+                    &lab.b,
+                    &[
+                        "push",
+                        "--namespace",
+                        &ns_b,
+                        "--robot",
+                        "arm",
+                        "--credential",
+                        &cred,
+                        "--data",
+                        f,
+                        "--json",
+                    ],
+                );
+                c.stdout(Stdio::piped()).stderr(Stdio::piped());
+                c
+            })
+            .collect();
+        std::thread::spawn(move || {
+            cmds.into_iter()
+                .map(|mut c| c.output().unwrap())
+                .collect::<Vec<_>>()
+        })
+    };
+    std::thread::sleep(Duration::from_millis(300));
+    assert!(ip(&["-n", &lab.b, "link", "set", &lab.veth_b, "down"]));
+    std::thread::sleep(Duration::from_secs(2));
+    // The pushes must still be waiting for acknowledgements: the outage hit them.
+    assert!(!pusher.is_finished(), "the pushes ended before the outage");
+    assert!(ip(&["-n", &lab.b, "link", "set", &lab.veth_b, "up"]));
+    let back_up = Instant::now();
+    let outs = pusher.join().unwrap();
+    eprintln!(
+        "pushes completed {:.1} s after the link came back",
+        back_up.elapsed().as_secs_f64()
+    );
+    let mut acknowledged = 0u64;
+    for o in &outs {
+        assert!(
+            o.status.success(),
+            "a push failed across the outage: {}\n{}",
+            String::from_utf8_lossy(&o.stderr),
+            lab.logs()
+        );
+        let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        acknowledged += v["pushed"].as_u64().unwrap();
+    }
+    assert_eq!(acknowledged, 6_000);
+    // Every acknowledged sample is stored exactly once (retransmissions deduplicated).
+    let st = lab.status_a();
+    assert_eq!(st["robots"][0]["samples"], 6_000, "{st}");
+}
