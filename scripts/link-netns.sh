@@ -12,7 +12,12 @@ work=$(mktemp -d)
 export POE_CALIB_RUNTIME_DIR=$work/runtime
 pids=()
 cleanup() {
+  # Every process inside the two namespaces (the daemon and the links), then the namespaces.
+  for n in poe-host-a poe-host-b; do
+    ip netns pids "$n" 2>/dev/null | xargs -r kill 2>/dev/null || true
+  done
   for p in "${pids[@]}"; do kill "$p" 2>/dev/null || true; done
+  sleep 0.5
   ip netns del poe-host-a 2>/dev/null || true
   ip netns del poe-host-b 2>/dev/null || true
   rm -f /dev/shm/poe_lka_* /dev/shm/poe_lkb_*
