@@ -307,7 +307,10 @@ fn a_link_that_drops_during_a_push_loses_nothing_acknowledged() {
                         "--json",
                     ],
                 );
-                c.stdout(Stdio::piped()).stderr(Stdio::piped());
+                // Zenoh takes about 13 s to restore the session: leave room on a loaded machine.
+                c.env("POE_CALIB_TIMEOUT", "90")
+                    .stdout(Stdio::piped())
+                    .stderr(Stdio::piped());
                 c
             })
             .collect();

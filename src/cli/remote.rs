@@ -2,7 +2,7 @@
 //! `status`): each is one client-library call against a running daemon.
 
 use super::serve::namespace;
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use poe_calib_client::{Client, Credential};
 use poe_calib_proto::formats::{self, model_to_json};
 use poe_calib_proto::wire::CalibrateOptions;
@@ -15,6 +15,10 @@ pub struct Ns {
     /// Namespace of the daemon; default $POE_CALIB_NAMESPACE, else "default".
     #[arg(long)]
     namespace: Option<String>,
+    /// Seconds a call waits for the daemon's answer (retransmitting batches meanwhile); raise
+    /// it for robots reached through a slow or flaky link.
+    #[arg(long, env = "POE_CALIB_TIMEOUT", default_value_t = 30.0)]
+    timeout: f64,
 }
 
 /// The credential argument of every verb that changes a robot.
@@ -27,9 +31,19 @@ pub struct Cred {
 }
 
 pub(super) fn connect(ns: &Ns) -> Result<Client> {
-    let ns = namespace(&ns.namespace)?;
-    Client::connect(&ns)
-        .with_context(|| format!("connecting to the daemon in namespace {:?}", ns.name()))
+    if !(ns.timeout.is_finite() && ns.timeout > 0.0 && ns.timeout <= 86_400.0) {
+        bail!(
+            "--timeout: {} is not a number of seconds in (0, 86400]",
+            ns.timeout
+        );
+    }
+    let opts = poe_calib_client::ClientOptions {
+        timeout: std::time::Duration::from_secs_f64(ns.timeout),
+        ..Default::default()
+    };
+    let name = namespace(&ns.namespace)?;
+    Client::connect_with(&name, opts)
+        .with_context(|| format!("connecting to the daemon in namespace {:?}", name.name()))
 }
 
 /// Arguments of `register`.
