@@ -68,6 +68,7 @@ enum Command {
     Import(urdf::ImportArgs),
     /// Write a (calibrated) model as URDF: corrected joint origins in the nominal URDF, plus an
     /// overlay of the joint gains and offsets URDF cannot hold.
+    #[command(disable_version_flag = true)]
     Export(urdf::ExportArgs),
     /// Write a self-contained HTML report of a calibration (residuals, parameters, correlations,
     /// rank, held-out ISO 9283 accuracy).
