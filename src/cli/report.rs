@@ -11,8 +11,8 @@
 
 use anyhow::{Context, Result};
 use plotters::prelude::*;
-use poe_calib_proto::{formats, lie, MeasurementSet, PoeModel, Target};
-use poe_calib_server::engine::{assess, SolveOptions, SolveReport};
+use poe_calib_proto::{formats, MeasurementSet, PoeModel, Target};
+use poe_calib_server::engine::{assess, sample_errors, SolveOptions, SolveReport};
 use std::fmt::Write as _;
 use std::path::PathBuf;
 
@@ -42,21 +42,11 @@ pub struct Args {
     json: bool,
 }
 
-/// A sample's physical errors: position, and rotation for a full pose.
+/// Every sample's physical errors (the engine's own measure): position, and rotation for a
+/// full pose.
 fn errors(model: &PoeModel, data: &MeasurementSet) -> Vec<(f64, Option<f64>)> {
     (0..data.samples.len())
-        .map(|i| {
-            let t = model.forward(data.q(i));
-            match &data.samples[i].target {
-                Target::Pose(tm) => (
-                    (tm.trans - t.trans).norm(),
-                    Some(lie::so3_log(&(t.rot.transpose() * tm.rot)).norm()),
-                ),
-                Target::Position { position, point } => {
-                    ((position - t.transform_point(point)).norm(), None)
-                }
-            }
-        })
+        .map(|i| sample_errors(model, data.q(i), &data.samples[i]))
         .collect()
 }
 

@@ -62,6 +62,6 @@ pub use report::{
     ProblemSize, SolveReport, Termination, Validation, VarianceFactors, WeightsUsed,
 };
 pub use solve::{
-    assess, calibrate, calibrate_with_progress, error_stats, validate, Calibration, SolveError,
-    SolveOptions,
+    assess, calibrate, calibrate_with_progress, error_stats, sample_errors, validate, Calibration,
+    SolveError, SolveOptions,
 };

@@ -284,8 +284,9 @@ fn evaluate(
     (normal.cost(), bad)
 }
 
-/// Physical (unweighted) position and rotation error of one sample.
-fn sample_errors(model: &PoeModel, q: &[f64], s: &Sample) -> (f64, Option<f64>) {
+/// Physical (unweighted) position and rotation error of one sample at joint values `q`:
+/// `|p_meas - p|` and, for a full pose, `|log(R^T R_meas)|`.
+pub fn sample_errors(model: &PoeModel, q: &[f64], s: &Sample) -> (f64, Option<f64>) {
     let t = model.forward(q);
     match &s.target {
         Target::Pose(tm) => (
