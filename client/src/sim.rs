@@ -6,6 +6,7 @@
 //! position and three rotation noise components), so a seed names one data set everywhere.
 
 use poe_calib_proto::lie::{self, Se3};
+use poe_calib_proto::measurement::TargetSpec;
 use poe_calib_proto::{MeasurementSet, PoeModel, Sample, Sigma, Target};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -120,6 +121,9 @@ pub struct SimConfig {
     /// (one sample each). Empty means the tool origin only. Three non-collinear points make the
     /// tool's orientation identifiable.
     pub tool_points: Vec<nalgebra::Vector3<f64>>,
+    /// With `tool_points`: write the samples as named targets `t1`, `t2`, ... (their places on
+    /// the tool left for the calibration to estimate) instead of known points.
+    pub named_targets: bool,
 }
 
 impl Default for SimConfig {
@@ -134,6 +138,7 @@ impl Default for SimConfig {
             position_only: false,
             record_sigma: false,
             tool_points: Vec::new(),
+            named_targets: false,
         }
     }
 }
@@ -208,13 +213,20 @@ pub fn simulate(truth: &PoeModel, cfg: &SimConfig) -> MeasurementSet {
     } else {
         vec![nalgebra::Vector3::zeros()]
     };
+    let named = cfg.named_targets && cfg.position_only && !cfg.tool_points.is_empty();
     let n = truth.dof();
     let mut samples = Vec::with_capacity(cfg.poses * points.len());
     let mut q = [0.0; poe_calib_proto::MAX_JOINTS];
     for _ in 0..cfg.poses {
         sim.configuration(&mut q[..n]);
-        for p in &points {
-            let target = sim.measure(&q[..n], p);
+        for (k, p) in points.iter().enumerate() {
+            let mut target = sim.measure(&q[..n], p);
+            if let (true, Target::Position { position, .. }) = (named, target) {
+                target = Target::Named {
+                    position,
+                    target: k,
+                };
+            }
             samples.push(Sample::new(&q[..n], target, None));
         }
     }
@@ -225,6 +237,17 @@ pub fn simulate(truth: &PoeModel, cfg: &SimConfig) -> MeasurementSet {
             cfg.noise.sigma()
         } else {
             None
+        },
+        length_unit: Some(truth.length_unit.clone()),
+        targets: if named {
+            (1..=points.len())
+                .map(|k| TargetSpec {
+                    name: format!("t{k}"),
+                    nominal: None,
+                })
+                .collect()
+        } else {
+            Vec::new()
         },
         samples,
     }

@@ -7,8 +7,8 @@
 //! its sample index.
 
 use crate::lie::Se3;
-use crate::measurement::{MeasurementSet, Sample, Sigma, Target};
-use crate::model::{Joint, JointKind, PoeModel, MAX_JOINTS};
+use crate::measurement::{MeasurementSet, Sample, Sigma, Target, TargetSpec};
+use crate::model::{Joint, JointKind, PoeModel, ToolTarget, MAX_JOINTS, MAX_TARGETS};
 use nalgebra::{Matrix3, Matrix4, Vector3};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -18,8 +18,9 @@ pub const MODEL_FORMAT: &str = "poe-model/1";
 /// Format tag of measurement files.
 pub const MEASUREMENTS_FORMAT: &str = "poe-measurements/1";
 /// Largest deviation of `R^T R` from `I` accepted in a file; within it rotations are
-/// re-orthonormalised (polar decomposition), beyond it loading fails.
-pub const ORTHONORMAL_TOLERANCE: f64 = 1e-6;
+/// re-orthonormalised (polar decomposition), beyond it loading fails. A rotation matrix written
+/// with 6 decimals is off by up to about 3e-6, so the bound sits above that.
+pub const ORTHONORMAL_TOLERANCE: f64 = 1e-5;
 
 /// Why a file could not be loaded.
 #[derive(Debug, thiserror::Error)]
@@ -315,6 +316,10 @@ struct ModelFileIn {
     length_unit: String,
     joints: Indexed<JointFile>,
     home: [[f64; 4]; 4],
+    #[serde(default)]
+    base: Option<[[f64; 4]; 4]>,
+    #[serde(default)]
+    targets: Vec<TargetFile>,
 }
 
 #[derive(Serialize)]
@@ -324,6 +329,72 @@ struct ModelFileOut {
     length_unit: String,
     joints: Vec<JointFile>,
     home: [[f64; 4]; 4],
+    #[serde(skip_serializing_if = "Option::is_none")]
+    base: Option<[[f64; 4]; 4]>,
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    targets: Vec<TargetFile>,
+}
+
+/// A named target: its offset on the tool (a model's estimate, or a measurement file's nominal).
+#[derive(Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct TargetFile {
+    name: String,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    offset: Option<[f64; 3]>,
+}
+
+/// A target's name and offset, as a file gives them.
+type NamedOffset = (String, Option<Vector3<f64>>);
+
+/// Checks a list of named targets: at most [`MAX_TARGETS`], names non-empty and distinct,
+/// offsets finite.
+fn parse_targets(
+    file: &str,
+    raw: Vec<TargetFile>,
+    need_offset: bool,
+) -> Result<Vec<NamedOffset>, LoadError> {
+    if raw.len() > MAX_TARGETS {
+        return Err(LoadError::invalid(
+            file,
+            "targets",
+            format!("{} targets; at most {MAX_TARGETS} are supported", raw.len()),
+        ));
+    }
+    let mut out: Vec<NamedOffset> = Vec::with_capacity(raw.len());
+    for (i, t) in raw.into_iter().enumerate() {
+        let field = format!("targets[{i}]");
+        check_target_name(&t.name)
+            .map_err(|m| LoadError::invalid(file, format!("{field}.name"), m))?;
+        if out.iter().any(|(n, _)| *n == t.name) {
+            return Err(LoadError::invalid(
+                file,
+                format!("{field}.name"),
+                format!("{:?} is listed twice", t.name),
+            ));
+        }
+        if let Some(o) = &t.offset {
+            check_finite(file, &format!("{field}.offset"), o)?;
+        } else if need_offset {
+            return Err(LoadError::invalid(
+                file,
+                format!("{field}.offset"),
+                "missing",
+            ));
+        }
+        out.push((t.name, t.offset.map(Vector3::from)));
+    }
+    Ok(out)
+}
+
+/// A target name: 1 to 64 characters, none of them a control character.
+fn check_target_name(name: &str) -> Result<(), String> {
+    if name.is_empty() || name.chars().count() > 64 || name.chars().any(char::is_control) {
+        return Err(format!(
+            "{name:?} is not a target name (1 to 64 characters, no control characters)"
+        ));
+    }
+    Ok(())
 }
 
 impl Named for JointFile {
@@ -348,6 +419,8 @@ struct JointFile {
     offset: f64,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     limits: Option<[f64; 2]>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    name: Option<String>,
 }
 
 fn is_zero(x: &f64) -> bool {
@@ -385,11 +458,28 @@ pub fn parse_model(text: &str, file: &str) -> Result<PoeModel, LoadError> {
                 "a prismatic joint needs its travel limits [lo, hi]",
             )
         })?;
+        if let Some(name) = &jf.name {
+            if name.is_empty() || name.len() > 256 || name.chars().any(char::is_control) {
+                return Err(LoadError::invalid(
+                    file,
+                    format!("{field}.name"),
+                    format!("{name:?} is not a joint name (1 to 256 bytes, no control characters)"),
+                ));
+            }
+            if joints.iter().any(|j: &Joint| j.name.as_ref() == Some(name)) {
+                return Err(LoadError::invalid(
+                    file,
+                    format!("{field}.name"),
+                    format!("{name:?} names two joints"),
+                ));
+            }
+        }
         let mut joint = Joint {
             kind: jf.kind,
             screw: crate::lie::twist(&Vector3::from(jf.w), &Vector3::from(jf.v)),
             offset: jf.offset,
             limits,
+            name: jf.name,
         };
         joint
             .check()
@@ -398,8 +488,22 @@ pub fn parse_model(text: &str, file: &str) -> Result<PoeModel, LoadError> {
         joints.push(joint);
     }
     let home = parse_pose(file, "home", &raw.home)?;
-    PoeModel::new(raw.name, raw.length_unit, joints, home)
-        .map_err(|e| LoadError::invalid(file, "model", e.to_string()))
+    let mut model = PoeModel::new(raw.name, raw.length_unit, joints, home)
+        .map_err(|e| LoadError::invalid(file, "model", e.to_string()))?;
+    if let Some(b) = &raw.base {
+        model.base = parse_pose(file, "base", b)?;
+    }
+    model.targets = parse_targets(file, raw.targets, true)?
+        .into_iter()
+        .map(|(name, offset)| ToolTarget {
+            name,
+            offset: offset.unwrap_or_default(),
+        })
+        .collect();
+    model
+        .validate()
+        .map_err(|e| LoadError::invalid(file, "model", e.to_string()))?;
+    Ok(model)
 }
 
 /// Loads a `poe-model/1` file.
@@ -424,6 +528,7 @@ pub fn model_to_json(m: &PoeModel) -> String {
                 // A prismatic joint has no default travel: its limits are always written.
                 limits: (j.kind == JointKind::Prismatic || j.limits != default_limits)
                     .then_some(j.limits),
+                name: j.name.clone(),
             }
         })
         .collect();
@@ -433,6 +538,15 @@ pub fn model_to_json(m: &PoeModel) -> String {
         length_unit: m.length_unit.clone(),
         joints,
         home: pose_rows(&m.home),
+        base: (m.base != Se3::IDENTITY).then(|| pose_rows(&m.base)),
+        targets: m
+            .targets
+            .iter()
+            .map(|t| TargetFile {
+                name: t.name.clone(),
+                offset: Some([t.offset.x, t.offset.y, t.offset.z]),
+            })
+            .collect(),
     };
     let mut s = serde_json::to_string_pretty(&file).expect("model serialises");
     s.push('\n');
@@ -451,6 +565,10 @@ struct MeasurementsFile {
     robot: String,
     #[serde(default)]
     sigma: Option<Sigma>,
+    #[serde(default)]
+    length_unit: Option<String>,
+    #[serde(default)]
+    targets: Vec<TargetFile>,
     samples: Indexed<SampleFile>,
 }
 
@@ -464,6 +582,8 @@ struct SampleFile {
     position: Option<[f64; 3]>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     point: Option<[f64; 3]>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    target: Option<String>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     sigma: Option<Sigma>,
 }
@@ -481,6 +601,19 @@ pub fn parse_measurements(
         s.check()
             .map_err(|m| LoadError::invalid(file, "sigma", m))?;
     }
+    if let Some(u) = &raw.length_unit {
+        if unit_metres(u).is_none() {
+            return Err(LoadError::invalid(
+                file,
+                "length_unit",
+                format!("{u:?} is not one of {}", LENGTH_UNITS.join(", ")),
+            ));
+        }
+    }
+    let mut targets: Vec<TargetSpec> = parse_targets(file, raw.targets, false)?
+        .into_iter()
+        .map(|(name, nominal)| TargetSpec { name, nominal })
+        .collect();
     let mut n_joints = expected_joints;
     let mut samples = Vec::with_capacity(raw.samples.0.len());
     for (i, sf) in raw.samples.0.into_iter().enumerate() {
@@ -513,8 +646,52 @@ pub fn parse_measurements(
                 "\"point\" (the target's place in the tool frame) only goes with \"position\"",
             ));
         }
+        if sf.target.is_some() && sf.position.is_none() {
+            return Err(LoadError::invalid(
+                file,
+                format!("{field}.target"),
+                "\"target\" (a named target on the tool) only goes with \"position\"",
+            ));
+        }
         let target = match (sf.pose, sf.position) {
             (Some(p), None) => Target::Pose(parse_pose(file, &format!("{field}.pose"), &p)?),
+            (None, Some(p)) if sf.target.is_some() => {
+                check_finite(file, &format!("{field}.position"), &p)?;
+                if sf.point.is_some() {
+                    return Err(LoadError::invalid(
+                        file,
+                        field,
+                        "has both \"point\" and \"target\"; give the known point or the target's name",
+                    ));
+                }
+                let name = sf.target.unwrap();
+                check_target_name(&name)
+                    .map_err(|m| LoadError::invalid(file, format!("{field}.target"), m))?;
+                let k = match targets.iter().position(|t| t.name == name) {
+                    Some(k) => k,
+                    None if targets.len() == MAX_TARGETS => {
+                        return Err(LoadError::invalid(
+                            file,
+                            format!("{field}.target"),
+                            format!(
+                                "{name:?} would be target {}; at most {MAX_TARGETS} are supported",
+                                MAX_TARGETS + 1
+                            ),
+                        ))
+                    }
+                    None => {
+                        targets.push(TargetSpec {
+                            name,
+                            nominal: None,
+                        });
+                        targets.len() - 1
+                    }
+                };
+                Target::Named {
+                    position: Vector3::from(p),
+                    target: k,
+                }
+            }
             (None, Some(p)) => {
                 check_finite(file, &format!("{field}.position"), &p)?;
                 let point = sf.point.unwrap_or([0.0; 3]);
@@ -549,8 +726,76 @@ pub fn parse_measurements(
         robot: raw.robot,
         n_joints: n_joints.unwrap_or(0),
         sigma: raw.sigma,
+        length_unit: raw.length_unit,
+        targets,
         samples,
     })
+}
+
+/// Length units a file may state, and metres per unit.
+pub const LENGTH_UNITS: &[&str] = &["m", "cm", "mm", "um"];
+
+/// Metres per `unit`, for the units of [`LENGTH_UNITS`].
+pub fn unit_metres(unit: &str) -> Option<f64> {
+    match unit {
+        "m" => Some(1.0),
+        "cm" => Some(1e-2),
+        "mm" => Some(1e-3),
+        "um" => Some(1e-6),
+        _ => None,
+    }
+}
+
+/// What [`convert_units`] did.
+#[derive(Clone, Debug, PartialEq)]
+pub struct UnitConversion {
+    /// The data's unit as the file stated it.
+    pub from: String,
+    /// The model's.
+    pub to: String,
+    /// The factor every length was multiplied by.
+    pub factor: f64,
+}
+
+/// Converts a set to `model`'s length unit when the file stated another one (positions, pose
+/// translations, prismatic joint values, target offsets and position sigmas, exactly by the ratio
+/// of the units). A set that states no unit is taken to be in the model's; one that states the
+/// model's own is left alone. Returns the conversion made, if any.
+pub fn convert_units(
+    set: &mut MeasurementSet,
+    model: &PoeModel,
+    file: &str,
+) -> Result<Option<UnitConversion>, LoadError> {
+    let Some(from) = set.length_unit.clone() else {
+        return Ok(None);
+    };
+    if from == model.length_unit {
+        return Ok(None);
+    }
+    let (Some(a), Some(b)) = (unit_metres(&from), unit_metres(&model.length_unit)) else {
+        return Err(LoadError::invalid(
+            file,
+            "length_unit",
+            format!(
+                "cannot convert {from:?} to the model's unit {:?} (known: {})",
+                model.length_unit,
+                LENGTH_UNITS.join(", ")
+            ),
+        ));
+    };
+    let factor = a / b;
+    let prismatic: Vec<bool> = model
+        .joints
+        .iter()
+        .map(|j| j.kind == JointKind::Prismatic)
+        .collect();
+    set.scale_lengths(factor, &prismatic);
+    set.length_unit = Some(model.length_unit.clone());
+    Ok(Some(UnitConversion {
+        from,
+        to: model.length_unit.clone(),
+        factor,
+    }))
 }
 
 /// Loads a `poe-measurements/1` file (see [`parse_measurements`]).
@@ -570,8 +815,30 @@ pub fn measurements_to_json(set: &MeasurementSet) -> String {
         "{{\"format\": \"{MEASUREMENTS_FORMAT}\", \"robot\": {}",
         serde_json::to_string(&set.robot).unwrap()
     );
+    if let Some(u) = &set.length_unit {
+        let _ = write!(
+            out,
+            ", \"length_unit\": {}",
+            serde_json::to_string(u).unwrap()
+        );
+    }
     if let Some(s) = &set.sigma {
         let _ = write!(out, ", \"sigma\": {}", serde_json::to_string(s).unwrap());
+    }
+    if !set.targets.is_empty() {
+        let t: Vec<TargetFile> = set
+            .targets
+            .iter()
+            .map(|t| TargetFile {
+                name: t.name.clone(),
+                offset: t.nominal.map(|p| [p.x, p.y, p.z]),
+            })
+            .collect();
+        let _ = write!(
+            out,
+            ",\n \"targets\": {}",
+            serde_json::to_string(&t).unwrap()
+        );
     }
     out.push_str(",\n \"samples\": [");
     for (i, s) in set.samples.iter().enumerate() {
@@ -579,11 +846,12 @@ pub fn measurements_to_json(set: &MeasurementSet) -> String {
             q: s.q[..set.n_joints].to_vec(),
             pose: match &s.target {
                 Target::Pose(p) => Some(pose_rows(p)),
-                Target::Position { .. } => None,
+                _ => None,
             },
-            position: match &s.target {
-                Target::Position { position: p, .. } => Some([p.x, p.y, p.z]),
-                Target::Pose(_) => None,
+            position: s.target.position().map(|p| [p.x, p.y, p.z]),
+            target: match &s.target {
+                Target::Named { target, .. } => Some(set.targets[*target].name.clone()),
+                _ => None,
             },
             point: match &s.target {
                 Target::Position { point, .. } if *point != Vector3::zeros() => {

@@ -17,4 +17,4 @@ pub mod wire;
 
 pub use lie::{Se3, Twist};
 pub use measurement::{MeasurementSet, Sample, Sigma, Target};
-pub use model::{Joint, JointKind, ModelError, PoeModel, MAX_JOINTS};
+pub use model::{Joint, JointKind, ModelError, PoeModel, ToolTarget, MAX_JOINTS, MAX_TARGETS};

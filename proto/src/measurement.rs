@@ -66,6 +66,34 @@ pub enum Target {
         /// The target's coordinates in the tool frame (zero: the tool origin).
         point: Vector3<f64>,
     },
+    /// A named target's position (3 rows): the target's place on the tool is not known exactly
+    /// and is estimated with the model. `target` indexes [`MeasurementSet::targets`].
+    Named {
+        /// Measured position in the measurement frame (length unit).
+        position: Vector3<f64>,
+        /// Index of the target in the set's list.
+        target: usize,
+    },
+}
+
+impl Target {
+    /// The measured position of a position-only target, `None` for a full pose.
+    pub fn position(&self) -> Option<Vector3<f64>> {
+        match self {
+            Target::Pose(_) => None,
+            Target::Position { position, .. } | Target::Named { position, .. } => Some(*position),
+        }
+    }
+}
+
+/// A named target of a measurement set, with the nominal offset on the tool (tool frame,
+/// length unit) that seeds its estimate, when the file gives one.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TargetSpec {
+    /// The name samples use.
+    pub name: String,
+    /// Where it is believed to be on the tool.
+    pub nominal: Option<Vector3<f64>>,
 }
 
 /// One measurement: joint values and the measured target, with an optional own sigma.
@@ -96,7 +124,7 @@ impl Sample {
     pub fn rows(&self) -> usize {
         match self.target {
             Target::Pose(_) => 6,
-            Target::Position { .. } => 3,
+            Target::Position { .. } | Target::Named { .. } => 3,
         }
     }
 }
@@ -110,6 +138,11 @@ pub struct MeasurementSet {
     pub n_joints: usize,
     /// The set-wide sigma, if the file gave one.
     pub sigma: Option<Sigma>,
+    /// The length unit of positions and prismatic joint values, if the file stated one (the
+    /// loaders convert to the model's and record it here).
+    pub length_unit: Option<String>,
+    /// The named targets samples refer to.
+    pub targets: Vec<TargetSpec>,
     /// The samples.
     pub samples: Vec<Sample>,
 }
@@ -123,10 +156,97 @@ impl MeasurementSet {
     /// The first `m` samples as a new set (for learning curves).
     pub fn prefix(&self, m: usize) -> MeasurementSet {
         MeasurementSet {
+            samples: self.samples[..m.min(self.samples.len())].to_vec(),
+            ..self.without_samples()
+        }
+    }
+
+    /// The set's header (robot, joints, sigma, unit, targets) with no samples.
+    pub fn without_samples(&self) -> MeasurementSet {
+        MeasurementSet {
             robot: self.robot.clone(),
             n_joints: self.n_joints,
             sigma: self.sigma,
-            samples: self.samples[..m.min(self.samples.len())].to_vec(),
+            length_unit: self.length_unit.clone(),
+            targets: self.targets.clone(),
+            samples: Vec::new(),
+        }
+    }
+
+    /// Each named target's offset on the tool as `model` places it: the model's own offset for
+    /// that name, else the set's nominal, else the tool origin. Calibration seeds its estimates
+    /// the same way.
+    pub fn target_points(&self, model: &crate::PoeModel) -> Vec<Vector3<f64>> {
+        self.targets
+            .iter()
+            .map(|t| {
+                model
+                    .target_offset(&t.name)
+                    .or(t.nominal)
+                    .unwrap_or_else(Vector3::zeros)
+            })
+            .collect()
+    }
+
+    /// The point sample `i` measured, as `model` predicts it in the measurement frame (the tool
+    /// origin for a pose; `points` from [`Self::target_points`]).
+    pub fn predicted_point(
+        &self,
+        model: &crate::PoeModel,
+        i: usize,
+        points: &[Vector3<f64>],
+    ) -> Vector3<f64> {
+        let t = model.forward(self.q(i));
+        match &self.samples[i].target {
+            Target::Pose(_) => t.trans,
+            Target::Position { point, .. } => t.transform_point(point),
+            Target::Named { target, .. } => t.transform_point(&points[*target]),
+        }
+    }
+
+    /// Multiplies every length (positions, pose translations, prismatic joint values, target
+    /// offsets, position sigmas) by `factor`: converts the set to another length unit.
+    /// `prismatic[i]` tells which joint values are lengths.
+    pub fn scale_lengths(&mut self, factor: f64, prismatic: &[bool]) {
+        let scale_sigma = |s: &mut Option<Sigma>| {
+            if let Some(s) = s {
+                s.position *= factor;
+            }
+        };
+        scale_sigma(&mut self.sigma);
+        for t in &mut self.targets {
+            if let Some(p) = &mut t.nominal {
+                *p *= factor;
+            }
+        }
+        for s in &mut self.samples {
+            for (q, &p) in s.q.iter_mut().zip(prismatic) {
+                if p {
+                    *q *= factor;
+                }
+            }
+            match &mut s.target {
+                Target::Pose(t) => t.trans *= factor,
+                Target::Position { position, point } => {
+                    *position *= factor;
+                    *point *= factor;
+                }
+                Target::Named { position, .. } => *position *= factor,
+            }
+            scale_sigma(&mut s.sigma);
+        }
+    }
+
+    /// Expresses every measurement in another frame: `frame_from_measurement` applied to each
+    /// pose and position (the instrument's data moved into the robot's base frame, say).
+    pub fn transform(&mut self, frame_from_measurement: &Se3) {
+        for s in &mut self.samples {
+            match &mut s.target {
+                Target::Pose(t) => *t = frame_from_measurement.compose(t),
+                Target::Position { position, .. } | Target::Named { position, .. } => {
+                    *position = frame_from_measurement.transform_point(position)
+                }
+            }
         }
     }
 }

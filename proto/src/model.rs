@@ -39,8 +39,9 @@ pub enum JointKind {
     Helical,
 }
 
-/// One joint: its kind, its screw in the base frame, an additive offset and its travel limits.
-#[derive(Clone, Copy, Debug, PartialEq)]
+/// One joint: its kind, its screw in the base frame, an additive offset, its travel limits and
+/// optionally its name (the URDF's, so that reports and exports speak of `shoulder_pan_joint`).
+#[derive(Clone, Debug, PartialEq)]
 pub struct Joint {
     /// The constraint class of the screw.
     pub kind: JointKind,
@@ -51,6 +52,8 @@ pub struct Joint {
     pub offset: f64,
     /// Travel limits `[lo, hi]` (rad or length unit); the simulator samples within them.
     pub limits: [f64; 2],
+    /// The joint's name in the robot's own description, if it has one.
+    pub name: Option<String>,
 }
 
 impl Joint {
@@ -63,6 +66,7 @@ impl Joint {
             screw: lie::twist(&w, &v),
             offset: 0.0,
             limits: [-std::f64::consts::PI, std::f64::consts::PI],
+            name: None,
         }
     }
 
@@ -73,6 +77,7 @@ impl Joint {
             screw: lie::twist(&Vector3::from(w), &Vector3::from(v)),
             offset: 0.0,
             limits: [-std::f64::consts::PI, std::f64::consts::PI],
+            name: None,
         }
     }
 
@@ -83,6 +88,7 @@ impl Joint {
             screw: lie::twist(&Vector3::zeros(), &Vector3::from(v)),
             offset: 0.0,
             limits,
+            name: None,
         }
     }
 
@@ -197,9 +203,32 @@ pub enum ModelError {
     /// The home pose is not a rigid transform.
     #[error("home: {0}")]
     Home(String),
+    /// The base pose is not a rigid transform.
+    #[error("base: {0}")]
+    Base(String),
+    /// The named targets are invalid.
+    #[error("targets: {0}")]
+    Targets(String),
 }
 
-/// A robot's POE model: joints and the tool pose at zero, `M = base_from_tool(0)`.
+/// A named measurement target on the tool (a laser tracker's SMR nest, a marker), at `offset` in
+/// the tool frame. Calibration can estimate the offset of a target whose place is not known.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ToolTarget {
+    /// The name samples refer to it by (`"smr1"`).
+    pub name: String,
+    /// Its coordinates in the tool frame (length unit).
+    pub offset: Vector3<f64>,
+}
+
+/// Most named targets a measurement set or model may have.
+pub const MAX_TARGETS: usize = 8;
+
+/// A robot's POE model: joints and the tool pose at zero, `M = base_from_tool(0)`, optionally
+/// placed in a measurement frame by `base`:
+/// `measurement_from_tool(q) = base e^[A1](q1+o1) ... e^[An](qn+on) M`.
+/// The screws and `M` are always in the robot's own base frame; `base` is where that frame
+/// stands in the instrument's (identity when the data are taken in the robot's base frame).
 #[derive(Clone, Debug, PartialEq)]
 pub struct PoeModel {
     /// Human-readable robot or model name.
@@ -210,6 +239,10 @@ pub struct PoeModel {
     pub joints: Vec<Joint>,
     /// `M`: the tool pose at zero joint values.
     pub home: Se3,
+    /// The robot base in the measurement frame (`measurement_from_base`), identity by default.
+    pub base: Se3,
+    /// Named targets on the tool, with their offsets in the tool frame.
+    pub targets: Vec<ToolTarget>,
 }
 
 impl PoeModel {
@@ -225,6 +258,8 @@ impl PoeModel {
             length_unit: length_unit.into(),
             joints,
             home,
+            base: Se3::IDENTITY,
+            targets: Vec::new(),
         };
         m.validate()?;
         Ok(m)
@@ -259,6 +294,42 @@ impl PoeModel {
                 "rotation is not orthonormal with det +1 (|R^T R - I| = {e:e})"
             )));
         }
+        let b = &self.base;
+        let e = Se3::orthonormality_error(&b.rot);
+        if !(b.rot.iter().chain(b.trans.iter())).all(|x| x.is_finite())
+            || b.trans.norm() > MAX_LENGTH
+            || e > 1e-6
+            || b.rot.determinant() < 0.0
+        {
+            return Err(ModelError::Base(format!(
+                "not a rigid transform within range (|R^T R - I| = {e:e}, |t| = {:e})",
+                b.trans.norm()
+            )));
+        }
+        if self.targets.len() > MAX_TARGETS {
+            return Err(ModelError::Targets(format!(
+                "{} targets; at most {MAX_TARGETS} are supported",
+                self.targets.len()
+            )));
+        }
+        for (i, t) in self.targets.iter().enumerate() {
+            if !t
+                .offset
+                .iter()
+                .all(|x| x.is_finite() && x.abs() <= MAX_LENGTH)
+            {
+                return Err(ModelError::Targets(format!(
+                    "targets[{i}] ({:?}): offset out of range",
+                    t.name
+                )));
+            }
+            if self.targets[..i].iter().any(|o| o.name == t.name) {
+                return Err(ModelError::Targets(format!(
+                    "targets[{i}]: the name {:?} appears twice",
+                    t.name
+                )));
+            }
+        }
         Ok(())
     }
 
@@ -269,17 +340,44 @@ impl PoeModel {
         }
     }
 
-    /// Forward kinematics `base_from_tool(q) = e^[A1](q1+o1) ... e^[An](qn+on) M`.
+    /// Forward kinematics in the measurement frame,
+    /// `measurement_from_tool(q) = base e^[A1](q1+o1) ... e^[An](qn+on) M`
+    /// (`base` is the identity unless the model was placed in an instrument's frame).
     ///
     /// # Panics
     /// If `q` is shorter than the number of joints.
     pub fn forward(&self, q: &[f64]) -> Se3 {
+        self.base.compose(&self.forward_robot(q))
+    }
+
+    /// Forward kinematics in the robot's own base frame,
+    /// `base_from_tool(q) = e^[A1](q1+o1) ... e^[An](qn+on) M`.
+    ///
+    /// # Panics
+    /// If `q` is shorter than the number of joints.
+    pub fn forward_robot(&self, q: &[f64]) -> Se3 {
         assert!(q.len() >= self.joints.len(), "q has too few joint values");
         let mut tf = Se3::IDENTITY;
         for (j, &x) in self.joints.iter().zip(q) {
             tf = tf.compose(&lie::se3_exp(&(j.screw * (x + j.offset))));
         }
         tf.compose(&self.home)
+    }
+
+    /// The offset in the tool frame of the target named `name`, if the model has it.
+    pub fn target_offset(&self, name: &str) -> Option<Vector3<f64>> {
+        self.targets
+            .iter()
+            .find(|t| t.name == name)
+            .map(|t| t.offset)
+    }
+
+    /// The joints' names, `joint1..jointN` where a joint has none.
+    pub fn joint_label(&self, i: usize) -> String {
+        self.joints[i]
+            .name
+            .clone()
+            .unwrap_or_else(|| format!("joint{}", i + 1))
     }
 
     /// `Gamma = log(M)`, the paper's exponential coordinates of the home pose.
@@ -295,6 +393,13 @@ impl PoeModel {
 
     /// `true` when every number in the model is finite.
     pub fn is_finite(&self) -> bool {
+        self.targets
+            .iter()
+            .all(|t| t.offset.iter().all(|x| x.is_finite()))
+            && self.is_finite_robot()
+    }
+
+    fn is_finite_robot(&self) -> bool {
         self.joints
             .iter()
             .all(|j| j.screw.iter().all(|x| x.is_finite()) && j.offset.is_finite())

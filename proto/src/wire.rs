@@ -304,6 +304,10 @@ impl BatchHeader {
 pub const KIND_POSE: u32 = 1;
 /// `SampleRecord::kind` of a position measurement.
 pub const KIND_POSITION: u32 = 2;
+/// `SampleRecord::kind` a named-target sample encodes to (`point[0]` its index). The daemon
+/// does not take named targets yet and refuses the kind; the client library refuses such a
+/// sample before sending it.
+pub const KIND_NAMED: u32 = 3;
 /// `SampleRecord::flags` bit: `sigma` holds this sample's own sigma.
 pub const FLAG_SIGMA: u32 = 1;
 
@@ -378,6 +382,13 @@ impl SampleRecord {
                     r.translation[i] = position[i];
                     r.point[i] = point[i];
                 }
+            }
+            Target::Named { position, target } => {
+                r.kind = KIND_NAMED;
+                for i in 0..3 {
+                    r.translation[i] = position[i];
+                }
+                r.point[0] = *target as f64;
             }
         }
         if let Some(sg) = s.sigma {
@@ -454,6 +465,10 @@ impl SampleRecord {
                     point: Vector3::from_column_slice(&self.point),
                 }
             }
+            KIND_NAMED => return Err(err(
+                "kind".into(),
+                "a named target (kind 3) is not accepted by the daemon; give the target's point",
+            )),
             k => {
                 return Err(err(
                     "kind".into(),

@@ -914,6 +914,7 @@ fn check_record(r: &SampleRecord, index: usize, n: usize) -> Result<Option<Sampl
                     prop_assert_eq!(position.as_slice(), &r.translation[..]);
                     prop_assert_eq!(point.as_slice(), &r.point[..]);
                 }
+                Target::Named { .. } => prop_assert!(false, "the wire decodes no named target"),
             }
             // Round trip through the record.
             let again = SampleRecord::from_sample(&s);
@@ -1187,6 +1188,7 @@ fn model() -> impl Strategy<Value = PoeModel> {
                     screw: lie::twist(&w, &p),
                     offset: 0.0,
                     limits,
+                    name: None,
                 },
             };
             j.offset = offset;
@@ -1280,6 +1282,12 @@ fn check_measurements(
             }
             Target::Position { position, point } => {
                 prop_assert!(position.iter().chain(point.iter()).all(|x| x.is_finite()));
+            }
+            Target::Named { position, target } => {
+                prop_assert!(position.iter().all(|x| x.is_finite()));
+                prop_assert!(*target < set.targets.len());
+                // Named targets do not go on the wire.
+                return Ok(());
             }
         }
         // What the daemon does next: the sample goes on the wire as a record.
@@ -1378,6 +1386,7 @@ fn measurement_set() -> impl Strategy<Value = MeasurementSet> {
                         Sample::new(&q, target, sigma)
                     })
                     .collect(),
+                ..Default::default()
             })
     })
 }

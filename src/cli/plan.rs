@@ -88,6 +88,7 @@ fn promise(
         n_joints: model.dof(),
         sigma: Some(sigma),
         samples,
+        ..Default::default()
     };
     let r = calibrate(model, &data, &SolveOptions::default())?.report;
     let mut stds: Vec<f64> = r.parameters.iter().filter_map(|p| p.std).collect();

@@ -45,8 +45,9 @@ pub struct Args {
 /// Every sample's physical errors (the engine's own measure): position, and rotation for a
 /// full pose.
 fn errors(model: &PoeModel, data: &MeasurementSet) -> Vec<(f64, Option<f64>)> {
+    let points = data.target_points(model);
     (0..data.samples.len())
-        .map(|i| sample_errors(model, data.q(i), &data.samples[i]))
+        .map(|i| sample_errors(model, data.q(i), &data.samples[i], &points))
         .collect()
 }
 
@@ -70,7 +71,7 @@ fn iso9283(model: &PoeModel, data: &MeasurementSet) -> Iso9283 {
     for (i, s) in data.samples.iter().enumerate() {
         let p = match &s.target {
             Target::Pose(tm) => tm.trans,
-            Target::Position { position, .. } => *position,
+            Target::Position { position, .. } | Target::Named { position, .. } => *position,
         };
         let q = data.q(i).to_vec();
         match groups.iter_mut().find(|g| g.0 == q) {

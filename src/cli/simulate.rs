@@ -29,6 +29,10 @@ pub struct Args {
     /// orientation identifiable. Default: the tool origin.
     #[arg(long, requires = "position_only", value_parser = parse_points)]
     tool_points: Option<Points>,
+    /// With --tool-points: write the samples as named targets t1, t2, ... whose places on the
+    /// tool the calibration estimates (as a tracker's SMR nests), instead of known points.
+    #[arg(long, requires = "tool_points")]
+    named_targets: bool,
     /// Record the noise's standard deviations as the file's sigma.
     #[arg(long)]
     record_sigma: bool,
@@ -46,6 +50,7 @@ pub fn run(a: Args) -> Result<()> {
         position_only: a.position_only,
         record_sigma: a.record_sigma,
         tool_points: a.tool_points.map(|p| p.0).unwrap_or_default(),
+        named_targets: a.named_targets,
     };
     let set = simulate(&truth, &cfg);
     // Valid models keep every pose finite; check anyway rather than write a file the loader
@@ -54,7 +59,8 @@ pub fn run(a: Args) -> Result<()> {
         poe_calib_proto::Target::Pose(p) => {
             !(p.rot.iter().chain(p.trans.iter())).all(|x| x.is_finite())
         }
-        poe_calib_proto::Target::Position { position, .. } => {
+        poe_calib_proto::Target::Position { position, .. }
+        | poe_calib_proto::Target::Named { position, .. } => {
             !position.iter().all(|x| x.is_finite())
         }
     }) {

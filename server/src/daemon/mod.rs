@@ -585,6 +585,7 @@ fn worker(
             n_joints: job.nominal.dof(),
             sigma: None,
             samples: job.samples.decode(),
+            ..Default::default()
         };
         let samples = data.samples.len() as u64;
         let mut last = Instant::now() - Duration::from_secs(1);

@@ -195,7 +195,9 @@ pub(crate) struct BatchModel {
     home: Pose4,
     /// `J_l(Gamma)`, the home block's columns in the frame after the joints.
     home_jl: [[f64; 6]; 6],
-    home_col: usize,
+    home_col: Option<usize>,
+    /// The named targets' columns (zero in full-pose rows).
+    target_cols: std::ops::Range<usize>,
     dim: usize,
 }
 
@@ -261,6 +263,8 @@ impl BatchModel {
         self.home = Pose4::splat(&cache.home);
         self.home_jl = std::array::from_fn(|r| std::array::from_fn(|c| cache.home_jl[(r, c)]));
         self.home_col = layout.home_col;
+        let t0 = layout.target_cols.first().copied().unwrap_or(0);
+        self.target_cols = t0..t0 + 3 * layout.target_cols.len();
         self.dim = layout.dim;
     }
 }
@@ -288,7 +292,8 @@ impl BatchScratch {
                 joints: [JointConsts::default(); MAX_JOINTS],
                 home: Pose4::identity(),
                 home_jl: [[0.0; 6]; 6],
-                home_col: 0,
+                home_col: None,
+                target_cols: 0..0,
                 dim: 0,
             },
             coeffs: [Coeffs::default(); MAX_JOINTS],
@@ -509,11 +514,16 @@ fn eval_batch_body(
             put(oc, column(&s, &map, y));
         }
     }
-    let s = frame(&prev[n]);
-    for cc in 0..6 {
-        let h = &bm.home_jl;
-        let y = [0, 1, 2, 3, 4, 5].map(|r| F4::splat(h[r][cc]));
-        put(bm.home_col + cc, column(&s, &map, y));
+    if let Some(hc) = bm.home_col {
+        let s = frame(&prev[n]);
+        for cc in 0..6 {
+            let h = &bm.home_jl;
+            let y = [0, 1, 2, 3, 4, 5].map(|r| F4::splat(h[r][cc]));
+            put(hc + cc, column(&s, &map, y));
+        }
+    }
+    for c in bm.target_cols.clone() {
+        put(c, [F4::default(); 6]);
     }
     out
 }

@@ -15,12 +15,13 @@
 //! position sigma) and mapped to reduced coordinates through each block's basis.
 
 use super::params::{Block, Layout};
+use nalgebra::Vector3;
 use nalgebra::{Matrix6, Vector6};
 use poe_calib_proto::lie::{self, Se3, Twist};
-use poe_calib_proto::{PoeModel, Sample, Target, MAX_JOINTS};
+use poe_calib_proto::{PoeModel, Sample, Target, MAX_JOINTS, MAX_TARGETS};
 
-/// Largest reduced dimension: 16 joints x (6 screw + 1 offset) + 6 home.
-pub(crate) const MAX_DIM: usize = MAX_JOINTS * 7 + 6;
+/// Largest reduced dimension: 16 joints x (6 screw + 1 offset) + 6 home + 3 per named target.
+pub(crate) const MAX_DIM: usize = MAX_JOINTS * 7 + 6 + 3 * MAX_TARGETS;
 
 /// Which pose residual a full-pose sample contributes.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -63,6 +64,8 @@ pub(crate) struct ModelCache {
     pub offsets: [f64; MAX_JOINTS],
     pub home: Se3,
     pub home_jl: Matrix6<f64>,
+    /// Named targets' offsets in the tool frame (`model.targets`, in the data's order).
+    pub targets: [Vector3<f64>; MAX_TARGETS],
 }
 
 impl ModelCache {
@@ -73,7 +76,12 @@ impl ModelCache {
             screws[i] = j.screw;
             offsets[i] = j.offset;
         }
+        let mut targets = [Vector3::zeros(); MAX_TARGETS];
+        for (t, m) in targets.iter_mut().zip(&model.targets) {
+            *t = m.offset;
+        }
         ModelCache {
+            targets,
             n: model.dof(),
             screws,
             offsets,
@@ -228,6 +236,17 @@ pub(crate) fn eval_sample(
             }
             (3, None, (d.norm(), None))
         }
+        Target::Named {
+            position: pm,
+            target,
+        } => {
+            pw = t.transform_point(&cache.targets[*target]);
+            let d = pm - pw;
+            for k in 0..3 {
+                r[k] = d[k] * w.pos;
+            }
+            (3, None, (d.norm(), None))
+        }
     };
     for k in 0..rows {
         out[k][dim] = r[k];
@@ -239,10 +258,11 @@ pub(crate) fn eval_sample(
 
     // Home block in the frame after all joints.
     scratch.prev[n] = p;
-    let hc = layout.home_col;
-    for k in 0..6 {
-        for c in 0..6 {
-            scratch.y[k][hc + c] = cache.home_jl[(k, c)];
+    if let Some(hc) = layout.home_col {
+        for k in 0..6 {
+            for c in 0..6 {
+                scratch.y[k][hc + c] = cache.home_jl[(k, c)];
+            }
         }
     }
     // Move every block to the residual's frame.
@@ -259,8 +279,10 @@ pub(crate) fn eval_sample(
             adjoint_columns(&s, &scratch.y, &mut scratch.z, oc, oc + 1);
         }
     }
-    let s = frame(&scratch.prev[n]);
-    adjoint_columns(&s, &scratch.y, &mut scratch.z, hc, hc + 6);
+    if let Some(hc) = layout.home_col {
+        let s = frame(&scratch.prev[n]);
+        adjoint_columns(&s, &scratch.y, &mut scratch.z, hc, hc + 6);
+    }
 
     // The residual's derivative, weighted: dr = -W map d.
     let z = &scratch.z;
@@ -298,6 +320,17 @@ pub(crate) fn eval_sample(
                 out[0][c] = wp * (z[3][c] + z[1][c] * pt.z - z[2][c] * pt.y);
                 out[1][c] = wp * (z[4][c] + z[2][c] * pt.x - z[0][c] * pt.z);
                 out[2][c] = wp * (z[5][c] + z[0][c] * pt.y - z[1][c] * pt.x);
+            }
+        }
+    }
+    // Target columns: `z` is zero there (no block writes them), so only the sample's own target
+    // is non-zero: the point moves with the tool, `dp = R d(offset)`, so `dr = -w R`.
+    if let Target::Named { target, .. } = &sample.target {
+        if let Some(&tc) = layout.target_cols.get(*target) {
+            for k in 0..3 {
+                for c in 0..3 {
+                    out[k][tc + c] = -w.pos * t.rot[(k, c)];
+                }
             }
         }
     }

@@ -46,6 +46,7 @@ macro_rules! multiversion {
 }
 
 mod batch;
+mod frame;
 mod jacobian;
 mod linalg;
 mod params;
@@ -55,11 +56,13 @@ mod solve;
 #[cfg(test)]
 mod tests;
 
+pub use frame::{register, BaseMode, Registration};
 pub use jacobian::ResidualKind;
 pub use plan::{plan, Plan, PlanOptions};
 pub use report::{
-    Correlation, ErrorStats, Identifiability, IterationRecord, Method, Outlier, ParameterEstimate,
-    ProblemSize, SolveReport, Termination, Validation, VarianceFactors, WeightsUsed,
+    BaseEstimate, Correlation, ErrorStats, FrameCheck, Identifiability, IterationRecord, Method,
+    Outlier, ParameterEstimate, ProblemSize, SolveReport, TargetEstimate, Termination, Validation,
+    VarianceFactors, WeightsUsed,
 };
 pub use solve::{
     assess, calibrate, calibrate_with_progress, error_stats, sample_errors, validate, Calibration,

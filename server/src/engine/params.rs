@@ -30,14 +30,27 @@ pub(crate) enum Block {
     Home,
     /// Joint `joint`'s offset: 1 physical, 1 reduced.
     Offset { joint: usize },
+    /// Named target `target`'s offset in the tool frame (`model.targets[target]`): 3 physical,
+    /// 3 reduced.
+    Target { target: usize },
 }
 
 impl Block {
+    /// Physical parameters the block moves.
+    pub(crate) fn physical_dim(&self) -> usize {
+        match self {
+            Block::Screw { .. } | Block::Home => 6,
+            Block::Offset { .. } => 1,
+            Block::Target { .. } => 3,
+        }
+    }
+
     pub(crate) fn dim(&self) -> usize {
         match self {
             Block::Screw { dim, .. } => *dim,
             Block::Home => 6,
             Block::Offset { .. } => 1,
+            Block::Target { .. } => 3,
         }
     }
 }
@@ -65,6 +78,17 @@ struct NameTable {
     screw: Vec<[String; 6]>,
     home: [String; 6],
     offset: Vec<String>,
+}
+
+/// Which parameters a solve estimates besides the screws.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) struct Estimated {
+    /// The home pose `M` (held at its initial value when false).
+    pub home: bool,
+    /// One zero offset per joint.
+    pub offsets: bool,
+    /// The first `targets` named targets' offsets on the tool.
+    pub targets: usize,
 }
 
 fn name_table() -> &'static NameTable {
@@ -97,13 +121,29 @@ pub(crate) struct Layout {
     pub constraints: usize,
     /// Per joint: first column of its screw block, and its offset column if offsets are estimated.
     pub joint_cols: Vec<(usize, Option<usize>)>,
-    /// First column of the home block.
-    pub home_col: usize,
+    /// First column of the home block (`None` when `M` is held).
+    pub home_col: Option<usize>,
+    /// First column of each named target's block.
+    pub target_cols: Vec<usize>,
 }
 
 impl Layout {
-    /// Builds the layout at the current model (revolute bases depend on the current screw).
+    /// Builds the layout at the current model (revolute bases depend on the current screw),
+    /// with `M` estimated and no targets.
     pub fn new(model: &PoeModel, offsets: bool) -> Self {
+        Self::with(
+            model,
+            Estimated {
+                home: true,
+                offsets,
+                targets: 0,
+            },
+        )
+    }
+
+    /// Builds the layout for the parameters `est` says are estimated.
+    pub fn with(model: &PoeModel, est: Estimated) -> Self {
+        let offsets = est.offsets;
         let mut blocks = Vec::with_capacity(2 * model.dof() + 1);
         let mut constraints = 0;
         for (joint, j) in model.joints.iter().enumerate() {
@@ -126,11 +166,16 @@ impl Layout {
             };
             blocks.push(Block::Screw { joint, dim, basis });
         }
-        blocks.push(Block::Home);
+        if est.home {
+            blocks.push(Block::Home);
+        }
         if offsets {
             for joint in 0..model.dof() {
                 blocks.push(Block::Offset { joint });
             }
+        }
+        for target in 0..est.targets {
+            blocks.push(Block::Target { target });
         }
         let mut starts = Vec::with_capacity(blocks.len());
         let mut dim = 0;
@@ -138,19 +183,22 @@ impl Layout {
             starts.push(dim);
             dim += b.dim();
         }
-        let physical = 6 * model.dof() + 6 + if offsets { model.dof() } else { 0 };
+        let physical = blocks.iter().map(Block::physical_dim).sum();
         let mut joint_cols = vec![(0, None); model.dof()];
-        let mut home_col = 0;
+        let mut home_col = None;
+        let mut target_cols = vec![0; est.targets];
         for (b, &s) in blocks.iter().zip(&starts) {
             match b {
                 Block::Screw { joint, .. } => joint_cols[*joint].0 = s,
                 Block::Offset { joint } => joint_cols[*joint].1 = Some(s),
-                Block::Home => home_col = s,
+                Block::Home => home_col = Some(s),
+                Block::Target { target } => target_cols[*target] = s,
             }
         }
         Layout {
             joint_cols,
             home_col,
+            target_cols,
             blocks,
             starts,
             dim,
@@ -193,19 +241,36 @@ impl Layout {
                     model.home = lie::se3_exp(&g);
                 }
                 Block::Offset { joint } => model.joints[*joint].offset += step[s],
+                Block::Target { target } => {
+                    for k in 0..3 {
+                        model.targets[*target].offset[k] += step[s + k];
+                    }
+                }
             }
         }
+    }
+
+    /// First physical index of each block, in [`Self::physical_values`] order (blocks are laid
+    /// out physically in the same order as reduced).
+    fn physical_starts(&self) -> impl Iterator<Item = (&Block, usize, usize)> + '_ {
+        let mut at = 0;
+        self.blocks.iter().zip(&self.starts).map(move |(b, &s)| {
+            let p = at;
+            at += b.physical_dim();
+            (b, s, p)
+        })
     }
 
     /// The physical parameter vector of a model, in layout order (screws, Gamma, offsets).
     pub fn physical_values(&self, model: &PoeModel) -> Vec<f64> {
         let mut out = Vec::with_capacity(self.physical);
-        for j in &model.joints {
-            out.extend(j.screw.iter());
-        }
-        out.extend(model.home_twist().iter());
-        if self.physical > 6 * model.dof() + 6 {
-            out.extend(model.joints.iter().map(|j| j.offset));
+        for b in &self.blocks {
+            match b {
+                Block::Screw { joint, .. } => out.extend(model.joints[*joint].screw.iter()),
+                Block::Home => out.extend(model.home_twist().iter()),
+                Block::Offset { joint } => out.push(model.joints[*joint].offset),
+                Block::Target { target } => out.extend(model.targets[*target].offset.iter()),
+            }
         }
         out
     }
@@ -214,16 +279,18 @@ impl Layout {
     pub fn physical_names(&self, model: &PoeModel) -> Vec<Cow<'static, str>> {
         let t = name_table();
         let mut out = Vec::with_capacity(self.physical);
-        for joint in &t.screw[..model.dof()] {
-            out.extend(joint.iter().map(|s| Cow::Borrowed(s.as_str())));
-        }
-        out.extend(t.home.iter().map(|s| Cow::Borrowed(s.as_str())));
-        if self.physical > 6 * model.dof() + 6 {
-            out.extend(
-                t.offset[..model.dof()]
-                    .iter()
-                    .map(|s| Cow::Borrowed(s.as_str())),
-            );
+        for b in &self.blocks {
+            match b {
+                Block::Screw { joint, .. } => {
+                    out.extend(t.screw[*joint].iter().map(|s| Cow::Borrowed(s.as_str())))
+                }
+                Block::Home => out.extend(t.home.iter().map(|s| Cow::Borrowed(s.as_str()))),
+                Block::Offset { joint } => out.push(Cow::Borrowed(t.offset[*joint].as_str())),
+                Block::Target { target } => {
+                    let name = &model.targets[*target].name;
+                    out.extend(["x", "y", "z"].map(|c| Cow::Owned(format!("target.{name}.{c}"))))
+                }
+            }
         }
         out
     }
@@ -232,13 +299,13 @@ impl Layout {
     /// [`Self::reduced_to_physical`]: the variances of the physical parameters. Each physical
     /// parameter depends only on its own block's reduced coordinates, so this reads only the
     /// blocks of `C` on its diagonal.
-    pub fn physical_variances(&self, n_joints: usize, c: &[f64]) -> Vec<f64> {
+    pub fn physical_variances(&self, c: &[f64]) -> Vec<f64> {
         let n = self.dim;
         let at = |i: usize, j: usize| c[j * n + i];
         let mut out = vec![0.0; self.physical];
-        for (b, &s) in self.blocks.iter().zip(&self.starts) {
+        for (b, s, p) in self.physical_starts() {
             match b {
-                Block::Screw { joint, dim, basis } => {
+                Block::Screw { dim, basis, .. } => {
                     for r in 0..6 {
                         let mut v = 0.0;
                         for k in 0..*dim {
@@ -248,15 +315,14 @@ impl Layout {
                             }
                             v += basis[(r, k)] * row;
                         }
-                        out[6 * joint + r] = v;
+                        out[p + r] = v;
                     }
                 }
-                Block::Home => {
-                    for r in 0..6 {
-                        out[6 * n_joints + r] = at(s + r, s + r);
+                Block::Home | Block::Offset { .. } | Block::Target { .. } => {
+                    for r in 0..b.dim() {
+                        out[p + r] = at(s + r, s + r);
                     }
                 }
-                Block::Offset { joint } => out[6 * n_joints + 6 + joint] = at(s, s),
             }
         }
         out
@@ -264,23 +330,22 @@ impl Layout {
 
     /// The linear map from reduced to physical coordinates, as a dense `physical x dim` matrix
     /// (row-major `Vec`), used for covariance propagation.
-    pub fn reduced_to_physical(&self, n_joints: usize) -> nalgebra::DMatrix<f64> {
+    pub fn reduced_to_physical(&self) -> nalgebra::DMatrix<f64> {
         let mut t = nalgebra::DMatrix::zeros(self.physical, self.dim);
-        for (b, &s) in self.blocks.iter().zip(&self.starts) {
+        for (b, s, p) in self.physical_starts() {
             match b {
-                Block::Screw { joint, dim, basis } => {
+                Block::Screw { dim, basis, .. } => {
                     for k in 0..*dim {
                         for r in 0..6 {
-                            t[(6 * joint + r, s + k)] = basis[(r, k)];
+                            t[(p + r, s + k)] = basis[(r, k)];
                         }
                     }
                 }
-                Block::Home => {
-                    for r in 0..6 {
-                        t[(6 * n_joints + r, s + r)] = 1.0;
+                Block::Home | Block::Offset { .. } | Block::Target { .. } => {
+                    for r in 0..b.dim() {
+                        t[(p + r, s + r)] = 1.0;
                     }
                 }
-                Block::Offset { joint } => t[(6 * n_joints + 6 + joint, s)] = 1.0,
             }
         }
         t
@@ -342,9 +407,9 @@ mod tests {
         // A dense SPD reduced covariance, coupling every pair of blocks.
         let b = nalgebra::DMatrix::from_fn(n + 3, n, |i, j| ((i * 17 + j * 5) as f64 * 0.31).sin());
         let c = b.transpose() * b;
-        let t = l.reduced_to_physical(m.dof());
+        let t = l.reduced_to_physical();
         let want = (&t * &c * t.transpose()).diagonal();
-        let got = l.physical_variances(m.dof(), c.as_slice());
+        let got = l.physical_variances(c.as_slice());
         assert_eq!(got.len(), want.len());
         for (g, w) in got.iter().zip(want.iter()) {
             assert!((g - w).abs() <= 1e-12 * w.abs().max(1.0), "{g} vs {w}");

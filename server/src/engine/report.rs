@@ -213,6 +213,67 @@ pub struct SolveReport {
     /// ([`super::SolveOptions::correlation_threshold`]).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub correlations: Vec<Correlation>,
+    /// The robot base's pose in the measurement frame, when it was estimated
+    /// (`--base estimate`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub base: Option<BaseEstimate>,
+    /// Where the nominal model registers onto the measurements (the closed-form first guess of
+    /// the base), and whether that shows the data to be in another frame than assumed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub frame: Option<FrameCheck>,
+    /// The named targets' offsets on the tool, estimated with the model.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub targets: Vec<TargetEstimate>,
+}
+
+/// The estimated base pose `measurement_from_base`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct BaseEstimate {
+    /// The pose as a 4x4 matrix, row-major (translation in the length unit).
+    pub pose: [[f64; 4]; 4],
+    /// Its translation (length unit, measurement frame).
+    pub translation: [f64; 3],
+    /// Its rotation as roll, pitch, yaw (rad; `R = Rz(yaw) Ry(pitch) Rx(roll)`, URDF's convention).
+    pub rpy: [f64; 3],
+    /// Standard deviations of the translation (length unit), with the gauge's and the fit's
+    /// uncertainty propagated; `null` when the fit was rank deficient.
+    pub translation_std: Option<[f64; 3]>,
+    /// Standard deviations of a small rotation of the base about the measurement frame's axes
+    /// (rad).
+    pub rotation_std: Option<[f64; 3]>,
+    /// The closed-form first guess (point-set registration of the nominal), row-major.
+    pub first_guess: [[f64; 4]; 4],
+    /// How the split between base pose and robot parameters was chosen.
+    pub gauge: String,
+}
+
+/// The closed-form registration of the nominal model onto the measurements.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct FrameCheck {
+    /// Distance between the registered base and the assumed one (length unit).
+    pub translation: f64,
+    /// Angle between them (degrees).
+    pub angle_deg: f64,
+    /// RMS distance of the registered nominal's points from the measured ones (length unit).
+    pub registration_rms: f64,
+    /// Whether the data look as if taken in another frame than the model assumes.
+    pub other_frame: bool,
+    /// A sentence for people when `other_frame`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub message: Option<String>,
+}
+
+/// A named target's estimated offset on the tool (tool frame, length unit).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TargetEstimate {
+    /// The target's name.
+    pub name: String,
+    /// Its seed (the model's offset, the file's nominal, or the tool origin).
+    pub initial: [f64; 3],
+    /// The estimate.
+    pub offset: [f64; 3],
+    /// Standard deviations per component; `null` when unidentifiable.
+    pub std: Option<[f64; 3]>,
 }
 
 /// Two physical parameters whose estimates are correlated (from the covariance of the

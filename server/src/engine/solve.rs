@@ -9,6 +9,7 @@
 //! singular matrix is ever inverted. Cost and step are in units of the measurement sigma.
 
 use super::batch::{eval_batch, LANES};
+use super::frame::{self, BaseMode};
 use super::jacobian::{
     eval_sample, row_group, Accumulator, Group, ModelCache, ResidualKind, Rows, Scratch, Weights,
     MAX_DIM,
@@ -17,11 +18,13 @@ use super::linalg::{
     cholesky_in_place, cholesky_solve, dot, inverse_from_cholesky, pivoted_cholesky, spd_inverse,
     symmetric_eigenvalues,
 };
+use super::params::Estimated;
 use super::params::Layout;
 use super::report::*;
+use nalgebra::Vector3;
 use nalgebra::{DMatrix, SymmetricEigen};
 use poe_calib_proto::lie;
-use poe_calib_proto::{MeasurementSet, ModelError, PoeModel, Sample, Sigma, Target};
+use poe_calib_proto::{MeasurementSet, ModelError, PoeModel, Sample, Sigma, Target, ToolTarget};
 
 /// Options of a solve. Every tolerance is stated here and in the report.
 #[derive(Clone, Debug, PartialEq)]
@@ -53,6 +56,9 @@ pub struct SolveOptions {
     /// Report the parameter pairs whose correlation exceeds this in magnitude (at most 25,
     /// strongest first); `None` (the default) skips the full physical covariance it needs.
     pub correlation_threshold: Option<f64>,
+    /// Where the measurement frame is: the initial model's `base` (the default; identity when
+    /// the data are in the robot's base frame), or estimated with the model.
+    pub base: BaseMode,
 }
 
 impl Default for SolveOptions {
@@ -69,6 +75,7 @@ impl Default for SolveOptions {
             rank_threshold: 1e-6,
             outlier_threshold: 5.0,
             correlation_threshold: None,
+            base: BaseMode::Given,
         }
     }
 }
@@ -90,6 +97,9 @@ pub enum SolveError {
     /// The initial model is invalid.
     #[error("initial model: {0}")]
     Model(#[from] ModelError),
+    /// The measurements cannot place the robot in their frame.
+    #[error("--base estimate: {0}")]
+    Base(String),
     /// A sample's residual is not finite at the initial model (absurd values).
     #[error("samples[{sample}]: the residual at the initial model overflows (non-finite); are its values in the model's length unit?")]
     NonFinite {
@@ -105,6 +115,10 @@ pub struct Calibration {
     pub model: PoeModel,
     /// Diagnostics.
     pub report: SolveReport,
+    /// The model the solve started from, as the data saw it: the initial model placed at the
+    /// first guess of the base (with `BaseMode::Estimate`) and carrying the seeds of the named
+    /// targets. "Before" figures, held-out ones included, are this model's.
+    pub initial: PoeModel,
 }
 
 /// The report of `model` as it stands against `data`: residuals, rank, spectrum, covariance,
@@ -117,6 +131,7 @@ pub fn assess(
 ) -> Result<SolveReport, SolveError> {
     let opts = SolveOptions {
         max_iterations: 0,
+        base: BaseMode::Given,
         ..opts.clone()
     };
     Ok(calibrate(model, data, &opts)?.report)
@@ -286,7 +301,14 @@ fn evaluate(
 
 /// Physical (unweighted) position and rotation error of one sample at joint values `q`:
 /// `|p_meas - p|` and, for a full pose, `|log(R^T R_meas)|`.
-pub fn sample_errors(model: &PoeModel, q: &[f64], s: &Sample) -> (f64, Option<f64>) {
+/// `points` are the set's named targets' places on the tool
+/// ([`MeasurementSet::target_points`]).
+pub fn sample_errors(
+    model: &PoeModel,
+    q: &[f64],
+    s: &Sample,
+    points: &[Vector3<f64>],
+) -> (f64, Option<f64>) {
     let t = model.forward(q);
     match &s.target {
         Target::Pose(tm) => (
@@ -296,16 +318,21 @@ pub fn sample_errors(model: &PoeModel, q: &[f64], s: &Sample) -> (f64, Option<f6
         Target::Position { position, point } => {
             ((position - t.transform_point(point)).norm(), None)
         }
+        Target::Named { position, target } => (
+            (position - t.transform_point(&points[*target])).norm(),
+            None,
+        ),
     }
 }
 
 /// Position and rotation errors of `model` over `data` (unweighted, physical units).
 pub fn error_stats(model: &PoeModel, data: &MeasurementSet) -> ErrorStats {
+    let points = data.target_points(model);
     stats_of(
         data.samples
             .iter()
             .enumerate()
-            .map(|(i, s)| sample_errors(model, data.q(i), s)),
+            .map(|(i, s)| sample_errors(model, data.q(i), s, &points)),
     )
 }
 
@@ -376,6 +403,12 @@ fn scale(acc: &Normal, n: usize, d: &mut [f64], a_s: &mut [f64], g_s: &mut [f64]
 }
 
 /// [`calibrate`], calling `progress` after every iteration.
+///
+/// The solve itself ([`solve_core`]) works in the robot's base frame on a working model whose
+/// named targets are the data's, in the data's order: measurements in an instrument's frame are
+/// moved into the robot's by the inverse of the base pose (given, or the closed-form first
+/// guess of [`frame::register`]); with [`BaseMode::Estimate`] the fit is then split into base
+/// pose and robot parameters under the gauge of [`frame::split_base`].
 pub fn calibrate_with_progress(
     initial: &PoeModel,
     data: &MeasurementSet,
@@ -392,11 +425,105 @@ pub fn calibrate_with_progress(
             data: data.n_joints,
         });
     }
+    // The working model: the robot in its own frame, with the data's targets, seeded.
+    let mut work = initial.clone();
+    work.base = lie::Se3::IDENTITY;
+    work.targets = data
+        .targets
+        .iter()
+        .zip(data.target_points(initial))
+        .map(|(t, offset)| ToolTarget {
+            name: t.name.clone(),
+            offset,
+        })
+        .collect();
+    let est = Estimated {
+        home: !frame::tool_frame_unobservable(data),
+        offsets: opts.estimate_offsets,
+        targets: work.targets.len(),
+    };
+    let guess = frame::register(&work, data);
+    let base = match opts.base {
+        BaseMode::Given => initial.base,
+        BaseMode::Estimate => guess.clone().map_err(SolveError::Base)?.base,
+    };
+    let mut robot_data = data.clone();
+    robot_data.transform(&base.inverse());
+    let core = solve_core(&work, &robot_data, opts, est, progress)?;
+    let mut start = work.clone();
+    start.base = base;
+    let (mut model, mut report) = match opts.base {
+        BaseMode::Given => {
+            let mut m = core.model;
+            m.base = base;
+            (m, core.report)
+        }
+        BaseMode::Estimate => frame::split_base(&work, data, base, core, opts, est)?,
+    };
+    report.frame = guess.ok().map(|g| g.check(&work, opts.base));
+    report.targets = model
+        .targets
+        .iter()
+        .enumerate()
+        .map(|(k, t)| {
+            let std = |c: usize| {
+                report
+                    .parameters
+                    .iter()
+                    .find(|p| p.name == format!("target.{}.{}", t.name, ["x", "y", "z"][c]))
+                    .and_then(|p| p.std)
+            };
+            TargetEstimate {
+                name: t.name.clone(),
+                initial: start.targets[k].offset.into(),
+                offset: t.offset.into(),
+                std: match (std(0), std(1), std(2)) {
+                    (Some(a), Some(b), Some(c)) => Some([a, b, c]),
+                    _ => None,
+                },
+            }
+        })
+        .collect();
+    // The calibrated model keeps the initial model's other targets.
+    let estimated = std::mem::take(&mut model.targets);
+    model.targets = initial.targets.clone();
+    for t in estimated {
+        match model.targets.iter_mut().find(|o| o.name == t.name) {
+            Some(o) => o.offset = t.offset,
+            None => model.targets.push(t),
+        }
+    }
+    model.validate()?;
+    Ok(Calibration {
+        model,
+        report,
+        initial: start,
+    })
+}
+
+/// What [`solve_core`] hands back besides the model and report: what the base split needs.
+pub(crate) struct Core {
+    pub model: PoeModel,
+    pub report: SolveReport,
+    pub layout: Layout,
+    /// The covariance of the reduced coordinates at the solution (`dim x dim`).
+    pub cov: DMatrix<f64>,
+}
+
+/// The solve proper, in the data's frame: `initial`'s base is ignored, its targets are the data's
+/// in the data's order, `est` says which blocks move.
+pub(crate) fn solve_core(
+    initial: &PoeModel,
+    data: &MeasurementSet,
+    opts: &SolveOptions,
+    est: Estimated,
+    progress: &mut dyn FnMut(&IterationRecord),
+) -> Result<Core, SolveError> {
     let kind = opts.residual;
     let (weights, weights_used, defaulted) = resolve_weights(data, opts);
     let mut model = initial.clone();
     model.project();
-    let mut layout = Layout::new(&model, opts.estimate_offsets);
+    let mut layout = Layout::with(&model, est);
     let mut trial_layout = layout.clone();
     let n = layout.dim;
 
@@ -626,7 +753,7 @@ pub fn calibrate_with_progress(
     // last one need not be its best.
     if best.0 < cost {
         model = best.1;
-        layout = Layout::new(&model, opts.estimate_offsets);
+        layout = Layout::with(&model, est);
         evaluate(
             &model,
             &layout,
@@ -637,7 +764,7 @@ pub fn calibrate_with_progress(
             &mut scratch,
         );
     }
-    let report = diagnose(Diagnosis {
+    let (report, cov) = diagnose(Diagnosis {
         normal: &acc,
         scratch: &mut scratch,
         initial,
@@ -655,7 +782,12 @@ pub fn calibrate_with_progress(
         initial_cost,
         before,
     });
-    Ok(Calibration { model, report })
+    Ok(Core {
+        model,
+        report,
+        layout,
+        cov,
+    })
 }
 
 struct Diagnosis<'a> {
@@ -742,7 +874,7 @@ fn singular_values(a: &DMatrix<f64>) -> Vec<f64> {
     sv
 }
 
-fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
+fn diagnose(dg: Diagnosis<'_>) -> (SolveReport, DMatrix<f64>) {
     let Diagnosis {
         normal,
         scratch,
@@ -872,9 +1004,7 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
     // Unidentifiable directions (in physical coordinates).
     let names = layout.physical_names(model);
     // The reduced-to-physical map, needed only to express unidentifiable directions.
-    let t = eig
-        .as_ref()
-        .map(|_| layout.reduced_to_physical(model.dof()));
+    let t = eig.as_ref().map(|_| layout.reduced_to_physical());
     let mut null_dirs = Vec::new();
     if let (Some(eig), Some(t)) = (&eig, &t) {
         // The n - rank weakest directions (eigenvalues sorted descending).
@@ -913,13 +1043,11 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
         ));
     }
 
-    let cov_diag = layout.physical_variances(model.dof(), c_red.as_slice());
+    let cov_diag = layout.physical_variances(c_red.as_slice());
     let correlations = match opts.correlation_threshold {
         Some(th) => {
             // P = T C T^T over the physical parameters; pairs of free ones above the threshold.
-            let t = t
-                .clone()
-                .unwrap_or_else(|| layout.reduced_to_physical(model.dof()));
+            let t = t.clone().unwrap_or_else(|| layout.reduced_to_physical());
             let p = &t * &c_red * t.transpose();
             let free = |i: usize| null_dirs.iter().all(|d| d[i].abs() < 1e-6) && p[(i, i)] > 0.0;
             let mut pairs = Vec::new();
@@ -1103,7 +1231,7 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
         ),
     };
     let pose_samples = data.samples.iter().filter(|s| s.rows() == 6).count();
-    SolveReport {
+    let report = SolveReport {
         method: opts.method,
         residual: kind,
         termination,
@@ -1144,5 +1272,9 @@ fn diagnose(dg: Diagnosis<'_>) -> SolveReport {
         outliers,
         validation: None,
         correlations,
-    }
+        base: None,
+        frame: None,
+        targets: Vec::new(),
+    };
+    (report, c_red)
 }

@@ -578,6 +578,7 @@ fn planned_poses_calibrate_better_than_random_ones() {
                 n_joints: 6,
                 sigma: None,
                 samples,
+                ..Default::default()
             };
             calibrate(&nominal, &data, &SolveOptions::default())
                 .unwrap()
@@ -594,4 +595,216 @@ fn planned_poses_calibrate_better_than_random_ones() {
     let (mp, mr) = (median(&mut planned), median(&mut random));
     eprintln!("m = {k}: median zero-pose distance, planned {mp:.3}, random {mr:.3}");
     assert!(mp < mr, "planned {mp} vs random {mr}");
+}
+
+/// An instrument 3 m from the robot, turned half a turn about a tilted axis.
+fn instrument_frame() -> poe_calib_proto::Se3 {
+    let axis = nalgebra::Vector3::new(0.2, 0.3, 1.0).normalize();
+    poe_calib_proto::Se3::new(
+        poe_calib_proto::lie::so3_exp(&(axis * std::f64::consts::PI)),
+        nalgebra::Vector3::new(2500.0, -1500.0, 700.0),
+    )
+}
+
+/// `data` as an instrument at `b` (measurement_from_base) would have measured it.
+fn seen_from(data: &MeasurementSet, b: &poe_calib_proto::Se3) -> MeasurementSet {
+    let mut d = data.clone();
+    d.transform(b);
+    d
+}
+
+#[test]
+fn base_estimate_from_an_instrument_half_a_turn_and_metres_away() {
+    let nominal = builtin::puma560_nominal();
+    let actual = builtin::puma560_actual();
+    let b = instrument_frame();
+    let est = SolveOptions {
+        base: BaseMode::Estimate,
+        ..Default::default()
+    };
+    // Noise-free: the fit is exact, and the base differs from the truth only by the gauge's
+    // share (the part of the robot's own error the gauge books to the base).
+    let exact = seen_from(&sim(&actual, 30, Noise::None, 3, false), &b);
+    let cal = calibrate(&nominal, &exact, &est).unwrap();
+    assert!(
+        cal.report.after.position_rms < 1e-8,
+        "{:?}",
+        cal.report.after
+    );
+    assert!(cal.report.iterations <= 10, "{}", cal.report.iterations);
+    let gauge_base = cal.model.base;
+    let share_t = (gauge_base.trans - b.trans).norm();
+    let share_r = poe_calib_proto::lie::so3_log(&(gauge_base.rot * b.rot.transpose())).norm();
+    // The gauge's share is of the robot's own error scale (mm, mrad), not the frame's (m, rad).
+    assert!(
+        share_t < 10.0 && share_r < 0.05,
+        "{share_t} mm, {share_r} rad"
+    );
+    // The robot's parameters stay in its own frame: millimetres from nominal, not metres.
+    let mut robot = cal.model.clone();
+    robot.base = poe_calib_proto::Se3::IDENTITY;
+    assert!(robot.zero_pose_distance(&nominal) < 20.0);
+    assert!(cal
+        .report
+        .frame
+        .as_ref()
+        .is_some_and(|f| f.other_frame && f.message.is_none()));
+
+    // Noisy: held-out accuracy as in the robot's own frame, base within 3 sigma of the gauge's.
+    let noise = Noise::Paper {
+        pos: 1.0,
+        rot: 0.01,
+    };
+    let fit = sim(&actual, 40, noise, 11, false);
+    let held = sim(&actual, 300, noise, 12, false);
+    let in_base = calibrate(&nominal, &fit, &SolveOptions::default()).unwrap();
+    let in_inst = calibrate(&nominal, &seen_from(&fit, &b), &est).unwrap();
+    assert!(
+        in_inst.report.iterations <= 12,
+        "{}",
+        in_inst.report.iterations
+    );
+    let acc_base = error_stats(&in_base.model, &held).position_rms;
+    let acc_inst = error_stats(&in_inst.model, &seen_from(&held, &b)).position_rms;
+    assert!(
+        (acc_inst / acc_base - 1.0).abs() < 0.05,
+        "held-out rms {acc_inst} against {acc_base} in the base frame"
+    );
+    let be = in_inst.report.base.as_ref().unwrap();
+    let (st, sr) = (be.translation_std.unwrap(), be.rotation_std.unwrap());
+    let dt = in_inst.model.base.trans - gauge_base.trans;
+    let dr = poe_calib_proto::lie::so3_log(&(in_inst.model.base.rot * gauge_base.rot.transpose()));
+    for k in 0..3 {
+        assert!(
+            dt[k].abs() <= 3.0 * st[k],
+            "translation {k}: {} > 3 x {}",
+            dt[k],
+            st[k]
+        );
+        assert!(
+            dr[k].abs() <= 3.0 * sr[k],
+            "rotation {k}: {} > 3 x {}",
+            dr[k],
+            sr[k]
+        );
+        assert!(st[k] > 0.0 && st[k] < 5.0 && sr[k] > 0.0 && sr[k] < 0.01);
+    }
+    // The "before" figures are those of the registered nominal, not the frame difference.
+    assert!(in_inst.report.before.position_rms < 2.0 * in_base.report.before.position_rms);
+    let before = error_stats(&in_inst.initial, &seen_from(&held, &b)).position_rms;
+    assert!(
+        before < 2.0 * error_stats(&nominal, &held).position_rms,
+        "{before}"
+    );
+}
+
+#[test]
+fn data_in_another_frame_are_noticed_without_the_option() {
+    let nominal = builtin::puma560_nominal();
+    let actual = builtin::puma560_actual();
+    let data = sim(
+        &actual,
+        20,
+        Noise::Paper {
+            pos: 1.0,
+            rot: 0.01,
+        },
+        5,
+        false,
+    );
+    let r = calibrate(&nominal, &data, &SolveOptions::default())
+        .unwrap()
+        .report;
+    let f = r.frame.unwrap();
+    assert!(!f.other_frame && f.message.is_none(), "{f:?}");
+    let r = calibrate(
+        &nominal,
+        &seen_from(&data, &instrument_frame()),
+        &SolveOptions::default(),
+    )
+    .unwrap()
+    .report;
+    let f = r.frame.unwrap();
+    assert!(f.other_frame && f.message.unwrap().contains("--base estimate"));
+}
+
+#[test]
+fn three_named_targets_with_unknown_offsets() {
+    let nominal = builtin::puma560_nominal();
+    let actual = builtin::puma560_actual();
+    let points = vec![
+        nalgebra::Vector3::new(40.0, 0.0, 30.0),
+        nalgebra::Vector3::new(-20.0, 50.0, 25.0),
+        nalgebra::Vector3::new(0.0, -45.0, 60.0),
+    ];
+    let cfg = |noise, seed| SimConfig {
+        poses: 40,
+        noise,
+        seed,
+        position_only: true,
+        tool_points: points.clone(),
+        named_targets: true,
+        ..Default::default()
+    };
+    // Only named targets: the tool frame is the nominal's M, so each offset is the true one
+    // seen from it.
+    let want: Vec<_> = points
+        .iter()
+        .map(|p| {
+            nominal
+                .home
+                .inverse()
+                .compose(&actual.home)
+                .transform_point(p)
+        })
+        .collect();
+    let exact = simulate(&actual, &cfg(Noise::None, 7));
+    assert_eq!(exact.targets.len(), 3);
+    let cal = calibrate(&nominal, &exact, &SolveOptions::default()).unwrap();
+    assert_eq!(
+        cal.report.termination,
+        Termination::Converged,
+        "{}",
+        cal.report.message
+    );
+    assert!(cal.report.after.position_rms < 1e-8);
+    for (t, w) in cal.report.targets.iter().zip(&want) {
+        let e = (nalgebra::Vector3::from(t.offset) - w).norm();
+        assert!(e < 1e-7, "{}: {e}", t.name);
+    }
+    for (a, b) in cal.model.joints.iter().zip(&actual.joints) {
+        assert!((a.screw - b.screw).amax() < 1e-8, "{a:?} vs {b:?}");
+    }
+    assert_eq!(cal.model.home, nominal.home);
+    assert_eq!(cal.model.targets.len(), 3);
+
+    // Noisy, with the right sigma: each offset within its stated uncertainty.
+    let sigma = 0.05;
+    let mut worst = 0.0f64;
+    for seed in 0..6 {
+        let mut noisy = simulate(
+            &actual,
+            &cfg(
+                Noise::Gauss {
+                    pos: sigma,
+                    rot: 0.0,
+                },
+                20 + seed,
+            ),
+        );
+        noisy.sigma = Some(Sigma {
+            position: sigma,
+            rotation: 0.01,
+        });
+        let cal = calibrate(&nominal, &noisy, &SolveOptions::default()).unwrap();
+        for (t, w) in cal.report.targets.iter().zip(&want) {
+            let std = t.std.unwrap();
+            for k in 0..3 {
+                assert!(std[k] > 0.0 && std[k] < 1.0);
+                worst = worst.max((t.offset[k] - w[k]).abs() / std[k]);
+            }
+        }
+    }
+    // 54 components: a z-score above 4 would be a 1-in-300 event each.
+    assert!(worst < 4.0, "largest z-score {worst}");
 }
