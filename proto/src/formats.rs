@@ -1108,4 +1108,87 @@ mod tests {
         };
         assert!(Se3::orthonormality_error(&p.rot) < 1e-15);
     }
+
+    #[test]
+    fn a_stated_length_unit_is_converted_exactly_prismatic_joints_included() {
+        let scara = builtin::scara_nominal();
+        let text = r#"{"format": "poe-measurements/1", "length_unit": "m",
+            "sigma": {"position": 0.0001, "rotation": 0.001},
+            "samples": [{"q": [0.1, 0.2, 0.15, 0.3], "pose": [[1,0,0,0.25],[0,1,0,-0.125],[0,0,1,0.5],[0,0,0,1]]},
+                        {"q": [0.1, 0.2, 0.05, 0.3], "position": [0.5, 0.25, 1.0], "point": [0.01, 0, 0]}]}"#;
+        let mut set = parse_measurements(text, "m.json", Some(4)).unwrap();
+        let c = convert_units(&mut set, &scara, "m.json").unwrap().unwrap();
+        assert_eq!((c.from.as_str(), c.to.as_str(), c.factor), ("m", "mm", 1000.0));
+        assert_eq!(set.length_unit.as_deref(), Some("mm"));
+        // The prismatic third joint's value is a length; the revolute ones are not touched.
+        assert_eq!(set.samples[0].q[..4], [0.1, 0.2, 150.0, 0.3]);
+        let Target::Pose(p) = set.samples[0].target else { panic!() };
+        assert_eq!(p.trans, Vector3::new(250.0, -125.0, 500.0));
+        let Target::Position { position, point } = set.samples[1].target else { panic!() };
+        assert_eq!((position, point), (Vector3::new(500.0, 250.0, 1000.0), Vector3::new(10.0, 0.0, 0.0)));
+        assert!((set.sigma.unwrap().position - 0.1).abs() < 1e-15);
+        // The model's own unit, or none stated: nothing to do.
+        assert_eq!(convert_units(&mut set, &scara, "m.json").unwrap(), None);
+        let e = err_text(parse_measurements(
+            &text.replace("\"m\"", "\"inch\""),
+            "m.json",
+            None,
+        ));
+        assert!(e.contains("length_unit") && e.contains("inch"), "{e}");
+    }
+
+    #[test]
+    fn named_targets_parse_with_their_nominals_and_round_trip() {
+        let text = meas(r#"{"q":[0,0],"position":[1,2,3],"target":"smr2"},
+            {"q":[0,1],"position":[1,2,4],"target":"smr1"},
+            {"q":[1,1],"position":[1,2,5],"target":"smr2"}"#)
+        .replace(r#""robot": "r","#, r#""robot": "r", "targets": [{"name": "smr1", "offset": [0, 0, 50]}],"#);
+        let set = parse_measurements(&text, "d.json", Some(2)).unwrap();
+        assert_eq!(set.targets.len(), 2);
+        assert_eq!(set.targets[0].name, "smr1");
+        assert_eq!(set.targets[0].nominal, Some(Vector3::new(0.0, 0.0, 50.0)));
+        assert_eq!((set.targets[1].name.as_str(), set.targets[1].nominal), ("smr2", None));
+        assert!(matches!(set.samples[0].target, Target::Named { target: 1, .. }));
+        assert!(matches!(set.samples[1].target, Target::Named { target: 0, .. }));
+        let back = parse_measurements(&measurements_to_json(&set), "e.json", Some(2)).unwrap();
+        assert_eq!(back, set);
+        let t = err_text(parse_measurements(
+            &meas(r#"{"q":[0,0],"position":[1,2,3],"target":"a","point":[0,0,1]}"#),
+            "d.json",
+            None,
+        ));
+        assert!(t.contains("samples[0]") && t.contains("both"), "{t}");
+        let t = err_text(parse_measurements(
+            &meas(&format!(r#"{{"q":[0,0],"pose":{POSE},"target":"a"}}"#)),
+            "d.json",
+            None,
+        ));
+        assert!(t.contains("samples[0].target") && t.contains("only goes with"), "{t}");
+    }
+
+    #[test]
+    fn a_model_keeps_names_base_and_targets() {
+        let mut m = builtin::puma560_nominal();
+        m.joints[2].name = Some("elbow_joint".into());
+        m.base = Se3::new(
+            crate::lie::so3_exp(&Vector3::new(0.0, 0.0, std::f64::consts::PI)),
+            Vector3::new(3000.0, 0.0, 10.0),
+        );
+        m.targets.push(crate::model::ToolTarget {
+            name: "smr1".into(),
+            offset: Vector3::new(1.0, 2.0, 3.0),
+        });
+        let back = parse_model(&model_to_json(&m), "m.json").unwrap();
+        assert_eq!(back.joints[2].name.as_deref(), Some("elbow_joint"));
+        assert_eq!(back.joint_label(2), "elbow_joint");
+        assert_eq!(back.joint_label(0), "joint1");
+        assert!((back.base.trans - m.base.trans).norm() < 1e-12);
+        assert_eq!(back.targets, m.targets);
+        let q = [0.1, 0.2, 0.3, 0.4, 0.5, 0.6];
+        let want = m.base.compose(&m.forward_robot(&q));
+        assert!((back.forward(&q).trans - want.trans).norm() < 1e-9);
+        m.joints[4].name = Some("elbow_joint".into());
+        let t = err_text(parse_model(&model_to_json(&m), "m.json"));
+        assert!(t.contains("joints[4].name") && t.contains("names two joints"), "{t}");
+    }
 }

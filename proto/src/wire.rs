@@ -493,6 +493,9 @@ pub struct CalibrateOptions {
     pub estimate_offsets: bool,
     /// Iteration limit.
     pub max_iterations: Option<u32>,
+    /// `"given"` (default: the samples are in the frame the nominal assumes) or `"estimate"`
+    /// (they are in an instrument's frame: the robot base's pose in it is estimated).
+    pub base: Option<String>,
 }
 
 /// A control request (client -> daemon).

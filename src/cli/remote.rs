@@ -4,7 +4,7 @@
 use super::serve::namespace;
 use anyhow::{bail, Context, Result};
 use poe_calib_client::{Client, Credential};
-use poe_calib_proto::formats::{self, model_to_json};
+use poe_calib_proto::formats::model_to_json;
 use poe_calib_proto::wire::CalibrateOptions;
 use poe_calib_proto::Sigma;
 use std::path::PathBuf;
@@ -98,9 +98,14 @@ pub struct PushArgs {
     robot: String,
     #[command(flatten)]
     cred: Cred,
-    /// poe-measurements/1 file.
+    /// poe-measurements/1 file. Lengths are converted to the robot model's unit when the file
+    /// states another (`"length_unit"`).
     #[arg(long)]
     data: PathBuf,
+    /// Push measurements that do not look plausible for the robot's model (positions at another
+    /// scale, joint values far outside the limits), warning instead of refusing.
+    #[arg(long)]
+    force: bool,
     /// Print the acknowledgement as JSON.
     #[arg(long)]
     json: bool,
@@ -110,8 +115,19 @@ pub struct PushArgs {
 pub fn push(a: PushArgs) -> Result<()> {
     let c = connect(&a.ns)?;
     let robot = c.robot(&a.robot)?.with_credential(a.cred.credential);
-    // Checked here against the robot's joint count, so errors name the file, sample and field.
-    let set = formats::load_measurements(&a.data, Some(robot.n_joints()))?;
+    // Checked here against the robot's model, so errors name the file, sample and field; the
+    // daemon stores samples in the model's unit.
+    let (_, model) = robot.model(None)?;
+    let (set, _) = super::solve::load_data(&a.data, &model, a.force)?;
+    if !set.targets.is_empty() {
+        bail!(
+            "{}: samples name targets ({}) whose places on the tool are to be estimated; the daemon \
+             does not take named targets yet: calibrate the file with `poe-calib solve`, or give each \
+             sample its target's \"point\"",
+            a.data.display(),
+            set.targets.iter().map(|t| t.name.as_str()).collect::<Vec<_>>().join(", ")
+        );
+    }
     let mut samples = set.samples.clone();
     if let Some(sg) = set.sigma {
         // The file's set-wide sigma travels with each sample that has none of its own.
@@ -169,6 +185,11 @@ pub struct CalibrateArgs {
     /// Iteration limit.
     #[arg(long)]
     max_iterations: Option<u32>,
+    /// Where the stored samples were measured: `given` (the frame the nominal assumes) or
+    /// `estimate` (an instrument's frame: the robot base's pose in it is estimated and stored
+    /// with the new version).
+    #[arg(long, value_enum, default_value = "given")]
+    base: super::solve::BaseArg,
 }
 
 /// Runs `calibrate`, with a progress line on a terminal.
@@ -184,6 +205,7 @@ pub fn calibrate(a: CalibrateArgs) -> Result<()> {
             .map(|(position, rotation)| Sigma { position, rotation }),
         estimate_offsets: false,
         max_iterations: a.max_iterations,
+        base: (a.base == super::solve::BaseArg::Estimate).then(|| "estimate".to_string()),
     };
     let bar = super::spinner(&format!("calibrating {}", a.robot));
     let result = robot.calibrate(&options, |it, cost| {
@@ -214,6 +236,18 @@ pub fn calibrate(a: CalibrateArgs) -> Result<()> {
             r["problem"]["rank"],
             r["problem"]["parameters"],
         );
+        if let Some(b) = r["base"]["translation"].as_array() {
+            let t: Vec<f64> = b.iter().filter_map(|x| x.as_f64()).collect();
+            if t.len() == 3 {
+                println!(
+                    "  robot base in the measurement frame at ({:.3}, {:.3}, {:.3}) {}",
+                    t[0], t[1], t[2], result.model.length_unit
+                );
+            }
+        }
+        if let Some(m) = r["frame"]["message"].as_str() {
+            println!("  note: {m}");
+        }
         if let Some(out) = &a.out {
             println!("  wrote {}", out.display());
         }

@@ -11,7 +11,7 @@
 
 use anyhow::{Context, Result};
 use plotters::prelude::*;
-use poe_calib_proto::{formats, MeasurementSet, PoeModel, Target};
+use poe_calib_proto::{MeasurementSet, PoeModel, Target};
 use poe_calib_server::engine::{assess, sample_errors, SolveOptions, SolveReport};
 use std::fmt::Write as _;
 use std::path::PathBuf;
@@ -37,6 +37,9 @@ pub struct Args {
     /// The HTML file to write.
     #[arg(long)]
     out: PathBuf,
+    /// Use measurements that do not look plausible for the model, warning instead of refusing.
+    #[arg(long)]
+    force: bool,
     /// Print a JSON summary of the figures on the page.
     #[arg(long)]
     json: bool,
@@ -267,11 +270,11 @@ fn stats_row(label: &str, e: &[(f64, Option<f64>)]) -> String {
 pub fn run(a: Args) -> Result<()> {
     let nominal = super::load_model(&a.model).context("--model")?;
     let calibrated = super::load_model(&a.calibrated).context("--calibrated")?;
-    let data = formats::load_measurements(&a.data, Some(nominal.dof()))?;
+    let (data, _) = super::solve::load_data(&a.data, &nominal, a.force)?;
     let validation = a
         .validate
         .as_ref()
-        .map(|p| formats::load_measurements(p, Some(nominal.dof())))
+        .map(|p| super::solve::load_data(p, &nominal, a.force).map(|d| d.0))
         .transpose()?;
     let sp = super::spinner("report: assessing the calibrated model");
     let opts = SolveOptions {

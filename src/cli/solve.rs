@@ -1,11 +1,68 @@
 //! `poe-calib solve`: calibrate a model against a measurement file.
 
 use anyhow::{bail, Result};
-use poe_calib_proto::{formats, Sigma};
+use poe_calib_proto::{formats, MeasurementSet, PoeModel, Sigma};
 use poe_calib_server::engine::{
-    calibrate_with_progress, validate, Method, ResidualKind, SolveOptions, SolveReport,
+    calibrate_with_progress, plausibility, validate, BaseMode, Method, ResidualKind, SolveOptions,
+    SolveReport,
 };
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
+
+/// Where the measurements were taken, on the command line.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BaseArg {
+    /// In the frame the model assumes: its `base` (identity unless the model carries one).
+    Given,
+    /// In an instrument's frame: estimate where the robot's base stands in it.
+    Estimate,
+}
+
+impl From<BaseArg> for BaseMode {
+    fn from(b: BaseArg) -> Self {
+        match b {
+            BaseArg::Given => BaseMode::Given,
+            BaseArg::Estimate => BaseMode::Estimate,
+        }
+    }
+}
+
+/// Loads a measurement file for `model`: converted to the model's length unit when the file
+/// states another, then checked for plausibility (refused, naming the likely cause, unless
+/// `force`). Returns the set and a line for the summary on its unit.
+pub fn load_data(path: &Path, model: &PoeModel, force: bool) -> Result<(MeasurementSet, String)> {
+    let file = path.display().to_string();
+    let mut data = formats::load_measurements(path, Some(model.dof()))?;
+    let unit_note = match formats::convert_units(&mut data, model, &file)? {
+        Some(c) => format!(
+            "lengths converted from {} to the model's {} (x{})",
+            c.from, c.to, c.factor
+        ),
+        None if data.length_unit.is_some() => format!("lengths in {}", model.length_unit),
+        None => format!(
+            "lengths taken as the model's {} (the file states no \"length_unit\")",
+            model.length_unit
+        ),
+    };
+    let problems = plausibility(model, &data);
+    if !problems.is_empty() {
+        let list: Vec<String> = problems
+            .iter()
+            .map(|p| format!("  {}: {}", p.field, p.message))
+            .collect();
+        if force {
+            for l in &list {
+                eprintln!("warning: {file}:{}", l.trim_start());
+            }
+        } else {
+            bail!(
+                "{file}: these measurements do not look like they belong to the model {:?}:\n{}\n(pass --force to use them anyway)",
+                model.name,
+                list.join("\n")
+            );
+        }
+    }
+    Ok((data, unit_note))
+}
 
 /// Solver choice on the command line.
 #[derive(clap::ValueEnum, Clone, Copy, Debug)]
@@ -67,6 +124,16 @@ pub struct Args {
     /// Truth model (simulations): also report the paper's zero-pose distance (eq. 4.2) to it.
     #[arg(long)]
     truth: Option<String>,
+    /// Where the measurements were taken: `given` (the model's own base frame, or the base the
+    /// model file carries) or `estimate` (an instrument's frame, such as a laser tracker's: the
+    /// robot base's pose in it is estimated with the model and written into the result as
+    /// `base`).
+    #[arg(long, value_enum, default_value = "given")]
+    base: BaseArg,
+    /// Use measurements that do not look plausible for the model (positions at another scale,
+    /// joint values far outside the limits), warning instead of refusing.
+    #[arg(long)]
+    force: bool,
     /// Print the report as JSON on stdout instead of the summary.
     #[arg(long)]
     json: bool,
@@ -74,11 +141,11 @@ pub struct Args {
 
 pub fn run(a: Args) -> Result<()> {
     let initial = super::load_model(&a.model)?;
-    let data = formats::load_measurements(&a.data, Some(initial.dof()))?;
+    let (data, unit_note) = load_data(&a.data, &initial, a.force)?;
     let held_out = a
         .validate
         .as_ref()
-        .map(|p| formats::load_measurements(p, Some(initial.dof())))
+        .map(|p| load_data(p, &initial, a.force).map(|d| d.0))
         .transpose()?;
     if !(a.cost_tolerance.is_finite() && a.cost_tolerance > 0.0 && a.cost_tolerance < 1.0) {
         bail!(
@@ -109,6 +176,7 @@ pub fn run(a: Args) -> Result<()> {
         estimate_offsets: a.offsets,
         max_iterations: a.max_iterations,
         cost_tolerance: a.cost_tolerance,
+        base: a.base.into(),
         ..Default::default()
     };
     let truth = a.truth.as_deref().map(super::load_model).transpose()?;
@@ -122,7 +190,9 @@ pub fn run(a: Args) -> Result<()> {
     })
     .map_err(|e| anyhow::anyhow!("{}: {e}", a.data.display()))?;
     if let Some(h) = &held_out {
-        cal.report.validation = Some(validate(&initial, &cal.model, h));
+        // "Before" is the nominal as the data saw it: registered into the instrument's frame
+        // with --base estimate, and with the named targets' seeds.
+        cal.report.validation = Some(validate(&cal.initial, &cal.model, h));
     }
     if !cal.model.name.ends_with("-calibrated") {
         cal.model.name = format!("{}-calibrated", initial.name);
@@ -149,6 +219,7 @@ pub fn run(a: Args) -> Result<()> {
             None => println!("{report_json}"),
         }
     } else {
+        println!("data        {}: {unit_note}", a.data.display());
         print!("{}", summary(&cal.report, &initial.length_unit, distances));
         println!("wrote {}", a.out.display());
         if let Some(p) = &a.report {
@@ -284,6 +355,37 @@ pub fn summary(r: &SolveReport, unit: &str, distances: Option<(f64, f64)>) -> St
     }
     for u in &r.unidentifiable {
         let _ = writeln!(s, "unidentifiable  {u}");
+    }
+    if let Some(b) = &r.base {
+        let t = b.translation;
+        let d = b.rpy.map(f64::to_degrees);
+        let _ = writeln!(
+            s,
+            "base        robot base in the measurement frame: at ({:.3}, {:.3}, {:.3}) {unit}, rpy ({:.4}, {:.4}, {:.4}) deg",
+            t[0], t[1], t[2], d[0], d[1], d[2]
+        );
+        if let (Some(st), Some(sr)) = (b.translation_std, b.rotation_std) {
+            let sr = sr.map(f64::to_degrees);
+            let _ = writeln!(
+                s,
+                "            std ({:.4}, {:.4}, {:.4}) {unit}, rotation ({:.5}, {:.5}, {:.5}) deg",
+                st[0], st[1], st[2], sr[0], sr[1], sr[2]
+            );
+        }
+    }
+    if let Some(m) = r.frame.as_ref().and_then(|f| f.message.as_ref()) {
+        let _ = writeln!(s, "frame       {m}");
+    }
+    for t in &r.targets {
+        let o = t.offset;
+        let std = t.std.map_or("n/a".to_string(), |d| {
+            format!("std ({:.4}, {:.4}, {:.4})", d[0], d[1], d[2])
+        });
+        let _ = writeln!(
+            s,
+            "target      {} at ({:.4}, {:.4}, {:.4}) {unit} in the tool frame, {std}",
+            t.name, o[0], o[1], o[2]
+        );
     }
     if r.outliers.is_empty() {
         let _ = writeln!(s, "outliers    none beyond {} sigma", r.outlier_threshold);

@@ -35,7 +35,7 @@ mod store;
 
 pub use store::StoreError;
 
-use crate::engine::{calibrate_with_progress, Method, ResidualKind, SolveOptions};
+use crate::engine::{calibrate_with_progress, BaseMode, Method, ResidualKind, SolveOptions};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
@@ -632,6 +632,15 @@ fn solve_options(o: &CalibrateOptions) -> Result<SolveOptions, String> {
         s.sigma = Some(sg);
     }
     s.estimate_offsets = o.estimate_offsets;
+    match o.base.as_deref() {
+        None | Some("given") => s.base = BaseMode::Given,
+        Some("estimate") => s.base = BaseMode::Estimate,
+        Some(b) => {
+            return Err(format!(
+                "options.base: {b:?} is not \"given\" or \"estimate\""
+            ))
+        }
+    }
     if let Some(m) = o.max_iterations {
         if m == 0 || m > 10_000 {
             return Err(format!("options.max_iterations: {m} is not in 1..=10000"));

@@ -51,6 +51,7 @@ mod jacobian;
 mod linalg;
 mod params;
 mod plan;
+mod plausible;
 mod report;
 mod solve;
 #[cfg(test)]
@@ -59,6 +60,7 @@ mod tests;
 pub use frame::{register, BaseMode, Registration};
 pub use jacobian::ResidualKind;
 pub use plan::{plan, Plan, PlanOptions};
+pub use plausible::{plausibility, Implausible, LIMIT_MARGIN, SCALE_FACTOR_LIMIT};
 pub use report::{
     BaseEstimate, Correlation, ErrorStats, FrameCheck, Identifiability, IterationRecord, Method,
     Outlier, ParameterEstimate, ProblemSize, SolveReport, TargetEstimate, Termination, Validation,
