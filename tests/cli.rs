@@ -27,6 +27,7 @@ fn every_verb_has_help() {
         "status",
         "demo",
         "load",
+        "import-data",
     ] {
         let out = env.ok(&[verb, "--help"]);
         assert!(out.contains("Usage: poe-calib"), "{verb}: {out}");

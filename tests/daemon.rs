@@ -245,9 +245,60 @@ fn cli_verbs_against_a_daemon() {
     let status: serde_json::Value =
         serde_json::from_str(&srv.env.ok(&["status", "--namespace", n, "--json"])).unwrap();
     assert_eq!(status["robots"][0]["samples"], 20);
+    // A cell's data through the daemon: measured from a tracker 3 m away, in metres. The push
+    // converts them to the model's millimetres; the calibration estimates the base.
+    let reg: serde_json::Value = serde_json::from_str(&srv.env.ok(&[
+        "register",
+        "--namespace",
+        n,
+        "--robot",
+        "cell",
+        "--model",
+        "puma560-nominal",
+        "--json",
+    ]))
+    .unwrap();
+    let cell = reg["credential"].as_str().unwrap().to_string();
+    let mut truth = builtin::puma560_actual();
+    truth.base = poe_calib_proto::Se3::new(
+        poe_calib_proto::lie::so3_exp(&nalgebra::Vector3::new(0.0, 0.0, 3.0)),
+        nalgebra::Vector3::new(3000.0, -200.0, 150.0),
+    );
+    let truth = srv.env.write("cell-truth.json", &model_to_json(&truth));
+    let mm = srv.env.simulate("cell.json", &truth, 30, &["--seed", "6"]);
+    let mut set =
+        poe_calib_proto::formats::load_measurements(std::path::Path::new(&mm), None).unwrap();
+    set.scale_lengths(1e-3, &[false; 6]);
+    set.length_unit = Some("m".into());
+    let metres = srv.env.write(
+        "cell-m.json",
+        &poe_calib_proto::formats::measurements_to_json(&set),
+    );
+    change(true, "push", "cell", &cell, &["--data", &metres]);
+    let out = change(true, "calibrate", "cell", &cell, &["--base", "estimate"]);
+    assert!(
+        out.contains("robot base in the measurement frame at (3"),
+        "{out}"
+    );
+    let r: serde_json::Value = serde_json::from_str(&change(
+        true,
+        "calibrate",
+        "cell",
+        &cell,
+        &["--base", "estimate", "--json"],
+    ))
+    .unwrap();
+    let t = r["base"]["translation"][0].as_f64().unwrap();
+    assert!((t - 3000.0).abs() < 20.0, "{}", r["base"]);
+    assert!(
+        r["after"]["position_rms"].as_f64().unwrap() < 2.0,
+        "{}",
+        r["after"]
+    );
     let err = change(false, "remove", "arm", wrong, &[]);
     assert!(err.contains("wrong credential"), "{err}");
     change(true, "remove", "arm", &cred, &[]);
+    change(true, "remove", "cell", &cell, &[]);
     let status: serde_json::Value =
         serde_json::from_str(&srv.env.ok(&["status", "--namespace", n, "--json"])).unwrap();
     assert_eq!(status["robots"].as_array().unwrap().len(), 0);

@@ -3,5 +3,8 @@
 mod cli;
 mod daemon;
 mod hardening;
+mod import_data;
+mod instrument;
 mod link;
+mod urdf_real;
 mod util;

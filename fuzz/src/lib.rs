@@ -138,6 +138,7 @@ fn check_record(r: &SampleRecord, index: usize, n: usize) {
                     assert_eq!(position.as_slice(), &r.translation[..]);
                     assert_eq!(point.as_slice(), &r.point[..]);
                 }
+                Target::Named { .. } => panic!("the wire decodes no named target"),
             }
             assert_eq!(SampleRecord::from_sample(&s).to_sample(index, n), Ok(s));
         }
@@ -287,6 +288,11 @@ fn check_measurements(set: &MeasurementSet, expected: Option<usize>) {
             }
             Target::Position { position, point } => {
                 assert!(position.iter().chain(point.iter()).all(|x| x.is_finite()));
+            }
+            Target::Named { position, target } => {
+                assert!(position.iter().all(|x| x.is_finite()) && *target < set.targets.len());
+                // Named targets do not go on the wire.
+                continue;
             }
         }
         let r = SampleRecord::from_sample(s);

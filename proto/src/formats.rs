@@ -1118,14 +1118,27 @@ mod tests {
                         {"q": [0.1, 0.2, 0.05, 0.3], "position": [0.5, 0.25, 1.0], "point": [0.01, 0, 0]}]}"#;
         let mut set = parse_measurements(text, "m.json", Some(4)).unwrap();
         let c = convert_units(&mut set, &scara, "m.json").unwrap().unwrap();
-        assert_eq!((c.from.as_str(), c.to.as_str(), c.factor), ("m", "mm", 1000.0));
+        assert_eq!(
+            (c.from.as_str(), c.to.as_str(), c.factor),
+            ("m", "mm", 1000.0)
+        );
         assert_eq!(set.length_unit.as_deref(), Some("mm"));
         // The prismatic third joint's value is a length; the revolute ones are not touched.
         assert_eq!(set.samples[0].q[..4], [0.1, 0.2, 150.0, 0.3]);
-        let Target::Pose(p) = set.samples[0].target else { panic!() };
+        let Target::Pose(p) = set.samples[0].target else {
+            panic!()
+        };
         assert_eq!(p.trans, Vector3::new(250.0, -125.0, 500.0));
-        let Target::Position { position, point } = set.samples[1].target else { panic!() };
-        assert_eq!((position, point), (Vector3::new(500.0, 250.0, 1000.0), Vector3::new(10.0, 0.0, 0.0)));
+        let Target::Position { position, point } = set.samples[1].target else {
+            panic!()
+        };
+        assert_eq!(
+            (position, point),
+            (
+                Vector3::new(500.0, 250.0, 1000.0),
+                Vector3::new(10.0, 0.0, 0.0)
+            )
+        );
         assert!((set.sigma.unwrap().position - 0.1).abs() < 1e-15);
         // The model's own unit, or none stated: nothing to do.
         assert_eq!(convert_units(&mut set, &scara, "m.json").unwrap(), None);
@@ -1139,17 +1152,31 @@ mod tests {
 
     #[test]
     fn named_targets_parse_with_their_nominals_and_round_trip() {
-        let text = meas(r#"{"q":[0,0],"position":[1,2,3],"target":"smr2"},
+        let text = meas(
+            r#"{"q":[0,0],"position":[1,2,3],"target":"smr2"},
             {"q":[0,1],"position":[1,2,4],"target":"smr1"},
-            {"q":[1,1],"position":[1,2,5],"target":"smr2"}"#)
-        .replace(r#""robot": "r","#, r#""robot": "r", "targets": [{"name": "smr1", "offset": [0, 0, 50]}],"#);
+            {"q":[1,1],"position":[1,2,5],"target":"smr2"}"#,
+        )
+        .replace(
+            r#""robot": "r","#,
+            r#""robot": "r", "targets": [{"name": "smr1", "offset": [0, 0, 50]}],"#,
+        );
         let set = parse_measurements(&text, "d.json", Some(2)).unwrap();
         assert_eq!(set.targets.len(), 2);
         assert_eq!(set.targets[0].name, "smr1");
         assert_eq!(set.targets[0].nominal, Some(Vector3::new(0.0, 0.0, 50.0)));
-        assert_eq!((set.targets[1].name.as_str(), set.targets[1].nominal), ("smr2", None));
-        assert!(matches!(set.samples[0].target, Target::Named { target: 1, .. }));
-        assert!(matches!(set.samples[1].target, Target::Named { target: 0, .. }));
+        assert_eq!(
+            (set.targets[1].name.as_str(), set.targets[1].nominal),
+            ("smr2", None)
+        );
+        assert!(matches!(
+            set.samples[0].target,
+            Target::Named { target: 1, .. }
+        ));
+        assert!(matches!(
+            set.samples[1].target,
+            Target::Named { target: 0, .. }
+        ));
         let back = parse_measurements(&measurements_to_json(&set), "e.json", Some(2)).unwrap();
         assert_eq!(back, set);
         let t = err_text(parse_measurements(
@@ -1163,7 +1190,10 @@ mod tests {
             "d.json",
             None,
         ));
-        assert!(t.contains("samples[0].target") && t.contains("only goes with"), "{t}");
+        assert!(
+            t.contains("samples[0].target") && t.contains("only goes with"),
+            "{t}"
+        );
     }
 
     #[test]
@@ -1189,6 +1219,9 @@ mod tests {
         assert!((back.forward(&q).trans - want.trans).norm() < 1e-9);
         m.joints[4].name = Some("elbow_joint".into());
         let t = err_text(parse_model(&model_to_json(&m), "m.json"));
-        assert!(t.contains("joints[4].name") && t.contains("names two joints"), "{t}");
+        assert!(
+            t.contains("joints[4].name") && t.contains("names two joints"),
+            "{t}"
+        );
     }
 }

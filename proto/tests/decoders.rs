@@ -1287,7 +1287,7 @@ fn check_measurements(
                 prop_assert!(position.iter().all(|x| x.is_finite()));
                 prop_assert!(*target < set.targets.len());
                 // Named targets do not go on the wire.
-                return Ok(());
+                continue;
             }
         }
         // What the daemon does next: the sample goes on the wire as a record.

@@ -4,6 +4,7 @@ mod bench;
 mod bench_ipc;
 mod builtin;
 mod demo;
+mod import_data;
 mod link;
 mod load;
 mod plan;
@@ -66,6 +67,8 @@ enum Command {
     Status(remote::StatusArgs),
     /// Import a robot description (URDF chain or DH table) as a poe-model/1 file.
     Import(urdf::ImportArgs),
+    /// Convert a tracker's or CMM's CSV/TSV export into a poe-measurements/1 file.
+    ImportData(import_data::Args),
     /// Write a (calibrated) model as URDF: corrected joint origins in the nominal URDF, plus an
     /// overlay of the joint gains and offsets URDF cannot hold.
     #[command(disable_version_flag = true)]
@@ -109,6 +112,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Remove(a) => remote::remove(a),
         Command::Status(a) => remote::status(a),
         Command::Import(a) => urdf::import(a),
+        Command::ImportData(a) => import_data::run(a),
         Command::Export(a) => urdf::export(a),
         Command::Report(a) => report::run(a),
         Command::Plan(a) => plan::run(a),

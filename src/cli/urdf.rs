@@ -42,9 +42,9 @@ pub struct ImportArgs {
     dh: Option<PathBuf>,
     #[command(flatten)]
     chain: ChainArgs,
-    /// A poe-urdf-overlay/1 file (written by `export`): its joint gains and offsets are put back
-    /// on the imported model, so that a corrected URDF and its overlay import to the calibrated
-    /// model.
+    /// A poe-urdf-overlay/1 file (written by `export`): its joint gains and offsets, and the
+    /// robot's base in the instrument's frame if it has one, are put back on the imported model,
+    /// so that a corrected URDF and its overlay import to the calibrated model.
     #[arg(long, requires = "urdf")]
     overlay: Option<PathBuf>,
     /// The poe-model/1 file to write.
@@ -60,35 +60,9 @@ pub fn import(a: ImportArgs) -> Result<()> {
         (Some(p), _) => {
             let (mut m, c) = urdf::load_urdf(p, &a.chain.options())?;
             if let Some(op) = &a.overlay {
-                let text = std::fs::read_to_string(op)
-                    .with_context(|| format!("reading {}", op.display()))?;
-                let ov: urdf::UrdfOverlay = serde_json::from_str(&text)
-                    .with_context(|| format!("{}: not a poe-urdf-overlay/1 file", op.display()))?;
-                if ov.format != urdf::OVERLAY_FORMAT {
-                    bail!(
-                        "{}: format: {:?}, expected {:?}",
-                        op.display(),
-                        ov.format,
-                        urdf::OVERLAY_FORMAT
-                    );
-                }
-                let names: Vec<&str> = c
-                    .joints
-                    .iter()
-                    .filter(|j| j.kind != "fixed")
-                    .map(|j| j.name.as_str())
-                    .collect();
-                let theirs: Vec<&str> = ov.joints.iter().map(|j| j.name.as_str()).collect();
-                if names != theirs {
-                    bail!(
-                        "{}: joints {theirs:?} do not match the chain's {names:?}",
-                        op.display()
-                    );
-                }
-                urdf::apply_overlay(&mut m, &ov, c.scale);
-                m.validate().with_context(|| {
-                    format!("{}: the overlay gives an invalid model", op.display())
-                })?;
+                let ov = urdf::load_overlay(op)?;
+                urdf::apply_overlay(&mut m, &ov)
+                    .with_context(|| format!("{}: applying it to {}", op.display(), p.display()))?;
             }
             (m, p.display().to_string(), Some(c))
         }
@@ -101,16 +75,7 @@ pub fn import(a: ImportArgs) -> Result<()> {
         .iter()
         .enumerate()
         .map(|(i, j)| {
-            let name = chain.as_ref().map_or(format!("joint{}", i + 1), |c| {
-                c.joints
-                    .iter()
-                    .filter(|cj| cj.kind != "fixed")
-                    .nth(i)
-                    .unwrap()
-                    .name
-                    .clone()
-            });
-            serde_json::json!({"name": name, "kind": j.kind, "limits": j.limits})
+            serde_json::json!({"name": model.joint_label(i), "kind": j.kind, "limits": j.limits})
         })
         .collect();
     if a.json {
@@ -175,10 +140,20 @@ pub struct ExportArgs {
     /// The URDF to write.
     #[arg(long)]
     out: PathBuf,
-    /// Where to write the joint gains and offsets URDF cannot hold (poe-urdf-overlay/1;
-    /// default: OUT with the extension .overlay.json).
+    /// Where to write the joint gains and offsets URDF cannot hold, and the robot's base in the
+    /// instrument's frame (poe-urdf-overlay/1; default: OUT with the extension .overlay.json).
     #[arg(long)]
     overlay: Option<PathBuf>,
+    /// With --urdf: how far (model length unit) the model's tool at zero, and each joint's axis
+    /// line, may be from the nominal URDF's before the model is refused as not a calibration of
+    /// this chain (a wrong --tip, or another robot's model). Default: 5 % of the chain's length,
+    /// at least 20 mm.
+    #[arg(long, value_name = "LENGTH", requires = "urdf")]
+    max_deviation: Option<f64>,
+    /// With --urdf: how far (degrees) each joint's axis direction, and the tool's orientation at
+    /// zero, may be from the nominal URDF's. Default: 10.
+    #[arg(long, value_name = "DEGREES", requires = "urdf")]
+    max_angle: Option<f64>,
     /// Print a JSON summary instead of text.
     #[arg(long)]
     json: bool,
@@ -215,8 +190,30 @@ pub fn export(a: ExportArgs) -> Result<()> {
     let text = std::fs::read_to_string(nominal)
         .with_context(|| format!("reading {}", nominal.display()))?;
     let (_, chain) = urdf::parse_urdf(&text, &nominal.display().to_string(), &opts)?;
-    let out = urdf::export_urdf(&text, &chain, &model)
-        .with_context(|| format!("writing {what} into {}", nominal.display()))?;
+    for (flag, v) in [
+        ("--max-deviation", a.max_deviation),
+        ("--max-angle", a.max_angle),
+    ] {
+        if let Some(x) = v {
+            if x.is_nan() || x <= 0.0 {
+                bail!("{flag} {x}: must be a positive number");
+            }
+        }
+    }
+    let bounds = urdf::ExportOptions {
+        max_deviation: a.max_deviation,
+        max_angle: a.max_angle.map(f64::to_radians),
+    };
+    let out = match urdf::export_urdf(&text, &chain, &model, &bounds) {
+        Ok(out) => out,
+        Err(e @ urdf::ExportError::NotACalibration { .. }) => bail!(
+            "writing {what} into {}: {e} (if it is one, allow more with --max-deviation or --max-angle)",
+            nominal.display()
+        ),
+        Err(e) => {
+            return Err(e).with_context(|| format!("writing {what} into {}", nominal.display()))
+        }
+    };
     let overlay_path = a
         .overlay
         .clone()
@@ -226,13 +223,20 @@ pub fn export(a: ExportArgs) -> Result<()> {
         &overlay_path,
         &(serde_json::to_string_pretty(&out.overlay)? + "\n"),
     )?;
+    let d = &out.deviation;
+    let unit = &model.length_unit;
     if a.json {
         println!(
             "{}",
             serde_json::to_string_pretty(&serde_json::json!({
                 "out": a.out, "overlay": overlay_path, "tool_link": out.overlay.tool_link,
-                "joints": out.overlay.joints,
-                "error_without_overlay": out.error_without_overlay, "length_unit": model.length_unit,
+                "joints": out.overlay.joints, "base": out.overlay.base,
+                "error_without_overlay": out.error_without_overlay, "length_unit": unit,
+                "deviation": {
+                    "tool_position": d.tool_position, "tool_angle_deg": d.tool_angle.to_degrees(),
+                    "axis_angle_deg": d.axis_angle.to_degrees(), "axis_distance": d.axis_distance,
+                    "max_deviation": d.max_deviation, "max_angle_deg": d.max_angle.to_degrees(),
+                },
             }))?
         );
     } else {
@@ -248,9 +252,21 @@ pub fn export(a: ExportArgs) -> Result<()> {
                 j.name, j.gain, j.offset
             );
         }
+        if out.overlay.base.is_some() {
+            println!("  the robot's base in the instrument's frame is in the overlay (base)");
+        }
+        println!(
+            "against the nominal URDF: tool {:.4} {unit} and {:.3} deg off, axes within {:.3} deg and {:.4} {unit} (bounds {:.4} {unit}, {:.1} deg)",
+            d.tool_position,
+            d.tool_angle.to_degrees(),
+            d.axis_angle.to_degrees(),
+            d.axis_distance,
+            d.max_deviation,
+            d.max_angle.to_degrees()
+        );
         println!(
             "without the overlay (unit gains, no offsets) the corrected URDF is off by up to {:.4} {} in tool position",
-            out.error_without_overlay, model.length_unit
+            out.error_without_overlay, unit
         );
     }
     Ok(())
