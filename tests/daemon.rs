@@ -277,7 +277,7 @@ fn cli_verbs_against_a_daemon() {
     change(true, "push", "cell", &cell, &["--data", &metres]);
     let out = change(true, "calibrate", "cell", &cell, &["--base", "estimate"]);
     assert!(
-        out.contains("robot base in the measurement frame at (3"),
+        out.contains("robot base in the measurement frame at (2999."),
         "{out}"
     );
     let r: serde_json::Value = serde_json::from_str(&change(
