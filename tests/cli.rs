@@ -503,6 +503,63 @@ fn the_urdf_flow_runs_end_to_end_from_the_cli() {
         "re-imported URDF + overlay vs calibrated model: {worst:e} mm"
     );
     assert!(worst_plain > 1.0, "the overlay matters here: {worst_plain}");
+    // A model solved with --offsets carries non-zero joint offsets (they are redundant with
+    // free screws, so the solve leaves them where the rank decision put them); the overlay
+    // carries them and the round trip holds to 1e-6 mm.
+    env.ok(&[
+        "solve",
+        "--model",
+        &p("nominal.json"),
+        "--data",
+        &data,
+        "--offsets",
+        "--out",
+        &p("cal-off.json"),
+    ]);
+    let cal_off = poe_calib_proto::formats::load_model(&env.path("cal-off.json")).unwrap();
+    assert!(
+        cal_off
+            .joints
+            .iter()
+            .filter(|j| j.offset.abs() > 1e-4)
+            .count()
+            >= 2,
+        "{:?}",
+        cal_off.joints.iter().map(|j| j.offset).collect::<Vec<_>>()
+    );
+    env.ok(&[
+        "export",
+        "--model",
+        &p("cal-off.json"),
+        "--urdf",
+        urdf,
+        "--length-unit",
+        "mm",
+        "--out",
+        &p("off.urdf"),
+        "--overlay",
+        &p("off.overlay.json"),
+    ]);
+    env.ok(&[
+        "import",
+        "--urdf",
+        &p("off.urdf"),
+        "--length-unit",
+        "mm",
+        "--overlay",
+        &p("off.overlay.json"),
+        "--out",
+        &p("off-back.json"),
+    ]);
+    let off_back = poe_calib_proto::formats::load_model(&env.path("off-back.json")).unwrap();
+    for k in 0..200 {
+        let q: Vec<f64> = (0..6)
+            .map(|i| ((k * 5 + i * 11) as f64 * 0.37).sin() * 3.0)
+            .collect();
+        let (a, b) = (cal_off.forward(&q), off_back.forward(&q));
+        let gap = (a.trans - b.trans).norm() + 1e3 * (a.rot - b.rot).abs().max();
+        assert!(gap < 1e-6, "configuration {k}: {gap:e} mm");
+    }
     // The corrected URDF keeps the nominal's other lines (the generator's comment among them).
     let text = std::fs::read_to_string(env.path("corrected.urdf")).unwrap();
     assert!(text.contains("written by poe-calib from the POE model"));
