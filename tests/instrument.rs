@@ -317,6 +317,17 @@ fn the_readme_tracker_walkthrough_runs_as_written() {
             &env.path("check.json").display().to_string(),
         ],
     );
+    // The URDF's joint names come through to the report's parameters.
+    let names: Vec<&str> = r["parameters"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|p| p["name"].as_str())
+        .collect();
+    assert!(
+        names.contains(&"shoulder_pan_joint.w.x") && names.contains(&"wrist_3_joint.v.z"),
+        "{names:?}"
+    );
     let v = &r["validation"];
     let (before, after) = (
         v["initial"]["position_rms"].as_f64().unwrap(),

@@ -281,11 +281,20 @@ impl Layout {
         let mut out = Vec::with_capacity(self.physical);
         for b in &self.blocks {
             match b {
-                Block::Screw { joint, .. } => {
-                    out.extend(t.screw[*joint].iter().map(|s| Cow::Borrowed(s.as_str())))
-                }
+                // A joint with a name (a URDF's) is reported by it; unnamed ones come from the
+                // table, so a solve of an unnamed model allocates no names.
+                Block::Screw { joint, .. } => match &model.joints[*joint].name {
+                    Some(n) => out.extend(
+                        ["w.x", "w.y", "w.z", "v.x", "v.y", "v.z"]
+                            .map(|c| Cow::Owned(format!("{n}.{c}"))),
+                    ),
+                    None => out.extend(t.screw[*joint].iter().map(|s| Cow::Borrowed(s.as_str()))),
+                },
                 Block::Home => out.extend(t.home.iter().map(|s| Cow::Borrowed(s.as_str()))),
-                Block::Offset { joint } => out.push(Cow::Borrowed(t.offset[*joint].as_str())),
+                Block::Offset { joint } => out.push(match &model.joints[*joint].name {
+                    Some(n) => Cow::Owned(format!("{n}.offset")),
+                    None => Cow::Borrowed(t.offset[*joint].as_str()),
+                }),
                 Block::Target { target } => {
                     let name = &model.targets[*target].name;
                     out.extend(["x", "y", "z"].map(|c| Cow::Owned(format!("target.{name}.{c}"))))
