@@ -14,7 +14,7 @@ use nalgebra::{Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
 
 /// Protocol version, in every batch header and control envelope. Bumped on any layout change.
-pub const PROTOCOL_VERSION: u32 = 2;
+pub const PROTOCOL_VERSION: u32 = 3;
 
 /// Most samples in one batch (the batch service's largest slice).
 pub const MAX_BATCH_SAMPLES: usize = 4096;
@@ -873,7 +873,7 @@ mod tests {
         assert_eq!(
             codec::encode(&env).unwrap(),
             [
-                2, // version
+                3, // version
                 253, 8, 7, 6, 5, 4, 3, 2, 1, // client: u64 marker + little-endian
                 7, // request
                 4, // variant GetModel
@@ -890,8 +890,8 @@ mod tests {
                 message: "x".into(),
             },
         };
-        assert_eq!(codec::encode(&reply).unwrap(), [2, 0, 2, 3, 5, 1, b'x']);
-        assert!(codec::decode::<ReplyEnvelope>(&[2, 0, 2, 3, 99, 1, b'x'])
+        assert_eq!(codec::encode(&reply).unwrap(), [3, 0, 2, 3, 5, 1, b'x']);
+        assert!(codec::decode::<ReplyEnvelope>(&[3, 0, 2, 3, 99, 1, b'x'])
             .unwrap_err()
             .contains("unknown error code 99"));
     }
