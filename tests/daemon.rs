@@ -547,6 +547,47 @@ fn a_client_keeps_working_across_a_daemon_restart() {
     assert_eq!(robot.status().unwrap().samples, 25);
 }
 
+#[test]
+fn a_flipped_byte_in_the_journal_loses_one_batch_not_the_ones_after_it() {
+    let mut srv = Served::start("flip", &[]);
+    let client = srv.client();
+    let robot = client
+        .register_robot("r1", &builtin::puma560_nominal())
+        .unwrap();
+    let journal = srv.env.path("data").join("journal.log");
+    let mut spans = Vec::new();
+    for seed in 1..=5 {
+        let before = std::fs::metadata(&journal).map_or(0, |m| m.len());
+        robot.push(&paper_dataset(10, seed).samples).unwrap();
+        spans.push((before, std::fs::metadata(&journal).unwrap().len()));
+    }
+    assert!(srv.d.terminate());
+    let mut bytes = std::fs::read(&journal).unwrap();
+    let (a, b) = spans[1];
+    bytes[((a + b) / 2) as usize] ^= 0x40;
+    std::fs::write(&journal, &bytes).unwrap();
+    srv.d.restart();
+    client.flush().unwrap();
+    // 4 of the 5 acknowledged batches are there; the damaged one is quarantined and said so.
+    assert_eq!(robot.status().unwrap().samples, 40);
+    let status: serde_json::Value =
+        serde_json::from_str(
+            &srv.env
+                .ok(&["status", "--namespace", srv.ns.name(), "--json"]),
+        )
+        .unwrap();
+    assert_eq!(status["storage"]["corrupt_records"], 1, "{status}");
+    assert_eq!(status["storage"]["quarantined_bytes"], b - a, "{status}");
+    let text = srv.env.ok(&["status", "--namespace", srv.ns.name()]);
+    assert!(text.contains("1 damaged record"), "{text}");
+    let q = srv.env.path("data").join("quarantine");
+    assert_eq!(std::fs::read_dir(&q).unwrap().count(), 1);
+    assert!(
+        srv.d.log().contains("quarantined"),
+        "the daemon logs what it found"
+    );
+}
+
 /// A client that speaks the protocol by hand, floods requests and never reads a reply.
 fn stuck_client(ns: &TestNs) -> impl Drop {
     use iceoryx2::prelude::*;

@@ -679,6 +679,19 @@ pub struct Status {
     pub clients: u32,
     /// Robots, by name.
     pub robots: Vec<RobotStatus>,
+    /// What the daemon's recovery found in its data directory at start.
+    pub storage: StorageStatus,
+}
+
+/// What recovery found in the data directory.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct StorageStatus {
+    /// Damaged records in the middle of a log, quarantined (the records after them kept).
+    pub corrupt_records: u64,
+    /// Their bytes, kept in the data directory's `quarantine/`.
+    pub quarantined_bytes: u64,
+    /// Bytes of torn tail cut (a crash during a write; nothing acknowledged).
+    pub cut_bytes: u64,
 }
 
 /// A reply (daemon -> client).

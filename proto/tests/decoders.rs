@@ -266,13 +266,21 @@ fn reply() -> impl Strategy<Value = Reply> {
         (
             any::<u32>(),
             any::<u32>(),
-            prop::collection::vec(robot_status(), 0..4)
+            prop::collection::vec(robot_status(), 0..4),
+            (any::<u64>(), any::<u64>(), any::<u64>()),
         )
-            .prop_map(|(protocol, clients, robots)| Reply::Status(Status {
-                protocol,
-                clients,
-                robots
-            })),
+            .prop_map(
+                |(protocol, clients, robots, (c, q, t))| Reply::Status(Status {
+                    protocol,
+                    clients,
+                    robots,
+                    storage: poe_calib_proto::wire::StorageStatus {
+                        corrupt_records: c,
+                        quarantined_bytes: q,
+                        cut_bytes: t,
+                    },
+                })
+            ),
     ]
 }
 
@@ -502,7 +510,12 @@ proptest! {
             2 => (rep(Reply::Model { version: 2, model: String::new() }), true, false),
             3 => (rep(Reply::History { versions: vec![] }), false, false),
             4 => {
-                let body = Reply::Status(Status { protocol: 1, clients: 0, robots: vec![] });
+                let body = Reply::Status(Status {
+                    protocol: 1,
+                    clients: 0,
+                    robots: vec![],
+                    storage: Default::default(),
+                });
                 (rep(body), false, false)
             }
             _ => {

@@ -394,6 +394,13 @@ pub fn status(a: StatusArgs) -> Result<()> {
         return Ok(());
     }
     println!("protocol {}, {} client(s) connected", s.protocol, s.clients);
+    if s.storage.corrupt_records > 0 {
+        println!(
+            "storage: {} damaged record(s) ({} bytes) found at start, quarantined in the data \
+             directory's quarantine/ (the records after them were kept; see the daemon's log)",
+            s.storage.corrupt_records, s.storage.quarantined_bytes
+        );
+    }
     if s.robots.is_empty() {
         println!("no robots registered");
     }

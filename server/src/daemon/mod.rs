@@ -233,6 +233,8 @@ struct Daemon {
     staged: [VecDeque<(u64, Change)>; 2],
     /// Replies to retransmissions of batches still being written, with that write's generation.
     late_acks: Vec<(u64, u64, u64, Reply)>,
+    /// What recovery found at start, for `status`.
+    storage: wire::StorageStatus,
 }
 
 /// One change to a robot that takes effect once its journal record is durable.
@@ -413,9 +415,16 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
         samples = recovery.samples,
         skipped_records = recovery.skipped,
         cut_bytes = recovery.cut_bytes,
+        corrupt_records = recovery.corrupt_records,
+        quarantined_bytes = recovery.quarantined_bytes,
         dead_nodes_cleaned = cleaned.cleanups,
         "store recovered"
     );
+    let storage = wire::StorageStatus {
+        corrupt_records: recovery.corrupt_records as u64,
+        quarantined_bytes: recovery.quarantined_bytes,
+        cut_bytes: recovery.cut_bytes,
+    };
 
     let control_name = services::name(wire::CONTROL_SERVICE)?;
     let control = open_control(&node, &control_name)?;
@@ -483,6 +492,7 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
         pending_acks: [VecDeque::new(), VecDeque::new()],
         staged: [VecDeque::new(), VecDeque::new()],
         late_acks: Vec::new(),
+        storage,
     };
     tracing::info!(namespace = d.cfg.namespace.name(), "serving");
     let mut last_sweep = Instant::now();
@@ -959,6 +969,7 @@ impl Daemon {
             protocol: PROTOCOL_VERSION,
             clients: self.clients.len() as u32,
             robots,
+            storage: self.storage.clone(),
         }
     }
 

@@ -15,8 +15,16 @@
 //!
 //! An incarnation names one registration of a robot: records of a robot that was removed (and
 //! perhaps registered again under the same name) carry an old incarnation and are skipped.
-//! Recovery (cold start and crash alike) replays the journal and cuts it at the first record
-//! that is short or fails its checksum: a torn tail is removed, never half-read.
+//! Recovery (cold start and crash alike) replays each log record by record. A record that is
+//! short, fails its checksum or does not decode is never half-read:
+//! - in the middle of a log (a valid record follows it), it is **quarantined**: its bytes are
+//!   copied, byte for byte, to `quarantine/<log>.<offset>.bin`, the log is rewritten without them
+//!   (atomic replace), reading resumes at the next valid record, and the daemon logs an ERROR
+//!   with the offsets. One flipped byte loses one record, never the records after it.
+//! - at the end of a log (nothing valid follows), it is a **torn tail**, what a crash during a
+//!   write leaves, and is cut. A write is acknowledged only after its fsync, so a torn tail holds
+//!   nothing acknowledged, unless the disk itself damaged the last record, which a log cannot
+//!   tell from a tear.
 
 use poe_calib_proto::formats::{model_to_json, parse_model};
 use poe_calib_proto::wire::{Credential, SampleRecord, VersionInfo};
@@ -600,6 +608,12 @@ pub struct Recovery {
     pub skipped: usize,
     /// Bytes of torn tail cut from the journal.
     pub cut_bytes: u64,
+    /// Damaged records in the middle of a log, quarantined.
+    pub corrupt_records: usize,
+    /// Their bytes, kept in `quarantine/`.
+    pub quarantined_bytes: u64,
+    /// The quarantine files written by this recovery.
+    pub quarantine_files: Vec<PathBuf>,
 }
 
 impl Store {
@@ -658,18 +672,51 @@ impl Store {
             restrict(&f, &path)?;
             let mut data = Vec::new();
             f.read_to_end(&mut data).map_err(io(&path))?;
-            let good = {
+            let scan = {
                 let mut by_incarnation: HashMap<u64, &mut RobotStore> =
                     robots.values_mut().map(|r| (r.incarnation, r)).collect();
                 replay(&data, &mut by_incarnation, &mut rec)
             };
+            if !scan.corrupt.is_empty() {
+                let qdir = dir.join("quarantine");
+                std::fs::create_dir_all(&qdir).map_err(io(&qdir))?;
+                for &(a, b) in &scan.corrupt {
+                    let q = qdir.join(format!("{name}.{a}.bin"));
+                    write_atomic(&q, &data[a..b])?;
+                    tracing::error!(
+                        file = %path.display(),
+                        offset = a,
+                        bytes = b - a,
+                        quarantine = %q.display(),
+                        "a damaged record in the middle of the log: quarantined, the records after it kept"
+                    );
+                    rec.corrupt_records += 1;
+                    rec.quarantined_bytes += (b - a) as u64;
+                    rec.quarantine_files.push(q);
+                }
+                // The log without the damaged records (and without a torn tail).
+                let mut kept = Vec::with_capacity(scan.good);
+                let mut at = 0;
+                for &(a, b) in &scan.corrupt {
+                    kept.extend_from_slice(&data[at..a]);
+                    at = b;
+                }
+                kept.extend_from_slice(&data[at..scan.good]);
+                write_atomic(&path, &kept)?;
+                f = private(OpenOptions::new().read(true).append(true))
+                    .open(&path)
+                    .map_err(io(&path))?;
+                rec.cut_bytes += (data.len() - scan.good) as u64;
+                return Ok((f, path));
+            }
+            let good = scan.good;
             let cut = data.len() as u64 - good as u64;
             if cut > 0 {
                 tracing::warn!(
                     file = %path.display(),
                     offset = good,
                     bytes = cut,
-                    "cutting a torn or corrupt tail"
+                    "cutting a torn tail"
                 );
                 f.set_len(good as u64).map_err(io(&path))?;
                 f.sync_all().map_err(io(&path))?;
@@ -837,30 +884,79 @@ fn restrict(f: &File, path: &Path) -> Result<(), StoreError> {
     Ok(())
 }
 
-/// Replays journal records into the robots; returns the length of the good prefix.
-fn replay(data: &[u8], robots: &mut HashMap<u64, &mut RobotStore>, rec: &mut Recovery) -> usize {
+/// What [`replay`] found in a log.
+struct Scan {
+    /// End of the last valid record: what follows is a torn tail.
+    good: usize,
+    /// Damaged stretches before `good`, as `[start, end)` byte ranges.
+    corrupt: Vec<(usize, usize)>,
+}
+
+/// The end of the record at `at` when it is framed right and its checksum holds.
+fn framed(data: &[u8], at: usize) -> Option<usize> {
+    let u32_at = |at: usize| u32::from_le_bytes(data[at..at + 4].try_into().expect("4 bytes"));
+    if at + 12 > data.len() || u32_at(at) != MAGIC {
+        return None;
+    }
+    let len = u32_at(at + 4) as usize;
+    let body = at + 12;
+    (len >= 9
+        && body + len <= data.len()
+        && crc32fast::hash(&data[body..body + len]) == u32_at(at + 8))
+    .then_some(body + len)
+}
+
+/// The next offset after `from` where a valid record starts, if any.
+fn resync(data: &[u8], from: usize) -> Option<usize> {
+    let magic = MAGIC.to_le_bytes();
+    (from + 1..data.len().saturating_sub(11))
+        .filter(|&p| data[p..p + 4] == magic)
+        .find(|&p| framed(data, p).is_some())
+}
+
+/// Replays log records into the robots, stepping over damaged ones (module doc).
+fn replay(data: &[u8], robots: &mut HashMap<u64, &mut RobotStore>, rec: &mut Recovery) -> Scan {
+    let mut scan = Scan {
+        good: 0,
+        corrupt: Vec::new(),
+    };
     let mut at = 0;
+    while at < data.len() {
+        match replay_one(data, at, robots, rec) {
+            Some(end) => {
+                at = end;
+                scan.good = end;
+            }
+            None => match resync(data, at) {
+                Some(next) => {
+                    scan.corrupt.push((at, next));
+                    at = next;
+                }
+                None => break,
+            },
+        }
+    }
+    scan
+}
+
+/// Replays the record at `at`; returns its end, or `None` when it is damaged (nothing of it is
+/// applied).
+fn replay_one(
+    data: &[u8],
+    at: usize,
+    robots: &mut HashMap<u64, &mut RobotStore>,
+    rec: &mut Recovery,
+) -> Option<usize> {
     let u32_at = |at: usize| u32::from_le_bytes(data[at..at + 4].try_into().expect("4 bytes"));
     let u64_at = |at: usize| u64::from_le_bytes(data[at..at + 8].try_into().expect("8 bytes"));
-    while at + 12 <= data.len() {
-        if u32_at(at) != MAGIC {
-            break;
-        }
-        let len = u32_at(at + 4) as usize;
+    {
+        let end = framed(data, at)?;
         let body = at + 12;
-        if len < 9
-            || body + len > data.len()
-            || crc32fast::hash(&data[body..body + len]) != u32_at(at + 8)
-        {
-            break;
-        }
         let (kind, incarnation) = (data[body], u64_at(body + 1));
         let p = body + 9;
-        let end = body + len;
         let Some(robot) = robots.get_mut(&incarnation) else {
             rec.skipped += 1;
-            at = end;
-            continue;
+            return Some(end);
         };
         let ok = match kind {
             KIND_BATCH if end - p >= 24 => {
@@ -922,12 +1018,8 @@ fn replay(data: &[u8], robots: &mut HashMap<u64, &mut RobotStore>, rec: &mut Rec
             }
             _ => false,
         };
-        if !ok {
-            break;
-        }
-        at = end;
+        ok.then_some(end)
     }
-    at
 }
 
 #[cfg(test)]
@@ -1088,6 +1180,98 @@ mod tests {
             std::fs::metadata(&journal).unwrap().len() < full - 100,
             "the torn tail was cut"
         );
+    }
+
+    #[test]
+    fn a_damaged_record_is_quarantined_and_the_records_after_it_are_kept() {
+        let dir = tempfile::tempdir().unwrap();
+        let nominal = builtin::puma560_nominal();
+        let actual = builtin::puma560_actual();
+        let recs = records(6);
+        let mut second = Vec::new();
+        {
+            let (mut st, _) = Store::open(dir.path(), 10).unwrap();
+            st.register("r1", &nominal, Credential::random()).unwrap();
+            for (seq, part) in [(1, &recs[..2]), (2, &recs[2..4]), (3, &recs[4..])] {
+                let before = std::fs::metadata(dir.path().join("journal.log"))
+                    .unwrap()
+                    .len();
+                assert!(push(&mut st, "r1", 9, seq, part));
+                if seq == 2 {
+                    second = vec![
+                        before,
+                        std::fs::metadata(dir.path().join("journal.log"))
+                            .unwrap()
+                            .len(),
+                    ];
+                }
+            }
+            let r = st.robots.get_mut("r1").unwrap();
+            let mut vrecs = Vec::new();
+            for _ in 0..3 {
+                let (v, rec) = r.prepare_version(&actual, "{}", 6, None);
+                r.commit_version(v);
+                vrecs.push(rec);
+            }
+            let (j, p) = st.models();
+            append(&j, &p, vrecs.iter().map(Vec::as_slice)).unwrap();
+            st.sync().unwrap();
+        }
+        // One flipped byte in the middle of the second batch, and one in version 2's record.
+        let journal = dir.path().join("journal.log");
+        let mut bytes = std::fs::read(&journal).unwrap();
+        let original = bytes[second[0] as usize..second[1] as usize].to_vec();
+        bytes[(second[0] + second[1]) as usize / 2] ^= 0x10;
+        std::fs::write(&journal, &bytes).unwrap();
+        let models = dir.path().join("models.log");
+        let mut m = std::fs::read(&models).unwrap();
+        let v2 = m.len() / 2;
+        m[v2] ^= 0x01;
+        std::fs::write(&models, &m).unwrap();
+
+        let (mut st, rec) = Store::open(dir.path(), 10).unwrap();
+        assert_eq!(rec.corrupt_records, 2, "{rec:?}");
+        assert_eq!(rec.cut_bytes, 0);
+        let r = &st.robots["r1"];
+        let mut want = decoded(&recs[..2]);
+        want.extend(decoded(&recs[4..]));
+        assert_eq!(
+            r.samples.decode(),
+            want,
+            "batches 1 and 3 survive batch 2's damage"
+        );
+        assert!(r.is_duplicate(9, 3) && !r.is_duplicate(9, 2));
+        assert_eq!(
+            r.versions.iter().map(|v| v.version).collect::<Vec<_>>(),
+            vec![0, 1, 3],
+            "version 3 survives version 2's damage"
+        );
+        // The damaged batch is kept aside byte for byte (with its flip).
+        let q = rec
+            .quarantine_files
+            .iter()
+            .find(|f| {
+                f.file_name()
+                    .unwrap()
+                    .to_str()
+                    .unwrap()
+                    .starts_with("journal.log.")
+            })
+            .unwrap();
+        let kept = std::fs::read(q).unwrap();
+        assert_eq!(kept.len(), original.len());
+        assert_eq!(
+            kept.iter().zip(&original).filter(|(a, b)| a != b).count(),
+            1
+        );
+        // The next version is 4: a version number is not handed out twice.
+        let r = st.robots.get_mut("r1").unwrap();
+        assert_eq!(r.prepare_version(&actual, "{}", 6, None).0.version, 4);
+        drop(st);
+        // The logs were rewritten without the damage: the next start finds none.
+        let (st, rec) = Store::open(dir.path(), 10).unwrap();
+        assert_eq!((rec.corrupt_records, rec.cut_bytes), (0, 0));
+        assert_eq!(st.robots["r1"].samples.decode(), want);
     }
 
     #[test]
