@@ -28,6 +28,7 @@ fn every_verb_has_help() {
         "demo",
         "load",
         "import-data",
+        "verify",
     ] {
         let out = env.ok(&[verb, "--help"]);
         assert!(out.contains("Usage: poe-calib"), "{verb}: {out}");

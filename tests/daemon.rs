@@ -566,6 +566,14 @@ fn a_flipped_byte_in_the_journal_loses_one_batch_not_the_ones_after_it() {
     let (a, b) = spans[1];
     bytes[((a + b) / 2) as usize] ^= 0x40;
     std::fs::write(&journal, &bytes).unwrap();
+    // The offline check finds it, where it is, and fails.
+    let data = srv.env.path("data").display().to_string();
+    let err = srv.env.fails(&["verify", "--data-dir", &data]);
+    assert!(err.contains("damaged"), "{err}");
+    let v = srv.env.run(&["verify", "--data-dir", &data, "--json"]);
+    let v: serde_json::Value = serde_json::from_slice(&v.stdout).unwrap();
+    assert_eq!(v["logs"][0]["corrupt"][0][0], a, "{v}");
+    assert_eq!(v["damaged"], true);
     srv.d.restart();
     client.flush().unwrap();
     // 4 of the 5 acknowledged batches are there; the damaged one is quarantined and said so.

@@ -692,6 +692,8 @@ pub struct StorageStatus {
     pub quarantined_bytes: u64,
     /// Bytes of torn tail cut (a crash during a write; nothing acknowledged).
     pub cut_bytes: u64,
+    /// Why `registry.json` was damaged, when its previous generation stood in for it.
+    pub registry_fallback: Option<String>,
 }
 
 /// A reply (daemon -> client).

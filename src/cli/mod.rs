@@ -15,6 +15,7 @@ mod serve;
 mod simulate;
 mod solve;
 mod urdf;
+mod verify;
 
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
@@ -78,6 +79,9 @@ enum Command {
     Report(report::Args),
     /// Choose the configurations to measure (greedy D-optimal) and compare them with random ones.
     Plan(plan::Args),
+    /// Check a daemon's data directory offline: registry checksum, each log's records; exits
+    /// non-zero on damage.
+    Verify(verify::Args),
     /// Run an embedded daemon with simulated robots and print their before/after accuracy.
     Demo(demo::Args),
     /// Load-test a daemon with simulated robots (processes or threads); report rates, latencies, loss.
@@ -117,6 +121,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Report(a) => report::run(a),
         Command::Plan(a) => plan::run(a),
         Command::Demo(a) => demo::run(a),
+        Command::Verify(a) => verify::run(a),
         Command::Load(a) => load::run(a),
         Command::LoadRobot(a) => load::robot(a),
         Command::BenchPeer(a) => bench_ipc::peer(a),

@@ -401,6 +401,12 @@ pub fn status(a: StatusArgs) -> Result<()> {
             s.storage.corrupt_records, s.storage.quarantined_bytes
         );
     }
+    if let Some(why) = &s.storage.registry_fallback {
+        println!(
+            "storage: registry.json was damaged ({why}); its previous generation was used, so a \
+             registration or removal made just before may be lost"
+        );
+    }
     if s.robots.is_empty() {
         println!("no robots registered");
     }

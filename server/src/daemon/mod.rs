@@ -33,7 +33,7 @@
 
 mod store;
 
-pub use store::StoreError;
+pub use store::{verify, LogVerification, StoreError, Verification};
 
 use crate::engine::{calibrate_with_progress, BaseMode, Method, ResidualKind, SolveOptions};
 use iceoryx2::port::notifier::Notifier;
@@ -424,6 +424,7 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
         corrupt_records: recovery.corrupt_records as u64,
         quarantined_bytes: recovery.quarantined_bytes,
         cut_bytes: recovery.cut_bytes,
+        registry_fallback: recovery.registry_fallback.clone(),
     };
 
     let control_name = services::name(wire::CONTROL_SERVICE)?;

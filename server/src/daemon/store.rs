@@ -37,7 +37,10 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 const MAGIC: u32 = 0x314a_4350; // "PCJ1"
-const REGISTRY_FORMAT: &str = "poe-calib-registry/3";
+const REGISTRY_FORMAT: &str = "poe-calib-registry/4";
+/// The format before the registry carried its checksum: still read, rewritten as the current one
+/// at the next change.
+const REGISTRY_FORMAT_UNCHECKED: &str = "poe-calib-registry/3";
 const KIND_BATCH: u8 = 1;
 const KIND_VERSION: u8 = 2;
 const KIND_CURRENT: u8 = 3;
@@ -181,6 +184,41 @@ struct RegistryFile {
     format: String,
     next_incarnation: u64,
     robots: Vec<RegistryEntry>,
+    /// CRC-32 of the file's canonical encoding (this struct pretty-printed with `crc32` 0): a
+    /// flipped digit anywhere (a credential, a model) is caught, not believed.
+    #[serde(default)]
+    crc32: u32,
+}
+
+impl RegistryFile {
+    fn checksum(&self) -> u32 {
+        let canonical = RegistryFile {
+            format: self.format.clone(),
+            next_incarnation: self.next_incarnation,
+            robots: self.robots.clone(),
+            crc32: 0,
+        };
+        crc32fast::hash(&serde_json::to_vec_pretty(&canonical).expect("registry serialises"))
+    }
+
+    /// Decodes and checks a registry file: its format, and its checksum when the format has one.
+    fn decode(bytes: &[u8]) -> Result<RegistryFile, String> {
+        let r: RegistryFile = serde_json::from_slice(bytes).map_err(|e| e.to_string())?;
+        match r.format.as_str() {
+            REGISTRY_FORMAT => {
+                let want = r.checksum();
+                if r.crc32 != want {
+                    return Err(format!(
+                        "checksum {:08x} does not match its contents ({want:08x}): the file was damaged",
+                        r.crc32
+                    ));
+                }
+            }
+            REGISTRY_FORMAT_UNCHECKED => {}
+            f => return Err(format!("format {f:?}, expected {REGISTRY_FORMAT:?}")),
+        }
+        Ok(r)
+    }
 }
 
 /// One robot's state, rebuilt from the registry and the journal.
@@ -614,6 +652,8 @@ pub struct Recovery {
     pub quarantined_bytes: u64,
     /// The quarantine files written by this recovery.
     pub quarantine_files: Vec<PathBuf>,
+    /// Why `registry.json` was not usable, when the previous generation stood in for it.
+    pub registry_fallback: Option<String>,
 }
 
 impl Store {
@@ -626,25 +666,53 @@ impl Store {
             file: file.display().to_string(),
             reason,
         };
+        let prev_path = dir.join("registry.prev.json");
+        let mut registry_fallback = None;
         let reg = match std::fs::read(&reg_path) {
             Ok(b) => {
                 if let Ok(f) = File::open(&reg_path) {
                     restrict(&f, &reg_path)?;
                 }
-                let r: RegistryFile =
-                    serde_json::from_slice(&b).map_err(|e| corrupt(&reg_path, e.to_string()))?;
-                if r.format != REGISTRY_FORMAT {
-                    return Err(corrupt(
-                        &reg_path,
-                        format!("format {:?}, expected {REGISTRY_FORMAT:?}", r.format),
-                    ));
+                match RegistryFile::decode(&b) {
+                    Ok(r) => r,
+                    Err(why) => {
+                        // The previous generation, kept by every write, is the fallback; the
+                        // damaged file is kept aside for inspection.
+                        let prev = std::fs::read(&prev_path)
+                            .map_err(|e| e.to_string())
+                            .and_then(|p| RegistryFile::decode(&p));
+                        let Ok(prev) = prev else {
+                            return Err(corrupt(
+                                &reg_path,
+                                format!("{why}; and registry.prev.json cannot stand in for it"),
+                            ));
+                        };
+                        let qdir = dir.join("quarantine");
+                        std::fs::create_dir_all(&qdir).map_err(io(&qdir))?;
+                        let q = qdir.join(format!("registry.json.{}.bin", now_unix()));
+                        write_atomic(&q, &b)?;
+                        tracing::error!(
+                            file = %reg_path.display(),
+                            error = %why,
+                            quarantine = %q.display(),
+                            "registry.json is damaged: using the previous generation (registry.prev.json); \
+                             a registration or removal made just before may be lost"
+                        );
+                        registry_fallback = Some(why);
+                        // Sound again from here on; the damaged bytes are in quarantine.
+                        write_atomic(
+                            &reg_path,
+                            &std::fs::read(&prev_path).map_err(io(&prev_path))?,
+                        )?;
+                        prev
+                    }
                 }
-                r
             }
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => RegistryFile {
                 format: REGISTRY_FORMAT.into(),
                 next_incarnation: 1,
                 robots: Vec::new(),
+                crc32: 0,
             },
             Err(e) => return Err(io(&reg_path)(e)),
         };
@@ -728,6 +796,7 @@ impl Store {
         let (models, models_path) = open_log("models.log")?;
         let (journal, journal_path) = open_log("journal.log")?;
         rec.robots = robots.len();
+        rec.registry_fallback = registry_fallback;
         rec.samples = robots.values().map(|r| r.samples.len()).sum();
         Ok((
             Store {
@@ -775,13 +844,22 @@ impl Store {
             })
             .collect();
         robots.sort_by(|a, b| a.name.cmp(&b.name));
-        let text = serde_json::to_vec_pretty(&RegistryFile {
+        let mut file = RegistryFile {
             format: REGISTRY_FORMAT.into(),
             next_incarnation,
             robots,
-        })
-        .expect("registry serialises");
-        write_atomic(&self.dir.join("registry.json"), &text)
+            crc32: 0,
+        };
+        file.crc32 = file.checksum();
+        let text = serde_json::to_vec_pretty(&file).expect("registry serialises");
+        // The generation being replaced becomes the fallback, if it is sound.
+        let path = self.dir.join("registry.json");
+        if let Ok(old) = std::fs::read(&path) {
+            if RegistryFile::decode(&old).is_ok() {
+                write_atomic(&self.dir.join("registry.prev.json"), &old)?;
+            }
+        }
+        write_atomic(&path, &text)
     }
 
     /// Registers a robot with its nominal model; durable on return.
@@ -882,6 +960,92 @@ fn restrict(f: &File, path: &Path) -> Result<(), StoreError> {
     #[cfg(not(unix))]
     let _ = (f, path);
     Ok(())
+}
+
+/// What [`verify`] found in a data directory.
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
+pub struct Verification {
+    /// `registry.json`: `"ok"`, `"missing"` or why it is damaged.
+    pub registry: String,
+    /// Whether `registry.prev.json` is there and sound.
+    pub registry_previous_ok: bool,
+    /// Per log (`journal.log`, `models.log`).
+    pub logs: Vec<LogVerification>,
+}
+
+/// One log's records, as [`verify`] read them.
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
+pub struct LogVerification {
+    /// The file's name.
+    pub file: String,
+    /// Bytes in it.
+    pub bytes: u64,
+    /// Records whose framing and checksum hold.
+    pub records: u64,
+    /// Damaged stretches followed by valid records: `[offset, length]` each.
+    pub corrupt: Vec<[u64; 2]>,
+    /// Bytes after the last valid record (a torn write).
+    pub torn_tail: u64,
+}
+
+impl Verification {
+    /// `true` when anything acknowledged was damaged: the registry, or a record with valid
+    /// records after it. (A torn tail alone is what a crash during a write leaves.)
+    pub fn damaged(&self) -> bool {
+        !(self.registry == "ok" || self.registry == "missing")
+            || self.logs.iter().any(|l| !l.corrupt.is_empty())
+    }
+}
+
+/// Checks a data directory without changing it (a running daemon may hold it): the registry's
+/// checksum and each log's framing and checksums, resynchronising after damage as recovery does.
+pub fn verify(dir: &Path) -> Result<Verification, StoreError> {
+    let mut v = Verification {
+        registry: match std::fs::read(dir.join("registry.json")) {
+            Ok(b) => match RegistryFile::decode(&b) {
+                Ok(_) => "ok".into(),
+                Err(why) => why,
+            },
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => "missing".into(),
+            Err(e) => return Err(io(&dir.join("registry.json"))(e)),
+        },
+        registry_previous_ok: std::fs::read(dir.join("registry.prev.json"))
+            .is_ok_and(|b| RegistryFile::decode(&b).is_ok()),
+        logs: Vec::new(),
+    };
+    for name in ["journal.log", "models.log"] {
+        let path = dir.join(name);
+        let data = match std::fs::read(&path) {
+            Ok(d) => d,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Vec::new(),
+            Err(e) => return Err(io(&path)(e)),
+        };
+        let mut l = LogVerification {
+            file: name.into(),
+            bytes: data.len() as u64,
+            ..Default::default()
+        };
+        let (mut at, mut good) = (0, 0);
+        while at < data.len() {
+            match framed(&data, at) {
+                Some(end) => {
+                    l.records += 1;
+                    at = end;
+                    good = end;
+                }
+                None => match resync(&data, at) {
+                    Some(next) => {
+                        l.corrupt.push([at as u64, (next - at) as u64]);
+                        at = next;
+                    }
+                    None => break,
+                },
+            }
+        }
+        l.torn_tail = (data.len() - good) as u64;
+        v.logs.push(l);
+    }
+    Ok(v)
 }
 
 /// What [`replay`] found in a log.
@@ -1272,6 +1436,49 @@ mod tests {
         let (st, rec) = Store::open(dir.path(), 10).unwrap();
         assert_eq!((rec.corrupt_records, rec.cut_bytes), (0, 0));
         assert_eq!(st.robots["r1"].samples.decode(), want);
+    }
+
+    #[test]
+    fn a_damaged_registry_falls_back_to_its_previous_generation() {
+        let dir = tempfile::tempdir().unwrap();
+        let nominal = builtin::puma560_nominal();
+        let c1 = Credential::random();
+        {
+            let (mut st, _) = Store::open(dir.path(), 10).unwrap();
+            st.register("r1", &nominal, c1).unwrap();
+            st.register("r2", &nominal, Credential::random()).unwrap();
+        }
+        let reg = dir.path().join("registry.json");
+        let sound = std::fs::read(&reg).unwrap();
+        let (_, rec) = Store::open(dir.path(), 10).unwrap();
+        assert_eq!(rec.registry_fallback, None);
+        // One flipped digit of a credential: caught by the checksum, not believed.
+        let text = String::from_utf8(sound.clone()).unwrap();
+        let at = text.find("\"credential\": \"").unwrap() + 15;
+        let mut bytes = sound.clone();
+        bytes[at] = if bytes[at] == b'0' { b'1' } else { b'0' };
+        std::fs::write(&reg, &bytes).unwrap();
+        let (st, rec) = Store::open(dir.path(), 10).unwrap();
+        let why = rec.registry_fallback.expect("the fallback is reported");
+        assert!(why.contains("checksum"), "{why}");
+        // The previous generation held r1 alone, with its own credential.
+        assert_eq!(st.robots.len(), 1);
+        assert_eq!(st.robots["r1"].credential, c1);
+        assert_eq!(
+            std::fs::read_dir(dir.path().join("quarantine"))
+                .unwrap()
+                .count(),
+            1
+        );
+        drop(st);
+        // Without a sound previous generation the store refuses to start, naming the file.
+        std::fs::write(&reg, &bytes).unwrap();
+        std::fs::remove_file(dir.path().join("registry.prev.json")).unwrap();
+        let err = Store::open(dir.path(), 10).err().unwrap().to_string();
+        assert!(
+            err.contains("registry.json") && err.contains("checksum"),
+            "{err}"
+        );
     }
 
     #[test]
