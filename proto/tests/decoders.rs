@@ -278,6 +278,7 @@ fn reply() -> impl Strategy<Value = Reply> {
                         corrupt_records: c,
                         quarantined_bytes: q,
                         cut_bytes: t,
+                        registry_fallback: (c % 2 == 1).then(|| format!("damaged {q}")),
                     },
                 })
             ),
