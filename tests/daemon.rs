@@ -596,6 +596,44 @@ fn a_flipped_byte_in_the_journal_loses_one_batch_not_the_ones_after_it() {
     );
 }
 
+#[test]
+fn a_second_daemon_on_a_namespace_is_refused_whatever_its_data_directory() {
+    let srv = Served::start("twice", &[]);
+    // The first daemon is up once it answers.
+    srv.client().status().unwrap();
+    let other = srv.env.path("other-data");
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_poe-calib"))
+        .args(["serve", "--namespace", srv.ns.name(), "--data-dir"])
+        .arg(&other)
+        .stderr(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(20);
+    let status = loop {
+        if let Some(st) = child.try_wait().unwrap() {
+            break st;
+        }
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            panic!("a second daemon started on the namespace");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let mut err = String::new();
+    std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut err).unwrap();
+    assert!(!status.success());
+    let data = std::fs::canonicalize(srv.env.path("data")).unwrap();
+    assert!(
+        err.contains("already has a daemon")
+            && err.contains(&format!("process {}", srv.d.pid()))
+            && err.contains(&data.display().to_string()),
+        "{err}"
+    );
+    // The first one still serves.
+    assert_eq!(srv.client().status().unwrap().robots.len(), 0);
+}
+
 /// A client that speaks the protocol by hand, floods requests and never reads a reply.
 fn stuck_client(ns: &TestNs) -> impl Drop {
     use iceoryx2::prelude::*;

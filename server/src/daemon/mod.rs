@@ -112,6 +112,57 @@ pub enum DaemonError {
     /// An iceoryx2 resource could not be created.
     #[error("iceoryx2: {0}")]
     Ipc(String),
+    /// Another daemon serves the namespace.
+    #[error("namespace {namespace:?} already has a daemon ({holder}); stop it, or serve another --namespace")]
+    NamespaceTaken {
+        /// The namespace.
+        namespace: String,
+        /// The running daemon, as its lock file names it (pid and data directory).
+        holder: String,
+    },
+}
+
+/// Takes the namespace's `daemon.lock` (an exclusive `flock` in its runtime directory, released
+/// by the kernel however the holder ends), writing this daemon's pid and data directory into it:
+/// one daemon per namespace, whatever data directories they are given.
+fn lock_namespace(cfg: &DaemonConfig) -> Result<std::fs::File, DaemonError> {
+    use std::io::{Read, Write};
+    let path = cfg.namespace.root_path().join("daemon.lock");
+    let fail = |e: std::io::Error| DaemonError::Ipc(format!("{}: {e}", path.display()));
+    let mut f = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .create(true)
+        .truncate(false)
+        .open(&path)
+        .map_err(fail)?;
+    match f.try_lock() {
+        Ok(()) => {}
+        Err(std::fs::TryLockError::WouldBlock) => {
+            let mut holder = String::new();
+            let _ = f.read_to_string(&mut holder);
+            let holder = holder.trim();
+            return Err(DaemonError::NamespaceTaken {
+                namespace: cfg.namespace.name().to_string(),
+                holder: if holder.is_empty() {
+                    "a process that holds its lock".into()
+                } else {
+                    holder.to_string()
+                },
+            });
+        }
+        Err(std::fs::TryLockError::Error(e)) => return Err(fail(e)),
+    }
+    f.set_len(0).map_err(fail)?;
+    let dir = std::fs::canonicalize(&cfg.data_dir).unwrap_or_else(|_| cfg.data_dir.clone());
+    writeln!(
+        f,
+        "process {}, data directory {}",
+        std::process::id(),
+        dir.display()
+    )
+    .map_err(fail)?;
+    Ok(f)
 }
 
 fn ipc<E: std::fmt::Debug>(what: &str) -> impl FnOnce(E) -> DaemonError + '_ {
@@ -402,6 +453,7 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
     let icfg = cfg.namespace.config().map_err(DaemonError::Ipc)?;
     std::fs::create_dir_all(cfg.namespace.root_path())
         .map_err(|e| DaemonError::Ipc(format!("{}: {e}", cfg.namespace.root_path().display())))?;
+    let _namespace_lock = lock_namespace(&cfg)?;
     let node = NodeBuilder::new()
         .name(&NodeName::new("poe-calib-daemon").map_err(ipc("node name"))?)
         .config(&icfg)
