@@ -808,6 +808,103 @@ impl RawClient {
         s.write_from_slice(bytes).send().unwrap();
         let _ = self.wake.notify();
     }
+
+    /// Sends a batch with any sequence number, as a client that breaks the protocol would.
+    fn send_batch(
+        &self,
+        robot: &str,
+        credential: poe_calib_proto::wire::Credential,
+        sequence: u64,
+        samples: &[poe_calib_proto::Sample],
+    ) {
+        use poe_calib_proto::wire::{BatchHeader, SampleRecord};
+        let mut loan = self.batch.loan_slice_uninit(samples.len()).unwrap();
+        *loan.user_header_mut() = BatchHeader::new(robot, credential, 6, sequence, samples.len());
+        loan.write_from_fn(|i| SampleRecord::from_sample(&samples[i]))
+            .send()
+            .unwrap();
+        let _ = self.wake.notify();
+    }
+
+    /// The next reply, waiting up to 10 s.
+    fn reply(&self) -> poe_calib_proto::wire::Reply {
+        use poe_calib_proto::wire::{codec, ReplyEnvelope};
+        let t = std::time::Instant::now();
+        while t.elapsed() < std::time::Duration::from_secs(10) {
+            if let Ok(Some(s)) = self.replies.receive() {
+                return codec::decode::<ReplyEnvelope>(s.payload()).unwrap().body;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(2));
+        }
+        panic!("no reply in 10 s");
+    }
+}
+
+/// Every sequence is either stored or refused: sequence 0, and one too far below the client's
+/// highest to tell from a retransmission, are refused, never acknowledged as duplicates.
+#[test]
+fn a_batch_is_stored_or_refused_never_acknowledged_unstored() {
+    use poe_calib_proto::wire::{ErrorCode, Reply};
+    let srv = Served::start("sequences", &[]);
+    let client = srv.client();
+    let robot = client
+        .register_robot("r1", &poe_calib_proto::builtin::puma560_nominal())
+        .unwrap();
+    let cred = robot.credential();
+    let raw = RawClient::new(&srv.ns, 0x5e9_0000_0000_0001);
+    // The daemon opens this client's services on Hello; a status answered after it says they
+    // are open.
+    let status = poe_calib_proto::wire::codec::encode(
+        &raw.envelope(1, poe_calib_proto::wire::Request::Status),
+    )
+    .unwrap();
+    raw.send(&status);
+    assert!(matches!(raw.reply(), Reply::Status(_)));
+    let samples = poe_calib_client::paper_dataset(4, 1).samples;
+    let refused = |reply: Reply, what: &str| match reply {
+        Reply::BatchRejected { code, message, .. } => {
+            assert_eq!(code, ErrorCode::InvalidSequence, "{what}: {message}");
+            message
+        }
+        other => panic!("{what}: {other:?}"),
+    };
+    raw.send_batch("r1", cred, 0, &samples);
+    let m = refused(raw.reply(), "sequence 0");
+    assert!(m.contains("start at 1"), "{m}");
+    raw.send_batch("r1", cred, 1, &samples);
+    assert!(matches!(
+        raw.reply(),
+        Reply::BatchAck {
+            duplicate: false,
+            ..
+        }
+    ));
+    // A retransmission is a duplicate: its samples are durable.
+    raw.send_batch("r1", cred, 1, &samples);
+    assert!(matches!(
+        raw.reply(),
+        Reply::BatchAck {
+            duplicate: true,
+            ..
+        }
+    ));
+    raw.send_batch("r1", cred, 10_000, &samples);
+    assert!(matches!(
+        raw.reply(),
+        Reply::BatchAck {
+            duplicate: false,
+            ..
+        }
+    ));
+    // 5 was never sent and lies more than the window below 10000: refused, not "duplicate".
+    raw.send_batch("r1", cred, 5, &samples);
+    let m = refused(raw.reply(), "sequence 5");
+    assert!(m.contains("cannot be told from a retransmission"), "{m}");
+    assert_eq!(
+        robot.status().unwrap().samples,
+        8,
+        "exactly the two stored batches"
+    );
 }
 
 /// A client that floods requests: past its rate it is told so (`Limit`), its excess is dropped,

@@ -628,6 +628,9 @@ error_codes! {
     InvalidArgument = 13,
     /// The request or batch does not carry the robot's credential; nothing was changed.
     Unauthorized = 14,
+    /// A batch's sequence is 0 (they start at 1), or so far below the client's highest that the
+    /// daemon cannot tell a retransmission from a new batch; nothing was stored.
+    InvalidSequence = 15,
 }
 
 impl From<ErrorCode> for u32 {

@@ -33,6 +33,7 @@
 
 mod store;
 
+use store::Seen;
 pub use store::{verify, LogVerification, StoreError, Verification};
 
 use crate::engine::{calibrate_with_progress, BaseMode, Method, ResidualKind, SolveOptions};
@@ -1568,8 +1569,25 @@ impl Daemon {
             total,
             duplicate: true,
         };
-        if r.is_duplicate(client, sequence) {
-            return (duplicate, None);
+        match r.seen(client, sequence) {
+            _ if sequence == 0 => {
+                return count_reject(
+                    ErrorCode::InvalidSequence,
+                    "batch 0: sequences start at 1; nothing of the batch was stored".into(),
+                )
+            }
+            Seen::Stored => return (duplicate, None),
+            Seen::Unknown => {
+                return count_reject(
+                    ErrorCode::InvalidSequence,
+                    format!(
+                        "batch {sequence}: more than {} below the highest sequence this client stored for robot {robot:?}, \
+                         so it cannot be told from a retransmission; nothing of the batch was stored",
+                        store::DEDUP_WINDOW
+                    ),
+                )
+            }
+            Seen::New => {}
         }
         if let Some(g) = r.pending_gen(client, sequence) {
             return (duplicate, Some(g));

@@ -251,18 +251,32 @@ pub struct RobotStore {
     max_versions: usize,
 }
 
-/// The set of sequence numbers stored for one client: every number up to `through`, plus the
+/// The set of sequence numbers stored for one client: every number up to `exact`, plus the
 /// ones above it in `above`. Exact, so that a batch that arrives after a later one (a client
 /// that does not keep the protocol's order) is still stored rather than taken for a
-/// retransmission. Gaps further than [`Sequences::WINDOW`] below the highest number are closed:
-/// a client has at most 16 batches outstanding, so such a number can only be a batch that was
-/// rejected (which a client never sends again).
+/// retransmission. To stay bounded, numbers further than [`Sequences::WINDOW`] below the highest
+/// are forgotten: at or below `settled` a number that is not in `exact` is *unknown* (it may have
+/// been stored or not), and the daemon refuses such a batch rather than acknowledge what it
+/// cannot vouch for. A client has at most 16 batches outstanding, so only a client that breaks
+/// the protocol gets there.
 #[derive(Debug, Default, Clone)]
 struct Sequences {
-    through: u64,
+    exact: u64,
     above: std::collections::BTreeSet<u64>,
+    settled: u64,
     /// When this client last stored a batch of the robot (the robot's own counter).
     touched: u64,
+}
+
+/// What the store knows of a (client, sequence).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Seen {
+    /// Stored: a retransmission.
+    Stored,
+    /// Never stored.
+    New,
+    /// Too old to tell (below the window).
+    Unknown,
 }
 
 /// Clients whose sequences a robot remembers: the ones that stored a batch most recently. A
@@ -272,28 +286,41 @@ struct Sequences {
 /// client processes come and go.
 pub const MAX_DEDUP_CLIENTS: usize = 1024;
 
+/// How far below a client's highest stored sequence the store still knows exactly which
+/// sequences it holds (see [`Sequences`]).
+pub const DEDUP_WINDOW: u64 = 4096;
+
 impl Sequences {
-    const WINDOW: u64 = 4096;
+    const WINDOW: u64 = DEDUP_WINDOW;
+
+    fn seen(&self, s: u64) -> Seen {
+        if s <= self.exact || self.above.contains(&s) {
+            Seen::Stored
+        } else if s <= self.settled {
+            Seen::Unknown
+        } else {
+            Seen::New
+        }
+    }
 
     fn contains(&self, s: u64) -> bool {
-        s <= self.through || self.above.contains(&s)
+        self.seen(s) == Seen::Stored
     }
 
     fn insert(&mut self, s: u64) {
-        if s <= self.through {
+        if self.contains(s) {
             return;
         }
         self.above.insert(s);
-        while self.above.remove(&(self.through + 1)) {
-            self.through += 1;
+        while self.above.remove(&(self.exact + 1)) {
+            self.exact += 1;
         }
-        let max = self.above.last().copied().unwrap_or(self.through);
-        if max > self.through + Self::WINDOW {
-            self.through = max - Self::WINDOW;
-            self.above.retain(|&x| x > max - Self::WINDOW);
-            while self.above.remove(&(self.through + 1)) {
-                self.through += 1;
-            }
+        let max = self.above.last().copied().unwrap_or(self.exact);
+        if max > self.exact + Self::WINDOW {
+            // Forget what lies further below the highest than the window: unknown from now on.
+            let floor = max - Self::WINDOW;
+            self.settled = self.settled.max(floor);
+            self.above.retain(|&x| x > floor);
         }
     }
 }
@@ -424,9 +451,14 @@ impl RobotStore {
 
     /// Whether `(client, sequence)` is already stored.
     pub fn is_duplicate(&self, client: u64, sequence: u64) -> bool {
+        self.seen(client, sequence) == Seen::Stored
+    }
+
+    /// What the store knows of `(client, sequence)`.
+    pub fn seen(&self, client: u64, sequence: u64) -> Seen {
         self.stored_sequences
             .get(&client)
-            .is_some_and(|q| q.contains(sequence))
+            .map_or(Seen::New, |q| q.seen(sequence))
     }
 
     /// The generation of the commit carrying `(client, sequence)`, if it is staged and not yet
@@ -1493,13 +1525,22 @@ mod tests {
             "3 arrived after 4 and 5 and must still be stored"
         );
         q.insert(3);
-        assert_eq!((q.through, q.above.len()), (5, 0));
-        // A number that never comes (a rejected batch) stops `through`; far above, it is closed.
+        assert_eq!((q.exact, q.above.len()), (5, 0));
+        // A number that never comes (a rejected batch) stops `exact`; far above, what lies below
+        // the window is forgotten: unknown, never claimed as stored.
         for s in 7..7 + Sequences::WINDOW + 10 {
             q.insert(s);
         }
         assert!(q.above.len() as u64 <= Sequences::WINDOW);
-        assert!(q.contains(6));
+        assert_eq!(
+            q.seen(6),
+            Seen::Unknown,
+            "never stored, and too old to tell"
+        );
+        assert_eq!(q.seen(8), Seen::Unknown, "stored, but too old to tell");
+        assert_eq!(q.seen(5), Seen::Stored);
+        assert_eq!(q.seen(7 + Sequences::WINDOW + 9), Seen::Stored);
+        assert_eq!(q.seen(7 + Sequences::WINDOW + 10), Seen::New);
     }
 
     #[test]
