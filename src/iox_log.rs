@@ -10,6 +10,14 @@ struct ToTracing;
 impl Log for ToTracing {
     fn log(&self, level: LogLevel, origin: std::fmt::Arguments, message: std::fmt::Arguments) {
         const T: &str = "iceoryx2_bb_loggers::tracing";
+        // poe-calib configures every node itself (each namespace's prefix and root path), so
+        // iceoryx2's default configuration having no file is expected, not worth a warning.
+        let level = match level {
+            LogLevel::Warn if message.to_string().starts_with("No config file was loaded") => {
+                LogLevel::Debug
+            }
+            l => l,
+        };
         match level {
             LogLevel::Trace => tracing::trace!(target: T, origin = %origin, "{}", message),
             LogLevel::Debug => tracing::debug!(target: T, origin = %origin, "{}", message),

@@ -15,6 +15,16 @@ fn main() -> ExitCode {
     alloc_count::tune_malloc();
     iox_log::install();
     let args = cli::Cli::parse();
+    // Rust ignores SIGPIPE, so a write to a closed pipe (`poe-calib status | head`) fails and
+    // `println!` panics. A verb that prints and ends should end quietly, as Unix tools do; the
+    // long-running ones (daemon, link, load) keep the pipe errors their sockets expect.
+    #[cfg(unix)]
+    if args.ends_quietly_on_a_closed_pipe() {
+        // SAFETY: restoring a signal's default disposition before any thread is started.
+        unsafe {
+            libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+        }
+    }
     // RUST_LOG filters (POE_CALIB_LOG is an older alias); iceoryx2 logs through tracing too,
     // behind its own gate IOX2_LOG_LEVEL (default warn: its info level dumps configurations).
     let filter = tracing_subscriber::EnvFilter::try_from_env("RUST_LOG")

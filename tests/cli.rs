@@ -672,3 +672,24 @@ fn plan_draws_candidates_within_the_given_limits() {
     ]);
     assert!(err.contains("joint 1: 1:0 is not a range"), "{err}");
 }
+
+#[test]
+fn a_closed_stdout_ends_a_verb_quietly() {
+    let env = TestEnv::new("pipe");
+    let bin = env!("CARGO_BIN_EXE_poe-calib");
+    // The reader is gone before the verb writes: the verb ends on SIGPIPE, without a panic.
+    let out = std::process::Command::new("bash")
+        .arg("-c")
+        .arg(format!(
+            "(sleep 0.3; '{bin}' builtin --json) | true; echo \"status ${{PIPESTATUS[0]}}\""
+        ))
+        .current_dir(env.path(""))
+        .output()
+        .unwrap();
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr),
+    );
+    assert!(stdout.contains("status 141"), "{stdout}{stderr}");
+    assert!(!stderr.contains("panicked"), "{stderr}");
+}

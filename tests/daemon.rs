@@ -634,6 +634,26 @@ fn a_second_daemon_on_a_namespace_is_refused_whatever_its_data_directory() {
     assert_eq!(srv.client().status().unwrap().robots.len(), 0);
 }
 
+#[test]
+fn a_client_verb_without_a_daemon_says_so_at_once() {
+    let env = TestEnv::new("nodaemon");
+    let ns = TestNs::new();
+    let t = Instant::now();
+    let err = env.fails(&["status", "--namespace", ns.name()]);
+    assert!(t.elapsed() < Duration::from_secs(2), "{:?}", t.elapsed());
+    assert!(
+        err.contains("no daemon serves namespace")
+            && err.contains(&format!("poe-calib serve --namespace {}", ns.name())),
+        "{err}"
+    );
+    // A daemon that has stopped leaves its lock file behind: still no daemon.
+    let mut d = Daemon::start(&ns, &env.path("data"), &[]);
+    connect(&ns).status().unwrap();
+    assert!(d.terminate());
+    let err = env.fails(&["status", "--namespace", ns.name()]);
+    assert!(err.contains("no daemon serves namespace"), "{err}");
+}
+
 /// A client that speaks the protocol by hand, floods requests and never reads a reply.
 fn stuck_client(ns: &TestNs) -> impl Drop {
     use iceoryx2::prelude::*;

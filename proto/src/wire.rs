@@ -119,6 +119,37 @@ impl Namespace {
         Ok(c)
     }
 
+    /// The live process a lock file of this namespace's runtime directory names (the daemon's
+    /// `daemon.lock`): its first number is a pid, checked in `/proc` where there is one. `None`
+    /// when there is no such file or its process is gone.
+    pub fn holder(&self, lock: &str) -> Option<u32> {
+        let text = std::fs::read_to_string(self.root_path().join(lock)).ok()?;
+        let pid: u32 = text
+            .split(|c: char| !c.is_ascii_digit())
+            .find(|t| !t.is_empty())?
+            .parse()
+            .ok()?;
+        let proc = std::path::Path::new("/proc");
+        (!proc.exists() || proc.join(pid.to_string()).exists()).then_some(pid)
+    }
+
+    /// Whether a `poe-calib link` runs for this namespace on this machine: it holds a shared
+    /// lock on `link.lock` while it runs (the probe takes the lock exclusively for an instant,
+    /// which a starting link waits out).
+    pub fn link_running(&self) -> bool {
+        let Ok(f) = std::fs::File::open(self.root_path().join("link.lock")) else {
+            return false;
+        };
+        match f.try_lock() {
+            Ok(()) => {
+                let _ = f.unlock();
+                false
+            }
+            Err(std::fs::TryLockError::WouldBlock) => true,
+            Err(std::fs::TryLockError::Error(_)) => true,
+        }
+    }
+
     /// Removes what iceoryx2 leaves behind for this namespace (its `/dev/shm` files and root
     /// directory). Only for namespaces no process uses any more (tests, the demo).
     pub fn remove_leftovers(&self) {

@@ -160,6 +160,20 @@ pub fn run(a: Args) -> Result<()> {
     let s = settings(&a)?;
     let ns = Namespace::resolve(a.namespace.as_deref()).map_err(anyhow::Error::msg)?;
     let config = link_config(&ns)?;
+    // Tells the local client verbs that a daemon may be reached through this link
+    // (`Namespace::holder`); shared, as several links may serve one namespace.
+    std::fs::create_dir_all(ns.root_path())?;
+    let lock_path = ns.root_path().join("link.lock");
+    let lock = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .create(true)
+        .truncate(false)
+        .open(&lock_path)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", lock_path.display()))?;
+    lock.lock_shared()
+        .map_err(|e| anyhow::anyhow!("{}: {e}", lock_path.display()))?;
+    let _link_lock = lock;
     let node = NodeBuilder::new()
         .config(&config)
         .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)

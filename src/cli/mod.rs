@@ -97,6 +97,24 @@ enum Command {
     BenchFlood(bench_ipc::FloodArgs),
 }
 
+impl Cli {
+    /// Whether the verb only prints and ends (everything but the daemon, the link, the load and
+    /// benchmark drivers and their helpers, which run sockets of their own).
+    pub fn ends_quietly_on_a_closed_pipe(&self) -> bool {
+        !matches!(
+            self.command,
+            Command::Serve(_)
+                | Command::Link(_)
+                | Command::Demo(_)
+                | Command::Load(_)
+                | Command::LoadRobot(_)
+                | Command::Bench(_)
+                | Command::BenchPeer(_)
+                | Command::BenchFlood(_)
+        )
+    }
+}
+
 /// Runs the parsed command.
 pub fn run(cli: Cli) -> Result<()> {
     match cli.command {

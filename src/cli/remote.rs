@@ -42,6 +42,15 @@ pub(super) fn connect(ns: &Ns) -> Result<Client> {
         ..Default::default()
     };
     let name = namespace(&ns.namespace)?;
+    // Neither a daemon nor a link on this machine: say so now, not after the whole timeout.
+    if name.holder("daemon.lock").is_none() && !name.link_running() {
+        bail!(
+            "no daemon serves namespace {n:?} on this machine, and no `poe-calib link` reaches one: \
+             start one with `poe-calib serve --namespace {n}` (runtime directory {})",
+            name.root_path().display(),
+            n = name.name()
+        );
+    }
     Client::connect_with(&name, opts)
         .with_context(|| format!("connecting to the daemon in namespace {:?}", name.name()))
 }
