@@ -42,8 +42,14 @@ pub(super) fn connect(ns: &Ns) -> Result<Client> {
         ..Default::default()
     };
     let name = namespace(&ns.namespace)?;
-    // Neither a daemon nor a link on this machine: say so now, not after the whole timeout.
-    if name.holder("daemon.lock").is_none() && !name.link_running() {
+    // Neither a daemon nor a link on this machine: say so within 1.5 s (a daemon just started
+    // has that long to take its lock), not after the whole timeout.
+    let served = || name.holder("daemon.lock").is_some() || name.link_running();
+    let waited = std::time::Instant::now();
+    while !served() && waited.elapsed() < std::time::Duration::from_millis(1500) {
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    if !served() {
         bail!(
             "no daemon serves namespace {n:?} on this machine, and no `poe-calib link` reaches one: \
              start one with `poe-calib serve --namespace {n}` (runtime directory {})",

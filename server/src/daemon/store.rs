@@ -1123,16 +1123,37 @@ fn replay(data: &[u8], robots: &mut HashMap<u64, &mut RobotStore>, rec: &mut Rec
                 at = end;
                 scan.good = end;
             }
-            None => match resync(data, at) {
-                Some(next) => {
-                    scan.corrupt.push((at, next));
-                    at = next;
+            None => {
+                reserve_version(data, at, robots);
+                match resync(data, at) {
+                    Some(next) => {
+                        scan.corrupt.push((at, next));
+                        at = next;
+                    }
+                    None => break,
                 }
-                None => break,
-            },
+            }
         }
     }
     scan
+}
+
+/// A damaged record that still reads as a model version of a known robot (its header is intact;
+/// the damage is elsewhere) keeps its version number from being handed out again: a version a
+/// client was answered must never name another model.
+fn reserve_version(data: &[u8], at: usize, robots: &mut HashMap<u64, &mut RobotStore>) {
+    let body = at + 12;
+    if data.len() < body + 13
+        || data[at..at + 4] != MAGIC.to_le_bytes()
+        || data[body] != KIND_VERSION
+    {
+        return;
+    }
+    let incarnation = u64::from_le_bytes(data[body + 1..body + 9].try_into().expect("8 bytes"));
+    let version = u32::from_le_bytes(data[body + 9..body + 13].try_into().expect("4 bytes"));
+    if let Some(r) = robots.get_mut(&incarnation) {
+        r.next_version = r.next_version.max(version.saturating_add(1));
+    }
 }
 
 /// Replays the record at `at`; returns its end, or `None` when it is damaged (nothing of it is
@@ -1468,6 +1489,42 @@ mod tests {
         let (st, rec) = Store::open(dir.path(), 10).unwrap();
         assert_eq!((rec.corrupt_records, rec.cut_bytes), (0, 0));
         assert_eq!(st.robots["r1"].samples.decode(), want);
+    }
+
+    #[test]
+    fn a_damaged_last_version_keeps_its_number() {
+        let dir = tempfile::tempdir().unwrap();
+        let actual = builtin::puma560_actual();
+        {
+            let (mut st, _) = Store::open(dir.path(), 10).unwrap();
+            st.register("r1", &builtin::puma560_nominal(), Credential::random())
+                .unwrap();
+            let r = st.robots.get_mut("r1").unwrap();
+            let mut recs = Vec::new();
+            for _ in 0..3 {
+                let (v, rec) = r.prepare_version(&actual, "{}", 6, None);
+                r.commit_version(v);
+                recs.push(rec);
+            }
+            let (j, p) = st.models();
+            append(&j, &p, recs.iter().map(Vec::as_slice)).unwrap();
+            st.sync().unwrap();
+        }
+        // A flip in version 3's model text: nothing valid follows, so it is cut like a torn
+        // write, but its number stays taken.
+        let models = dir.path().join("models.log");
+        let mut m = std::fs::read(&models).unwrap();
+        let n = m.len();
+        m[n - 20] ^= 0x01;
+        std::fs::write(&models, &m).unwrap();
+        let (mut st, rec) = Store::open(dir.path(), 10).unwrap();
+        assert!(rec.cut_bytes > 0);
+        let r = st.robots.get_mut("r1").unwrap();
+        assert_eq!(
+            r.versions.iter().map(|v| v.version).collect::<Vec<_>>(),
+            vec![0, 1, 2]
+        );
+        assert_eq!(r.prepare_version(&actual, "{}", 6, None).0.version, 4);
     }
 
     #[test]
