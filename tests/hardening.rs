@@ -552,7 +552,17 @@ fn garbage_on_every_service_is_refused_and_good_clients_keep_being_served() {
         !codes.contains_key("BatchAck"),
         "a garbage batch was stored: {codes:?}"
     );
-    assert!(srv.d.log().contains("undecodable") || srv.d.log().contains("dropped"));
+    let log = srv.d.log();
+    assert!(log.contains("undecodable") || log.contains("dropped"));
+    // Bad input is logged a line a second, each counting what it stands for.
+    let lines = log
+        .lines()
+        .filter(|l| l.contains("undecodable control message dropped"))
+        .count();
+    assert!(lines <= 30, "{lines} lines for undecodable messages");
+    if lines > 1 {
+        assert!(log.contains("suppressed_since_last"), "{log}");
+    }
 }
 
 const CRASH_NS_ENV: &str = "POE_CALIB_TEST_CRASH_NS";

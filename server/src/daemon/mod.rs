@@ -123,6 +123,30 @@ pub enum DaemonError {
     },
 }
 
+/// At most one log line a second for a kind of bad input, each saying how many it stands for:
+/// a flood of garbage writes a line a second, not a line a message.
+#[derive(Debug, Default)]
+struct Throttle {
+    last: Option<Instant>,
+    suppressed: u64,
+}
+
+impl Throttle {
+    /// `Some(n)` when a line may be written now, `n` the events suppressed since the last one.
+    fn admit(&mut self, now: Instant) -> Option<u64> {
+        match self.last {
+            Some(t) if now.duration_since(t) < Duration::from_secs(1) => {
+                self.suppressed += 1;
+                None
+            }
+            _ => {
+                self.last = Some(now);
+                Some(std::mem::take(&mut self.suppressed))
+            }
+        }
+    }
+}
+
 /// Takes the namespace's `daemon.lock` (an exclusive `flock` in its runtime directory, released
 /// by the kernel however the holder ends), writing this daemon's pid and data directory into it:
 /// one daemon per namespace, whatever data directories they are given.
@@ -287,6 +311,9 @@ struct Daemon {
     late_acks: Vec<(u64, u64, u64, Reply)>,
     /// What recovery found at start, for `status`.
     storage: wire::StorageStatus,
+    /// Log throttles for undecodable control messages and batches with a wrong credential.
+    warn_undecodable: Throttle,
+    warn_credential: Throttle,
 }
 
 /// One change to a robot that takes effect once its journal record is durable.
@@ -547,6 +574,8 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
         staged: [VecDeque::new(), VecDeque::new()],
         late_acks: Vec::new(),
         storage,
+        warn_undecodable: Throttle::default(),
+        warn_credential: Throttle::default(),
     };
     tracing::info!(namespace = d.cfg.namespace.name(), "serving");
     let mut last_sweep = Instant::now();
@@ -780,8 +809,15 @@ impl Daemon {
             let env: Envelope = match codec::decode(sample.payload()) {
                 Ok(e) => e,
                 Err(e) => {
-                    // No trustworthy sender to answer: log and go on.
-                    tracing::warn!(error = %e, bytes = sample.payload().len(), "undecodable control message dropped");
+                    // No trustworthy sender to answer: log (throttled) and go on.
+                    if let Some(more) = self.warn_undecodable.admit(Instant::now()) {
+                        tracing::warn!(
+                            error = %e,
+                            bytes = sample.payload().len(),
+                            suppressed_since_last = more,
+                            "undecodable control message dropped"
+                        );
+                    }
                     continue;
                 }
             };
@@ -1540,11 +1576,14 @@ impl Daemon {
         };
         let given = Credential(h.credential);
         if !r.credential.authorises(&given) {
-            tracing::warn!(
-                client = format!("{client:016x}"),
-                robot = %robot,
-                "batch refused: wrong credential"
-            );
+            if let Some(more) = self.warn_credential.admit(Instant::now()) {
+                tracing::warn!(
+                    client = format!("{client:016x}"),
+                    robot = %robot,
+                    suppressed_since_last = more,
+                    "batch refused: wrong credential"
+                );
+            }
             return count_reject(
                 ErrorCode::Unauthorized,
                 format!("batch {sequence}: {}", unauthorised_message(&robot, &given)),
@@ -1680,5 +1719,21 @@ fn unauthorised_message(robot: &str, given: &Credential) -> String {
         )
     } else {
         format!("robot {robot:?}: wrong credential; nothing was changed")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_throttle_admits_a_line_a_second_and_counts_the_rest() {
+        let mut t = Throttle::default();
+        let t0 = Instant::now();
+        assert_eq!(t.admit(t0), Some(0));
+        assert_eq!(t.admit(t0 + Duration::from_millis(500)), None);
+        assert_eq!(t.admit(t0 + Duration::from_millis(900)), None);
+        assert_eq!(t.admit(t0 + Duration::from_millis(1100)), Some(2));
+        assert_eq!(t.admit(t0 + Duration::from_millis(1200)), None);
     }
 }
