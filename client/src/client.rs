@@ -190,7 +190,12 @@ impl Client {
     /// Connects with explicit timing; waits up to `opts.timeout` for the daemon's welcome.
     pub fn connect_with(namespace: &Namespace, opts: ClientOptions) -> Result<Client, ClientError> {
         let cfg = namespace.config().map_err(ClientError::Ipc)?;
-        let _ = std::fs::create_dir_all(namespace.root_path());
+        // The runtime directory is the user's own (0700), as the daemon requires.
+        let mut dirs = std::fs::DirBuilder::new();
+        dirs.recursive(true);
+        #[cfg(unix)]
+        std::os::unix::fs::DirBuilderExt::mode(&mut dirs, 0o700);
+        let _ = dirs.create(namespace.root_path());
         // A library must not take over the host process's signals.
         let node = NodeBuilder::new()
             .config(&cfg)

@@ -479,8 +479,21 @@ fn waker(icfg: &Config, wake_name: &ServiceName) -> impl Fn() {
 /// it stops accepting, lets running solves finish, flushes and drops its ports.
 pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonError> {
     let icfg = cfg.namespace.config().map_err(DaemonError::Ipc)?;
-    std::fs::create_dir_all(cfg.namespace.root_path())
-        .map_err(|e| DaemonError::Ipc(format!("{}: {e}", cfg.namespace.root_path().display())))?;
+    let root = cfg.namespace.root_path();
+    {
+        let mut b = std::fs::DirBuilder::new();
+        b.recursive(true);
+        #[cfg(unix)]
+        std::os::unix::fs::DirBuilderExt::mode(&mut b, 0o700);
+        b.create(&root)
+            .map_err(|e| DaemonError::Ipc(format!("{}: {e}", root.display())))?;
+    }
+    // The runtime directory (and the per-user one above it) must be this user's alone: another
+    // user who could write there could break or impersonate the daemon.
+    store::check_own_dir(&root, "namespace's runtime directory")?;
+    if let Some(parent) = root.parent() {
+        store::check_own_dir(parent, "runtime directory")?;
+    }
     let _namespace_lock = lock_namespace(&cfg)?;
     let node = NodeBuilder::new()
         .name(&NodeName::new("poe-calib-daemon").map_err(ipc("node name"))?)

@@ -69,6 +69,14 @@ pub enum StoreError {
         /// Who holds it, as far as the lock file says.
         holder: String,
     },
+    /// A directory that is not this user's own.
+    #[error("{dir}: {reason}")]
+    NotOwn {
+        /// The directory.
+        dir: String,
+        /// Why it is refused.
+        reason: String,
+    },
     /// A state file that does not parse.
     #[error("{file}: {reason}")]
     Corrupt {
@@ -937,12 +945,64 @@ impl Store {
 /// Creates the data directory (mode 0700) if needed, tightens an existing one to its owner, and
 /// takes `daemon.lock` (an exclusive, non-blocking `flock`), writing this process's id into it.
 /// A second daemon on the same directory gets a clear error naming the holder.
+/// Refuses a directory that is not this user's own (so that another user cannot have planted
+/// it, nor read or change what is in it): it must be owned by the effective user, and is made
+/// writable by nobody else. `what` names it in the message.
+#[cfg(unix)]
+pub fn check_own_dir(dir: &Path, what: &str) -> Result<(), StoreError> {
+    use std::os::unix::fs::MetadataExt;
+    let m = std::fs::metadata(dir).map_err(io(dir))?;
+    // SAFETY: geteuid has no preconditions and cannot fail.
+    let me = unsafe { libc::geteuid() };
+    if m.uid() != me {
+        return Err(StoreError::NotOwn {
+            dir: dir.display().to_string(),
+            reason: format!(
+                "the {what} is owned by user {} but this daemon runs as user {me}; another user could read or change it",
+                m.uid()
+            ),
+        });
+    }
+    if m.mode() & 0o022 != 0 {
+        // Ours, but others may write into it: close it (as the data directory is closed).
+        use std::os::unix::fs::PermissionsExt;
+        tracing::warn!(
+            dir = %dir.display(),
+            mode = format!("{:o}", m.mode() & 0o777),
+            "the {what} was writable by other users; made 0700"
+        );
+        std::fs::set_permissions(dir, std::fs::Permissions::from_mode(0o700)).map_err(io(dir))?;
+    }
+    Ok(())
+}
+
+/// Non-Unix: nothing to check.
+#[cfg(not(unix))]
+pub fn check_own_dir(_dir: &Path, _what: &str) -> Result<(), StoreError> {
+    Ok(())
+}
+
 fn lock_data_dir(dir: &Path) -> Result<File, StoreError> {
     let mut builder = std::fs::DirBuilder::new();
     builder.recursive(true);
     #[cfg(unix)]
     std::os::unix::fs::DirBuilderExt::mode(&mut builder, 0o700);
     builder.create(dir).map_err(io(dir))?;
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::MetadataExt;
+        let m = std::fs::metadata(dir).map_err(io(dir))?;
+        // SAFETY: geteuid has no preconditions and cannot fail.
+        if m.uid() != unsafe { libc::geteuid() } {
+            return Err(StoreError::NotOwn {
+                dir: dir.display().to_string(),
+                reason: format!(
+                    "the data directory is owned by user {}, not this daemon's; another user could read or change it",
+                    m.uid()
+                ),
+            });
+        }
+    }
     #[cfg(unix)]
     {
         use std::os::unix::fs::PermissionsExt;
@@ -1489,6 +1549,34 @@ mod tests {
         let (st, rec) = Store::open(dir.path(), 10).unwrap();
         assert_eq!((rec.corrupt_records, rec.cut_bytes), (0, 0));
         assert_eq!(st.robots["r1"].samples.decode(), want);
+    }
+
+    #[test]
+    fn directories_of_other_users_are_refused_and_our_open_ones_closed() {
+        use std::os::unix::fs::PermissionsExt;
+        let base = tempfile::tempdir().unwrap();
+        // Ours but 0777 (a umask, or a careless mkdir): closed to 0700.
+        let open = base.path().join("open");
+        std::fs::create_dir(&open).unwrap();
+        std::fs::set_permissions(&open, std::fs::Permissions::from_mode(0o777)).unwrap();
+        check_own_dir(&open, "runtime directory").unwrap();
+        let mode = std::fs::metadata(&open).unwrap().permissions().mode() & 0o777;
+        assert_eq!(mode, 0o700);
+        // Another user's: refused, for the runtime directory and the data directory alike.
+        let theirs = base.path().join("theirs");
+        std::fs::create_dir(&theirs).unwrap();
+        let c = std::ffi::CString::new(theirs.as_os_str().as_encoded_bytes()).unwrap();
+        // SAFETY: a valid NUL-terminated path; chown has no other preconditions.
+        if unsafe { libc::chown(c.as_ptr(), 65534, 65534) } != 0 {
+            eprintln!("skipped the other-user half: chown needs root");
+            return;
+        }
+        let e = check_own_dir(&theirs, "runtime directory")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("owned by user 65534"), "{e}");
+        let e = Store::open(&theirs, 10).err().unwrap().to_string();
+        assert!(e.contains("data directory is owned by user 65534"), "{e}");
     }
 
     #[test]
