@@ -850,6 +850,36 @@ impl RawClient {
     }
 }
 
+/// A client id is visible in service names, but only the process that said `Hello` acts for
+/// it: another process's `Goodbye` (or `Hello`) under that id is dropped.
+#[test]
+fn only_the_process_that_said_hello_acts_for_its_client_id() {
+    use poe_calib_proto::wire::{codec, Reply, Request};
+    let srv = Served::start("spoof", &[]);
+    let id = 0x5b0f_0000_0000_0001;
+    let real = RawClient::new(&srv.ns, id);
+    let status = codec::encode(&real.envelope(1, Request::Status)).unwrap();
+    real.send(&status);
+    assert!(matches!(real.reply(), Reply::Status(_)));
+    // Another port (as another process would have) speaks for the same id.
+    let impostor = RawClient::new(&srv.ns, id);
+    impostor.send(&codec::encode(&impostor.envelope(0, Request::Goodbye)).unwrap());
+    std::thread::sleep(std::time::Duration::from_millis(300));
+    // Still connected: a request of the real client is answered.
+    real.send(&codec::encode(&real.envelope(2, Request::Status)).unwrap());
+    match real.reply() {
+        Reply::Status(_) => {}
+        other => panic!("{other:?}"),
+    }
+    assert!(
+        srv.d
+            .log()
+            .contains("a request for a client from another process dropped"),
+        "{}",
+        srv.d.log()
+    );
+}
+
 /// Every sequence is either stored or refused: sequence 0, and one too far below the client's
 /// highest to tell from a retransmission, are refused, never acknowledged as duplicates.
 #[test]

@@ -227,6 +227,10 @@ struct Solving {
 
 struct ClientPorts {
     pid: u32,
+    /// The control publisher its `Hello` came from: only that port may act for this client id
+    /// (client ids are visible in service names; publisher ids are iceoryx2's, not forgeable
+    /// through its API). Behind a Zenoh link it is the link's port.
+    sender: iceoryx2::identifiers::UniquePublisherId,
     batch: Subscriber<ipc::Service, [SampleRecord], BatchHeader>,
     reply: Publisher<ipc::Service, [u8], ()>,
     reply_notifier: Notifier<ipc::Service>,
@@ -314,6 +318,7 @@ struct Daemon {
     /// Log throttles for undecodable control messages and batches with a wrong credential.
     warn_undecodable: Throttle,
     warn_credential: Throttle,
+    warn_spoofed: Throttle,
 }
 
 /// One change to a robot that takes effect once its journal record is durable.
@@ -589,6 +594,7 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
         storage,
         warn_undecodable: Throttle::default(),
         warn_credential: Throttle::default(),
+        warn_spoofed: Throttle::default(),
     };
     tracing::info!(namespace = d.cfg.namespace.name(), "serving");
     let mut last_sweep = Instant::now();
@@ -819,6 +825,7 @@ impl Daemon {
                 }
             };
             any = true;
+            let sender = sample.header().publisher_id();
             let env: Envelope = match codec::decode(sample.payload()) {
                 Ok(e) => e,
                 Err(e) => {
@@ -835,12 +842,12 @@ impl Daemon {
                 }
             };
             drop(sample);
-            self.handle_request(env);
+            self.handle_request(env, sender);
         }
         any
     }
 
-    fn handle_request(&mut self, env: Envelope) {
+    fn handle_request(&mut self, env: Envelope, sender: iceoryx2::identifiers::UniquePublisherId) {
         let (client, request) = (env.client, env.request);
         if env.version != PROTOCOL_VERSION {
             self.error(
@@ -859,6 +866,23 @@ impl Daemon {
                 client = format!("{client:016x}"),
                 "request from an unknown client dropped"
             );
+            return;
+        }
+        // Only the port that said Hello acts for its client id: another process that writes the
+        // id into an envelope (ids are in service names) is dropped, unanswered (an answer would
+        // go to the real client).
+        if self
+            .clients
+            .get(&client)
+            .is_some_and(|c| c.sender != sender)
+        {
+            if let Some(more) = self.warn_spoofed.admit(Instant::now()) {
+                tracing::warn!(
+                    client = format!("{client:016x}"),
+                    suppressed_since_last = more,
+                    "a request for a client from another process dropped"
+                );
+            }
             return;
         }
         if !matches!(env.body, Request::Hello { .. }) {
@@ -897,7 +921,7 @@ impl Daemon {
             return;
         }
         match env.body {
-            Request::Hello { pid } => self.hello(client, request, pid),
+            Request::Hello { pid } => self.hello(client, request, pid, sender),
             Request::Goodbye => {
                 self.clients.remove(&client);
                 self.order.retain(|&c| c != client);
@@ -1076,7 +1100,13 @@ impl Daemon {
         }
     }
 
-    fn hello(&mut self, client: u64, request: u64, pid: u32) {
+    fn hello(
+        &mut self,
+        client: u64,
+        request: u64,
+        pid: u32,
+        sender: iceoryx2::identifiers::UniquePublisherId,
+    ) {
         if let Some(c) = self.clients.get_mut(&client) {
             c.pid = pid;
         } else {
@@ -1087,7 +1117,7 @@ impl Daemon {
                 );
                 return;
             }
-            match self.open_client(client, pid) {
+            match self.open_client(client, pid, sender) {
                 Ok(ports) => {
                     self.clients.insert(client, ports);
                     self.order.push_back(client);
@@ -1112,7 +1142,12 @@ impl Daemon {
         }
     }
 
-    fn open_client(&self, client: u64, pid: u32) -> Result<ClientPorts, DaemonError> {
+    fn open_client(
+        &self,
+        client: u64,
+        pid: u32,
+        sender: iceoryx2::identifiers::UniquePublisherId,
+    ) -> Result<ClientPorts, DaemonError> {
         let batch_name = services::name(&wire::batch_service(client))?;
         let reply_name = services::name(&wire::reply_service(client))?;
         let batch_svc = open_batch_service(&self.node, &batch_name, false)?;
@@ -1137,6 +1172,7 @@ impl Daemon {
             .map_err(ipc("reply notifier"))?;
         Ok(ClientPorts {
             pid,
+            sender,
             batch,
             reply,
             reply_notifier,
