@@ -654,6 +654,76 @@ fn a_client_verb_without_a_daemon_says_so_at_once() {
     assert!(err.contains("no daemon serves namespace"), "{err}");
 }
 
+#[test]
+fn a_push_repeated_by_another_process_stores_nothing_twice() {
+    let mut srv = Served::start("idempotent", &[]);
+    let n = srv.ns.name().to_string();
+    let reg: serde_json::Value = serde_json::from_str(&srv.env.ok(&[
+        "register",
+        "--namespace",
+        &n,
+        "--robot",
+        "r",
+        "--model",
+        "puma560-nominal",
+        "--json",
+    ]))
+    .unwrap();
+    let cred = reg["credential"].as_str().unwrap().to_string();
+    let data = srv
+        .env
+        .simulate("d.json", "puma560-actual", 30, &["--seed", "2"]);
+    let push = |srv: &Served, extra: &[&str]| {
+        let mut a = vec![
+            "push",
+            "--namespace",
+            &n,
+            "--robot",
+            "r",
+            "--credential",
+            &cred,
+            "--data",
+            &data,
+        ];
+        a.extend_from_slice(extra);
+        srv.env.ok(&a)
+    };
+    let samples = |srv: &Served| {
+        connect(&srv.ns)
+            .robot("r")
+            .unwrap()
+            .status()
+            .unwrap()
+            .samples
+    };
+    push(&srv, &[]);
+    // The same file again, from a new process (a new client id): said, and not stored twice.
+    let again = push(&srv, &[]);
+    assert!(again.contains("30 of them were stored already"), "{again}");
+    assert_eq!(samples(&srv), 30);
+    // Through the library, from another client: the same.
+    {
+        let client = srv.client();
+        let set =
+            poe_calib_proto::formats::load_measurements(std::path::Path::new(&data), None).unwrap();
+        let robot = client
+            .robot("r")
+            .unwrap()
+            .with_credential(cred.parse().unwrap());
+        let acks = robot.push(&set.samples).unwrap();
+        assert!(acks.iter().all(|a| a.duplicate), "{acks:?}");
+    }
+    assert_eq!(samples(&srv), 30);
+    // A real repeat is stored when asked for.
+    push(&srv, &["--allow-repeat"]);
+    assert_eq!(samples(&srv), 60);
+    // The digests are rebuilt from the journal at restart.
+    assert!(srv.d.terminate());
+    srv.d.restart();
+    assert!(push(&srv, &[]).contains("stored already"));
+    assert_eq!(samples(&srv), 60);
+}
+
 /// A client that speaks the protocol by hand, floods requests and never reads a reply.
 fn stuck_client(ns: &TestNs) -> impl Drop {
     use iceoryx2::prelude::*;

@@ -143,7 +143,13 @@ fn fifty_sigkills_during_ingest_and_calibration_lose_and_duplicate_nothing() {
         let ns = &srv.ns;
         s.spawn(|| {
             let client = connect(ns);
-            let robot = client.robot("r1").unwrap().with_credential(cred);
+            // The data are cycled: repeats on purpose, stored every time (exactly once per
+            // push, which is what the test counts).
+            let robot = client
+                .robot("r1")
+                .unwrap()
+                .with_credential(cred)
+                .with_repeats(true);
             let data = paper_dataset(2000, 9).samples;
             for chunk in data.chunks(CHUNK).cycle() {
                 if stop.load(SeqCst) {
@@ -856,6 +862,8 @@ impl RawClient {
 fn only_the_process_that_said_hello_acts_for_its_client_id() {
     use poe_calib_proto::wire::{codec, Reply, Request};
     let srv = Served::start("spoof", &[]);
+    // The daemon is listening once a library client (which retries its Hello) is answered.
+    srv.client().status().unwrap();
     let id = 0x5b0f_0000_0000_0001;
     let real = RawClient::new(&srv.ns, id);
     let status = codec::encode(&real.envelope(1, Request::Status)).unwrap();
@@ -928,7 +936,8 @@ fn a_batch_is_stored_or_refused_never_acknowledged_unstored() {
             ..
         }
     ));
-    raw.send_batch("r1", cred, 10_000, &samples);
+    let other = poe_calib_client::paper_dataset(4, 2).samples;
+    raw.send_batch("r1", cred, 10_000, &other);
     assert!(matches!(
         raw.reply(),
         Reply::BatchAck {
@@ -937,7 +946,8 @@ fn a_batch_is_stored_or_refused_never_acknowledged_unstored() {
         }
     ));
     // 5 was never sent and lies more than the window below 10000: refused, not "duplicate".
-    raw.send_batch("r1", cred, 5, &samples);
+    let third = poe_calib_client::paper_dataset(4, 3).samples;
+    raw.send_batch("r1", cred, 5, &third);
     let m = refused(raw.reply(), "sequence 5");
     assert!(m.contains("cannot be told from a retransmission"), "{m}");
     assert_eq!(

@@ -88,6 +88,9 @@ pub struct BatchAck {
     pub stored: u32,
     /// The robot's stored samples after it.
     pub total: u64,
+    /// The daemon held these samples already (a retransmission, or the same samples pushed
+    /// before by any client) and did not store them again.
+    pub duplicate: bool,
 }
 
 /// A calibration's result.
@@ -104,6 +107,8 @@ pub struct Calibrated {
 struct PendingBatch {
     robot: String,
     credential: Credential,
+    /// Sent with `FLAG_REPEAT`: stored even if the same samples are.
+    repeat: bool,
     n_joints: usize,
     samples: Vec<Sample>,
     sent_at: Option<Instant>,
@@ -175,6 +180,7 @@ pub struct Robot<'a> {
     name: String,
     n_joints: usize,
     credential: Credential,
+    repeat: bool,
 }
 
 fn ipc_err<E: std::fmt::Debug>(what: &'static str) -> impl FnOnce(E) -> ClientError {
@@ -316,6 +322,7 @@ impl Client {
             name: name.to_string(),
             n_joints: nominal.dof(),
             credential,
+            repeat: false,
         })
     }
 
@@ -327,6 +334,7 @@ impl Client {
             name: name.to_string(),
             n_joints: 0,
             credential: Credential::NONE,
+            repeat: false,
         };
         let (_, nominal) = r.model(Some(0))?;
         r.n_joints = nominal.dof();
@@ -341,6 +349,7 @@ impl Client {
             name: name.to_string(),
             n_joints,
             credential: Credential::NONE,
+            repeat: false,
         }
     }
 
@@ -540,7 +549,7 @@ impl Client {
                     sequence,
                     stored,
                     total,
-                    ..
+                    duplicate,
                 } => {
                     if inner.unacked.remove(&sequence).is_some() {
                         inner.resolved.insert(
@@ -549,6 +558,7 @@ impl Client {
                                 sequence,
                                 stored,
                                 total,
+                                duplicate,
                             }),
                         );
                     }
@@ -647,8 +657,11 @@ impl Inner {
             .batch
             .loan_slice_uninit(p.samples.len())
             .map_err(ipc_err("batch loan"))?;
-        *loan.user_header_mut() =
-            BatchHeader::new(&p.robot, p.credential, p.n_joints, seq, p.samples.len());
+        let mut header = BatchHeader::new(&p.robot, p.credential, p.n_joints, seq, p.samples.len());
+        if p.repeat {
+            header.flags |= poe_calib_proto::wire::FLAG_REPEAT;
+        }
+        *loan.user_header_mut() = header;
         let n = loan
             .write_from_fn(|i| SampleRecord::from_sample(&p.samples[i]))
             .send()
@@ -686,6 +699,15 @@ impl Robot<'_> {
     /// remove.
     pub fn with_credential(mut self, credential: Credential) -> Self {
         self.credential = credential;
+        self
+    }
+
+    /// This handle storing what it pushes even where the robot holds the same samples already
+    /// (real repeated measurements). By default a batch whose samples the daemon holds, whoever
+    /// pushed them, is acknowledged as a duplicate and not stored again, so that a retried push
+    /// stores nothing twice.
+    pub fn with_repeats(mut self, repeat: bool) -> Self {
+        self.repeat = repeat;
         self
     }
 
@@ -752,6 +774,7 @@ impl Robot<'_> {
                 PendingBatch {
                     robot: self.name.clone(),
                     credential: self.credential,
+                    repeat: self.repeat,
                     n_joints: self.n_joints,
                     samples: chunk.to_vec(),
                     sent_at: None,

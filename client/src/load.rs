@@ -75,8 +75,11 @@ pub fn run_robot(
         },
     )?;
     let nominal = builtin::puma560_nominal();
-    let robot = client.register_robot(&cfg.robot, &nominal)?;
     // A pool of distinct measurements, cycled: the generator's cost stays out of the figures.
+    // Cycled batches repeat on purpose, so they are pushed as repeats (stored every time).
+    let robot = client
+        .register_robot(&cfg.robot, &nominal)?
+        .with_repeats(true);
     let truth = perturb(&builtin::puma560_actual(), 2e-3, 0.5, cfg.seed);
     let batch = cfg.batch.clamp(1, poe_calib_proto::wire::MAX_BATCH_SAMPLES);
     let pool = simulate(

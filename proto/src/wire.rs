@@ -268,7 +268,7 @@ pub struct BatchHeader {
     pub sequence: u64,
     /// Samples in the payload (equal to the slice length).
     pub count: u32,
-    /// Reserved, zero.
+    /// Bit set of [`FLAG_REPEAT`]; other bits zero.
     pub flags: u32,
     /// Length of the robot's name in `robot`.
     pub robot_len: u32,
@@ -330,6 +330,11 @@ impl BatchHeader {
         Ok(name)
     }
 }
+
+/// `BatchHeader::flags` bit: store the batch even when a batch of the same samples is stored
+/// already (a real repeat). Without it the daemon answers such a batch as a duplicate, whoever
+/// sends it, so that a retried push stores nothing twice.
+pub const FLAG_REPEAT: u32 = 1;
 
 /// `SampleRecord::kind` of a full-pose measurement.
 pub const KIND_POSE: u32 = 1;

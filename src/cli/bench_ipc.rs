@@ -634,9 +634,11 @@ pub fn memory() -> Result<Memory> {
     }
     // Per stored sample: the growth from 100000 to 1100000 samples, so that the transport's
     // shared memory (mapped once the first batches flow) is not counted as storage.
+    // The same 4000 samples pushed again and again: repeats, stored every time.
     let robot = client
         .robot("mem-0")?
-        .with_credential(first.expect("a robot is registered"));
+        .with_credential(first.expect("a robot is registered"))
+        .with_repeats(true);
     let samples = paper_dataset(4000, 3).samples;
     let push = |n: usize| -> Result<()> {
         for _ in 0..n / samples.len() {

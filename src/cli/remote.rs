@@ -121,6 +121,11 @@ pub struct PushArgs {
     /// scale, joint values far outside the limits), warning instead of refusing.
     #[arg(long)]
     force: bool,
+    /// Store the samples even where the robot holds the same ones already (real repeated
+    /// measurements). By default a batch the daemon holds, whoever pushed it, is not stored
+    /// again, so that a retried or repeated push stores nothing twice.
+    #[arg(long)]
+    allow_repeat: bool,
     /// Print the acknowledgement as JSON.
     #[arg(long)]
     json: bool,
@@ -129,7 +134,10 @@ pub struct PushArgs {
 /// Runs `push`: exits 0 only when every sample is acknowledged durable.
 pub fn push(a: PushArgs) -> Result<()> {
     let c = connect(&a.ns)?;
-    let robot = c.robot(&a.robot)?.with_credential(a.cred.credential);
+    let robot = c
+        .robot(&a.robot)?
+        .with_credential(a.cred.credential)
+        .with_repeats(a.allow_repeat);
     // Checked here against the robot's model, so errors name the file, sample and field; the
     // daemon stores samples in the model's unit.
     let (_, model) = robot.model(None)?;
@@ -152,10 +160,15 @@ pub fn push(a: PushArgs) -> Result<()> {
     }
     let acks = robot.push(&samples)?;
     let total = acks.last().map_or(0, |a| a.total);
+    let held: u64 = acks
+        .iter()
+        .filter(|a| a.duplicate)
+        .map(|a| a.stored as u64)
+        .sum();
     if a.json {
         println!(
             "{}",
-            serde_json::json!({"robot": a.robot, "pushed": samples.len(), "batches": acks.len(), "total": total})
+            serde_json::json!({"robot": a.robot, "pushed": samples.len(), "batches": acks.len(), "already_stored": held, "total": total})
         );
     } else {
         println!(
@@ -165,6 +178,12 @@ pub fn push(a: PushArgs) -> Result<()> {
             acks.len(),
             total
         );
+        if held > 0 {
+            println!(
+                "  {held} of them were stored already (the same batches were pushed before) and were not stored again; \
+                 --allow-repeat stores repeats"
+            );
+        }
     }
     Ok(())
 }

@@ -1536,6 +1536,7 @@ impl Daemon {
                     r.commit_batch(client, sequence, &change.record, count);
                 } else {
                     r.abandon_batch(client, sequence, count);
+                    r.abandon_digest(&change.record);
                 }
             }
             ChangeKind::Version(v) if ok => r.commit_version(v),
@@ -1571,7 +1572,7 @@ impl Daemon {
                 None,
             );
         }
-        if h.flags != 0 || h.reserved != 0 {
+        if h.flags & !wire::FLAG_REPEAT != 0 || h.reserved != 0 {
             return (
                 reject(
                     ErrorCode::Malformed,
@@ -1703,8 +1704,20 @@ impl Daemon {
             );
         }
         let incarnation = r.incarnation();
-        let Some(record) = r.stage(client, sequence, h.n_joints as usize, records, gen) else {
-            unreachable!("stored and pending batches were answered above")
+        let allow_repeat = h.flags & wire::FLAG_REPEAT != 0;
+        let record = match r.stage_unique(
+            client,
+            sequence,
+            h.n_joints as usize,
+            records,
+            gen,
+            allow_repeat,
+        ) {
+            Some(store::Staged::New(rec)) => rec,
+            // The same samples are stored already (a retried push, the same file again, from
+            // any process): answered as a duplicate once that copy is durable.
+            Some(store::Staged::Held(g)) => return (duplicate, g),
+            None => unreachable!("stored and pending batches were answered above"),
         };
         touched.push(Change {
             robot,

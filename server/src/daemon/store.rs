@@ -257,6 +257,35 @@ pub struct RobotStore {
     /// Samples of the pending batches (counted against the robot's bound).
     pub pending_samples: usize,
     max_versions: usize,
+    /// Content digests of the last [`DIGEST_MEMORY`] stored batches, whoever sent them, so that
+    /// a batch pushed again (a retried push from a new process, the same file twice) is known.
+    digests: std::collections::HashSet<u64>,
+    digest_order: std::collections::VecDeque<u64>,
+    /// Digests of pending batches, with their commit's generation.
+    pending_digests: HashMap<u64, u64>,
+}
+
+/// Batches whose content digest a robot remembers (8 bytes each, twice): a retried push comes
+/// within seconds, far inside it.
+pub const DIGEST_MEMORY: usize = 4096;
+
+/// The content digest of a batch: SipHash (std's, fixed keys) of its joint count and compact
+/// records, the same bytes live and at replay, never persisted (so its algorithm may change).
+fn batch_digest(n_joints: usize, compact: &[u8]) -> u64 {
+    use std::hash::{Hash, Hasher};
+    let mut h = std::collections::hash_map::DefaultHasher::new();
+    n_joints.hash(&mut h);
+    compact.hash(&mut h);
+    h.finish()
+}
+
+/// What [`RobotStore::stage_unique`] did.
+pub enum Staged {
+    /// A new batch: its journal record.
+    New(Vec<u8>),
+    /// Its samples are stored already (from any client): `Some(generation)` while that copy is
+    /// still being written.
+    Held(Option<u64>),
 }
 
 /// The set of sequence numbers stored for one client: every number up to `exact`, plus the
@@ -454,6 +483,48 @@ impl RobotStore {
             pending: HashMap::new(),
             pending_samples: 0,
             max_versions,
+            digests: Default::default(),
+            digest_order: Default::default(),
+            pending_digests: HashMap::new(),
+        }
+    }
+
+    /// [`RobotStore::stage`], unless a batch of the same content is stored or being stored
+    /// already (whoever sent it) and `allow_repeat` is false.
+    pub fn stage_unique(
+        &mut self,
+        client: u64,
+        sequence: u64,
+        n_joints: usize,
+        records: &[SampleRecord],
+        gen: u64,
+        allow_repeat: bool,
+    ) -> Option<Staged> {
+        let rec = self.stage(client, sequence, n_joints, records, gen)?;
+        let d = batch_digest(n_joints, &rec[12 + 9 + 24..]);
+        if !allow_repeat {
+            let held = if self.digests.contains(&d) {
+                Some(None)
+            } else {
+                self.pending_digests.get(&d).map(|&g| Some(g))
+            };
+            if let Some(g) = held {
+                self.abandon_batch(client, sequence, records.len());
+                return Some(Staged::Held(g));
+            }
+        }
+        self.pending_digests.insert(d, gen);
+        Some(Staged::New(rec))
+    }
+
+    fn remember_digest(&mut self, d: u64) {
+        if self.digests.insert(d) {
+            self.digest_order.push_back(d);
+            if self.digest_order.len() > DIGEST_MEMORY {
+                if let Some(old) = self.digest_order.pop_front() {
+                    self.digests.remove(&old);
+                }
+            }
         }
     }
 
@@ -516,6 +587,10 @@ impl RobotStore {
         if self.pending.remove(&(client, sequence)).is_some() {
             self.pending_samples -= count;
         }
+        let n_joints =
+            u32::from_le_bytes(rec[12 + 9 + 16..12 + 9 + 20].try_into().expect("4 bytes"));
+        self.pending_digests
+            .remove(&batch_digest(n_joints as usize, &rec[12 + 9 + 24..]));
         if !self.is_duplicate(client, sequence) {
             // The compact records follow the frame (12), kind and incarnation (9) and the
             // batch header (24).
@@ -531,7 +606,16 @@ impl RobotStore {
         }
     }
 
+    /// A staged batch's write failed: forget its digest too (a retry is new).
+    pub fn abandon_digest(&mut self, rec: &[u8]) {
+        let n_joints =
+            u32::from_le_bytes(rec[12 + 9 + 16..12 + 9 + 20].try_into().expect("4 bytes"));
+        self.pending_digests
+            .remove(&batch_digest(n_joints as usize, &rec[12 + 9 + 24..]));
+    }
+
     fn apply_batch(&mut self, client: u64, sequence: u64, compact: &[u8], count: usize) {
+        self.remember_digest(batch_digest(self.nominal.dof(), compact));
         self.samples.extend(compact, count);
         self.batches += 1;
         let seqs = self.stored_sequences.entry(client).or_default();
