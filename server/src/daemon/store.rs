@@ -269,14 +269,11 @@ pub struct RobotStore {
 /// within seconds, far inside it.
 pub const DIGEST_MEMORY: usize = 4096;
 
-/// The content digest of a batch: SipHash (std's, fixed keys) of its joint count and compact
-/// records, the same bytes live and at replay, never persisted (so its algorithm may change).
+/// The content digest of a batch: 64-bit xxh3 of its compact records, seeded with its joint
+/// count; the same bytes live and at replay, never persisted (so its algorithm may change). At
+/// 4096 remembered digests a new batch is taken for another by chance with odds of 2e-16.
 fn batch_digest(n_joints: usize, compact: &[u8]) -> u64 {
-    use std::hash::{Hash, Hasher};
-    let mut h = std::collections::hash_map::DefaultHasher::new();
-    n_joints.hash(&mut h);
-    compact.hash(&mut h);
-    h.finish()
+    xxhash_rust::xxh3::xxh3_64_with_seed(compact, n_joints as u64)
 }
 
 /// What [`RobotStore::stage_unique`] did.
