@@ -276,6 +276,13 @@ fn batch_digest(n_joints: usize, compact: &[u8]) -> u64 {
     xxhash_rust::xxh3::xxh3_64_with_seed(compact, n_joints as u64)
 }
 
+/// [`batch_digest`] of a staged batch record (frame 12, kind and incarnation 9, then
+/// `client | sequence | n_joints | count` and the compact records).
+fn record_digest(rec: &[u8]) -> u64 {
+    let n_joints = u32::from_le_bytes(rec[12 + 9 + 16..12 + 9 + 20].try_into().expect("4 bytes"));
+    batch_digest(n_joints as usize, &rec[12 + 9 + 24..])
+}
+
 /// What [`RobotStore::stage_unique`] did.
 pub enum Staged {
     /// A new batch: its journal record.
@@ -498,7 +505,7 @@ impl RobotStore {
         allow_repeat: bool,
     ) -> Option<Staged> {
         let rec = self.stage(client, sequence, n_joints, records, gen)?;
-        let d = batch_digest(n_joints, &rec[12 + 9 + 24..]);
+        let d = record_digest(&rec);
         if !allow_repeat {
             let held = if self.digests.contains(&d) {
                 Some(None)
@@ -584,10 +591,7 @@ impl RobotStore {
         if self.pending.remove(&(client, sequence)).is_some() {
             self.pending_samples -= count;
         }
-        let n_joints =
-            u32::from_le_bytes(rec[12 + 9 + 16..12 + 9 + 20].try_into().expect("4 bytes"));
-        self.pending_digests
-            .remove(&batch_digest(n_joints as usize, &rec[12 + 9 + 24..]));
+        self.pending_digests.remove(&record_digest(rec));
         if !self.is_duplicate(client, sequence) {
             // The compact records follow the frame (12), kind and incarnation (9) and the
             // batch header (24).
@@ -605,10 +609,7 @@ impl RobotStore {
 
     /// A staged batch's write failed: forget its digest too (a retry is new).
     pub fn abandon_digest(&mut self, rec: &[u8]) {
-        let n_joints =
-            u32::from_le_bytes(rec[12 + 9 + 16..12 + 9 + 20].try_into().expect("4 bytes"));
-        self.pending_digests
-            .remove(&batch_digest(n_joints as usize, &rec[12 + 9 + 24..]));
+        self.pending_digests.remove(&record_digest(rec));
     }
 
     fn apply_batch(&mut self, client: u64, sequence: u64, compact: &[u8], count: usize) {
