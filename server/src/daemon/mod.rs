@@ -493,12 +493,10 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
         b.create(&root)
             .map_err(|e| DaemonError::Ipc(format!("{}: {e}", root.display())))?;
     }
-    // The runtime directory (and the per-user one above it) must be this user's alone: another
-    // user who could write there could break or impersonate the daemon.
+    // The namespace's runtime directory must be this user's alone: another user who could write
+    // there could break or impersonate the daemon. (The directory above it may be shared, such
+    // as `/tmp` given as $POE_CALIB_RUNTIME_DIR, and is left as it is.)
     store::check_own_dir(&root, "namespace's runtime directory")?;
-    if let Some(parent) = root.parent() {
-        store::check_own_dir(parent, "runtime directory")?;
-    }
     let _namespace_lock = lock_namespace(&cfg)?;
     let node = NodeBuilder::new()
         .name(&NodeName::new("poe-calib-daemon").map_err(ipc("node name"))?)
