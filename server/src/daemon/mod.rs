@@ -151,43 +151,22 @@ impl Throttle {
 /// by the kernel however the holder ends), writing this daemon's pid and data directory into it:
 /// one daemon per namespace, whatever data directories they are given.
 fn lock_namespace(cfg: &DaemonConfig) -> Result<std::fs::File, DaemonError> {
-    use std::io::{Read, Write};
     let path = cfg.namespace.root_path().join("daemon.lock");
-    let fail = |e: std::io::Error| DaemonError::Ipc(format!("{}: {e}", path.display()));
-    let mut f = std::fs::OpenOptions::new()
-        .read(true)
-        .write(true)
-        .create(true)
-        .truncate(false)
-        .open(&path)
-        .map_err(fail)?;
-    match f.try_lock() {
-        Ok(()) => {}
-        Err(std::fs::TryLockError::WouldBlock) => {
-            let mut holder = String::new();
-            let _ = f.read_to_string(&mut holder);
-            let holder = holder.trim();
-            return Err(DaemonError::NamespaceTaken {
-                namespace: cfg.namespace.name().to_string(),
-                holder: if holder.is_empty() {
-                    "a process that holds its lock".into()
-                } else {
-                    holder.to_string()
-                },
-            });
-        }
-        Err(std::fs::TryLockError::Error(e)) => return Err(fail(e)),
-    }
-    f.set_len(0).map_err(fail)?;
     let dir = std::fs::canonicalize(&cfg.data_dir).unwrap_or_else(|_| cfg.data_dir.clone());
-    writeln!(
-        f,
+    let note = format!(
         "process {}, data directory {}",
         std::process::id(),
         dir.display()
-    )
-    .map_err(fail)?;
-    Ok(f)
+    );
+    match store::hold_lock(&path, &note)
+        .map_err(|e| DaemonError::Ipc(format!("{}: {e}", path.display())))?
+    {
+        Ok(f) => Ok(f),
+        Err(holder) => Err(DaemonError::NamespaceTaken {
+            namespace: cfg.namespace.name().to_string(),
+            holder: holder.unwrap_or_else(|| "a process that holds its lock".into()),
+        }),
+    }
 }
 
 fn ipc<E: std::fmt::Debug>(what: &str) -> impl FnOnce(E) -> DaemonError + '_ {

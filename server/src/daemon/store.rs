@@ -1091,29 +1091,33 @@ fn lock_data_dir(dir: &Path) -> Result<File, StoreError> {
         std::fs::set_permissions(dir, std::fs::Permissions::from_mode(0o700)).map_err(io(dir))?;
     }
     let path = dir.join("daemon.lock");
-    let mut f = private(OpenOptions::new().read(true).write(true).create(true))
-        .open(&path)
-        .map_err(io(&path))?;
+    match hold_lock(&path, &std::process::id().to_string()).map_err(io(&path))? {
+        Ok(f) => Ok(f),
+        Err(holder) => Err(StoreError::Locked {
+            dir: dir.display().to_string(),
+            holder: holder.map_or("another process".into(), |h| format!("process {h}")),
+        }),
+    }
+}
+
+/// Takes an exclusive `flock` on `path` (created 0600 if missing; the kernel releases it however
+/// the holder ends) and writes `note` into it. `Ok(Err(holder))` when another process holds it,
+/// with what that one wrote, if anything.
+pub(crate) fn hold_lock(path: &Path, note: &str) -> std::io::Result<Result<File, Option<String>>> {
+    let mut f = private(OpenOptions::new().read(true).write(true).create(true)).open(path)?;
     match f.try_lock() {
         Ok(()) => {}
         Err(std::fs::TryLockError::WouldBlock) => {
             let mut holder = String::new();
             let _ = f.read_to_string(&mut holder);
             let holder = holder.trim();
-            return Err(StoreError::Locked {
-                dir: dir.display().to_string(),
-                holder: if holder.is_empty() {
-                    "another process".into()
-                } else {
-                    format!("process {holder}")
-                },
-            });
+            return Ok(Err((!holder.is_empty()).then(|| holder.to_string())));
         }
-        Err(std::fs::TryLockError::Error(e)) => return Err(io(&path)(e)),
+        Err(std::fs::TryLockError::Error(e)) => return Err(e),
     }
-    f.set_len(0).map_err(io(&path))?;
-    writeln!(f, "{}", std::process::id()).map_err(io(&path))?;
-    Ok(f)
+    f.set_len(0)?;
+    writeln!(f, "{note}")?;
+    Ok(Ok(f))
 }
 
 /// `options` creating files with mode 0600 on Unix.
