@@ -628,7 +628,12 @@ fn the_urdf_flow_runs_end_to_end_from_the_cli() {
         let size = std::fs::metadata(&png).unwrap().len();
         assert!(size > 50_000, "a {size}-byte screenshot is a blank page");
     } else {
-        eprintln!("skipped the headless render: chromium is not installed (scripts/render-report.sh installs it as root)");
+        // Catches: CI passing without rendering the report at all (chromium missing), which the
+        // old unconditional skip allowed.
+        crate::link::skip_or_fail_under_ci(
+            "the headless render: chromium is not installed (scripts/render-report.sh and .ci/run \
+             install it as root)",
+        );
     }
 }
 

@@ -758,7 +758,26 @@ fn stuck_client(ns: &TestNs) -> impl Drop {
         .unwrap();
     let w = services::open_wake(&node, &control).unwrap();
     let notifier = w.notifier_builder().create().unwrap();
+    // Hello on the shared control service, the flood on the client's own request service.
+    let rq = services::open_request_service(
+        &node,
+        &services::name(&wire::request_service(id)).unwrap(),
+        true,
+    )
+    .unwrap();
+    let rq_publ = rq
+        .publisher_builder()
+        .initial_max_slice_len(256)
+        .allocation_strategy(AllocationStrategy::PowerOfTwo)
+        .backpressure_strategy(BackpressureStrategy::DiscardData)
+        .create()
+        .unwrap();
     let send = |request: u64, body: Request| {
+        let port = if matches!(body, Request::Hello { .. }) {
+            &publ
+        } else {
+            &rq_publ
+        };
         let bytes = codec::encode(&Envelope {
             version: PROTOCOL_VERSION,
             client: id,
@@ -766,7 +785,7 @@ fn stuck_client(ns: &TestNs) -> impl Drop {
             body,
         })
         .unwrap();
-        let n = publ
+        let n = port
             .loan_slice_uninit(bytes.len())
             .unwrap()
             .write_from_slice(&bytes)
@@ -796,7 +815,16 @@ fn stuck_client(ns: &TestNs) -> impl Drop {
     impl<A, B, C, D, E, F, G, H> Drop for Hold<A, B, C, D, E, F, G, H> {
         fn drop(&mut self) {}
     }
-    Hold(node, r, sub, e, listener, b, c, (publ, w, notifier))
+    Hold(
+        node,
+        r,
+        sub,
+        e,
+        listener,
+        b,
+        c,
+        (publ, w, notifier, rq, rq_publ),
+    )
 }
 
 #[test]

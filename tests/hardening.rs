@@ -405,7 +405,11 @@ fn garbage_on_every_service_is_refused_and_good_clients_keep_being_served() {
     let id: u64 = 0x5eed_0000_0000_0001;
     let raw = RawClient::new(&srv.ns, id);
     let (replies, batch) = (&raw.replies, &raw.batch);
-    let send = |bytes: &[u8]| raw.send(bytes);
+    // Everything on both the shared control service and the client's own request service.
+    let send = |bytes: &[u8]| {
+        raw.send(bytes);
+        raw.send_request(bytes);
+    };
     let wake = &raw.wake;
     let envelope = |request: u64, body: Request| raw.envelope(request, body);
     let batch_name = services::name(&wire::batch_service(id)).unwrap();
@@ -458,9 +462,9 @@ fn garbage_on_every_service_is_refused_and_good_clients_keep_being_served() {
             send(&huge);
             let remove = Request::Remove {
                 robot: "r1".into(),
-                credential: Credential::random(),
+                tag: rng.random(),
             };
-            send(&codec::encode(&envelope(10, remove)).unwrap());
+            send(&raw.signed(10, remove, Credential::random()));
             let mut spoof = envelope(11, Request::Status);
             spoof.client = rng.random();
             send(&codec::encode(&spoof).unwrap());
@@ -473,22 +477,20 @@ fn garbage_on_every_service_is_refused_and_good_clients_keep_being_served() {
             let Ok(loan) = batch.loan_slice_uninit(count) else {
                 continue;
             };
-            let mut loan = loan;
-            let mut h = BatchHeader::new("evil", evil, 6, rng.random(), count);
+            let mut h = BatchHeader::new("evil", 6, rng.random(), count);
             // One header field in ten is random; the other batches reach the record checks.
-            match rng.random_range(0..10) {
+            let field = rng.random_range(0..10);
+            match field {
                 0 => h.version = rng.random(),
                 1 => h.n_joints = rng.random(),
                 2 => h.count = rng.random(),
                 3 => h.robot_len = rng.random(),
                 4 => h.robot = std::array::from_fn(|_| rng.random()),
                 5 => h.flags = rng.random(),
-                6 => h.credential = rng.random(),
                 _ => {}
             }
-            *loan.user_header_mut() = h;
             let seed: u64 = rng.random();
-            let loan = loan.write_from_fn(|i| {
+            let mut loan = loan.write_from_fn(|i| {
                 let mut r = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ i as u64);
                 let mut x = || f64::from_bits(r.random());
                 SampleRecord {
@@ -501,6 +503,14 @@ fn garbage_on_every_service_is_refused_and_good_clients_keep_being_served() {
                     sigma: std::array::from_fn(|_| x()),
                 }
             });
+            // Tagged with the robot's key, as its process would (or, one in ten, a random tag).
+            if field == 6 {
+                h.tag = rng.random();
+            } else {
+                let key = evil.mac_key(&raw.key).unwrap();
+                h.sign(&key, &raw.session, id, loan.payload());
+            }
+            *loan.user_header_mut() = h;
             if loan.send().is_ok() {
                 *sent.entry("batch").or_default() += 1;
             }
@@ -734,6 +744,8 @@ struct RawClient {
     node: iceoryx2::prelude::Node<iceoryx2::prelude::ipc::Service>,
     id: u64,
     control: iceoryx2::port::publisher::Publisher<iceoryx2::prelude::ipc::Service, [u8], ()>,
+    /// On the client's own request service (every request but Hello).
+    requests: iceoryx2::port::publisher::Publisher<iceoryx2::prelude::ipc::Service, [u8], ()>,
     wake: iceoryx2::port::notifier::Notifier<iceoryx2::prelude::ipc::Service>,
     batch: iceoryx2::port::publisher::Publisher<
         iceoryx2::prelude::ipc::Service,
@@ -741,18 +753,51 @@ struct RawClient {
         poe_calib_proto::wire::BatchHeader,
     >,
     replies: iceoryx2::port::subscriber::Subscriber<iceoryx2::prelude::ipc::Service, [u8], ()>,
+    /// The daemon's key and this client's session, from its `Welcome` (zero for an impostor,
+    /// which gets none).
+    key: poe_calib_proto::wire::PublicKey,
+    session: poe_calib_proto::wire::SessionId,
     _services: (
         poe_calib_proto::services::BytesService,
         poe_calib_proto::services::EventService,
         poe_calib_proto::services::BatchService,
         poe_calib_proto::services::BytesService,
         poe_calib_proto::services::EventService,
+        poe_calib_proto::services::BytesService,
     ),
 }
 
 impl RawClient {
-    /// Opens the control service and this client's own services, and says `Hello`.
+    /// Opens the control service and this client's own services, says `Hello` (request 0, as
+    /// a re-attaching client does) and waits for the `Welcome` that a client id new to the
+    /// daemon gets, with the daemon's key and the client's session.
     fn new(ns: &crate::util::TestNs, id: u64) -> RawClient {
+        let mut raw = RawClient::impostor(ns, id);
+        let t = std::time::Instant::now();
+        let mut last = t;
+        loop {
+            if let Ok(Some(s)) = raw.replies.receive() {
+                use poe_calib_proto::wire::{codec, Reply, ReplyEnvelope};
+                match codec::decode::<ReplyEnvelope>(s.payload()).unwrap().body {
+                    Reply::Welcome { key, session, .. } => {
+                        (raw.key, raw.session) = (key, session);
+                        return raw;
+                    }
+                    other => panic!("before the Welcome: {other:?}"),
+                }
+            }
+            assert!(t.elapsed().as_secs() < 10, "no Welcome in 10 s");
+            if last.elapsed().as_millis() > 200 {
+                raw.hello();
+                last = std::time::Instant::now();
+            }
+            std::thread::sleep(std::time::Duration::from_millis(2));
+        }
+    }
+
+    /// [`RawClient::new`] without waiting for a `Welcome`: for a port that speaks for another
+    /// process's client id, which gets none.
+    fn impostor(ns: &crate::util::TestNs, id: u64) -> RawClient {
         use iceoryx2::prelude::*;
         use poe_calib_proto::{services, wire};
         let cfg = ns.ns.config().unwrap();
@@ -769,6 +814,15 @@ impl RawClient {
         let batch_svc = services::open_batch_service(&node, &batch_name, true).unwrap();
         let reply_svc = services::open_reply_service(&node, &reply_name, true).unwrap();
         let reply_ev = services::open_reply_event(&node, &reply_name, true).unwrap();
+        let request_name = services::name(&wire::request_service(id)).unwrap();
+        let request_svc = services::open_request_service(&node, &request_name, true).unwrap();
+        let requests = request_svc
+            .publisher_builder()
+            .initial_max_slice_len(1 << 16)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .backpressure_strategy(BackpressureStrategy::DiscardData)
+            .create()
+            .unwrap();
         let replies = reply_svc
             .subscriber_builder()
             .buffer_size(wire::REPLY_BUFFER)
@@ -793,16 +847,44 @@ impl RawClient {
             node,
             id,
             control,
+            requests,
             wake,
             batch,
             replies,
-            _services: (control_svc, wake_svc, batch_svc, reply_svc, reply_ev),
+            key: Default::default(),
+            session: Default::default(),
+            _services: (
+                control_svc,
+                wake_svc,
+                batch_svc,
+                reply_svc,
+                reply_ev,
+                request_svc,
+            ),
         };
+        raw.hello();
+        raw
+    }
+
+    fn hello(&self) {
         let hello = poe_calib_proto::wire::Request::Hello {
             pid: std::process::id(),
         };
-        raw.send(&poe_calib_proto::wire::codec::encode(&raw.envelope(0, hello)).unwrap());
-        raw
+        self.send(&poe_calib_proto::wire::codec::encode(&self.envelope(0, hello)).unwrap());
+    }
+
+    /// A change request, tagged with `credential`'s key as the client library tags it.
+    fn signed(
+        &self,
+        request: u64,
+        body: poe_calib_proto::wire::Request,
+        credential: poe_calib_proto::wire::Credential,
+    ) -> Vec<u8> {
+        let mut env = self.envelope(request, body);
+        if let Some(k) = credential.mac_key(&self.key) {
+            env.sign(&k, &self.session);
+        }
+        poe_calib_proto::wire::codec::encode(&env).unwrap()
     }
 
     fn envelope(
@@ -818,11 +900,21 @@ impl RawClient {
         }
     }
 
-    /// Sends bytes on the control service and wakes the daemon.
+    /// Sends bytes on the shared control service (where only `Hello` belongs) and wakes the
+    /// daemon.
     fn send(&self, bytes: &[u8]) {
         let s = self.control.loan_slice_uninit(bytes.len()).unwrap();
         s.write_from_slice(bytes).send().unwrap();
         let _ = self.wake.notify();
+    }
+
+    /// Sends bytes on the client's own request service and wakes the daemon; returns the number
+    /// of receivers (0: the daemon's queue for this client was full, or it is not listening).
+    fn send_request(&self, bytes: &[u8]) -> usize {
+        let s = self.requests.loan_slice_uninit(bytes.len()).unwrap();
+        let n = s.write_from_slice(bytes).send().unwrap();
+        let _ = self.wake.notify();
+        n
     }
 
     /// Sends a batch with any sequence number, as a client that breaks the protocol would.
@@ -834,11 +926,14 @@ impl RawClient {
         samples: &[poe_calib_proto::Sample],
     ) {
         use poe_calib_proto::wire::{BatchHeader, SampleRecord};
-        let mut loan = self.batch.loan_slice_uninit(samples.len()).unwrap();
-        *loan.user_header_mut() = BatchHeader::new(robot, credential, 6, sequence, samples.len());
-        loan.write_from_fn(|i| SampleRecord::from_sample(&samples[i]))
-            .send()
-            .unwrap();
+        let loan = self.batch.loan_slice_uninit(samples.len()).unwrap();
+        let mut h = BatchHeader::new(robot, 6, sequence, samples.len());
+        let mut loan = loan.write_from_fn(|i| SampleRecord::from_sample(&samples[i]));
+        if let Some(k) = credential.mac_key(&self.key) {
+            h.sign(&k, &self.session, self.id, loan.payload());
+        }
+        *loan.user_header_mut() = h;
+        loan.send().unwrap();
         let _ = self.wake.notify();
     }
 
@@ -867,14 +962,17 @@ fn only_the_process_that_said_hello_acts_for_its_client_id() {
     let id = 0x5b0f_0000_0000_0001;
     let real = RawClient::new(&srv.ns, id);
     let status = codec::encode(&real.envelope(1, Request::Status)).unwrap();
-    real.send(&status);
+    real.send_request(&status);
     assert!(matches!(real.reply(), Reply::Status(_)));
     // Another port (as another process would have) speaks for the same id.
-    let impostor = RawClient::new(&srv.ns, id);
-    impostor.send(&codec::encode(&impostor.envelope(0, Request::Goodbye)).unwrap());
+    let impostor = RawClient::impostor(&srv.ns, id);
+    // On the client's own request service (where Goodbye travels) and on the shared one.
+    let goodbye = codec::encode(&impostor.envelope(0, Request::Goodbye)).unwrap();
+    impostor.send_request(&goodbye);
+    impostor.send(&goodbye);
     std::thread::sleep(std::time::Duration::from_millis(300));
     // Still connected: a request of the real client is answered.
-    real.send(&codec::encode(&real.envelope(2, Request::Status)).unwrap());
+    real.send_request(&codec::encode(&real.envelope(2, Request::Status)).unwrap());
     match real.reply() {
         Reply::Status(_) => {}
         other => panic!("{other:?}"),
@@ -906,7 +1004,7 @@ fn a_batch_is_stored_or_refused_never_acknowledged_unstored() {
         &raw.envelope(1, poe_calib_proto::wire::Request::Status),
     )
     .unwrap();
-    raw.send(&status);
+    raw.send_request(&status);
     assert!(matches!(raw.reply(), Reply::Status(_)));
     let samples = poe_calib_client::paper_dataset(4, 1).samples;
     let refused = |reply: Reply, what: &str| match reply {
@@ -958,7 +1056,9 @@ fn a_batch_is_stored_or_refused_never_acknowledged_unstored() {
 }
 
 /// A client that floods requests: past its rate it is told so (`Limit`), its excess is dropped,
-/// and another client is served all along.
+/// and another client is served all along. Its requests travel on its own request service, so
+/// it fills only its own queue: while the flooder's sends find its queue full, another client's
+/// every send is delivered (with one shared queue, they were refused together).
 #[test]
 fn a_flooding_client_is_limited_and_told_and_slows_nobody() {
     use poe_calib_proto::wire::{codec, ErrorCode, Reply, ReplyEnvelope, Request};
@@ -966,13 +1066,26 @@ fn a_flooding_client_is_limited_and_told_and_slows_nobody() {
     let srv = Served::start("flood", &["--max-requests-per-second", "5000"]);
     let good = srv.client();
     let raw = RawClient::new(&srv.ns, 0xf100_d000_0000_0003);
+    let other = RawClient::new(&srv.ns, 0x600d_0000_0000_0004);
     let status = codec::encode(&raw.envelope(1, Request::Status)).unwrap();
+    let other_status = codec::encode(&other.envelope(1, Request::Status)).unwrap();
     let (mut answered, mut limited, mut served) = (0, Vec::new(), 0);
+    let (mut flooder_refused, mut other_sent) = (0, 0);
     let t = std::time::Instant::now();
     while t.elapsed() < std::time::Duration::from_secs(2) {
         for _ in 0..500 {
-            raw.send(&status);
+            if raw.send_request(&status) == 0 {
+                flooder_refused += 1;
+            }
         }
+        // Right after the burst, while the flooder's queue is full.
+        assert_eq!(
+            other.send_request(&other_status),
+            1,
+            "another client's request was refused beside the flooder (after {other_sent})"
+        );
+        other_sent += 1;
+        while other.replies.receive().ok().flatten().is_some() {}
         while let Ok(Some(s)) = raw.replies.receive() {
             match codec::decode::<ReplyEnvelope>(s.payload()).unwrap().body {
                 Reply::Status(_) => answered += 1,
@@ -999,18 +1112,38 @@ fn a_flooding_client_is_limited_and_told_and_slows_nobody() {
         // A well-behaved client: a request every millisecond or so, far below the limit.
         std::thread::sleep(std::time::Duration::from_millis(1));
     }
+    let elapsed = t.elapsed().as_secs_f64();
     eprintln!(
-        "flood: {answered} answered, {} told to slow down ({:?}), good client served {served} times",
+        "flood: {answered} answered in {elapsed:.2} s, {} told to slow down ({:?}), good client \
+         served {served} times",
         limited.len(),
         limited.first()
     );
     assert!(!limited.is_empty(), "the flooder was never told");
     assert!(
+        flooder_refused > 0,
+        "the flooder's queue never filled, so the test showed nothing"
+    );
+    eprintln!("flooder: {flooder_refused} sends found its own queue full; the other client's {other_sent} all delivered");
+    assert!(
         limited[0].contains("too many requests: at most 5000 a second"),
         "{}",
         limited[0]
     );
-    assert!(answered <= 5000 * 3, "{answered} answered in 2 s");
+    // The limit is a token bucket of 500 (a tenth) refilled at 5,000/s, and every answer counted
+    // was admitted between the first send and the last read, so at most 500 + 5,000 x elapsed
+    // were: a slow machine only lowers the count, so the bound needs no margin for noise; 5 % is
+    // for the bucket's rounding. Catches a limiter that admits twice its rate or never empties
+    // (the older bound, 15,000 in 2 s, let a limit of 7,000/s pass).
+    let most = 500.0 + 5000.0 * elapsed * 1.05;
+    assert!(
+        answered as f64 <= most,
+        "{answered} answered in {elapsed:.2} s: more than the limit's {most:.0}"
+    );
+    // And the flooder is limited, not shut out: it is answered at a fraction of its rate at
+    // least, even when its reply queue (64) overflows between its reads on a loaded machine.
+    // Catches a bucket that never refills (500 answers in all).
+    assert!(answered >= 1000, "{answered} answered in {elapsed:.2} s");
     assert!(
         limited.len() <= 3,
         "told at most once a second: {}",

@@ -1,14 +1,26 @@
 //! Robots on another host, through `poe-calib link` (the iceoryx2 Zenoh link), on one machine:
 //! two Linux network namespaces joined by a veth pair play the daemon's host and a robot's host,
 //! each with its own iceoryx2 namespace. Traffic stays on the veth. Where network namespaces
-//! cannot be made (not root, no CAP_NET_ADMIN), the tests say they skipped; scripts/link-netns.sh
-//! runs the same scenario by hand.
+//! cannot be made (no `ip`, not root, no CAP_NET_ADMIN), the tests say they skipped, except under
+//! CI, where they fail; scripts/link-netns.sh runs the same scenario by hand.
 
 use crate::util::TestEnv;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 const BIN: &str = env!("CARGO_BIN_EXE_poe-calib");
+
+/// Skips a test that this machine cannot run (a tool or a privilege is missing), saying why on
+/// stderr. Under CI (`CI` set and not empty; `.ci/run` sets it and installs the tools) it fails
+/// the test instead: a CI run that passes by skipping would hide exactly the missing tool.
+pub(crate) fn skip_or_fail_under_ci(why: &str) {
+    match std::env::var("CI") {
+        Ok(v) if !v.is_empty() => {
+            panic!("{why}; CI={v:?} is set, and under CI a test must not skip")
+        }
+        _ => eprintln!("skipped: {why}"),
+    }
+}
 
 fn ip(args: &[&str]) -> bool {
     Command::new("ip")
@@ -38,7 +50,12 @@ impl Lab {
         let id = std::process::id() % 100_000;
         let (a, b) = (format!("poe{tag}{id}a"), format!("poe{tag}{id}b"));
         if !ip(&["netns", "add", &a]) {
-            eprintln!("skipped: cannot create network namespaces here (needs root or CAP_NET_ADMIN); scripts/link-netns.sh runs this scenario by hand");
+            // Catches: CI passing the link tests without running them (no iproute2 installed,
+            // or a runner without the privilege), which the old unconditional skip allowed.
+            skip_or_fail_under_ci(
+                "cannot create network namespaces here (needs `ip` from Debian's iproute2, and \
+                 root or CAP_NET_ADMIN); scripts/link-netns.sh runs this scenario by hand",
+            );
             return None;
         }
         assert!(ip(&["netns", "add", &b]));

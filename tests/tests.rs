@@ -1,5 +1,6 @@
 //! End-to-end tests of the `poe-calib` binary: one test binary, a module per area.
 
+mod audit;
 mod cli;
 mod daemon;
 mod hardening;

@@ -16,8 +16,9 @@ use iceoryx2::prelude::*;
 use poe_calib_proto::formats::{model_to_json, parse_model};
 use poe_calib_proto::services::{self, BatchService, BytesService, EventService};
 use poe_calib_proto::wire::{
-    self, codec, BatchHeader, CalibrateOptions, Credential, Envelope, ErrorCode, Namespace, Reply,
-    ReplyEnvelope, Request, SampleRecord, Status, VersionInfo, PROTOCOL_VERSION,
+    self, codec, BatchHeader, CalibrateOptions, Credential, Envelope, ErrorCode, MacKey, Namespace,
+    PublicKey, Reply, ReplyEnvelope, Request, SampleRecord, SessionId, Status, VersionInfo,
+    PROTOCOL_VERSION,
 };
 use poe_calib_proto::{PoeModel, Sample};
 use std::cell::RefCell;
@@ -106,7 +107,11 @@ pub struct Calibrated {
 
 struct PendingBatch {
     robot: String,
+    /// Signs the batch (its tag is made at each send, for the session of that moment).
     credential: Credential,
+    /// The session of the last send's tag: a batch refused as unauthentic under an older
+    /// session than the current one (the daemon restarted) is sent again, not failed.
+    signed: Option<SessionId>,
     /// Sent with `FLAG_REPEAT`: stored even if the same samples are.
     repeat: bool,
     n_joints: usize,
@@ -118,7 +123,10 @@ struct Inner {
     node: Node<ipc::Service>,
     id: u64,
     opts: ClientOptions,
+    /// On the shared control service: `Hello` only.
     control: Publisher<ipc::Service, [u8], ()>,
+    /// On this client's own request service: every other request.
+    requests: Publisher<ipc::Service, [u8], ()>,
     wake: Notifier<ipc::Service>,
     batch: Publisher<ipc::Service, [SampleRecord], BatchHeader>,
     replies: Subscriber<ipc::Service, [u8], ()>,
@@ -129,6 +137,7 @@ struct Inner {
         BatchService,
         BytesService,
         EventService,
+        BytesService,
     ),
     next_request: u64,
     next_sequence: u64,
@@ -138,6 +147,11 @@ struct Inner {
     answers: HashMap<u64, VecDeque<Reply>>,
     /// Requests a call is waiting for; replies to any other (a call that timed out) are dropped.
     waiting: std::collections::HashSet<u64>,
+    /// The daemon's public key and this client's session, from the latest `Welcome`.
+    daemon_key: PublicKey,
+    session: SessionId,
+    /// Robot MAC keys by credential, for `daemon_key` (an X25519 each, so made once).
+    mac_keys: HashMap<[u8; 16], Option<MacKey>>,
 }
 
 /// A connection to a daemon. Not `Send` (iceoryx2 ports are not): make one per thread.
@@ -202,12 +216,24 @@ impl Client {
         #[cfg(unix)]
         std::os::unix::fs::DirBuilderExt::mode(&mut dirs, 0o700);
         let _ = dirs.create(namespace.root_path());
+        // A damaged or foreign iceoryx2 segment is named, not trusted (nor waited on for ever).
+        namespace
+            .check_segments(Duration::from_millis(500))
+            .map_err(ClientError::Ipc)?;
         // A library must not take over the host process's signals.
         let node = NodeBuilder::new()
             .config(&cfg)
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<ipc::Service>()
-            .map_err(ipc_err("node"))?;
+            .map_err(|e| {
+                ClientError::Ipc(format!(
+                    "node: {e:?}; if a segment of namespace {:?} in /dev/shm was damaged, stop \
+                     its processes and remove its files (/dev/shm/{}*)",
+                    namespace.name(),
+                    namespace.prefix()
+                ))
+            })?;
+        namespace.close_segments();
         let id: u64 = rand::random::<u64>() | 1;
         let name = |s: &str| services::name(s).map_err(ClientError::Ipc);
         let control_name = name(wire::CONTROL_SERVICE)?;
@@ -215,6 +241,9 @@ impl Client {
         let wake_svc = services::open_wake(&node, &control_name).map_err(ClientError::Ipc)?;
         let batch_name = name(&wire::batch_service(id))?;
         let reply_name = name(&wire::reply_service(id))?;
+        let request_name = name(&wire::request_service(id))?;
+        let request_svc =
+            services::open_request_service(&node, &request_name, true).map_err(ClientError::Ipc)?;
         let batch_svc =
             services::open_batch_service(&node, &batch_name, true).map_err(ClientError::Ipc)?;
         let reply_svc =
@@ -237,6 +266,13 @@ impl Client {
             .backpressure_strategy(BackpressureStrategy::DiscardData)
             .create()
             .map_err(ipc_err("control publisher"))?;
+        let requests = request_svc
+            .publisher_builder()
+            .initial_max_slice_len(4096)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .backpressure_strategy(BackpressureStrategy::DiscardData)
+            .create()
+            .map_err(ipc_err("request publisher"))?;
         let wake = wake_svc
             .notifier_builder()
             .create()
@@ -254,11 +290,19 @@ impl Client {
                 id,
                 opts,
                 control,
+                requests,
                 wake,
                 batch,
                 replies,
                 listener,
-                _services: (control_svc, wake_svc, batch_svc, reply_svc, reply_ev),
+                _services: (
+                    control_svc,
+                    wake_svc,
+                    batch_svc,
+                    reply_svc,
+                    reply_ev,
+                    request_svc,
+                ),
                 next_request: 1,
                 next_sequence: 1,
                 last_hello: Instant::now(),
@@ -266,6 +310,9 @@ impl Client {
                 resolved: HashMap::new(),
                 answers: HashMap::new(),
                 waiting: Default::default(),
+                daemon_key: PublicKey::default(),
+                session: SessionId::default(),
+                mac_keys: HashMap::new(),
             }),
         };
         match client.call(
@@ -314,7 +361,7 @@ impl Client {
         let req = Request::Register {
             robot: name.to_string(),
             model: model_to_json(nominal),
-            credential,
+            verifier: credential.verifier(),
         };
         self.expect_done(req)?;
         Ok(Robot {
@@ -410,8 +457,23 @@ impl Client {
         self.inner.borrow().unacked.len()
     }
 
+    /// Test hook, not for robot software: the sequence number this client's next batch gets.
+    /// Setting one it has sent makes the next push a retransmission of that batch (the daemon
+    /// answers it as a duplicate and stores nothing again); tests use it to send the same
+    /// (client, sequence) twice on purpose.
+    #[doc(hidden)]
+    pub fn set_next_sequence(&self, sequence: u64) {
+        self.inner.borrow_mut().next_sequence = sequence;
+    }
+
     fn expect_done(&self, req: Request) -> Result<(), ClientError> {
-        match self.call(req, "the daemon's answer", |_, _| {})? {
+        self.expect_done_signed(req, Credential::NONE)
+    }
+
+    /// [`Client::expect_done`] for a change request, tagged with a key of `credential`.
+    fn expect_done_signed(&self, req: Request, credential: Credential) -> Result<(), ClientError> {
+        let timeout = self.inner.borrow().opts.timeout;
+        match self.call_signed(req, credential, "the daemon's answer", timeout, |_, _| {})? {
             Reply::Done => Ok(()),
             other => Err(ClientError::Protocol(format!(
                 "expected Done, got {other:?}"
@@ -436,6 +498,19 @@ impl Client {
         body: Request,
         what: &'static str,
         timeout: Duration,
+        progress: impl FnMut(u32, f64),
+    ) -> Result<Reply, ClientError> {
+        self.call_signed(body, Credential::NONE, what, timeout, progress)
+    }
+
+    /// [`Client::call_within`] for a change request, tagged with a key of `credential` (none
+    /// for [`Credential::NONE`]: the daemon then says the change needs the credential).
+    fn call_signed(
+        &self,
+        body: Request,
+        credential: Credential,
+        what: &'static str,
+        timeout: Duration,
         mut progress: impl FnMut(u32, f64),
     ) -> Result<Reply, ClientError> {
         let request = {
@@ -445,26 +520,41 @@ impl Client {
             inner.waiting.insert(r);
             r
         };
-        let result = self.wait_for(request, body, what, timeout, &mut progress);
+        let result = self.wait_for(request, body, credential, what, timeout, &mut progress);
         let mut inner = self.inner.borrow_mut();
         inner.waiting.remove(&request);
         inner.answers.remove(&request);
         result
     }
 
+    #[allow(clippy::too_many_arguments)]
     fn wait_for(
         &self,
         request: u64,
         body: Request,
+        credential: Credential,
         what: &'static str,
         timeout: Duration,
         progress: &mut impl FnMut(u32, f64),
     ) -> Result<Reply, ClientError> {
-        let env = |inner: &Inner| Envelope {
-            version: PROTOCOL_VERSION,
-            client: inner.id,
-            request,
-            body: body.clone(),
+        // The envelope as sent now: a change is tagged for the session of this moment, which
+        // it remembers in `signed`.
+        let signed = std::cell::Cell::new(None);
+        let env = |inner: &mut Inner| {
+            let mut e = Envelope {
+                version: PROTOCOL_VERSION,
+                client: inner.id,
+                request,
+                body: body.clone(),
+            };
+            if e.body.tag().is_some() {
+                let session = inner.session;
+                if let Some(key) = inner.mac_key(&credential) {
+                    e.sign(&key, &session);
+                }
+                signed.set(Some(session));
+            }
+            e
         };
         let retry = self
             .inner
@@ -475,8 +565,9 @@ impl Client {
             * 5;
         let deadline = Instant::now() + timeout;
         let mut delivered = {
-            let inner = self.inner.borrow();
-            inner.send_control(&env(&inner))?
+            let mut inner = self.inner.borrow_mut();
+            let e = env(&mut inner);
+            inner.send_control(&e)?
         };
         let mut last_heard = Instant::now();
         loop {
@@ -494,7 +585,18 @@ impl Client {
                     continue;
                 }
                 Some(Reply::Error { code, message }) => {
-                    self.inner.borrow_mut().answers.remove(&request);
+                    let mut inner = self.inner.borrow_mut();
+                    // Tagged for a session the daemon no longer has (it restarted, and its
+                    // Welcome came meanwhile): sent again, tagged for the new one.
+                    if code == ErrorCode::Unauthorized
+                        && signed.get().is_some_and(|s| s != inner.session)
+                    {
+                        let e = env(&mut inner);
+                        delivered = inner.send_control(&e)?;
+                        last_heard = Instant::now();
+                        continue;
+                    }
+                    inner.answers.remove(&request);
                     return Err(ClientError::Daemon { code, message });
                 }
                 Some(other) => {
@@ -510,9 +612,10 @@ impl Client {
             // Not delivered (no daemon, or its queue was full), or silence for long: the daemon
             // may have restarted. Say hello again and resend.
             if delivered == 0 || last_heard.elapsed() > retry {
-                let inner = self.inner.borrow();
+                let mut inner = self.inner.borrow_mut();
                 inner.hello()?;
-                delivered = inner.send_control(&env(&inner))?;
+                let e = env(&mut inner);
+                delivered = inner.send_control(&e)?;
                 last_heard = Instant::now();
             }
             self.wait_a_little(deadline);
@@ -568,6 +671,17 @@ impl Client {
                     code,
                     message,
                 } => {
+                    // Refused as unauthentic under an older session (the daemon restarted and
+                    // its Welcome came before this): sent again, tagged for the new session.
+                    let session = inner.session;
+                    if code == ErrorCode::Unauthorized {
+                        if let Some(p) = inner.unacked.get_mut(&sequence) {
+                            if p.signed.is_some_and(|s| s != session) {
+                                p.sent_at = None;
+                                continue;
+                            }
+                        }
+                    }
                     if inner.unacked.remove(&sequence).is_some() {
                         inner.resolved.insert(
                             sequence,
@@ -580,6 +694,14 @@ impl Client {
                     }
                 }
                 body => {
+                    // Every Welcome (a connect's, or a restarted daemon's answer to a
+                    // re-attaching Hello) carries the key and session that tags bind.
+                    if let Reply::Welcome { key, session, .. } = &body {
+                        if *key != inner.daemon_key {
+                            inner.mac_keys.clear();
+                        }
+                        (inner.daemon_key, inner.session) = (*key, *session);
+                    }
                     if inner.waiting.contains(&env.request) {
                         inner
                             .answers
@@ -625,10 +747,25 @@ impl Client {
 }
 
 impl Inner {
+    /// The MAC key of `credential` for the daemon of the latest `Welcome` (`None` for
+    /// [`Credential::NONE`]).
+    fn mac_key(&mut self, credential: &Credential) -> Option<MacKey> {
+        let daemon = self.daemon_key;
+        self.mac_keys
+            .entry(credential.0)
+            .or_insert_with(|| credential.mac_key(&daemon))
+            .clone()
+    }
+
+    /// Sends a request: `Hello` on the shared control service, any other on this client's own
+    /// request service. Returns the number of receivers (0: not delivered).
     fn send_control(&self, env: &Envelope) -> Result<usize, ClientError> {
         let bytes = codec::encode(env).map_err(ClientError::Invalid)?;
-        let n = self
-            .control
+        let port = match env.body {
+            Request::Hello { .. } => &self.control,
+            _ => &self.requests,
+        };
+        let n = port
             .loan_slice_uninit(bytes.len())
             .map_err(ipc_err("control loan"))?
             .write_from_slice(&bytes)
@@ -651,21 +788,27 @@ impl Inner {
 
     /// Writes pending batch `seq` straight into a loaned shared-memory slice and sends it;
     /// returns the number of receivers (0: not delivered, retransmitted later).
-    fn send_batch(&self, seq: u64) -> Result<usize, ClientError> {
-        let p = &self.unacked[&seq];
-        let mut loan = self
+    fn send_batch(&mut self, seq: u64) -> Result<usize, ClientError> {
+        let credential = self.unacked[&seq].credential;
+        let key = self.mac_key(&credential);
+        let (session, client) = (self.session, self.id);
+        let p = self.unacked.get_mut(&seq).expect("a pending batch");
+        let loan = self
             .batch
             .loan_slice_uninit(p.samples.len())
             .map_err(ipc_err("batch loan"))?;
-        let mut header = BatchHeader::new(&p.robot, p.credential, p.n_joints, seq, p.samples.len());
+        let mut header = BatchHeader::new(&p.robot, p.n_joints, seq, p.samples.len());
         if p.repeat {
             header.flags |= poe_calib_proto::wire::FLAG_REPEAT;
         }
-        *loan.user_header_mut() = header;
-        let n = loan
-            .write_from_fn(|i| SampleRecord::from_sample(&p.samples[i]))
-            .send()
-            .map_err(ipc_err("batch send"))?;
+        let mut records = loan.write_from_fn(|i| SampleRecord::from_sample(&p.samples[i]));
+        // The tag covers the records as they are in shared memory, so they are written first.
+        if let Some(key) = key {
+            header.sign(&key, &session, client, records.payload());
+        }
+        *records.user_header_mut() = header;
+        p.signed = Some(session);
+        let n = records.send().map_err(ipc_err("batch send"))?;
         let _ = self.wake.notify();
         Ok(n)
     }
@@ -774,6 +917,7 @@ impl Robot<'_> {
                 PendingBatch {
                     robot: self.name.clone(),
                     credential: self.credential,
+                    signed: None,
                     repeat: self.repeat,
                     n_joints: self.n_joints,
                     samples: chunk.to_vec(),
@@ -810,11 +954,11 @@ impl Robot<'_> {
         let req = Request::Calibrate {
             robot: self.name.clone(),
             options: options.clone(),
-            credential: self.credential,
+            tag: [0; 16],
         };
         match self
             .client
-            .call_within(req, "the calibration", timeout, progress)?
+            .call_signed(req, self.credential, "the calibration", timeout, progress)?
         {
             Reply::Calibrated {
                 version,
@@ -866,11 +1010,14 @@ impl Robot<'_> {
 
     /// Makes an earlier version current.
     pub fn rollback(&self, version: u32) -> Result<(), ClientError> {
-        self.client.expect_done(Request::Rollback {
-            robot: self.name.clone(),
-            version,
-            credential: self.credential,
-        })
+        self.client.expect_done_signed(
+            Request::Rollback {
+                robot: self.name.clone(),
+                version,
+                tag: [0; 16],
+            },
+            self.credential,
+        )
     }
 
     /// This robot's entry in the daemon's status.
@@ -888,9 +1035,12 @@ impl Robot<'_> {
 
     /// Removes the robot, its models and samples from the daemon.
     pub fn remove(self) -> Result<(), ClientError> {
-        self.client.expect_done(Request::Remove {
-            robot: self.name.clone(),
-            credential: self.credential,
-        })
+        self.client.expect_done_signed(
+            Request::Remove {
+                robot: self.name.clone(),
+                tag: [0; 16],
+            },
+            self.credential,
+        )
     }
 }

@@ -88,7 +88,7 @@ pub fn check_reply(data: &[u8]) {
 
 /// `BatchHeader`'s size and field offsets, as docs/PROTOCOL.md §3 gives them.
 const HEADER: usize = 112;
-const CREDENTIAL_AT: usize = 32;
+const TAG_AT: usize = 32;
 const ROBOT_AT: usize = 48;
 
 /// `to_sample` against the specification; an Ok sample round-trips through its record.
@@ -170,7 +170,7 @@ fn check_header(h: &BatchHeader, bytes: &[u8; HEADER]) {
         h.sequence,
         u64::from_le_bytes(bytes[8..16].try_into().unwrap())
     );
-    assert_eq!(&h.credential[..], &bytes[CREDENTIAL_AT..ROBOT_AT]);
+    assert_eq!(&h.tag[..], &bytes[TAG_AT..ROBOT_AT]);
     assert_eq!(&h.robot[..], &bytes[ROBOT_AT..HEADER]);
     let len = h.robot_len as usize;
     let plain = (1..=wire::MAX_ROBOT_NAME).contains(&len)

@@ -71,6 +71,27 @@ pub fn open_batch_service(
     }
 }
 
+/// Opens a client's request service; with `create` (the client) creates it if missing.
+pub fn open_request_service(
+    node: &Node<ipc::Service>,
+    name: &ServiceName,
+    create: bool,
+) -> Result<BytesService, String> {
+    let b = node
+        .service_builder(name)
+        .publish_subscribe::<[u8]>()
+        .max_publishers(PER_CLIENT_PORTS)
+        .max_subscribers(PER_CLIENT_PORTS)
+        .max_nodes(2 * PER_CLIENT_PORTS)
+        .subscriber_max_buffer_size(wire::REQUEST_BUFFER)
+        .enable_safe_overflow(false);
+    if create {
+        b.open_or_create().map_err(err("request service"))
+    } else {
+        b.open().map_err(err("request service"))
+    }
+}
+
 /// Opens a client's reply service; with `create` (the client) creates it if missing.
 pub fn open_reply_service(
     node: &Node<ipc::Service>,

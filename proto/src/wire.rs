@@ -5,16 +5,29 @@
 //! [`SampleRecord`]s with a [`BatchHeader`] user header on its own batch service. Control path:
 //! [`Envelope`]s of [`Request`]s on the shared control service, and [`ReplyEnvelope`]s on the
 //! client's reply service, encoded by [`codec`] (the only module that knows bincode).
+//!
+//! Authentication (docs/PROTOCOL.md §5): a robot's [`Credential`] never leaves the process that
+//! holds it. Registration carries the robot's [`PublicKey`] (an X25519 key pair derived from the
+//! credential, [`Credential::verifier`]); both sides derive one [`MacKey`] per robot and daemon
+//! key (X25519 of the robot's secret and the daemon's public key, [`Credential::mac_key`] and
+//! [`DaemonSecret::mac_key`]), and every change request and batch carries a 16-byte [`Tag`]:
+//! HMAC-SHA256 under that key of the client id, the request id or batch sequence, the daemon's
+//! session nonce for that client and a digest of the content. A process that sees every message
+//! of the namespace learns public keys and tags only: it can neither compute a tag for content of
+//! its own nor replay one (a tag holds for one client id, one id and one session).
 
 use crate::lie::Se3;
 use crate::measurement::{Sample, Sigma, Target};
 use crate::model::{MAX_JOINTS, MAX_LENGTH};
+use hmac::{Hmac, Mac};
 use iceoryx2::prelude::*;
 use nalgebra::{Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
 
-/// Protocol version, in every batch header and control envelope. Bumped on any layout change.
-pub const PROTOCOL_VERSION: u32 = 3;
+/// Protocol version, in every batch header and control envelope. Bumped on any layout change
+/// (4: registration carries a verifier, changes and batches a tag, instead of the credential).
+pub const PROTOCOL_VERSION: u32 = 4;
 
 /// Most samples in one batch (the batch service's largest slice).
 pub const MAX_BATCH_SAMPLES: usize = 4096;
@@ -26,8 +39,15 @@ pub const MAX_CONTROL_BYTES: usize = 4 << 20;
 pub const MAX_CLIENTS: usize = 512;
 
 /// The shared control service (client -> daemon, `[u8]`), and the name of the daemon's wake-up
-/// event service, which every client notifies after publishing on any daemon-bound service.
+/// event service, which every client notifies after publishing on any daemon-bound service. It
+/// carries only `Hello`: every other request goes on the client's own [`request_service`].
 pub const CONTROL_SERVICE: &str = "poe-calib/v1/control";
+
+/// The per-client request service (client -> daemon, `[u8]`, encoded [`Envelope`]s): every
+/// request but `Hello`, so that a client that floods the daemon fills only its own queue.
+pub fn request_service(client: u64) -> String {
+    format!("poe-calib/v1/client/{client:016x}/request")
+}
 
 /// The per-client batch service (client -> daemon, `[SampleRecord]` with a [`BatchHeader`]).
 pub fn batch_service(client: u64) -> String {
@@ -47,6 +67,8 @@ pub const BATCH_BUFFER: usize = 16;
 pub const REPLY_BUFFER: usize = 64;
 /// Queue depth of each client's publisher on the shared control service.
 pub const CONTROL_BUFFER: usize = 64;
+/// Queue depth of the per-client request service.
+pub const REQUEST_BUFFER: usize = 64;
 
 /// The namespace every service, shm file and node lives in.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -150,6 +172,88 @@ impl Namespace {
         }
     }
 
+    /// This namespace's iceoryx2 segments in `/dev/shm`: path and metadata of every file
+    /// named with its prefix.
+    fn segments(&self) -> Vec<(std::path::PathBuf, std::fs::Metadata)> {
+        let prefix = self.prefix();
+        let Ok(rd) = std::fs::read_dir("/dev/shm") else {
+            return Vec::new();
+        };
+        rd.flatten()
+            .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
+            .filter_map(|e| Some((e.path(), std::fs::symlink_metadata(e.path()).ok()?)))
+            .collect()
+    }
+
+    /// Checks this namespace's iceoryx2 segments before a node is made, so that a damaged or
+    /// foreign one is named instead of trusted: iceoryx2 0.10 waits without end for a segment
+    /// of length zero (a truncated one), and believes whatever another user wrote into the one
+    /// segment it makes writable by all (its global management segment). A segment is refused
+    /// when it belongs to another user, or when it stays empty for `settle` (a segment being
+    /// made is empty for an instant). The error names the file and what to do.
+    pub fn check_segments(&self, settle: std::time::Duration) -> Result<(), String> {
+        use std::os::unix::fs::MetadataExt;
+        // SAFETY: geteuid has no preconditions and cannot fail.
+        let me = unsafe { libc::geteuid() };
+        let fix = |path: &std::path::Path| {
+            format!(
+                "remove it (`rm {}`) once no poe-calib process of namespace {:?} runs, or use                  another namespace",
+                path.display(),
+                self.name
+            )
+        };
+        let deadline = std::time::Instant::now() + settle;
+        loop {
+            let mut empty = None;
+            for (path, m) in self.segments() {
+                if m.uid() != me {
+                    return Err(format!(
+                        "the iceoryx2 segment {} of namespace {:?} belongs to user {}, not to                          this user ({me}): another user made it, and could write into it what                          iceoryx2 would believe; {}",
+                        path.display(),
+                        self.name,
+                        m.uid(),
+                        fix(&path)
+                    ));
+                }
+                if m.is_file() && m.len() == 0 {
+                    empty = Some(path);
+                }
+            }
+            match empty {
+                None => return Ok(()),
+                Some(path) if std::time::Instant::now() >= deadline => {
+                    return Err(format!(
+                        "the iceoryx2 segment {} of namespace {:?} is empty (truncated, or                          left by a process that died while making it), and iceoryx2 would wait                          for it without end; {}",
+                        path.display(),
+                        self.name,
+                        fix(&path)
+                    ))
+                }
+                Some(_) => std::thread::sleep(std::time::Duration::from_millis(10)),
+            }
+        }
+    }
+
+    /// Closes this user's segments of the namespace to everyone else (mode 0600), after a node
+    /// is made: iceoryx2 0.10 makes its global management segment writable by all users (and
+    /// offers no setting against it), though every process of a namespace is one user's.
+    /// Returns the files it closed.
+    pub fn close_segments(&self) -> Vec<std::path::PathBuf> {
+        use std::os::unix::fs::{MetadataExt, PermissionsExt};
+        // SAFETY: geteuid has no preconditions and cannot fail.
+        let me = unsafe { libc::geteuid() };
+        let mut closed = Vec::new();
+        for (path, m) in self.segments() {
+            if m.uid() == me && m.is_file() && m.mode() & 0o077 != 0 {
+                let mode = m.mode() & 0o700;
+                if std::fs::set_permissions(&path, std::fs::Permissions::from_mode(mode)).is_ok() {
+                    closed.push(path);
+                }
+            }
+        }
+        closed
+    }
+
     /// Removes what iceoryx2 leaves behind for this namespace (its `/dev/shm` files and root
     /// directory). Only for namespaces no process uses any more (tests, the demo).
     pub fn remove_leftovers(&self) {
@@ -185,11 +289,12 @@ pub fn check_robot_name(name: &str) -> Result<(), String> {
 }
 
 /// A robot's credential: 128 random bits chosen by the process that registers the robot. Every
-/// request that changes a robot (its batches, calibrations, rollbacks, its removal) must carry
-/// it, so one robot's process cannot change another robot's data or model, by mistake or by
-/// design. Reading (models, history, status) needs none. It is a capability, not a password
-/// hash: whoever holds it may write the robot; keep it as you keep the robot's configuration.
-/// The all-zero value is "none" and never authorises anything.
+/// request that changes a robot (its batches, calibrations, rollbacks, its removal) must be
+/// tagged with a key derived from it, so one robot's process cannot change another robot's data
+/// or model, by mistake or by design. Reading (models, history, status) needs none. It never
+/// travels: registration sends its [`verifier`](Credential::verifier), changes a [`Tag`]. Whoever
+/// holds it may write the robot; keep it as you keep the robot's configuration. The all-zero
+/// value is "none" and never authorises anything.
 #[derive(Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 pub struct Credential(pub [u8; 16]);
 
@@ -209,14 +314,43 @@ impl Credential {
         self.0 == [0; 16]
     }
 
-    /// Whether `other` is this credential, compared in constant time (and never for NONE).
-    pub fn authorises(&self, other: &Credential) -> bool {
-        let diff = self
-            .0
-            .iter()
-            .zip(&other.0)
-            .fold(0u8, |d, (a, b)| d | (a ^ b));
-        diff == 0 && !self.is_none()
+    /// The robot's X25519 secret: SHA-256([`ROBOT_KEY_CONTEXT`] || the 16 credential bytes),
+    /// used as an X25519 private key (clamped on use, as RFC 7748 says).
+    fn robot_secret(&self) -> x25519_dalek::StaticSecret {
+        let d: [u8; 32] = Sha256::new()
+            .chain_update(ROBOT_KEY_CONTEXT)
+            .chain_update(self.0)
+            .finalize()
+            .into();
+        x25519_dalek::StaticSecret::from(d)
+    }
+
+    /// The robot's public key, derived from the credential: what registration carries and the
+    /// daemon keeps (the verifier). It reveals nothing of the credential.
+    pub fn verifier(&self) -> PublicKey {
+        PublicKey(x25519_dalek::PublicKey::from(&self.robot_secret()).to_bytes())
+    }
+
+    /// The key that tags this robot's changes for the daemon whose public key is `daemon`
+    /// (from its `Welcome`). `None` for [`Credential::NONE`] and for a daemon key that gives no
+    /// shared secret (a low-order point).
+    pub fn mac_key(&self, daemon: &PublicKey) -> Option<MacKey> {
+        if self.is_none() {
+            return None;
+        }
+        let shared = self
+            .robot_secret()
+            .diffie_hellman(&x25519_dalek::PublicKey::from(daemon.0));
+        shared
+            .was_contributory()
+            .then(|| MacKey::from_shared(shared.as_bytes()))
+    }
+}
+
+impl From<Credential> for PublicKey {
+    /// The credential's [verifier](Credential::verifier).
+    fn from(c: Credential) -> PublicKey {
+        c.verifier()
     }
 }
 
@@ -254,6 +388,238 @@ impl std::str::FromStr for Credential {
     }
 }
 
+/// Domain of a robot's key derivation: its X25519 secret is SHA-256 of this and its credential.
+pub const ROBOT_KEY_CONTEXT: &[u8] = b"poe-calib robot key v1";
+/// Domain of the MAC key derivation: SHA-256 of this and the X25519 shared secret.
+pub const MAC_KEY_CONTEXT: &[u8] = b"poe-calib mac v1";
+/// First byte of a change request's tagged message.
+pub const TAG_DOMAIN_REQUEST: u8 = 1;
+/// First byte of a batch's tagged message.
+pub const TAG_DOMAIN_BATCH: u8 = 2;
+
+/// An X25519 public key: a robot's verifier ([`Credential::verifier`]) or the daemon's key.
+/// Public: printing it is harmless (64 hex digits).
+#[derive(Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+pub struct PublicKey(pub [u8; 32]);
+
+impl std::fmt::Display for PublicKey {
+    /// 64 lower-case hexadecimal digits.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        self.0.iter().try_for_each(|b| write!(f, "{b:02x}"))
+    }
+}
+
+impl std::fmt::Debug for PublicKey {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "PublicKey({self})")
+    }
+}
+
+impl std::str::FromStr for PublicKey {
+    type Err = String;
+    /// 64 hexadecimal digits.
+    fn from_str(s: &str) -> Result<Self, String> {
+        let s = s.trim();
+        if s.len() != 64 || !s.bytes().all(|b| b.is_ascii_hexdigit()) {
+            return Err("a public key is 64 hexadecimal digits".into());
+        }
+        let mut b = [0u8; 32];
+        for (i, x) in b.iter_mut().enumerate() {
+            *x = u8::from_str_radix(&s[2 * i..2 * i + 2], 16).expect("hex digits");
+        }
+        Ok(PublicKey(b))
+    }
+}
+
+/// A change request's or batch's authentication tag: the first 16 bytes of an HMAC-SHA256.
+pub type Tag = [u8; 16];
+/// The daemon's nonce for one client's session (from `Hello` until the daemon forgets the
+/// client): every tag binds it, so a tag recorded in one session is worthless in another.
+pub type SessionId = [u8; 16];
+
+/// A fresh session nonce from the operating system's random source.
+pub fn random_session() -> SessionId {
+    let mut b = [0u8; 16];
+    getrandom::fill(&mut b).expect("the operating system's random source");
+    b
+}
+
+/// The daemon's static X25519 key pair (its secret half; [`DaemonSecret::public`] goes out in
+/// every `Welcome`). Never printed.
+pub struct DaemonSecret(x25519_dalek::StaticSecret);
+
+impl DaemonSecret {
+    /// A fresh key from the operating system's random source.
+    pub fn random() -> DaemonSecret {
+        let mut b = [0u8; 32];
+        getrandom::fill(&mut b).expect("the operating system's random source");
+        DaemonSecret::from_bytes(b)
+    }
+
+    /// The key of 32 stored bytes.
+    pub fn from_bytes(b: [u8; 32]) -> DaemonSecret {
+        DaemonSecret(x25519_dalek::StaticSecret::from(b))
+    }
+
+    /// The 32 bytes to store.
+    pub fn to_bytes(&self) -> [u8; 32] {
+        self.0.to_bytes()
+    }
+
+    /// The public half.
+    pub fn public(&self) -> PublicKey {
+        PublicKey(x25519_dalek::PublicKey::from(&self.0).to_bytes())
+    }
+
+    /// The key of the robot whose verifier is `verifier` (the same as the robot's
+    /// [`Credential::mac_key`] for this daemon). `None` for a verifier that gives no shared
+    /// secret (a low-order point, whose "shared" secret everyone knows).
+    pub fn mac_key(&self, verifier: &PublicKey) -> Option<MacKey> {
+        let shared = self
+            .0
+            .diffie_hellman(&x25519_dalek::PublicKey::from(verifier.0));
+        shared
+            .was_contributory()
+            .then(|| MacKey::from_shared(shared.as_bytes()))
+    }
+}
+
+impl std::fmt::Debug for DaemonSecret {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("DaemonSecret(..)")
+    }
+}
+
+/// One robot's MAC key K = SHA-256([`MAC_KEY_CONTEXT`] || X25519(robot secret, daemon public)),
+/// held as a keyed HMAC-SHA256 (cloned per tag). Never printed.
+#[derive(Clone)]
+pub struct MacKey(Hmac<Sha256>);
+
+impl std::fmt::Debug for MacKey {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("MacKey(..)")
+    }
+}
+
+impl MacKey {
+    fn from_shared(shared: &[u8; 32]) -> MacKey {
+        let k = Sha256::new()
+            .chain_update(MAC_KEY_CONTEXT)
+            .chain_update(shared)
+            .finalize();
+        MacKey(Hmac::<Sha256>::new_from_slice(&k).expect("HMAC takes any key length"))
+    }
+
+    /// HMAC-SHA256 of `domain || session || client (u64 LE) || id (u64 LE) || digest`, keyed.
+    fn mac(
+        &self,
+        domain: u8,
+        session: &SessionId,
+        client: u64,
+        id: u64,
+        digest: &[u8],
+    ) -> Hmac<Sha256> {
+        let mut m = self.0.clone();
+        m.update(&[domain]);
+        m.update(session);
+        m.update(&client.to_le_bytes());
+        m.update(&id.to_le_bytes());
+        m.update(digest);
+        m
+    }
+
+    /// The tag of change request `body`, number `request` of `client` in `session`: the first 16
+    /// bytes of the HMAC of [`TAG_DOMAIN_REQUEST`], session, client, request and
+    /// [`Request::content_digest`].
+    pub fn request_tag(
+        &self,
+        session: &SessionId,
+        client: u64,
+        request: u64,
+        body: &Request,
+    ) -> Tag {
+        let full = self
+            .mac(
+                TAG_DOMAIN_REQUEST,
+                session,
+                client,
+                request,
+                &body.content_digest(),
+            )
+            .finalize()
+            .into_bytes();
+        full[..16].try_into().expect("16 of 32 bytes")
+    }
+
+    /// Whether `body` carries its right tag (compared in constant time).
+    pub fn verify_request(
+        &self,
+        session: &SessionId,
+        client: u64,
+        request: u64,
+        body: &Request,
+    ) -> bool {
+        let Some(tag) = body.tag() else {
+            return false;
+        };
+        self.mac(
+            TAG_DOMAIN_REQUEST,
+            session,
+            client,
+            request,
+            &body.content_digest(),
+        )
+        .verify_truncated_left(tag)
+        .is_ok()
+    }
+
+    /// The tag of a batch of `client` in `session`: the first 16 bytes of the HMAC of
+    /// [`TAG_DOMAIN_BATCH`], session, client, the header's sequence and [`batch_digest`].
+    pub fn batch_tag(
+        &self,
+        session: &SessionId,
+        client: u64,
+        header: &BatchHeader,
+        records: &[SampleRecord],
+    ) -> Tag {
+        let d = batch_digest(header, records);
+        let full = self
+            .mac(TAG_DOMAIN_BATCH, session, client, header.sequence, &d)
+            .finalize()
+            .into_bytes();
+        full[..16].try_into().expect("16 of 32 bytes")
+    }
+
+    /// Whether a batch carries its right tag (compared in constant time).
+    pub fn verify_batch(
+        &self,
+        session: &SessionId,
+        client: u64,
+        header: &BatchHeader,
+        records: &[SampleRecord],
+    ) -> bool {
+        let d = batch_digest(header, records);
+        self.mac(TAG_DOMAIN_BATCH, session, client, header.sequence, &d)
+            .verify_truncated_left(&header.tag)
+            .is_ok()
+    }
+}
+
+/// The content digest a batch's tag covers: XXH3-128 (seed 0) of the 112 header bytes with the
+/// tag zeroed, then the records' bytes, as 16 bytes little-endian (low 64 bits first). XXH3
+/// because it digests at memory speed (a batch is up to 1.1 MB, and the daemon reads every byte
+/// anyway); it is not collision-resistant against someone who can rewrite a batch in flight, but
+/// the tag's key, client, sequence and session are what keep another process from forging or
+/// replaying one (docs/PROTOCOL.md §5).
+pub fn batch_digest(header: &BatchHeader, records: &[SampleRecord]) -> [u8; 16] {
+    let mut h = *header;
+    h.tag = [0; 16];
+    let mut x = xxhash_rust::xxh3::Xxh3Default::new();
+    x.update(bytemuck::bytes_of(&h));
+    x.update(bytemuck::cast_slice(records));
+    x.digest128().to_le_bytes()
+}
+
 /// The user header of every batch: which robot, which batch, how many samples.
 #[derive(Debug, Clone, Copy, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
 #[repr(C)]
@@ -274,8 +640,8 @@ pub struct BatchHeader {
     pub robot_len: u32,
     /// Reserved, zero.
     pub reserved: u32,
-    /// The robot's [`Credential`], as given at registration.
-    pub credential: [u8; 16],
+    /// The batch's [`Tag`] ([`BatchHeader::sign`]).
+    pub tag: Tag,
     /// The robot's name, ASCII, `robot_len` bytes, zero-padded.
     pub robot: [u8; 64],
 }
@@ -290,32 +656,37 @@ impl Default for BatchHeader {
             flags: 0,
             robot_len: 0,
             reserved: 0,
-            credential: [0; 16],
+            tag: [0; 16],
             robot: [0; 64],
         }
     }
 }
 
 impl BatchHeader {
-    /// A header for `count` samples of `robot` (the name must pass [`check_robot_name`]),
-    /// carrying the robot's credential.
-    pub fn new(
-        robot: &str,
-        credential: Credential,
-        n_joints: usize,
-        sequence: u64,
-        count: usize,
-    ) -> Self {
+    /// A header for `count` samples of `robot` (the name must pass [`check_robot_name`]), its
+    /// tag zero until [`BatchHeader::sign`].
+    pub fn new(robot: &str, n_joints: usize, sequence: u64, count: usize) -> Self {
         let mut h = BatchHeader {
             n_joints: n_joints as u32,
             sequence,
             count: count as u32,
             robot_len: robot.len().min(64) as u32,
-            credential: credential.0,
             ..Default::default()
         };
         h.robot[..h.robot_len as usize].copy_from_slice(&robot.as_bytes()[..h.robot_len as usize]);
         h
+    }
+
+    /// Sets the tag, for the records the batch carries and `client`'s `session` (every other
+    /// field must be final: the tag covers the whole header).
+    pub fn sign(
+        &mut self,
+        key: &MacKey,
+        session: &SessionId,
+        client: u64,
+        records: &[SampleRecord],
+    ) {
+        self.tag = key.batch_tag(session, client, self, records);
     }
 
     /// The robot name, if the header's bytes form one.
@@ -552,9 +923,10 @@ pub enum Request {
         robot: String,
         /// Nominal model, `poe-model/1` JSON.
         model: String,
-        /// The robot's credential from now on (not [`Credential::NONE`]). Registering again
-        /// with the same model and credential succeeds; with another credential it fails.
-        credential: Credential,
+        /// The robot's verifier from now on ([`Credential::verifier`] of its credential).
+        /// Registering again with the same model and verifier succeeds; with another verifier
+        /// it fails.
+        verifier: PublicKey,
     },
     /// Calibrates the robot from its stored samples, starting from its nominal model.
     Calibrate {
@@ -562,8 +934,8 @@ pub enum Request {
         robot: String,
         /// Solver options.
         options: CalibrateOptions,
-        /// The robot's credential.
-        credential: Credential,
+        /// The request's tag ([`Envelope::sign`]).
+        tag: Tag,
     },
     /// Asks for a model: the current one, or a given version (0 is the nominal).
     GetModel {
@@ -583,18 +955,51 @@ pub enum Request {
         robot: String,
         /// Version to make current (0 is the nominal).
         version: u32,
-        /// The robot's credential.
-        credential: Credential,
+        /// The request's tag ([`Envelope::sign`]).
+        tag: Tag,
     },
     /// Removes the robot, its models and its samples.
     Remove {
         /// Robot name.
         robot: String,
-        /// The robot's credential.
-        credential: Credential,
+        /// The request's tag ([`Envelope::sign`]).
+        tag: Tag,
     },
     /// Asks for the daemon's status.
     Status,
+}
+
+impl Request {
+    /// The tag of a change request (`Calibrate`, `Rollback`, `Remove`); `None` for the others.
+    pub fn tag(&self) -> Option<&Tag> {
+        match self {
+            Request::Calibrate { tag, .. }
+            | Request::Rollback { tag, .. }
+            | Request::Remove { tag, .. } => Some(tag),
+            _ => None,
+        }
+    }
+
+    /// The tag of a change request, to set it.
+    pub fn tag_mut(&mut self) -> Option<&mut Tag> {
+        match self {
+            Request::Calibrate { tag, .. }
+            | Request::Rollback { tag, .. }
+            | Request::Remove { tag, .. } => Some(tag),
+            _ => None,
+        }
+    }
+
+    /// The digest a change request's tag covers: SHA-256 of the request's encoding (the bytes
+    /// of the envelope from the variant index on) with its tag's 16 bytes, the last ones, zero.
+    pub fn content_digest(&self) -> [u8; 32] {
+        let mut bytes = codec::encode_unbounded(self);
+        if self.tag().is_some() {
+            let n = bytes.len();
+            bytes[n - 16..].fill(0);
+        }
+        Sha256::digest(&bytes).into()
+    }
 }
 
 /// A control message as sent: version, sender and request id around the request.
@@ -608,6 +1013,18 @@ pub struct Envelope {
     pub request: u64,
     /// The request.
     pub body: Request,
+}
+
+impl Envelope {
+    /// Tags a change request with the robot's key for this envelope's client and request id in
+    /// `session` (the session nonce of the daemon's latest `Welcome`). Other requests are left
+    /// as they are.
+    pub fn sign(&mut self, key: &MacKey, session: &SessionId) {
+        if self.body.tag().is_some() {
+            let tag = key.request_tag(session, self.client, self.request, &self.body);
+            *self.body.tag_mut().expect("a change request") = tag;
+        }
+    }
 }
 
 /// Declares [`ErrorCode`] and its conversion from the wire number from one list.
@@ -707,6 +1124,9 @@ pub struct RobotStatus {
     pub batches: u64,
     /// Batches rejected.
     pub rejected: u64,
+    /// Damaged records of this robot kept in the data directory's `quarantine/`: when not 0,
+    /// some of its samples or versions could not be recovered (the robot is marked damaged).
+    pub damaged_records: u64,
 }
 
 /// The daemon's status.
@@ -731,8 +1151,12 @@ pub struct StorageStatus {
     pub quarantined_bytes: u64,
     /// Bytes of torn tail cut (a crash during a write; nothing acknowledged).
     pub cut_bytes: u64,
-    /// Why `registry.json` was damaged, when its previous generation stood in for it.
+    /// Why `registry.json` was damaged at start, when a copy stood in for it (and which).
     pub registry_fallback: Option<String>,
+    /// The journal holds records of a robot the registry lost (kept, not compacted).
+    pub orphaned_records: bool,
+    /// Journal bytes before and after the compaction at start, when one ran.
+    pub compacted: Option<[u64; 2]>,
 }
 
 /// A reply (daemon -> client).
@@ -742,6 +1166,11 @@ pub enum Reply {
     Welcome {
         /// The daemon's process id.
         pid: u32,
+        /// The daemon's public key: with a robot's credential it gives the robot's [`MacKey`].
+        key: PublicKey,
+        /// This client's session nonce: every tag of the client's binds it. The same for every
+        /// Hello of one client id to one daemon, until the daemon forgets the client.
+        session: SessionId,
     },
     /// A batch is durable (or was already stored: `duplicate`).
     BatchAck {
@@ -823,6 +1252,13 @@ pub mod codec {
 
     fn config() -> impl bincode::config::Config {
         bincode::config::standard().with_limit::<MAX_CONTROL_BYTES>()
+    }
+
+    /// The encoding without the size check (for digests of messages that are checked when
+    /// sent).
+    pub(super) fn encode_unbounded<T: Serialize>(msg: &T) -> Vec<u8> {
+        bincode::serde::encode_to_vec(msg, bincode::config::standard())
+            .expect("control messages always encode")
     }
 
     /// Encodes a message, and refuses one the other side could not decode. The decode limit
@@ -927,7 +1363,7 @@ mod tests {
         assert_eq!(
             codec::encode(&env).unwrap(),
             [
-                3, // version
+                4, // version
                 253, 8, 7, 6, 5, 4, 3, 2, 1, // client: u64 marker + little-endian
                 7, // request
                 4, // variant GetModel
@@ -944,8 +1380,8 @@ mod tests {
                 message: "x".into(),
             },
         };
-        assert_eq!(codec::encode(&reply).unwrap(), [3, 0, 2, 3, 5, 1, b'x']);
-        assert!(codec::decode::<ReplyEnvelope>(&[3, 0, 2, 3, 99, 1, b'x'])
+        assert_eq!(codec::encode(&reply).unwrap(), [4, 0, 2, 3, 5, 1, b'x']);
+        assert!(codec::decode::<ReplyEnvelope>(&[4, 0, 2, 3, 99, 1, b'x'])
             .unwrap_err()
             .contains("unknown error code 99"));
     }
@@ -954,16 +1390,15 @@ mod tests {
     fn header_names_and_layout_are_stable() {
         assert_eq!(std::mem::size_of::<SampleRecord>(), 272);
         assert_eq!(std::mem::size_of::<BatchHeader>(), 112);
-        let c = Credential::random();
-        let h = BatchHeader::new("robot-1", c, 6, 5, 20);
-        assert_eq!(Credential(h.credential), c);
+        let h = BatchHeader::new("robot-1", 6, 5, 20);
+        assert_eq!((h.tag, h.sequence, h.count), ([0; 16], 5, 20));
         assert_eq!(h.robot().unwrap(), "robot-1");
         assert!(Namespace::new("a/b").is_err());
         assert!(check_robot_name("").is_err());
     }
 
     #[test]
-    fn credentials_print_parse_and_authorise_only_themselves() {
+    fn credentials_print_parse_and_never_travel() {
         let a = Credential::random();
         let b = Credential::random();
         assert_ne!(a, b);
@@ -975,21 +1410,159 @@ mod tests {
             .parse::<Credential>()
             .unwrap()
             .is_none());
-        assert!(a.authorises(&a) && !a.authorises(&b));
-        assert!(!Credential::NONE.authorises(&Credential::NONE));
         assert_eq!(format!("{a:?}"), "Credential(..)");
-        // The secret is 16 raw bytes on the wire.
-        let env = Envelope {
+        assert_ne!(a.verifier(), b.verifier());
+        let v = a.verifier();
+        assert_eq!(v.to_string().parse::<PublicKey>().unwrap(), v);
+        // Both sides derive the same key; another credential's, or NONE, differs or is none.
+        let daemon = DaemonSecret::random();
+        let (mine, theirs) = (
+            a.mac_key(&daemon.public()).unwrap(),
+            daemon.mac_key(&v).unwrap(),
+        );
+        let session = [7; 16];
+        let mut env = Envelope {
             version: PROTOCOL_VERSION,
             client: 1,
             request: 1,
             body: Request::Remove {
                 robot: "r".into(),
-                credential: a,
+                tag: [0; 16],
             },
         };
+        env.sign(&mine, &session);
+        assert!(theirs.verify_request(&session, 1, 1, &env.body));
+        let other = b.mac_key(&daemon.public()).unwrap();
+        assert!(!other.verify_request(&session, 1, 1, &env.body));
+        assert!(Credential::NONE.mac_key(&daemon.public()).is_none());
+        // Bound to the client, the request id, the session and the content.
+        assert!(!theirs.verify_request(&session, 2, 1, &env.body));
+        assert!(!theirs.verify_request(&session, 1, 2, &env.body));
+        assert!(!theirs.verify_request(&[8; 16], 1, 1, &env.body));
+        let mut moved = env.body.clone();
+        if let Request::Remove { robot, .. } = &mut moved {
+            robot.push('x');
+        }
+        assert!(!theirs.verify_request(&session, 1, 1, &moved));
+        // Neither the credential nor its key is in what is sent.
         let bytes = codec::encode(&env).unwrap();
-        assert_eq!(&bytes[bytes.len() - 16..], &a.0);
+        assert!(!bytes.windows(16).any(|w| w == a.0));
+        assert_eq!(&bytes[bytes.len() - 16..], env.body.tag().unwrap());
         assert_eq!(codec::decode::<Envelope>(&bytes).unwrap(), env);
+        // A low-order point gives no key (its "shared secret" is public).
+        assert!(daemon.mac_key(&PublicKey([0; 32])).is_none());
+        assert!(a.mac_key(&PublicKey([0; 32])).is_none());
+    }
+
+    /// The test vector of docs/PROTOCOL.md §5 (checked there against independent X25519, HMAC
+    /// and XXH3 implementations): a change here is a protocol change.
+    #[test]
+    fn tags_match_the_documented_test_vector() {
+        let hex = |b: &[u8]| b.iter().map(|x| format!("{x:02x}")).collect::<String>();
+        let cred: Credential = "000102030405060708090a0b0c0d0e0f".parse().unwrap();
+        let daemon = DaemonSecret::from_bytes(std::array::from_fn(|i| 0x20 + i as u8));
+        let session: SessionId = std::array::from_fn(|i| 0x40 + i as u8);
+        let client = 0x0102_0304_0506_0708;
+        assert_eq!(
+            cred.verifier().to_string(),
+            "3fecca2969a7c1d1a4195d4f4be1b62b675e488691b33cd725afe632e6661e59"
+        );
+        assert_eq!(
+            daemon.public().to_string(),
+            "358072d6365880d1aeea329adf9121383851ed21a28e3b75e965d0d2cd166254"
+        );
+        let shared = cred
+            .robot_secret()
+            .diffie_hellman(&x25519_dalek::PublicKey::from(daemon.public().0));
+        let k = Sha256::new()
+            .chain_update(MAC_KEY_CONTEXT)
+            .chain_update(shared.as_bytes())
+            .finalize();
+        assert_eq!(
+            hex(&k),
+            "96fb603aca3728b2f034a60dfb60269288b3eaf1dfd364066b0d1cef479f634a"
+        );
+        let key = cred.mac_key(&daemon.public()).unwrap();
+
+        // Remove { robot: "r1" }, request 7 of client 0x0102030405060708.
+        let mut env = Envelope {
+            version: PROTOCOL_VERSION,
+            client,
+            request: 7,
+            body: Request::Remove {
+                robot: "r1".into(),
+                tag: [0; 16],
+            },
+        };
+        assert_eq!(
+            hex(&env.body.content_digest()),
+            "be1f4348fb72bac7a7e7202f5ef055de84c7c95eb4188881186db94986168ad2"
+        );
+        env.sign(&key, &session);
+        let tag = "d6f4899b3e8f298adca3373687df179e";
+        assert_eq!(hex(env.body.tag().unwrap()), tag);
+        let mut want = vec![4, 253, 8, 7, 6, 5, 4, 3, 2, 1, 7, 7, 2, b'r', b'1'];
+        want.extend((0..16).map(|i| u8::from_str_radix(&tag[2 * i..2 * i + 2], 16).unwrap()));
+        assert_eq!(codec::encode(&env).unwrap(), want);
+        assert!(daemon
+            .mac_key(&cred.verifier())
+            .unwrap()
+            .verify_request(&session, client, 7, &env.body));
+
+        // One position sample (q[0] = 0.5, translation (0.1, 0.2, 0.3)) of robot "r1", 6
+        // joints, batch 3.
+        let mut r = SampleRecord {
+            kind: KIND_POSITION,
+            translation: [0.1, 0.2, 0.3],
+            ..Default::default()
+        };
+        r.q[0] = 0.5;
+        let mut h = BatchHeader::new("r1", 6, 3, 1);
+        assert_eq!(
+            hex(&batch_digest(&h, &[r])),
+            "8fb3f45bb528aa3737a0594845a565eb"
+        );
+        h.sign(&key, &session, client, &[r]);
+        assert_eq!(hex(&h.tag), "125e208f1946e11071852586042f1f82");
+        // The digest ignores the tag's own bytes.
+        assert_eq!(
+            hex(&batch_digest(&h, &[r])),
+            "8fb3f45bb528aa3737a0594845a565eb"
+        );
+        let theirs = daemon.mac_key(&cred.verifier()).unwrap();
+        assert!(theirs.verify_batch(&session, client, &h, &[r]));
+        let mut other = r;
+        other.translation[2] = 0.4;
+        assert!(!theirs.verify_batch(&session, client, &h, &[other]));
+        let mut repeat = h;
+        repeat.flags = FLAG_REPEAT;
+        assert!(!theirs.verify_batch(&session, client, &repeat, &[r]));
+    }
+
+    #[test]
+    fn every_tag_is_the_last_16_bytes_of_its_request() {
+        let tag = [0xab; 16];
+        for body in [
+            Request::Calibrate {
+                robot: "r".into(),
+                options: CalibrateOptions {
+                    base: Some("estimate".into()),
+                    ..Default::default()
+                },
+                tag,
+            },
+            Request::Rollback {
+                robot: "r".into(),
+                version: 300,
+                tag,
+            },
+            Request::Remove {
+                robot: "r".into(),
+                tag,
+            },
+        ] {
+            let bytes = codec::encode(&body).unwrap();
+            assert_eq!(bytes[bytes.len() - 16..], tag, "{body:?}");
+        }
     }
 }

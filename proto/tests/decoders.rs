@@ -227,12 +227,19 @@ fn robot_status() -> impl Strategy<Value = RobotStatus> {
             solving,
             batches: n[2],
             rejected: n[3],
+            damaged_records: n[0] % 3,
         })
 }
 
 fn reply() -> impl Strategy<Value = Reply> {
     prop_oneof![
-        any::<u32>().prop_map(|pid| Reply::Welcome { pid }),
+        (any::<u32>(), any::<[u8; 32]>(), any::<[u8; 16]>()).prop_map(|(pid, k, session)| {
+            Reply::Welcome {
+                pid,
+                key: wire::PublicKey(k),
+                session,
+            }
+        }),
         (any::<u64>(), any::<u32>(), any::<u64>(), any::<bool>()).prop_map(
             |(sequence, stored, total, duplicate)| Reply::BatchAck {
                 sequence,
@@ -279,6 +286,8 @@ fn reply() -> impl Strategy<Value = Reply> {
                         quarantined_bytes: q,
                         cut_bytes: t,
                         registry_fallback: (c % 2 == 1).then(|| format!("damaged {q}")),
+                        orphaned_records: t % 2 == 1,
+                        compacted: (q % 3 == 0).then_some([c, t]),
                     },
                 })
             ),
@@ -940,7 +949,7 @@ fn check_record(r: &SampleRecord, index: usize, n: usize) -> Result<Option<Sampl
 
 /// `BatchHeader`'s size and the offsets of its fields, as docs/PROTOCOL.md §3 gives them.
 const HEADER: usize = 112;
-const CREDENTIAL_AT: usize = 32;
+const TAG_AT: usize = 32;
 const ROBOT_AT: usize = 48;
 
 /// What the daemon does with a batch's shared memory: the header, then every record.
@@ -973,7 +982,7 @@ fn check_header(h: &BatchHeader, bytes: &[u8; HEADER]) -> Result<(), TestCaseErr
     prop_assert_eq!(h.flags, u32_at(20));
     prop_assert_eq!(h.robot_len, u32_at(24));
     prop_assert_eq!(h.reserved, u32_at(28));
-    prop_assert_eq!(&h.credential[..], &bytes[CREDENTIAL_AT..ROBOT_AT]);
+    prop_assert_eq!(&h.tag[..], &bytes[TAG_AT..ROBOT_AT]);
     prop_assert_eq!(&h.robot[..], &bytes[ROBOT_AT..HEADER]);
     let len = h.robot_len as usize;
     let plain = (1..=wire::MAX_ROBOT_NAME).contains(&len)
@@ -1069,11 +1078,10 @@ proptest! {
         n in 0usize..=MAX_JOINTS,
         seq in any::<u64>(),
         count in 0usize..=wire::MAX_BATCH_SAMPLES,
-        credential in any::<[u8; 16]>(),
     ) {
-        let h = BatchHeader::new(&name, Credential(credential), n, seq, count);
+        let h = BatchHeader::new(&name, n, seq, count);
         prop_assert_eq!(h.robot(), Ok(name.as_str()));
-        prop_assert_eq!(h.credential, credential);
+        prop_assert_eq!(h.tag, [0; 16]);
         prop_assert_eq!(
             (h.version, h.n_joints as usize, h.sequence, h.count as usize, h.flags, h.reserved),
             (wire::PROTOCOL_VERSION, n, seq, count, 0, 0)

@@ -29,11 +29,12 @@ pub struct Args {
     #[arg(long, default_value_t = 15, value_parser = clap::value_parser!(u64).range(1..))]
     min_reps: u64,
     /// Sections to run: solver, transport (round trips, calibrate latency under load), ingest,
-    /// memory, scaling (1..256 robot processes; slow, not in the default set).
+    /// memory, restart (a daemon's start over 10 M stored samples, before and after compaction),
+    /// scaling (1..256 robot processes; slow, not in the default set), link.
     #[arg(
         long,
         value_delimiter = ',',
-        default_value = "solver,transport,ingest,memory"
+        default_value = "solver,transport,ingest,memory,restart"
     )]
     sections: Vec<String>,
     /// Round trips timed per kind (raw and daemon).
@@ -54,6 +55,9 @@ pub struct Args {
     /// Where the scaling section draws its curve.
     #[arg(long, default_value = "scaling.svg")]
     scaling_svg: std::path::PathBuf,
+    /// Stored samples of the restart section.
+    #[arg(long, default_value_t = 10_000_000)]
+    restart_samples: u64,
     /// Print the results as JSON.
     #[arg(long)]
     json: bool,
@@ -77,6 +81,16 @@ fn percentile(sorted: &[f64], q: f64) -> f64 {
     sorted[idx.min(sorted.len() - 1)]
 }
 
+const SECTIONS: [&str; 7] = [
+    "solver",
+    "transport",
+    "ingest",
+    "memory",
+    "restart",
+    "scaling",
+    "link",
+];
+
 pub fn run(a: Args) -> Result<()> {
     if !(a.min_time.is_finite() && a.min_time >= 0.0) {
         bail!("--min-time must be a non-negative number of seconds");
@@ -87,9 +101,10 @@ pub fn run(a: Args) -> Result<()> {
         );
     }
     for sct in &a.sections {
-        if !["solver", "transport", "ingest", "memory", "scaling", "link"].contains(&sct.as_str()) {
+        if !SECTIONS.contains(&sct.as_str()) {
             bail!(
-                "--sections: unknown section {sct:?} (solver, transport, ingest, memory, scaling, link)"
+                "--sections: unknown section {sct:?} ({})",
+                SECTIONS.join(", ")
             );
         }
     }
@@ -157,6 +172,15 @@ pub fn run(a: Args) -> Result<()> {
     } else {
         None
     };
+    let restart = if on("restart") {
+        eprintln!(
+            "bench: restart over {} stored samples, before and after compaction",
+            a.restart_samples
+        );
+        Some(bench_ipc::restart(a.restart_samples)?)
+    } else {
+        None
+    };
     let scaling = if on("scaling") {
         let pts = bench_ipc::scaling(&a.scaling_robots, a.ingest_seconds, a.batch)?;
         bench_ipc::draw_scaling(&pts, &a.scaling_svg)?;
@@ -173,7 +197,7 @@ pub fn run(a: Args) -> Result<()> {
     };
     let all = serde_json::json!({
         "solver": rows, "round_trips": transport, "ingest": ingest, "memory": memory,
-        "scaling": scaling, "link": link,
+        "restart": restart, "scaling": scaling, "link": link,
     });
     if a.json {
         println!("{}", serde_json::to_string_pretty(&all)?);
@@ -182,7 +206,14 @@ pub fn run(a: Args) -> Result<()> {
     if !rows.is_empty() {
         print_solver(&rows);
     }
-    for key in ["round_trips", "ingest", "memory", "scaling", "link"] {
+    for key in [
+        "round_trips",
+        "ingest",
+        "memory",
+        "restart",
+        "scaling",
+        "link",
+    ] {
         if !all[key].is_null() {
             println!("\n{key}:\n{}", serde_json::to_string_pretty(&all[key])?);
         }

@@ -83,7 +83,7 @@ pub struct FloodArgs {
 /// `requests batches` sent.
 pub fn flood(a: FloodArgs) -> Result<()> {
     use poe_calib_proto::services;
-    use poe_calib_proto::wire::{self, codec, BatchHeader, Credential, Envelope, Request};
+    use poe_calib_proto::wire::{self, codec, BatchHeader, Envelope, Request};
     let ns = Namespace::new(&a.namespace).map_err(anyhow::Error::msg)?;
     let n = node(&ns)?;
     let id: u64 = 0xf100_d000_0000_0001 | u64::from(std::process::id()) << 8;
@@ -101,6 +101,15 @@ pub fn flood(a: FloodArgs) -> Result<()> {
         services::open_reply_service(&n, &reply_name, true).map_err(anyhow::Error::msg)?;
     let _reply_ev =
         services::open_reply_event(&n, &reply_name, true).map_err(anyhow::Error::msg)?;
+    let request_svc = services::open_request_service(&n, &name(&wire::request_service(id))?, true)
+        .map_err(anyhow::Error::msg)?;
+    // Hello on the shared service, the flood on its own.
+    let requests = request_svc
+        .publisher_builder()
+        .initial_max_slice_len(256)
+        .backpressure_strategy(BackpressureStrategy::DiscardData)
+        .create()
+        .map_err(ipc)?;
     // Subscribed (so the daemon has somewhere to answer) but never read.
     let _replies = reply_svc.subscriber_builder().create().map_err(ipc)?;
     let control = control_svc
@@ -125,9 +134,10 @@ pub fn flood(a: FloodArgs) -> Result<()> {
         })
         .map_err(anyhow::Error::msg)
     };
-    let send = |bytes: &[u8]| -> Result<()> {
-        control
-            .loan_slice_uninit(bytes.len())
+    let send_on = |port: &iceoryx2::port::publisher::Publisher<ipc::Service, [u8], ()>,
+                   bytes: &[u8]|
+     -> Result<()> {
+        port.loan_slice_uninit(bytes.len())
             .map_err(ipc)?
             .write_from_slice(bytes)
             .send()
@@ -135,32 +145,34 @@ pub fn flood(a: FloodArgs) -> Result<()> {
         let _ = wake.notify();
         Ok(())
     };
-    send(&envelope(
-        0,
-        Request::Hello {
-            pid: std::process::id(),
-        },
-    )?)?;
+    send_on(
+        &control,
+        &envelope(
+            0,
+            Request::Hello {
+                pid: std::process::id(),
+            },
+        )?,
+    )?;
     println!("ready");
     let status = envelope(1, Request::Status)?;
-    let (mut requests, mut batches) = (0u64, 0u64);
+    let (mut sent, mut batches) = (0u64, 0u64);
     let end = Instant::now() + Duration::from_secs_f64(a.seconds);
     while Instant::now() < end {
         for _ in 0..16 {
-            send(&status)?;
-            requests += 1;
+            send_on(&requests, &status)?;
+            sent += 1;
         }
         // A batch for a robot it has no credential of: rejected, never stored.
         let mut loan = batch.loan_slice_uninit(4).map_err(ipc)?;
-        *loan.user_header_mut() =
-            BatchHeader::new("bench-m20", Credential::NONE, 6, batches + 1, 4);
+        *loan.user_header_mut() = BatchHeader::new("bench-m20", 6, batches + 1, 4);
         loan.write_from_fn(|_| Default::default())
             .send()
             .map_err(ipc)?;
         let _ = wake.notify();
         batches += 1;
     }
-    println!("{requests} {batches}");
+    println!("{sent} {batches}");
     Ok(())
 }
 
@@ -379,19 +391,70 @@ impl ServeChild {
         let dir = tempfile::Builder::new()
             .prefix("poe-calib-bench-")
             .tempdir()?;
-        let child = Command::new(std::env::current_exe()?)
-            .args(["serve", "--namespace", ns.name(), "--data-dir"])
-            .arg(dir.path().join("data"))
-            .args(["--max-samples", "100000000"])
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()?;
+        let child = Self::spawn(&ns, dir.path())?;
         Ok(ServeChild {
             child,
             ns,
             _dir: dir,
         })
+    }
+
+    fn spawn(ns: &Namespace, dir: &std::path::Path) -> Result<Child> {
+        Ok(Command::new(std::env::current_exe()?)
+            .args(["serve", "--namespace", ns.name(), "--data-dir"])
+            .arg(dir.join("data"))
+            .args(["--max-samples", "100000000"])
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()?)
+    }
+
+    /// Stops the daemon (SIGTERM, as an operator would) and waits for it to exit.
+    fn stop(&mut self) {
+        let _ = Command::new("kill")
+            .args(["-TERM", &self.child.id().to_string()])
+            .status();
+        let deadline = Instant::now() + Duration::from_secs(30);
+        while Instant::now() < deadline {
+            if let Ok(Some(_)) = self.child.try_wait() {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+
+    /// Stops the daemon and starts it again on the same data directory; returns the seconds
+    /// from the new process's start until it answers `status`.
+    fn restart(&mut self) -> Result<f64> {
+        self.stop();
+        let t = Instant::now();
+        self.child = Self::spawn(&self.ns, self._dir.path())?;
+        let deadline = t + Duration::from_secs(120);
+        loop {
+            let opts = poe_calib_client::ClientOptions {
+                timeout: Duration::from_millis(500),
+                ..Default::default()
+            };
+            if let Ok(c) = Client::connect_with(&self.ns, opts) {
+                if c.status().is_ok() {
+                    return Ok(t.elapsed().as_secs_f64());
+                }
+            }
+            if Instant::now() > deadline {
+                bail!("the restarted daemon did not answer within 120 s");
+            }
+            if let Ok(Some(st)) = self.child.try_wait() {
+                bail!("the restarted daemon exited: {st}");
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+    }
+
+    fn data_file_len(&self, name: &str) -> u64 {
+        std::fs::metadata(self._dir.path().join("data").join(name)).map_or(0, |m| m.len())
     }
 
     fn rss_kib(&self) -> Result<u64> {
@@ -406,18 +469,7 @@ impl ServeChild {
 
 impl Drop for ServeChild {
     fn drop(&mut self) {
-        let _ = Command::new("kill")
-            .args(["-TERM", &self.child.id().to_string()])
-            .status();
-        let deadline = Instant::now() + Duration::from_secs(10);
-        while Instant::now() < deadline {
-            if let Ok(Some(_)) = self.child.try_wait() {
-                break;
-            }
-            std::thread::sleep(Duration::from_millis(20));
-        }
-        let _ = self.child.kill();
-        let _ = self.child.wait();
+        self.stop();
         self.ns.remove_leftovers();
     }
 }
@@ -661,6 +713,70 @@ pub fn memory() -> Result<Memory> {
         kib_per_robot: (rss[2] as f64 - rss[0] as f64) / 999.0,
         stored_samples: stored,
         bytes_per_stored_sample: (after as f64 - before as f64) * 1024.0 / stored as f64,
+    })
+}
+
+/// Restart: how long a daemon takes from its start to its first answer over a data directory of
+/// `samples` stored samples (four robots, 500-sample batches, the worst case for per-record
+/// work), with a fifth robot's samples removed beside them; then once more after the first
+/// restart has compacted the journal.
+#[derive(Serialize, Debug)]
+pub struct Restart {
+    stored_samples: u64,
+    removed_samples: u64,
+    journal_bytes: u64,
+    first_restart_s: f64,
+    journal_bytes_after_compaction: u64,
+    second_restart_s: f64,
+    samples_after_restarts: u64,
+}
+
+/// Section 5: restart over `samples` stored samples.
+pub fn restart(samples: u64) -> Result<Restart> {
+    let mut d = ServeChild::start("bench-restart")?;
+    let nominal = builtin::puma560_nominal();
+    let batch = paper_dataset(500, 5).samples;
+    let robots = 4u64;
+    let per_robot = samples / robots / 500 * 500;
+    let removed = (samples / 10 / 500 * 500).max(500);
+    {
+        let client = Client::connect(&d.ns)?;
+        let push = |name: &str, n: u64| -> Result<poe_calib_client::Robot<'_>> {
+            let r = client.register_robot(name, &nominal)?.with_repeats(true);
+            for _ in 0..n / 500 {
+                r.push_pipelined(&batch)?;
+            }
+            client.flush()?;
+            Ok(r)
+        };
+        let gone = push("restart-removed", removed)?;
+        for k in 0..robots {
+            push(&format!("restart-{k}"), per_robot)?;
+            eprintln!("bench: restart: robot {k} stored");
+        }
+        gone.remove()?;
+    }
+    let journal_bytes = d.data_file_len("journal.log");
+    settle_disk();
+    let first_restart_s = d.restart()?;
+    let journal_bytes_after_compaction = d.data_file_len("journal.log");
+    let second_restart_s = d.restart()?;
+    let status = Client::connect(&d.ns)?.status()?;
+    let samples_after_restarts = status.robots.iter().map(|r| r.samples).sum();
+    let stored_samples = per_robot * robots;
+    if samples_after_restarts != stored_samples {
+        bail!(
+            "restart: {samples_after_restarts} samples after the restarts, {stored_samples} stored"
+        );
+    }
+    Ok(Restart {
+        stored_samples,
+        removed_samples: removed,
+        journal_bytes,
+        first_restart_s,
+        journal_bytes_after_compaction,
+        second_restart_s,
+        samples_after_restarts,
     })
 }
 

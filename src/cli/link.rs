@@ -146,7 +146,8 @@ fn link_config(ns: &Namespace) -> Result<iceoryx2::config::Config> {
     ps.max_nodes = wire::MAX_CLIENTS + 72;
     ps.subscriber_max_buffer_size = wire::CONTROL_BUFFER
         .max(wire::REPLY_BUFFER)
-        .max(wire::BATCH_BUFFER);
+        .max(wire::BATCH_BUFFER)
+        .max(wire::REQUEST_BUFFER);
     ps.enable_safe_overflow = false;
     let ev = &mut c.defaults.event;
     ev.max_notifiers = wire::MAX_CLIENTS + 64;

@@ -1,11 +1,13 @@
 //! `poe-calib load`: a scripted load test. N simulated robots, each its own process by default
 //! (`--threads` for threads), stream batches into a daemon, calibrate now and then, and at the
-//! end compare what was acknowledged with the daemon's own counts.
+//! end compare what was acknowledged with the daemon's own counts (also for a robot whose run
+//! failed, so that a daemon that lost a robot's samples cannot hide the loss behind the failure).
 
 use super::serve::namespace;
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use poe_calib_client::load::{run_robot, LoadConfig, Percentiles, RobotStats};
+use poe_calib_client::{Client, ClientOptions};
 use poe_calib_proto::wire::Namespace;
 use std::io::{BufRead, IsTerminal, Write};
 use std::process::{Command, Stdio};
@@ -168,6 +170,8 @@ pub struct Summary {
     samples_sent: u64,
     samples_acked: u64,
     lost: u64,
+    /// Robots whose run failed (their loss is counted from their last progress report).
+    failed_robots: u64,
     ingest_per_s: f64,
     ingest_mb_per_s: f64,
     batches: u64,
@@ -194,8 +198,37 @@ impl Summary {
     }
 }
 
-/// Runs a load and returns its summary (also used by `bench`).
+/// Runs a load and returns its summary (also used by `bench`); fails if a robot's run failed.
 pub fn measure(a: &Args, ns: &Namespace, show: bool) -> Result<Summary> {
+    let (summary, failures) = account(a, ns, show)?;
+    match failures.into_iter().next() {
+        Some(e) => Err(e),
+        None => Ok(summary),
+    }
+}
+
+/// Each robot's stored samples as the daemon counts them (0 for a robot it does not hold), or
+/// `None` when no daemon answers.
+fn daemon_counts(ns: &Namespace, robots: &[LoadConfig]) -> Option<Vec<u64>> {
+    let opts = ClientOptions {
+        timeout: Duration::from_secs(10),
+        ..ClientOptions::default()
+    };
+    let status = Client::connect_with(ns, opts).ok()?.status().ok()?;
+    let count = |name: &str| {
+        status
+            .robots
+            .iter()
+            .find(|r| r.name == name)
+            .map_or(0, |r| r.samples)
+    };
+    Some(robots.iter().map(|c| count(&c.robot)).collect())
+}
+
+/// Runs a load and returns its summary with the robots' failures. A failed robot's process
+/// never made its final count, so its loss is counted here: the samples it reported
+/// acknowledged less those the daemon gained for it (nothing when the daemon does not answer).
+fn account(a: &Args, ns: &Namespace, show: bool) -> Result<(Summary, Vec<anyhow::Error>)> {
     let prefix = a
         .prefix
         .clone()
@@ -214,6 +247,7 @@ pub fn measure(a: &Args, ns: &Namespace, show: bool) -> Result<Summary> {
     let board = Board {
         per_robot: (0..a.robots).map(|_| Live::default()).collect(),
     };
+    let before = daemon_counts(ns, &cfgs);
     let done = AtomicBool::new(false);
     let started = Instant::now();
     let results: Vec<Result<RobotStats>> = std::thread::scope(|s| {
@@ -267,7 +301,42 @@ pub fn measure(a: &Args, ns: &Namespace, show: bool) -> Result<Summary> {
         let _ = display.join();
         r
     });
-    let stats = results.into_iter().collect::<Result<Vec<_>>>()?;
+    let mut failures = Vec::new();
+    let mut stats: Vec<RobotStats> = Vec::with_capacity(results.len());
+    let mut failed = Vec::new();
+    for (k, r) in results.into_iter().enumerate() {
+        match r {
+            Ok(s) => stats.push(s),
+            Err(e) => {
+                let l = &board.per_robot[k];
+                failed.push(k);
+                stats.push(RobotStats {
+                    robot: cfgs[k].robot.clone(),
+                    samples_sent: l.sent.load(Ordering::Relaxed),
+                    samples_acked: l.acked.load(Ordering::Relaxed),
+                    errors: l.errors.load(Ordering::Relaxed) + 1,
+                    last_error: Some(format!("{e:#}")),
+                    elapsed_s: started.elapsed().as_secs_f64(),
+                    ..Default::default()
+                });
+                failures.push(e);
+            }
+        }
+    }
+    if !failed.is_empty() {
+        let after = daemon_counts(ns, &cfgs);
+        for k in failed {
+            let counted = match (&before, &after) {
+                (Some(start), Some(end)) => end[k].saturating_sub(start[k]),
+                _ => 0,
+            };
+            stats[k].daemon_samples = (
+                before.as_ref().map_or(0, |b| b[k]),
+                after.as_ref().map_or(0, |e| e[k]),
+            );
+            stats[k].lost = stats[k].samples_acked.saturating_sub(counted);
+        }
+    }
     let mut acks: Vec<u32> = stats
         .iter()
         .flat_map(|s| s.ack_latency_us.iter().copied())
@@ -283,7 +352,7 @@ pub fn measure(a: &Args, ns: &Namespace, show: bool) -> Result<Summary> {
         .fold(0.0f64, f64::max)
         .max(1e-9);
     let acked = sum(|s| s.samples_acked);
-    Ok(Summary {
+    let summary = Summary {
         robots: a.robots,
         processes: !a.threads,
         batch: a.batch,
@@ -291,6 +360,7 @@ pub fn measure(a: &Args, ns: &Namespace, show: bool) -> Result<Summary> {
         samples_sent: sum(|s| s.samples_sent),
         samples_acked: acked,
         lost: sum(|s| s.lost),
+        failed_robots: failures.len() as u64,
         ingest_per_s: acked as f64 / elapsed,
         ingest_mb_per_s: acked as f64 * 272.0 / elapsed / 1e6,
         batches: sum(|s| s.batches),
@@ -300,7 +370,8 @@ pub fn measure(a: &Args, ns: &Namespace, show: bool) -> Result<Summary> {
         ack_latency_us: Percentiles::of(&mut acks),
         calibrate_latency_us: Percentiles::of(&mut cals),
         last_error: stats.iter().rev().find_map(|s| s.last_error.clone()),
-    })
+    };
+    Ok((summary, failures))
 }
 
 /// Runs `load`.
@@ -315,7 +386,7 @@ pub fn run(a: Args) -> Result<()> {
         None => namespace(&a.namespace)?,
     };
     let show = std::io::stderr().is_terminal();
-    let summary = measure(&a, &ns, show)?;
+    let (summary, failures) = account(&a, &ns, show)?;
     if let Some(e) = embedded {
         e.finish()?;
     }
@@ -342,9 +413,20 @@ pub fn run(a: Args) -> Result<()> {
             |x: &Percentiles| format!("p50 {} p90 {} p99 {} max {}", x.p50, x.p90, x.p99, x.max);
         println!("  ack latency us:       {}", p(&s.ack_latency_us));
         println!("  calibrate latency us: {}", p(&s.calibrate_latency_us));
+        if s.failed_robots > 0 {
+            println!("  failed robots: {}", s.failed_robots);
+        }
         if let Some(e) = &s.last_error {
             println!("  last error: {e}");
         }
+    }
+    if let Some(e) = failures.into_iter().next() {
+        bail!(
+            "{} acknowledged or sent samples were lost, and {} of {} robots failed: {e:#}",
+            summary.lost,
+            summary.failed_robots,
+            summary.robots
+        );
     }
     if summary.lost > 0 {
         bail!("{} acknowledged or sent samples were lost", summary.lost);

@@ -437,8 +437,14 @@ pub fn status(a: StatusArgs) -> Result<()> {
     }
     if let Some(why) = &s.storage.registry_fallback {
         println!(
-            "storage: registry.json was damaged ({why}); its previous generation was used, so a \
-             registration or removal made just before may be lost"
+            "storage: registry.json was damaged at start ({why}); the daemon runs on the copy \
+             named, the damaged file is in the data directory's quarantine/"
+        );
+    }
+    if s.storage.orphaned_records {
+        println!(
+            "storage: the journal holds samples of a robot the registry no longer knows (its \
+             registration was lost with a damaged registry); they are kept, see the daemon's log"
         );
     }
     if s.robots.is_empty() {
@@ -446,12 +452,20 @@ pub fn status(a: StatusArgs) -> Result<()> {
     }
     for r in &s.robots {
         println!(
-            "  {:<24} {:>9} samples (bound {}), model version {}{}",
+            "  {:<24} {:>9} samples (bound {}), model version {}{}{}",
             r.name,
             r.samples,
             r.max_samples,
             r.model_version,
-            if r.solving { ", calibrating" } else { "" }
+            if r.solving { ", calibrating" } else { "" },
+            if r.damaged_records > 0 {
+                format!(
+                    ", DAMAGED: {} record(s) in quarantine/ (samples or versions missing)",
+                    r.damaged_records
+                )
+            } else {
+                String::new()
+            }
         );
     }
     Ok(())

@@ -29,8 +29,8 @@ pub fn run(a: Args) -> Result<()> {
             "{}: registry {}{}",
             a.data_dir.display(),
             v.registry,
-            if v.registry_previous_ok {
-                " (a sound previous generation is kept)"
+            if v.registry_backup_ok {
+                " (its backup copy is sound)"
             } else {
                 ""
             }

@@ -31,6 +31,7 @@
 //!   Calibrations start from the robot's nominal model, so a result is reproducible offline
 //!   with `poe-calib solve --model <nominal>` on the same samples.
 
+mod auth;
 mod store;
 
 use store::Seen;
@@ -43,7 +44,8 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use poe_calib_proto::formats::{model_to_json, parse_model};
 use poe_calib_proto::services::{
-    self, open_batch_service, open_control, open_reply_event, open_reply_service, open_wake,
+    self, open_batch_service, open_control, open_reply_event, open_reply_service,
+    open_request_service, open_wake, BytesService,
 };
 use poe_calib_proto::wire::{
     self, codec, BatchHeader, CalibrateOptions, Credential, Envelope, ErrorCode, Namespace, Reply,
@@ -210,10 +212,24 @@ struct ClientPorts {
     /// (client ids are visible in service names; publisher ids are iceoryx2's, not forgeable
     /// through its API). Behind a Zenoh link it is the link's port.
     sender: iceoryx2::identifiers::UniquePublisherId,
+    /// The iceoryx2 node of `sender`: requests on the client's own request service are acted
+    /// on only from a publisher of this node (`None`: not found, and none is).
+    node: Option<iceoryx2::identifiers::UniqueNodeId>,
+    /// The publisher on the request service found to be of `node` (looked up once).
+    request_port: Option<iceoryx2::identifiers::UniquePublisherId>,
     batch: Subscriber<ipc::Service, [SampleRecord], BatchHeader>,
+    requests: Subscriber<ipc::Service, [u8], ()>,
+    request_svc: BytesService,
     reply: Publisher<ipc::Service, [u8], ()>,
     reply_notifier: Notifier<ipc::Service>,
     limiter: RequestLimiter,
+    /// The session nonce every tag of this client binds: fresh whenever the daemon takes a
+    /// client id it does not know, so a tag recorded before (another daemon's, or this one's for
+    /// a client that left) is worthless.
+    session: wire::SessionId,
+    /// The highest request id of an authentic change of this session: a change must come with
+    /// a higher one, so a recorded change cannot be sent again even through the link's port.
+    last_change: u64,
 }
 
 /// Control requests a client may send: a token bucket of `burst` refilled at `rate` a second
@@ -272,6 +288,8 @@ impl RequestLimiter {
 struct Daemon {
     cfg: DaemonConfig,
     node: Node<ipc::Service>,
+    /// The shared control service (its publishers' nodes identify the clients).
+    control: BytesService,
     store: Store,
     clients: HashMap<u64, ClientPorts>,
     order: VecDeque<u64>,
@@ -298,6 +316,8 @@ struct Daemon {
     warn_undecodable: Throttle,
     warn_credential: Throttle,
     warn_spoofed: Throttle,
+    /// The daemon's key pair and the robots' MAC keys.
+    keys: auth::Keys,
 }
 
 /// One change to a robot that takes effect once its journal record is durable.
@@ -477,18 +497,41 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
     // as `/tmp` given as $POE_CALIB_RUNTIME_DIR, and is left as it is.)
     store::check_own_dir(&root, "namespace's runtime directory")?;
     let _namespace_lock = lock_namespace(&cfg)?;
+    // A damaged or foreign iceoryx2 segment is named, not trusted (nor waited on for ever).
+    cfg.namespace
+        .check_segments(Duration::from_millis(500))
+        .map_err(DaemonError::Ipc)?;
     let node = NodeBuilder::new()
         .name(&NodeName::new("poe-calib-daemon").map_err(ipc("node name"))?)
         .config(&icfg)
         .create::<ipc::Service>()
-        .map_err(ipc("node"))?;
+        .map_err(|e| {
+            DaemonError::Ipc(format!(
+                "node: {e:?}; if a segment of namespace {:?} in /dev/shm was damaged, stop its \
+                 processes and remove its files (/dev/shm/{}*)",
+                cfg.namespace.name(),
+                cfg.namespace.prefix()
+            ))
+        })?;
+    for f in cfg.namespace.close_segments() {
+        tracing::info!(file = %f.display(), "iceoryx2 segment closed to other users (0600)");
+    }
     let cleaned = node.try_cleanup_dead_nodes();
+    let opened = std::time::Instant::now();
     let (store, recovery) = Store::open(&cfg.data_dir, cfg.max_versions)?;
+    // An older daemon's registry held the robots' credentials: from now on only their verifiers
+    // are on disk.
+    if store.migrate_registry()? {
+        tracing::info!("registry migrated: the robots' credentials replaced by their verifiers");
+    }
+    let keys = auth::Keys::load(&cfg.data_dir)?;
     tracing::info!(
         data_dir = %cfg.data_dir.display(),
         robots = recovery.robots,
         samples = recovery.samples,
+        ms = opened.elapsed().as_millis() as u64,
         skipped_records = recovery.skipped,
+        compacted = ?recovery.compacted,
         cut_bytes = recovery.cut_bytes,
         corrupt_records = recovery.corrupt_records,
         quarantined_bytes = recovery.quarantined_bytes,
@@ -500,6 +543,8 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
         quarantined_bytes: recovery.quarantined_bytes,
         cut_bytes: recovery.cut_bytes,
         registry_fallback: recovery.registry_fallback.clone(),
+        orphaned_records: recovery.orphaned,
+        compacted: recovery.compacted,
     };
 
     let control_name = services::name(wire::CONTROL_SERVICE)?;
@@ -555,6 +600,7 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
     let mut d = Daemon {
         cfg,
         node,
+        control,
         store,
         clients: HashMap::new(),
         order: VecDeque::new(),
@@ -572,6 +618,7 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
         warn_undecodable: Throttle::default(),
         warn_credential: Throttle::default(),
         warn_spoofed: Throttle::default(),
+        keys,
     };
     tracing::info!(namespace = d.cfg.namespace.name(), "serving");
     let mut last_sweep = Instant::now();
@@ -582,6 +629,7 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
         }
         let _ = listener.try_wait(|_| {});
         let mut busy = d.drain_control(&control_sub);
+        busy |= d.drain_requests();
         busy |= d.drain_batches(&control_sub, &msg_rx);
         busy |= d.drain_workers(&msg_rx);
         busy |= d.release_acks();
@@ -819,7 +867,96 @@ impl Daemon {
                 }
             };
             drop(sample);
+            // The shared service carries only Hello (and, from an older client, anything, which
+            // the version check answers); every other request comes on the client's own
+            // request service.
+            if env.version == PROTOCOL_VERSION && !matches!(env.body, Request::Hello { .. }) {
+                if let Some(more) = self.warn_undecodable.admit(Instant::now()) {
+                    tracing::warn!(
+                        client = format!("{:016x}", env.client),
+                        suppressed_since_last = more,
+                        "a request other than Hello on the shared control service dropped"
+                    );
+                }
+                continue;
+            }
             self.handle_request(env, sender);
+        }
+        any
+    }
+
+    /// One round-robin pass over the clients' own request services, at most
+    /// `REQUEST_BUDGET` requests each: a flooding client fills only its own queue and gets only
+    /// its share of a pass.
+    fn drain_requests(&mut self) -> bool {
+        const REQUEST_BUDGET: usize = 32;
+        let mut any = false;
+        let ids: Vec<u64> = self.order.iter().copied().collect();
+        for id in ids {
+            for _ in 0..REQUEST_BUDGET {
+                let Some(c) = self.clients.get_mut(&id) else {
+                    break;
+                };
+                let sample = match c.requests.receive() {
+                    Ok(Some(s)) => s,
+                    Ok(None) => break,
+                    Err(e) => {
+                        tracing::warn!(client = format!("{id:016x}"), error = ?e, "request receive failed");
+                        break;
+                    }
+                };
+                any = true;
+                let from = sample.header().publisher_id();
+                let hello_port = c.sender;
+                let theirs = c.request_port == Some(from) || {
+                    // Another process may open this service (its name holds the client id):
+                    // only a publisher of the node that said Hello speaks for the client.
+                    let node = node_of(&c.request_svc, from);
+                    let same = node.is_some() && node == c.node;
+                    if same {
+                        c.request_port = Some(from);
+                    }
+                    same
+                };
+                let decoded = codec::decode::<Envelope>(sample.payload());
+                drop(sample);
+                let env = match decoded {
+                    Ok(e)
+                        if theirs && e.client == id && !matches!(e.body, Request::Hello { .. }) =>
+                    {
+                        e
+                    }
+                    Ok(_) if !theirs => {
+                        if let Some(more) = self.warn_spoofed.admit(Instant::now()) {
+                            tracing::warn!(
+                                client = format!("{id:016x}"),
+                                suppressed_since_last = more,
+                                "a request for a client from another process dropped"
+                            );
+                        }
+                        continue;
+                    }
+                    Ok(_) => {
+                        tracing::debug!(
+                            client = format!("{id:016x}"),
+                            "a Hello, or another client's id, on a client's request service dropped"
+                        );
+                        continue;
+                    }
+                    Err(e) => {
+                        if let Some(more) = self.warn_undecodable.admit(Instant::now()) {
+                            tracing::warn!(
+                                client = format!("{id:016x}"),
+                                error = %e,
+                                suppressed_since_last = more,
+                                "undecodable request dropped"
+                            );
+                        }
+                        continue;
+                    }
+                };
+                self.handle_request(env, hello_port);
+            }
         }
         any
     }
@@ -897,6 +1034,16 @@ impl Daemon {
             );
             return;
         }
+        // A change (calibrate, roll back, remove) must carry its tag; checked before anything
+        // else about it, so a caller without the credential learns only whether the robot exists.
+        if let Request::Calibrate { robot, .. }
+        | Request::Rollback { robot, .. }
+        | Request::Remove { robot, .. } = &env.body
+        {
+            if !self.authorised(client, request, robot, &env.body) {
+                return;
+            }
+        }
         match env.body {
             Request::Hello { pid } => self.hello(client, request, pid, sender),
             Request::Goodbye => {
@@ -907,16 +1054,10 @@ impl Daemon {
             Request::Register {
                 robot,
                 model,
-                credential,
-            } => self.register(client, request, robot, model, credential),
-            Request::Calibrate {
-                robot,
-                options,
-                credential,
-            } => {
-                if self.authorised(client, request, &robot, &credential) {
-                    self.calibrate(client, request, robot, options)
-                }
+                verifier,
+            } => self.register(client, request, robot, model, verifier),
+            Request::Calibrate { robot, options, .. } => {
+                self.calibrate(client, request, robot, options)
             }
             Request::GetModel { robot, version } => {
                 let Some(r) = self.store.robots.get(&robot) else {
@@ -946,14 +1087,7 @@ impl Daemon {
                 }
                 None => self.unknown_robot(client, request, &robot),
             },
-            Request::Rollback {
-                robot,
-                version,
-                credential,
-            } => {
-                if !self.authorised(client, request, &robot, &credential) {
-                    return;
-                }
+            Request::Rollback { robot, version, .. } => {
                 let Some(r) = self.store.robots.get_mut(&robot) else {
                     return self.unknown_robot(client, request, &robot);
                 };
@@ -979,10 +1113,7 @@ impl Daemon {
                     vec![(client, request, Reply::Done)],
                 );
             }
-            Request::Remove { robot, credential } => {
-                if !self.authorised(client, request, &robot, &credential) {
-                    return;
-                }
+            Request::Remove { robot, .. } => {
                 if self
                     .solving
                     .get(&robot)
@@ -998,6 +1129,7 @@ impl Daemon {
                 match self.store.remove(&robot) {
                     Ok(true) => {
                         self.solving.remove(&robot);
+                        self.keys.forget(&robot);
                         self.reply(client, request, Reply::Done)
                     }
                     Ok(false) => self.unknown_robot(client, request, &robot),
@@ -1011,20 +1143,34 @@ impl Daemon {
         }
     }
 
-    /// Whether `credential` is the robot's; if not, answers the request (unknown robot or
-    /// unauthorised) and returns `false`.
-    fn authorised(
-        &mut self,
-        client: u64,
-        request: u64,
-        robot: &str,
-        credential: &Credential,
-    ) -> bool {
+    /// Whether change request `body`, number `request` of `client`, carries the tag of the
+    /// robot's key for this client's session, with a request id above the client's previous
+    /// change's. If not, answers (unknown robot, unauthorised) and returns `false`; a change
+    /// whose id is not above the last one is a replay (or a retransmission of a change already
+    /// made) and is dropped unanswered, the first one's answer standing for it.
+    fn authorised(&mut self, client: u64, request: u64, robot: &str, body: &Request) -> bool {
         let Some(r) = self.store.robots.get(robot) else {
             self.unknown_robot(client, request, robot);
             return false;
         };
-        if r.credential.authorises(credential) {
+        let Some(c) = self.clients.get_mut(&client) else {
+            return false;
+        };
+        let authentic = self
+            .keys
+            .mac(robot, &r.verifier)
+            .is_some_and(|k| k.verify_request(&c.session, client, request, body));
+        if authentic {
+            if request <= c.last_change {
+                tracing::debug!(
+                    client = format!("{client:016x}"),
+                    robot,
+                    request,
+                    "a change whose request id is not above the client's last one: dropped"
+                );
+                return false;
+            }
+            c.last_change = request;
             return true;
         }
         tracing::warn!(
@@ -1032,11 +1178,12 @@ impl Daemon {
             robot,
             "request refused: wrong credential"
         );
+        let tag = body.tag().copied().unwrap_or_default();
         self.error(
             client,
             request,
             ErrorCode::Unauthorized,
-            unauthorised_message(robot, credential),
+            unauthorised_message(robot, &tag),
         );
         false
     }
@@ -1066,6 +1213,7 @@ impl Daemon {
                     .is_some_and(|s| s.running.is_some()),
                 batches: r.batches,
                 rejected: self.rejected.get(&r.name).copied().unwrap_or(0),
+                damaged_records: r.damaged_records,
             })
             .collect();
         robots.sort_by(|a, b| a.name.cmp(&b.name));
@@ -1084,6 +1232,7 @@ impl Daemon {
         pid: u32,
         sender: iceoryx2::identifiers::UniquePublisherId,
     ) {
+        let fresh = !self.clients.contains_key(&client);
         if let Some(c) = self.clients.get_mut(&client) {
             c.pid = pid;
         } else {
@@ -1107,13 +1256,18 @@ impl Daemon {
             }
         }
         // Request 0 is a client re-attaching before a retransmission: nobody waits for an
-        // answer, and answering would only crowd the client's reply queue.
-        if request != 0 {
+        // answer, and answering every one would only crowd the client's reply queue. But a
+        // client this daemon did not know (it restarted) gets its new session that way: its
+        // tags must bind it.
+        if request != 0 || fresh {
+            let session = self.clients[&client].session;
             self.reply(
                 client,
                 request,
                 Reply::Welcome {
                     pid: std::process::id(),
+                    key: self.keys.public(),
+                    session,
                 },
             );
         }
@@ -1127,6 +1281,15 @@ impl Daemon {
     ) -> Result<ClientPorts, DaemonError> {
         let batch_name = services::name(&wire::batch_service(client))?;
         let reply_name = services::name(&wire::reply_service(client))?;
+        let request_name = services::name(&wire::request_service(client))?;
+        let request_svc = open_request_service(&self.node, &request_name, false)?;
+        let requests = request_svc
+            .subscriber_builder()
+            .buffer_size(wire::REQUEST_BUFFER)
+            .create()
+            .map_err(ipc("request subscriber"))?;
+        // The node of the port that said Hello, from the control service's publishers.
+        let node = node_of(&self.control, sender);
         let batch_svc = open_batch_service(&self.node, &batch_name, false)?;
         let batch = batch_svc
             .subscriber_builder()
@@ -1150,10 +1313,16 @@ impl Daemon {
         Ok(ClientPorts {
             pid,
             sender,
+            node,
+            request_port: None,
             batch,
+            requests,
+            request_svc,
             reply,
             reply_notifier,
             limiter: RequestLimiter::new(self.cfg.max_requests_per_s),
+            session: wire::random_session(),
+            last_change: 0,
         })
     }
 
@@ -1163,17 +1332,20 @@ impl Daemon {
         request: u64,
         robot: String,
         model: String,
-        credential: Credential,
+        verifier: wire::PublicKey,
     ) {
         if let Err(e) = wire::check_robot_name(&robot) {
             return self.error(client, request, ErrorCode::InvalidArgument, e);
         }
-        if credential.is_none() {
+        // A low-order point (all zeros among them) would give a MAC key everyone knows.
+        if verifier == Credential::NONE.verifier() || !self.keys.usable(&verifier) {
             return self.error(
                 client,
                 request,
                 ErrorCode::InvalidArgument,
-                format!("register {robot:?}: the credential must not be all zeros"),
+                format!(
+                    "register {robot:?}: the verifier is not a usable public key (the credential must not be all zeros)"
+                ),
             );
         }
         let nominal = match parse_model(&model, &format!("register {robot}: model")) {
@@ -1181,7 +1353,7 @@ impl Daemon {
             Err(e) => return self.error(client, request, ErrorCode::InvalidModel, e.to_string()),
         };
         if let Some(r) = self.store.robots.get(&robot) {
-            if !r.credential.authorises(&credential) {
+            if r.verifier != verifier {
                 // Checked before the model, so a caller without the credential learns nothing
                 // of the robot but that it exists.
                 return self.error(
@@ -1216,7 +1388,7 @@ impl Daemon {
                 ),
             );
         }
-        match self.store.register(&robot, &nominal, credential) {
+        match self.store.register(&robot, &nominal, verifier) {
             Ok(()) => {
                 tracing::info!(robot = %robot, joints = nominal.dof(), "robot registered");
                 self.reply(client, request, Reply::Done)
@@ -1372,6 +1544,7 @@ impl Daemon {
             // pass over every client's batches.
             if k > 0 {
                 self.drain_control(control);
+                self.drain_requests();
                 self.drain_workers(workers);
                 self.release_acks();
             }
@@ -1601,8 +1774,14 @@ impl Daemon {
             *self.rejected.entry(robot.clone()).or_default() += 1;
             (reject(code, message), None)
         };
-        let given = Credential(h.credential);
-        if !r.credential.authorises(&given) {
+        // The tag, under the robot's key for this client's session, covers the whole header and
+        // every record: a batch recorded for another client or session, or changed, fails it.
+        let authentic = self.clients.get(&client).is_some_and(|c| {
+            self.keys
+                .mac(&robot, &r.verifier)
+                .is_some_and(|k| k.verify_batch(&c.session, client, h, records))
+        });
+        if !authentic {
             if let Some(more) = self.warn_credential.admit(Instant::now()) {
                 tracing::warn!(
                     client = format!("{client:016x}"),
@@ -1613,7 +1792,7 @@ impl Daemon {
             }
             return count_reject(
                 ErrorCode::Unauthorized,
-                format!("batch {sequence}: {}", unauthorised_message(&robot, &given)),
+                format!("batch {sequence}: {}", unauthorised_message(&robot, &h.tag)),
             );
         }
         if h.n_joints as usize != r.nominal.dof() {
@@ -1749,9 +1928,28 @@ impl Daemon {
     }
 }
 
+/// The iceoryx2 node of `publisher`, one of `service`'s publishers (from the service's dynamic
+/// configuration), if it is one.
+fn node_of(
+    service: &BytesService,
+    publisher: iceoryx2::identifiers::UniquePublisherId,
+) -> Option<iceoryx2::identifiers::UniqueNodeId> {
+    let mut node = None;
+    service.dynamic_config().list_publishers(|p| {
+        if p.publisher_id == publisher {
+            node = Some(p.node_id);
+            CallbackProgression::Stop
+        } else {
+            CallbackProgression::Continue
+        }
+    });
+    node
+}
+
 /// Why a change to `robot` was refused, for the client.
-fn unauthorised_message(robot: &str, given: &Credential) -> String {
-    if given.is_none() {
+fn unauthorised_message(robot: &str, given: &wire::Tag) -> String {
+    // A client without the credential sends a zero tag.
+    if *given == [0; 16] {
         format!(
             "robot {robot:?}: this change needs the robot's credential (chosen at registration; \
              `poe-calib register` prints it); nothing was changed"

@@ -3,15 +3,32 @@
 //! versions, rollbacks), so that one `fdatasync` makes a whole group of changes of every robot
 //! durable at once.
 //!
-//! Layout: `registry.json` (robots, their nominal models and incarnation numbers),
-//! `journal.log` (batches) and `models.log` (versions and rollbacks: a small file of its own, so
-//! that a new version is durable after one short fsync even while batches stream in). A journal record is `magic u32 | payload length u32 | crc32 u32 | payload`,
-//! little-endian; the payload starts with its kind (u8) and the robot's incarnation (u64):
+//! Layout: `registry.json` (robots, their nominal models and incarnation numbers, with a CRC-32)
+//! and `registry.backup.json` (the same generation, written after it), `journal.log` (batches)
+//! and `models.log` (versions and rollbacks: a small file of its own, so that a new version is
+//! durable after one short fsync even while batches stream in). A journal record is
+//! `magic u32 | payload length u32 | crc32 u32 | payload`, little-endian; the payload starts with
+//! its kind (u8) and the robot's incarnation (u64):
 //! - kind 1, a batch: `client u64 | sequence u64 | n_joints u32 | count u32 | count compact
 //!   sample records` (only the fields the sample's kind uses, see `encode_compact`);
 //! - kind 2, a model version: `version u32 | created_unix u64 | samples u64 | rms f64 (NaN: none)
 //!   | model length u32 | model (poe-model/1 JSON) | report length u32 | report (JSON)`;
-//! - kind 3, the current version: `version u32`.
+//! - kind 3, the current version: `version u32`;
+//! - kind 4, samples (written by compaction): `n_joints u32 | count u32 | count compact sample
+//!   records`;
+//! - kind 5, a robot's deduplication state (written by compaction after its samples):
+//!   `batches u64 | clients u32 | per client: client u64, exact u64, settled u64, touched u64,
+//!   above u32, above × u64 | digest algorithm u32 | digests u32 | digests × u64`, oldest first.
+//!
+//! **Compaction.** At start, once both logs are replayed, a journal that carries many records of
+//! removed robots or very many small batch records is rewritten (a new file, fsynced, renamed
+//! over the old one) as each robot's samples in large kind-4 records followed by its kind-5
+//! state, so that the next start reads about the live samples' own bytes and does per-record
+//! work for a few hundred records, not hundreds of thousands. Everything a client was told
+//! survives it: the samples in their order, and the sequences and digests that make a
+//! retransmission or a repeated push a duplicate. A journal holding records of a robot that the
+//! registry does not know (a registry that fell back to an older generation) is never
+//! compacted: those records are the only trace of that robot.
 //!
 //! An incarnation names one registration of a robot: records of a robot that was removed (and
 //! perhaps registered again under the same name) carry an old incarnation and are skipped.
@@ -27,7 +44,7 @@
 //!   tell from a tear.
 
 use poe_calib_proto::formats::{model_to_json, parse_model};
-use poe_calib_proto::wire::{Credential, SampleRecord, VersionInfo};
+use poe_calib_proto::wire::{Credential, PublicKey, SampleRecord, VersionInfo};
 use poe_calib_proto::{PoeModel, Sample};
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
@@ -37,13 +54,38 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 const MAGIC: u32 = 0x314a_4350; // "PCJ1"
-const REGISTRY_FORMAT: &str = "poe-calib-registry/4";
+const REGISTRY_FORMAT: &str = "poe-calib-registry/5";
+/// The format whose entries held the robots' credentials instead of their verifiers: still read
+/// (each credential turned into its verifier), rewritten as the current one when the daemon
+/// starts ([`Store::migrate_registry`]).
+const REGISTRY_FORMAT_CREDENTIALS: &str = "poe-calib-registry/4";
 /// The format before the registry carried its checksum: still read, rewritten as the current one
 /// at the next change.
 const REGISTRY_FORMAT_UNCHECKED: &str = "poe-calib-registry/3";
+/// The second copy of `registry.json` (the same generation).
+const REGISTRY_BACKUP: &str = "registry.backup.json";
+/// The previous generation, which earlier versions kept instead of [`REGISTRY_BACKUP`]: a last
+/// resort when both copies are damaged.
+const REGISTRY_PREVIOUS: &str = "registry.prev.json";
 const KIND_BATCH: u8 = 1;
 const KIND_VERSION: u8 = 2;
 const KIND_CURRENT: u8 = 3;
+/// Written by compaction: a run of a robot's samples, without the bookkeeping of the batches
+/// they came in.
+const KIND_SAMPLES: u8 = 4;
+/// Written by compaction after a robot's samples: its deduplication state (the sequences per
+/// client and the recent batch digests) as it was.
+const KIND_DEDUP: u8 = 5;
+/// The algorithm of the digests in a [`KIND_DEDUP`] record: [`batch_digest`]. A snapshot made with
+/// another algorithm restores the sequences and forgets the digests.
+const DIGEST_XXH3_SEEDED: u32 = 1;
+/// At most this many bytes of samples per [`KIND_SAMPLES`] record.
+const CHUNK_BYTES: usize = 16 << 20;
+/// Compaction runs at start when removed robots' records take this many bytes and at least a
+/// sixteenth of the journal, or when the journal holds [`COMPACT_RECORDS`] batch records.
+const COMPACT_DEAD_BYTES: u64 = 64 << 20;
+/// See [`COMPACT_DEAD_BYTES`].
+const COMPACT_RECORDS: u64 = 65_536;
 
 // Sample records are journalled in their in-memory layout, which is the documented
 // little-endian layout only on little-endian hosts.
@@ -183,8 +225,28 @@ struct RegistryEntry {
     incarnation: u64,
     registered_unix: u64,
     nominal: String,
-    /// The robot's credential, 32 hex digits (the file is the owner's only, mode 0600).
-    credential: String,
+    /// The robot's credential, 32 hex digits: only in files of formats 3 and 4, read to
+    /// derive the verifier and never written again.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    credential: Option<String>,
+    /// The robot's verifier ([`Credential::verifier`]), 64 hex digits: all the daemon keeps of a
+    /// credential, from which nobody can compute one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    verifier: Option<String>,
+}
+
+impl RegistryEntry {
+    /// The entry's verifier: the one it holds, or the one of the credential an older file held.
+    fn verifier(&self) -> Result<PublicKey, String> {
+        match (&self.verifier, &self.credential) {
+            (Some(v), _) => v.parse().map_err(|e| format!("verifier: {e}")),
+            (None, Some(c)) => c
+                .parse::<Credential>()
+                .map(|c| c.verifier())
+                .map_err(|e| format!("credential: {e}")),
+            (None, None) => Err("neither a verifier nor a credential".into()),
+        }
+    }
 }
 
 #[derive(Serialize, Deserialize)]
@@ -213,7 +275,7 @@ impl RegistryFile {
     fn decode(bytes: &[u8]) -> Result<RegistryFile, String> {
         let r: RegistryFile = serde_json::from_slice(bytes).map_err(|e| e.to_string())?;
         match r.format.as_str() {
-            REGISTRY_FORMAT => {
+            REGISTRY_FORMAT | REGISTRY_FORMAT_CREDENTIALS => {
                 let want = r.checksum();
                 if r.crc32 != want {
                     return Err(format!(
@@ -233,8 +295,9 @@ impl RegistryFile {
 pub struct RobotStore {
     /// Robot name.
     pub name: String,
-    /// The credential every change to the robot must carry.
-    pub credential: Credential,
+    /// The robot's verifier: every change to the robot must carry a tag under the key it gives
+    /// with the daemon's key.
+    pub verifier: PublicKey,
     incarnation: u64,
     registered_unix: u64,
     /// The nominal model (version 0).
@@ -257,6 +320,9 @@ pub struct RobotStore {
     /// Samples of the pending batches (counted against the robot's bound).
     pub pending_samples: usize,
     max_versions: usize,
+    /// Damaged records of this robot kept in `quarantine/` (samples or versions the store could
+    /// not recover): the robot is marked damaged while they are there.
+    pub damaged_records: u64,
     /// Content digests of the last [`DIGEST_MEMORY`] stored batches, whoever sent them, so that
     /// a batch pushed again (a retried push from a new process, the same file twice) is known.
     digests: std::collections::HashSet<u64>,
@@ -384,12 +450,17 @@ fn frame(kind: u8, incarnation: u64, body_len: usize, body: impl FnOnce(&mut Vec
 /// Bytes of a sample record in the journal: only what its kind uses (a 6-joint pose takes 152
 /// bytes instead of the wire record's 272), since the disk's bandwidth bounds ingest.
 fn compact_len(r: &SampleRecord, n_joints: usize) -> usize {
-    let target = if r.kind == poe_calib_proto::wire::KIND_POSE {
+    compact_len_of(r.kind, r.flags, n_joints)
+}
+
+/// [`compact_len`] of a record's kind and flags.
+fn compact_len_of(kind: u32, flags: u32, n_joints: usize) -> usize {
+    let target = if kind == poe_calib_proto::wire::KIND_POSE {
         12
     } else {
         6
     };
-    let sigma = if r.flags & poe_calib_proto::wire::FLAG_SIGMA != 0 {
+    let sigma = if flags & poe_calib_proto::wire::FLAG_SIGMA != 0 {
         2
     } else {
         0
@@ -414,6 +485,24 @@ fn encode_compact(r: &SampleRecord, n_joints: usize, out: &mut Vec<u8>) {
     if r.flags & poe_calib_proto::wire::FLAG_SIGMA != 0 {
         out.extend_from_slice(bytemuck::cast_slice(&r.sigma));
     }
+}
+
+/// The number of whole compact records that `b` holds exactly, by their kinds and flags alone;
+/// `None` when a record has an unknown kind or flag, or the last one is cut short.
+fn compact_walk(b: &[u8], n_joints: usize) -> Option<usize> {
+    use poe_calib_proto::wire::{FLAG_SIGMA, KIND_NAMED, KIND_POSE, KIND_POSITION};
+    let (mut at, mut n) = (0, 0);
+    while at < b.len() {
+        let head = b.get(at..at + 8)?;
+        let kind = u32::from_le_bytes(head[..4].try_into().expect("4 bytes"));
+        let flags = u32::from_le_bytes(head[4..].try_into().expect("4 bytes"));
+        if ![KIND_POSE, KIND_POSITION, KIND_NAMED].contains(&kind) || flags & !FLAG_SIGMA != 0 {
+            return None;
+        }
+        at += compact_len_of(kind, flags, n_joints);
+        n += 1;
+    }
+    (at == b.len()).then_some(n)
 }
 
 /// Decodes one compact record at the start of `b`; returns it and its length.
@@ -455,16 +544,11 @@ fn now_unix() -> u64 {
 }
 
 impl RobotStore {
-    fn new(
-        e: &RegistryEntry,
-        credential: Credential,
-        nominal: PoeModel,
-        max_versions: usize,
-    ) -> Self {
+    fn new(e: &RegistryEntry, verifier: PublicKey, nominal: PoeModel, max_versions: usize) -> Self {
         let n_joints = nominal.dof();
         RobotStore {
             name: e.name.clone(),
-            credential,
+            verifier,
             incarnation: e.incarnation,
             registered_unix: e.registered_unix,
             nominal,
@@ -490,7 +574,91 @@ impl RobotStore {
             digests: Default::default(),
             digest_order: Default::default(),
             pending_digests: HashMap::new(),
+            damaged_records: 0,
         }
+    }
+
+    /// The [`KIND_DEDUP`] record of this robot's deduplication state.
+    fn dedup_record(&self) -> Vec<u8> {
+        let mut clients: Vec<_> = self.stored_sequences.iter().collect();
+        clients.sort_by_key(|(c, _)| **c);
+        let len = 8
+            + 4
+            + clients
+                .iter()
+                .map(|(_, q)| 36 + 8 * q.above.len())
+                .sum::<usize>()
+            + 8
+            + 8 * self.digest_order.len();
+        frame(KIND_DEDUP, self.incarnation, len, |b| {
+            b.extend_from_slice(&self.batches.to_le_bytes());
+            b.extend_from_slice(&(clients.len() as u32).to_le_bytes());
+            for (c, q) in clients {
+                for x in [*c, q.exact, q.settled, q.touched] {
+                    b.extend_from_slice(&x.to_le_bytes());
+                }
+                b.extend_from_slice(&(q.above.len() as u32).to_le_bytes());
+                for x in &q.above {
+                    b.extend_from_slice(&x.to_le_bytes());
+                }
+            }
+            b.extend_from_slice(&DIGEST_XXH3_SEEDED.to_le_bytes());
+            b.extend_from_slice(&(self.digest_order.len() as u32).to_le_bytes());
+            for d in &self.digest_order {
+                b.extend_from_slice(&d.to_le_bytes());
+            }
+        })
+    }
+
+    /// Restores the state of a [`KIND_DEDUP`] body (after kind and incarnation); `None`, and
+    /// nothing changed, when it does not decode.
+    fn restore_dedup(&mut self, b: &[u8]) -> Option<()> {
+        let mut at = 0;
+        let u32_at = |at: &mut usize| -> Option<u32> {
+            let v = u32::from_le_bytes(b.get(*at..*at + 4)?.try_into().ok()?);
+            *at += 4;
+            Some(v)
+        };
+        let u64_at = |at: &mut usize| -> Option<u64> {
+            let v = u64::from_le_bytes(b.get(*at..*at + 8)?.try_into().ok()?);
+            *at += 8;
+            Some(v)
+        };
+        let batches = u64_at(&mut at)?;
+        let n_clients = u32_at(&mut at)? as usize;
+        let mut seqs = HashMap::with_capacity(n_clients.min(MAX_DEDUP_CLIENTS));
+        for _ in 0..n_clients {
+            let client = u64_at(&mut at)?;
+            let mut q = Sequences {
+                exact: u64_at(&mut at)?,
+                settled: u64_at(&mut at)?,
+                touched: u64_at(&mut at)?,
+                ..Default::default()
+            };
+            for _ in 0..u32_at(&mut at)? {
+                q.above.insert(u64_at(&mut at)?);
+            }
+            seqs.insert(client, q);
+        }
+        let algorithm = u32_at(&mut at)?;
+        let n_digests = u32_at(&mut at)? as usize;
+        let mut order = std::collections::VecDeque::with_capacity(n_digests.min(DIGEST_MEMORY));
+        for _ in 0..n_digests {
+            order.push_back(u64_at(&mut at)?);
+        }
+        if at != b.len() {
+            return None;
+        }
+        self.batches = batches;
+        self.stored_sequences = seqs;
+        if algorithm == DIGEST_XXH3_SEEDED {
+            self.digests = order.iter().copied().collect();
+            self.digest_order = order;
+        } else {
+            self.digests.clear();
+            self.digest_order.clear();
+        }
+        Some(())
     }
 
     /// [`RobotStore::stage`], unless a batch of the same content is stored or being stored
@@ -766,6 +934,20 @@ pub struct Recovery {
     pub samples: usize,
     /// Journal records skipped because their robot was removed.
     pub skipped: usize,
+    /// Their bytes.
+    pub skipped_bytes: u64,
+    /// The highest incarnation among them: one the registry never handed out means the
+    /// registry lost a robot (see [`Recovery::orphaned`]).
+    pub max_skipped_incarnation: u64,
+    /// Records of a robot the registry does not know although their incarnation is not older
+    /// than the registry's next one: a registration the registry lost (kept, never compacted).
+    pub orphaned: bool,
+    /// Batch records replayed.
+    pub batch_records: u64,
+    /// Journal bytes before and after compaction, when it ran.
+    pub compacted: Option<[u64; 2]>,
+    /// Robots with damaged records in `quarantine/`, and how many each.
+    pub damaged_robots: Vec<(String, u64)>,
     /// Bytes of torn tail cut from the journal.
     pub cut_bytes: u64,
     /// Damaged records in the middle of a log, quarantined.
@@ -774,21 +956,47 @@ pub struct Recovery {
     pub quarantined_bytes: u64,
     /// The quarantine files written by this recovery.
     pub quarantine_files: Vec<PathBuf>,
-    /// Why `registry.json` was not usable, when the previous generation stood in for it.
+    /// Why `registry.json` was not usable, when a copy stood in for it (and which).
     pub registry_fallback: Option<String>,
+}
+
+/// When [`Store::open`] compacts the journal (module doc).
+#[derive(Clone, Copy, Debug)]
+pub struct Compaction {
+    /// Bytes of removed robots' records that make it worth it (if also a sixteenth of the file).
+    pub dead_bytes: u64,
+    /// Batch records that make it worth it.
+    pub records: u64,
+}
+
+impl Default for Compaction {
+    fn default() -> Self {
+        Compaction {
+            dead_bytes: COMPACT_DEAD_BYTES,
+            records: COMPACT_RECORDS,
+        }
+    }
 }
 
 impl Store {
     /// Opens (creating if needed) the data directory and recovers every robot, keeping at most
     /// `max_versions` model versions per robot.
     pub fn open(dir: &Path, max_versions: usize) -> Result<(Store, Recovery), StoreError> {
+        Self::open_with(dir, max_versions, Compaction::default())
+    }
+
+    /// [`Store::open`], compacting by `compaction`.
+    pub fn open_with(
+        dir: &Path,
+        max_versions: usize,
+        compaction: Compaction,
+    ) -> Result<(Store, Recovery), StoreError> {
         let lock = lock_data_dir(dir)?;
         let reg_path = dir.join("registry.json");
         let corrupt = |file: &Path, reason: String| StoreError::Corrupt {
             file: file.display().to_string(),
             reason,
         };
-        let prev_path = dir.join("registry.prev.json");
         let mut registry_fallback = None;
         let reg = match std::fs::read(&reg_path) {
             Ok(b) => {
@@ -798,34 +1006,50 @@ impl Store {
                 match RegistryFile::decode(&b) {
                     Ok(r) => r,
                     Err(why) => {
-                        // The previous generation, kept by every write, is the fallback; the
-                        // damaged file is kept aside for inspection.
-                        let prev = std::fs::read(&prev_path)
-                            .map_err(|e| e.to_string())
-                            .and_then(|p| RegistryFile::decode(&p));
-                        let Ok(prev) = prev else {
+                        // The backup copy (the same generation) stands in, or else the previous
+                        // generation an older version kept; the damaged file is kept aside.
+                        let mut tried = Vec::new();
+                        let mut found = None;
+                        for name in [REGISTRY_BACKUP, REGISTRY_PREVIOUS] {
+                            match std::fs::read(dir.join(name))
+                                .map_err(|e| e.to_string())
+                                .and_then(|p| RegistryFile::decode(&p).map(|r| (r, p)))
+                            {
+                                Ok(ok) => {
+                                    found = Some((name, ok));
+                                    break;
+                                }
+                                Err(e) => tried.push(format!("{name}: {e}")),
+                            }
+                        }
+                        let Some((used, (prev, prev_bytes))) = found else {
                             return Err(corrupt(
                                 &reg_path,
-                                format!("{why}; and registry.prev.json cannot stand in for it"),
+                                format!(
+                                    "{why}; and no copy can stand in for it ({})",
+                                    tried.join("; ")
+                                ),
                             ));
                         };
                         let qdir = dir.join("quarantine");
                         std::fs::create_dir_all(&qdir).map_err(io(&qdir))?;
-                        let q = qdir.join(format!("registry.json.{}.bin", now_unix()));
+                        let q = quarantine_path(&qdir, &format!("registry.json.{}", now_unix()));
                         write_atomic(&q, &b)?;
                         tracing::error!(
                             file = %reg_path.display(),
                             error = %why,
+                            used,
                             quarantine = %q.display(),
-                            "registry.json is damaged: using the previous generation (registry.prev.json); \
-                             a registration or removal made just before may be lost"
+                            "registry.json is damaged: using its copy{}",
+                            if used == REGISTRY_PREVIOUS {
+                                " of the previous generation: a registration or removal made just before may be lost"
+                            } else {
+                                " (the same generation: nothing lost)"
+                            }
                         );
-                        registry_fallback = Some(why);
+                        registry_fallback = Some(format!("{why}; {used} used"));
                         // Sound again from here on; the damaged bytes are in quarantine.
-                        write_atomic(
-                            &reg_path,
-                            &std::fs::read(&prev_path).map_err(io(&prev_path))?,
-                        )?;
+                        write_atomic(&reg_path, &prev_bytes)?;
                         prev
                     }
                 }
@@ -838,6 +1062,14 @@ impl Store {
             },
             Err(e) => return Err(io(&reg_path)(e)),
         };
+        // Heal the backup copy when it is missing (an older data directory, a crash between the
+        // two writes), damaged or stale.
+        if let Ok(current) = std::fs::read(&reg_path) {
+            let backup = dir.join(REGISTRY_BACKUP);
+            if std::fs::read(&backup).ok().as_deref() != Some(&current[..]) {
+                write_atomic(&backup, &current)?;
+            }
+        }
         let mut robots = HashMap::new();
         for e in &reg.robots {
             let nominal = parse_model(
@@ -845,12 +1077,12 @@ impl Store {
                 &format!("{} (robot {})", reg_path.display(), e.name),
             )
             .map_err(|err| corrupt(&reg_path, err.to_string()))?;
-            let credential: Credential = e.credential.parse().map_err(|err| {
-                corrupt(&reg_path, format!("robot {}: credential: {err}", e.name))
-            })?;
+            let verifier = e
+                .verifier()
+                .map_err(|err| corrupt(&reg_path, format!("robot {}: {err}", e.name)))?;
             robots.insert(
                 e.name.clone(),
-                RobotStore::new(e, credential, nominal, max_versions),
+                RobotStore::new(e, verifier, nominal, max_versions),
             );
         }
         let mut rec = Recovery::default();
@@ -871,7 +1103,7 @@ impl Store {
                 let qdir = dir.join("quarantine");
                 std::fs::create_dir_all(&qdir).map_err(io(&qdir))?;
                 for &(a, b) in &scan.corrupt {
-                    let q = qdir.join(format!("{name}.{a}.bin"));
+                    let q = quarantine_path(&qdir, &format!("{name}.{a}"));
                     write_atomic(&q, &data[a..b])?;
                     tracing::error!(
                         file = %path.display(),
@@ -916,7 +1148,37 @@ impl Store {
         };
         // Model changes first: a batch never depends on them, and versions replay in order.
         let (models, models_path) = open_log("models.log")?;
-        let (journal, journal_path) = open_log("journal.log")?;
+        let (mut journal, journal_path) = open_log("journal.log")?;
+        rec.orphaned = rec.skipped > 0 && rec.max_skipped_incarnation >= reg.next_incarnation;
+        if rec.orphaned {
+            tracing::error!(
+                file = %journal_path.display(),
+                "the journal holds records of a robot the registry does not know (its registration \
+                 was lost with the registry's damaged generation); they are kept, and the journal \
+                 is not compacted"
+            );
+        }
+        let journal_len = journal.metadata().map_err(io(&journal_path))?.len();
+        let dead =
+            rec.skipped_bytes >= compaction.dead_bytes && rec.skipped_bytes * 16 >= journal_len;
+        if !rec.orphaned
+            && registry_fallback.is_none()
+            && (dead || rec.batch_records >= compaction.records)
+        {
+            drop(journal);
+            let after = compact_journal(&journal_path, &robots)?;
+            tracing::info!(
+                file = %journal_path.display(),
+                before = journal_len,
+                after,
+                "journal compacted"
+            );
+            rec.compacted = Some([journal_len, after]);
+            journal = private(OpenOptions::new().read(true).append(true))
+                .open(&journal_path)
+                .map_err(io(&journal_path))?;
+        }
+        rec.damaged_robots = mark_damaged(&dir.join("quarantine"), &mut robots);
         rec.robots = robots.len();
         rec.registry_fallback = registry_fallback;
         rec.samples = robots.values().map(|r| r.samples.len()).sum();
@@ -962,7 +1224,8 @@ impl Store {
                 incarnation: r.incarnation,
                 registered_unix: r.registered_unix,
                 nominal: r.nominal_text.clone(),
-                credential: r.credential.to_string(),
+                credential: None,
+                verifier: Some(r.verifier.to_string()),
             })
             .collect();
         robots.sort_by(|a, b| a.name.cmp(&b.name));
@@ -974,33 +1237,68 @@ impl Store {
         };
         file.crc32 = file.checksum();
         let text = serde_json::to_vec_pretty(&file).expect("registry serialises");
-        // The generation being replaced becomes the fallback, if it is sound.
-        let path = self.dir.join("registry.json");
-        if let Ok(old) = std::fs::read(&path) {
-            if RegistryFile::decode(&old).is_ok() {
-                write_atomic(&self.dir.join("registry.prev.json"), &old)?;
-            }
-        }
-        write_atomic(&path, &text)
+        // Two copies of the same generation, one after the other, each replaced atomically: a
+        // damaged copy falls back to the other with nothing lost, and a crash between the two
+        // writes leaves registry.json whole and newer (it is read first).
+        write_atomic(&self.dir.join("registry.json"), &text)?;
+        write_atomic(&self.dir.join(REGISTRY_BACKUP), &text)
     }
 
-    /// Registers a robot with its nominal model; durable on return.
+    /// Rewrites every registry file (both copies, and the previous generation an older version
+    /// kept) whose entries still hold credentials with their verifiers only, so that no
+    /// credential stays on disk; `Ok(true)` if it rewrote any. A damaged file is left to
+    /// recovery (its bytes, if quarantined, are kept as they were).
+    pub fn migrate_registry(&self) -> Result<bool, StoreError> {
+        let mut any = false;
+        for name in ["registry.json", REGISTRY_BACKUP, REGISTRY_PREVIOUS] {
+            let path = self.dir.join(name);
+            let Ok(bytes) = std::fs::read(&path) else {
+                continue;
+            };
+            let Ok(mut r) = RegistryFile::decode(&bytes) else {
+                continue;
+            };
+            if !r.robots.iter().any(|e| e.credential.is_some()) {
+                continue;
+            }
+            for e in &mut r.robots {
+                let v = e.verifier().map_err(|why| StoreError::Corrupt {
+                    file: path.display().to_string(),
+                    reason: format!("robot {}: {why}", e.name),
+                })?;
+                (e.verifier, e.credential) = (Some(v.to_string()), None);
+            }
+            r.format = REGISTRY_FORMAT.into();
+            r.crc32 = r.checksum();
+            write_atomic(
+                &path,
+                &serde_json::to_vec_pretty(&r).expect("registry serialises"),
+            )?;
+            any = true;
+        }
+        Ok(any)
+    }
+
+    /// Registers a robot with its nominal model and verifier (a [`Credential`] gives its own);
+    /// durable on return.
     pub fn register(
         &mut self,
         name: &str,
         nominal: &PoeModel,
-        credential: Credential,
+        verifier: impl Into<PublicKey>,
     ) -> Result<(), StoreError> {
+        let verifier = verifier.into();
         let e = RegistryEntry {
             name: name.to_string(),
             incarnation: self.next_incarnation,
             registered_unix: now_unix(),
             nominal: model_to_json(nominal),
-            credential: credential.to_string(),
+            credential: None,
+            verifier: Some(verifier.to_string()),
         };
         self.robots.insert(
             name.to_string(),
-            RobotStore::new(&e, credential, nominal.clone(), self.max_versions),
+            RobotStore::new(&e, verifier, nominal.clone(), self.max_versions),
         );
         if let Err(err) = self.persist_registry(self.next_incarnation + 1) {
             self.robots.remove(name);
@@ -1140,13 +1438,122 @@ fn restrict(f: &File, path: &Path) -> Result<(), StoreError> {
     Ok(())
 }
 
+/// Rewrites the journal as each robot's samples in [`KIND_SAMPLES`] records followed by its
+/// [`KIND_DEDUP`] state (module doc); returns the new length. The old journal stays in place
+/// until the new one is complete and durable.
+fn compact_journal(path: &Path, robots: &HashMap<String, RobotStore>) -> Result<u64, StoreError> {
+    let tmp = path.with_extension("log.compacting");
+    let f = private(OpenOptions::new().write(true).create(true).truncate(true))
+        .open(&tmp)
+        .map_err(io(&tmp))?;
+    let mut w = std::io::BufWriter::with_capacity(1 << 20, &f);
+    let mut names: Vec<&String> = robots.keys().collect();
+    names.sort();
+    for name in names {
+        let r = &robots[name];
+        let (bytes, n) = (&r.samples.bytes, r.samples.n_joints);
+        let mut at = 0;
+        while at < bytes.len() {
+            // Whole records, up to CHUNK_BYTES.
+            let (mut end, mut count) = (at, 0u32);
+            while end < bytes.len() && (end == at || end - at < CHUNK_BYTES) {
+                let kind = u32::from_le_bytes(bytes[end..end + 4].try_into().expect("4 bytes"));
+                let flags =
+                    u32::from_le_bytes(bytes[end + 4..end + 8].try_into().expect("4 bytes"));
+                end += compact_len_of(kind, flags, n);
+                count += 1;
+            }
+            let rec = frame(KIND_SAMPLES, r.incarnation, 8 + end - at, |b| {
+                b.extend_from_slice(&(n as u32).to_le_bytes());
+                b.extend_from_slice(&count.to_le_bytes());
+                b.extend_from_slice(&bytes[at..end]);
+            });
+            w.write_all(&rec).map_err(io(&tmp))?;
+            at = end;
+        }
+        w.write_all(&r.dedup_record()).map_err(io(&tmp))?;
+    }
+    w.flush().map_err(io(&tmp))?;
+    drop(w);
+    f.sync_all().map_err(io(&tmp))?;
+    let len = f.metadata().map_err(io(&tmp))?.len();
+    std::fs::rename(&tmp, path).map_err(io(path))?;
+    if let Some(dir) = path.parent() {
+        File::open(dir)
+            .and_then(|d| d.sync_all())
+            .map_err(io(dir))?;
+    }
+    Ok(len)
+}
+
+/// `quarantine/<stem>.bin`, or `<stem>.<k>.bin` with the first free k: a quarantined file is
+/// never overwritten (a later record at the same offset may be damaged too).
+fn quarantine_path(qdir: &Path, stem: &str) -> PathBuf {
+    let first = qdir.join(format!("{stem}.bin"));
+    if !first.exists() {
+        return first;
+    }
+    (1u32..)
+        .map(|k| qdir.join(format!("{stem}.{k}.bin")))
+        .find(|p| !p.exists())
+        .expect("a free name")
+}
+
+/// Marks the robots that have damaged records in `quarantine/` (by the incarnation in each
+/// quarantined record's header, where it is still readable) and logs each; returns them.
+fn mark_damaged(qdir: &Path, robots: &mut HashMap<String, RobotStore>) -> Vec<(String, u64)> {
+    let Ok(entries) = std::fs::read_dir(qdir) else {
+        return Vec::new();
+    };
+    let by_incarnation: HashMap<u64, String> = robots
+        .values()
+        .map(|r| (r.incarnation, r.name.clone()))
+        .collect();
+    for e in entries.flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        if !(name.starts_with("journal.log.") || name.starts_with("models.log.")) {
+            continue;
+        }
+        // The magic is not required: a flip may have hit it (the record is quarantined for a
+        // reason), and the incarnation after it still names the robot. A flip in the
+        // incarnation itself names nobody, or (rarely) another robot, marked for review.
+        let mut head = [0u8; 21];
+        let readable = File::open(e.path()).and_then(|mut f| f.read_exact(&mut head));
+        if readable.is_err() {
+            continue;
+        }
+        let incarnation = u64::from_le_bytes(head[13..21].try_into().expect("8 bytes"));
+        if let Some(r) = by_incarnation
+            .get(&incarnation)
+            .and_then(|n| robots.get_mut(n))
+        {
+            r.damaged_records += 1;
+        }
+    }
+    let mut damaged: Vec<(String, u64)> = robots
+        .values()
+        .filter(|r| r.damaged_records > 0)
+        .map(|r| (r.name.clone(), r.damaged_records))
+        .collect();
+    damaged.sort();
+    for (robot, records) in &damaged {
+        tracing::error!(
+            robot = %robot,
+            records,
+            quarantine = %qdir.display(),
+            "robot marked damaged: some of its samples or versions are in quarantine, not in its store"
+        );
+    }
+    damaged
+}
+
 /// What [`verify`] found in a data directory.
 #[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
 pub struct Verification {
     /// `registry.json`: `"ok"`, `"missing"` or why it is damaged.
     pub registry: String,
-    /// Whether `registry.prev.json` is there and sound.
-    pub registry_previous_ok: bool,
+    /// Whether `registry.backup.json` (the second copy) is there and sound.
+    pub registry_backup_ok: bool,
     /// Per log (`journal.log`, `models.log`).
     pub logs: Vec<LogVerification>,
 }
@@ -1187,7 +1594,7 @@ pub fn verify(dir: &Path) -> Result<Verification, StoreError> {
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => "missing".into(),
             Err(e) => return Err(io(&dir.join("registry.json"))(e)),
         },
-        registry_previous_ok: std::fs::read(dir.join("registry.prev.json"))
+        registry_backup_ok: std::fs::read(dir.join(REGISTRY_BACKUP))
             .is_ok_and(|b| RegistryFile::decode(&b).is_ok()),
         logs: Vec::new(),
     };
@@ -1319,38 +1726,37 @@ fn replay_one(
         let p = body + 9;
         let Some(robot) = robots.get_mut(&incarnation) else {
             rec.skipped += 1;
+            rec.skipped_bytes += (end - at) as u64;
+            rec.max_skipped_incarnation = rec.max_skipped_incarnation.max(incarnation);
             return Some(end);
         };
         let ok = match kind {
             KIND_BATCH if end - p >= 24 => {
                 let (client, sequence) = (u64_at(p), u64_at(p + 8));
                 let (n_joints, count) = (u32_at(p + 16) as usize, u32_at(p + 20) as usize);
-                let mut off = p + 24;
-                let mut ok = n_joints == robot.nominal.dof();
-                for k in 0..count {
-                    if !ok {
-                        break;
-                    }
-                    match decode_compact(&data[off..end], n_joints) {
-                        Some((r, len)) => match r.to_sample(k, n_joints) {
-                            Ok(_) => off += len,
-                            Err(e) => {
-                                tracing::warn!(robot = %robot.name, error = %e, "invalid record in the journal");
-                                ok = false;
-                            }
-                        },
-                        None => ok = false,
-                    }
-                }
-                if ok && off == end {
+                // The checksum vouches for the bytes and every record was validated before it
+                // was written, so replay only walks the records' framing (a full decode and
+                // validation of every sample made a restart cost seconds per million).
+                let ok = n_joints == robot.nominal.dof()
+                    && compact_walk(&data[p + 24..end], n_joints) == Some(count);
+                if ok {
+                    rec.batch_records += 1;
                     if !robot.is_duplicate(client, sequence) {
                         robot.apply_batch(client, sequence, &data[p + 24..end], count);
                     }
-                    true
-                } else {
-                    false
                 }
+                ok
             }
+            KIND_SAMPLES if end - p >= 8 => {
+                let (n_joints, count) = (u32_at(p) as usize, u32_at(p + 4) as usize);
+                let ok = n_joints == robot.nominal.dof()
+                    && compact_walk(&data[p + 8..end], n_joints) == Some(count);
+                if ok {
+                    robot.samples.extend(&data[p + 8..end], count);
+                }
+                ok
+            }
+            KIND_DEDUP => robot.restore_dedup(&data[p..end]).is_some(),
             KIND_VERSION if end - p >= 36 => {
                 let ml = u32_at(p + 28) as usize;
                 let model = data
@@ -1442,8 +1848,9 @@ mod tests {
         .unwrap();
         let (st, _) = Store::open(&data, 10).unwrap();
         assert_eq!(
-            st.robots["r1"].credential, credential,
-            "the credential is durable"
+            st.robots["r1"].verifier,
+            credential.verifier(),
+            "the verifier is durable"
         );
         assert_eq!(mode(&data), 0o700);
         assert_eq!(mode(&data.join("journal.log")), 0o600);
@@ -1543,6 +1950,250 @@ mod tests {
             std::fs::metadata(&journal).unwrap().len() < full - 100,
             "the torn tail was cut"
         );
+    }
+
+    fn compact_now() -> Compaction {
+        Compaction {
+            dead_bytes: 1,
+            records: 1,
+        }
+    }
+
+    #[test]
+    fn compaction_keeps_samples_order_and_deduplication_and_drops_removed_robots() {
+        let dir = tempfile::tempdir().unwrap();
+        let nominal = builtin::puma560_nominal();
+        let recs = records(40);
+        let journal = dir.path().join("journal.log");
+        let before = {
+            let (mut st, _) = Store::open(dir.path(), 10).unwrap();
+            for r in ["r1", "r2", "gone"] {
+                st.register(r, &nominal, Credential::random()).unwrap();
+            }
+            for k in 0..20u64 {
+                let part = &recs[(k as usize * 2)..(k as usize * 2 + 2)];
+                assert!(push(&mut st, "r1", 9 + k % 2, 1 + k / 2, part));
+                assert!(push(&mut st, "gone", 5, 1 + k, &recs));
+            }
+            assert!(push(&mut st, "r2", 7, 3, &recs[..3]));
+            assert!(st.remove("gone").unwrap());
+            st.sync().unwrap();
+            std::fs::metadata(&journal).unwrap().len()
+        };
+        let (st, rec) = Store::open_with(dir.path(), 10, compact_now()).unwrap();
+        let [was, now] = rec.compacted.expect("compacted");
+        assert_eq!(was, before);
+        assert!(
+            now < before / 10,
+            "removed robot dropped: {now} of {before} bytes"
+        );
+        assert_eq!(std::fs::metadata(&journal).unwrap().len(), now);
+        let check = |st: &Store| {
+            let r1 = &st.robots["r1"];
+            assert_eq!(
+                r1.samples.decode(),
+                decoded(&recs),
+                "every sample, in order"
+            );
+            assert_eq!(r1.batches, 20);
+            for k in 0..20u64 {
+                assert_eq!(r1.seen(9 + k % 2, 1 + k / 2), Seen::Stored, "batch {k}");
+            }
+            assert_eq!(r1.seen(9, 11), Seen::New);
+            assert_eq!(r1.seen(11, 1), Seen::New);
+            assert!(st.robots["r2"].is_duplicate(7, 3));
+            assert!(!st.robots.contains_key("gone"));
+        };
+        check(&st);
+        assert_eq!(st.robots["r2"].samples.decode(), decoded(&recs[..3]));
+        // A batch whose content r1 holds is a repeat, whoever sends it (the digests survived).
+        let mut st = st;
+        let r1 = st.robots.get_mut("r1").unwrap();
+        assert!(matches!(
+            r1.stage_unique(77, 1, 6, &recs[38..40], 0, false),
+            Some(Staged::Held(None))
+        ));
+        // New batches after the compaction append as usual; the next start does not compact
+        // again (the policy's own thresholds are far off) and replays no batch record twice.
+        assert!(push(&mut st, "r2", 7, 4, &recs[3..5]));
+        st.sync().unwrap();
+        drop(st);
+        let (st, rec) = Store::open(dir.path(), 10).unwrap();
+        assert_eq!(rec.compacted, None);
+        assert_eq!(
+            rec.batch_records, 1,
+            "only the batch written after the compaction"
+        );
+        check(&st);
+        assert_eq!(st.robots["r2"].samples.decode(), decoded(&recs[..5]));
+        assert!(st.robots["r2"].is_duplicate(7, 4));
+    }
+
+    #[test]
+    fn a_robot_the_registry_lost_keeps_its_records_and_stops_compaction() {
+        let dir = tempfile::tempdir().unwrap();
+        let nominal = builtin::puma560_nominal();
+        let recs = records(6);
+        let reg = dir.path().join("registry.json");
+        let (saved, r3_registry) = {
+            let (mut st, _) = Store::open(dir.path(), 10).unwrap();
+            st.register("r1", &nominal, Credential::random()).unwrap();
+            assert!(push(&mut st, "r1", 1, 1, &recs));
+            let saved = std::fs::read(&reg).unwrap();
+            st.register("r3", &nominal, Credential::random()).unwrap();
+            assert!(push(&mut st, "r3", 1, 1, &recs));
+            st.sync().unwrap();
+            (saved, std::fs::read(&reg).unwrap())
+        };
+        // A registry from before r3's registration (a sound file that does not know r3).
+        std::fs::write(&reg, &saved).unwrap();
+        let len = std::fs::metadata(dir.path().join("journal.log"))
+            .unwrap()
+            .len();
+        {
+            let (st, rec) = Store::open_with(dir.path(), 10, compact_now()).unwrap();
+            assert!(rec.orphaned, "{rec:?}");
+            assert_eq!(rec.compacted, None, "never compacted with orphaned records");
+            assert!(!st.robots.contains_key("r3"));
+        }
+        assert_eq!(
+            std::fs::metadata(dir.path().join("journal.log"))
+                .unwrap()
+                .len(),
+            len
+        );
+        std::fs::write(&reg, &r3_registry).unwrap();
+        let (st, _) = Store::open(dir.path(), 10).unwrap();
+        assert_eq!(
+            st.robots["r3"].samples.decode(),
+            decoded(&recs),
+            "r3's samples were kept"
+        );
+    }
+
+    #[test]
+    fn a_robot_with_quarantined_records_is_marked_damaged_until_they_are_dealt_with() {
+        let dir = tempfile::tempdir().unwrap();
+        let nominal = builtin::puma560_nominal();
+        let recs = records(4);
+        {
+            let (mut st, _) = Store::open(dir.path(), 10).unwrap();
+            st.register("hurt", &nominal, Credential::random()).unwrap();
+            st.register("fine", &nominal, Credential::random()).unwrap();
+            assert!(push(&mut st, "hurt", 1, 1, &recs));
+            assert!(push(&mut st, "fine", 1, 1, &recs));
+            assert!(push(&mut st, "hurt", 1, 2, &recs));
+            st.sync().unwrap();
+        }
+        // A flipped byte inside the samples of hurt's first batch (its header stays readable).
+        let journal = dir.path().join("journal.log");
+        let mut bytes = std::fs::read(&journal).unwrap();
+        bytes[12 + 9 + 24 + 40] ^= 0x10;
+        std::fs::write(&journal, &bytes).unwrap();
+        for start in 0..2 {
+            let (st, rec) = Store::open(dir.path(), 10).unwrap();
+            assert_eq!(
+                rec.damaged_robots,
+                vec![("hurt".to_string(), 1)],
+                "start {start}"
+            );
+            assert_eq!(st.robots["hurt"].damaged_records, 1);
+            assert_eq!(
+                st.robots["hurt"].samples.len(),
+                4,
+                "the batch after it kept"
+            );
+            assert_eq!(st.robots["fine"].damaged_records, 0);
+        }
+        // The operator deals with the quarantined record (here: deletes it): no longer marked.
+        std::fs::remove_dir_all(dir.path().join("quarantine")).unwrap();
+        let (st, rec) = Store::open(dir.path(), 10).unwrap();
+        assert!(rec.damaged_robots.is_empty());
+        assert_eq!(st.robots["hurt"].damaged_records, 0);
+    }
+
+    /// One flipped byte at 10 %, 50 % and 90 % of each log: exactly the record it lands in is
+    /// lost (quarantined and reported, its robot marked), every other acknowledged record is
+    /// kept exactly, and no version number is handed out twice.
+    #[test]
+    fn a_flipped_byte_anywhere_in_a_log_loses_only_its_own_record() {
+        let nominal = builtin::puma560_nominal();
+        let actual = builtin::puma560_actual();
+        for log in ["journal.log", "models.log"] {
+            for frac in [0.1, 0.5, 0.9] {
+                let dir = tempfile::tempdir().unwrap();
+                let path = dir.path().join(log);
+                // (robot, start, end, batch) of every record written, in order.
+                let mut spans = Vec::new();
+                let len = |p: &Path| std::fs::metadata(p).map_or(0, |m| m.len());
+                let batch = |k: usize| {
+                    records(8)[..]
+                        .iter()
+                        .map(|r| {
+                            let mut r = *r;
+                            r.q[0] += k as f64;
+                            r
+                        })
+                        .collect::<Vec<_>>()
+                };
+                {
+                    let (mut st, _) = Store::open(dir.path(), 100).unwrap();
+                    st.register("a", &nominal, Credential::random()).unwrap();
+                    st.register("b", &nominal, Credential::random()).unwrap();
+                    for k in 0..12 {
+                        let robot = ["a", "b"][k % 2];
+                        if log == "journal.log" {
+                            let at = len(&path);
+                            assert!(push(&mut st, robot, 1, 1 + k as u64, &batch(k)));
+                            spans.push((robot, at, len(&path), k));
+                        } else {
+                            let r = st.robots.get_mut(robot).unwrap();
+                            let (v, rec) = r.prepare_version(&actual, "{}", k as u64, None);
+                            r.commit_version(v);
+                            let (j, p) = st.models();
+                            let at = len(&path);
+                            append(&j, &p, [&rec[..]]).unwrap();
+                            spans.push((robot, at, len(&path), k));
+                        }
+                    }
+                    st.sync().unwrap();
+                }
+                let mut bytes = std::fs::read(&path).unwrap();
+                let at = (bytes.len() as f64 * frac) as u64;
+                bytes[at as usize] ^= 0x08;
+                std::fs::write(&path, &bytes).unwrap();
+                let hit = *spans.iter().find(|s| s.1 <= at && at < s.2).unwrap();
+                assert!(
+                    hit.3 < 11,
+                    "{log} {frac}: the flip is not in the last record"
+                );
+                let (mut st, rec) = Store::open(dir.path(), 100).unwrap();
+                let case = format!("{log} at {frac}: hit record {}", hit.3);
+                assert_eq!(rec.corrupt_records, 1, "{case}");
+                assert_eq!(rec.quarantined_bytes, hit.2 - hit.1, "{case}");
+                assert_eq!(rec.cut_bytes, 0, "{case}");
+                assert_eq!(rec.damaged_robots, vec![(hit.0.to_string(), 1)], "{case}");
+                for robot in ["a", "b"] {
+                    let kept: Vec<usize> = spans
+                        .iter()
+                        .filter(|s| s.0 == robot && s.3 != hit.3)
+                        .map(|s| s.3)
+                        .collect();
+                    let r = st.robots.get_mut(robot).unwrap();
+                    if log == "journal.log" {
+                        let want: Vec<SampleRecord> = kept.iter().flat_map(|&k| batch(k)).collect();
+                        assert_eq!(r.samples.decode(), decoded(&want), "{case}: {robot}");
+                    } else {
+                        let have: Vec<u64> = r.versions[1..].iter().map(|v| v.samples).collect();
+                        let want: Vec<u64> = kept.iter().map(|&k| k as u64).collect();
+                        assert_eq!(have, want, "{case}: {robot}'s versions");
+                        // Numbers run 1..=6 per robot; the next is 7, the damaged one's kept.
+                        let (v, _) = r.prepare_version(&actual, "{}", 0, None);
+                        assert_eq!(v.version, 7, "{case}: {robot}: no number reused");
+                    }
+                }
+            }
+        }
     }
 
     #[test]
@@ -1702,7 +2353,7 @@ mod tests {
     }
 
     #[test]
-    fn a_damaged_registry_falls_back_to_its_previous_generation() {
+    fn a_damaged_registry_falls_back_to_its_copy_and_loses_nothing() {
         let dir = tempfile::tempdir().unwrap();
         let nominal = builtin::puma560_nominal();
         let c1 = Credential::random();
@@ -1715,33 +2366,101 @@ mod tests {
         let sound = std::fs::read(&reg).unwrap();
         let (_, rec) = Store::open(dir.path(), 10).unwrap();
         assert_eq!(rec.registry_fallback, None);
-        // One flipped digit of a credential: caught by the checksum, not believed.
-        let text = String::from_utf8(sound.clone()).unwrap();
-        let at = text.find("\"credential\": \"").unwrap() + 15;
-        let mut bytes = sound.clone();
-        bytes[at] = if bytes[at] == b'0' { b'1' } else { b'0' };
-        std::fs::write(&reg, &bytes).unwrap();
-        let (st, rec) = Store::open(dir.path(), 10).unwrap();
-        let why = rec.registry_fallback.expect("the fallback is reported");
-        assert!(why.contains("checksum"), "{why}");
-        // The previous generation held r1 alone, with its own credential.
-        assert_eq!(st.robots.len(), 1);
-        assert_eq!(st.robots["r1"].credential, c1);
+        // One flipped digit at 10 %, 50 % and 90 % of the file (a credential, a model, ...):
+        // caught by the checksum, not believed, and the copy has the same generation.
+        for frac in [0.1, 0.5, 0.9] {
+            let mut bytes = sound.clone();
+            let at = (bytes.len() as f64 * frac) as usize;
+            bytes[at] ^= 0x01;
+            std::fs::write(&reg, &bytes).unwrap();
+            let (st, rec) = Store::open(dir.path(), 10).unwrap();
+            let why = rec.registry_fallback.expect("the fallback is reported");
+            assert!(why.contains(REGISTRY_BACKUP), "{frac}: {why}");
+            assert_eq!(st.robots.len(), 2, "{frac}: the last registration is kept");
+            assert_eq!(st.robots["r1"].verifier, c1.verifier());
+            assert_eq!(std::fs::read(&reg).unwrap(), sound, "{frac}: healed");
+        }
         assert_eq!(
             std::fs::read_dir(dir.path().join("quarantine"))
                 .unwrap()
                 .count(),
-            1
+            3,
+            "each damaged copy is kept aside"
         );
-        drop(st);
-        // Without a sound previous generation the store refuses to start, naming the file.
+        // A damaged backup is healed from a sound registry.json.
+        let backup = dir.path().join(REGISTRY_BACKUP);
+        std::fs::write(&backup, b"{").unwrap();
+        drop(Store::open(dir.path(), 10).unwrap());
+        assert_eq!(std::fs::read(&backup).unwrap(), sound);
+        // With both copies damaged (and no previous generation) the store refuses to start,
+        // naming the files.
+        let mut bytes = sound.clone();
+        bytes[sound.len() / 2] ^= 0x01;
         std::fs::write(&reg, &bytes).unwrap();
-        std::fs::remove_file(dir.path().join("registry.prev.json")).unwrap();
+        std::fs::write(&backup, &bytes).unwrap();
         let err = Store::open(dir.path(), 10).err().unwrap().to_string();
         assert!(
-            err.contains("registry.json") && err.contains("checksum"),
+            err.contains("registry.json")
+                && err.contains("checksum")
+                && err.contains(REGISTRY_BACKUP),
             "{err}"
         );
+    }
+
+    #[test]
+    fn a_registry_that_held_credentials_keeps_only_their_verifiers() {
+        let dir = tempfile::tempdir().unwrap();
+        let nominal = builtin::puma560_nominal();
+        let cred = Credential::random();
+        // What a daemon of protocol 3 wrote: format 4, each entry holding the credential itself
+        // (in both copies, and in the previous generation an even older one kept).
+        let mut old = RegistryFile {
+            format: REGISTRY_FORMAT_CREDENTIALS.into(),
+            next_incarnation: 2,
+            robots: vec![RegistryEntry {
+                name: "r1".into(),
+                incarnation: 1,
+                registered_unix: 1,
+                nominal: model_to_json(&nominal),
+                credential: Some(cred.to_string()),
+                verifier: None,
+            }],
+            crc32: 0,
+        };
+        old.crc32 = old.checksum();
+        let text = serde_json::to_vec_pretty(&old).unwrap();
+        assert!(String::from_utf8_lossy(&text).contains(&format!("\"credential\": \"{cred}\"")));
+        let files = ["registry.json", REGISTRY_BACKUP, REGISTRY_PREVIOUS];
+        for name in files {
+            std::fs::write(dir.path().join(name), &text).unwrap();
+        }
+        {
+            let (st, rec) = Store::open(dir.path(), 10).unwrap();
+            assert_eq!(
+                rec.registry_fallback, None,
+                "the old format's checksum holds"
+            );
+            assert_eq!(st.robots["r1"].verifier, cred.verifier());
+            assert!(st.migrate_registry().unwrap());
+            assert!(!st.migrate_registry().unwrap(), "nothing left to migrate");
+        }
+        for name in files {
+            let t = std::fs::read_to_string(dir.path().join(name)).unwrap();
+            assert!(
+                !t.contains(&cred.to_string()),
+                "{name} still holds the credential: {t}"
+            );
+            assert!(!t.contains("\"credential\""), "{name}: {t}");
+            assert!(t.contains(&cred.verifier().to_string()), "{name}: {t}");
+            assert!(t.contains(REGISTRY_FORMAT), "{name}: {t}");
+        }
+        let (mut st, rec) = Store::open(dir.path(), 10).unwrap();
+        assert_eq!(rec.registry_fallback, None);
+        assert_eq!(st.robots["r1"].verifier, cred.verifier());
+        // Later writes keep verifiers only.
+        st.register("r2", &nominal, Credential::random()).unwrap();
+        let t = std::fs::read_to_string(dir.path().join("registry.json")).unwrap();
+        assert!(!t.contains("\"credential\"") && t.contains(&cred.verifier().to_string()));
     }
 
     #[test]
