@@ -102,6 +102,22 @@ fn one_robots_process_cannot_change_another_robot() {
 /// nothing acknowledged was lost, nothing was stored twice and the model history is intact.
 #[test]
 fn fifty_sigkills_during_ingest_and_calibration_lose_and_duplicate_nothing() {
+    crash_test(50, false);
+}
+
+/// The same with power losses: after each SIGKILL every log is cut back to what its last sync
+/// made durable (the daemon notes it in a ledger, `--fault-power-loss-ledger`), so whatever was
+/// only in the page cache is gone. Catches what a SIGKILL cannot: an acknowledgement sent
+/// before the batch's `fdatasync`, a calibration answered before `models.log` is synced, a
+/// skipped sync, and a restarted daemon answering retransmissions "duplicate" from bytes it
+/// read back but never made durable.
+#[test]
+fn thirty_power_losses_during_ingest_and_calibration_lose_nothing_acknowledged() {
+    crash_test(30, true);
+}
+
+/// `kills` crashes of the daemon under load, each a power loss if `power_loss`.
+fn crash_test(kills: usize, power_loss: bool) {
     use crate::daemon::connect;
     use poe_calib_client::{paper_dataset, Client, ClientOptions};
     use poe_calib_proto::builtin;
@@ -111,9 +127,18 @@ fn fifty_sigkills_during_ingest_and_calibration_lose_and_duplicate_nothing() {
     use std::sync::Mutex;
     use std::time::Duration;
 
-    const KILLS: usize = 50;
     const CHUNK: usize = 20;
-    let mut srv = Served::start("sigkill", &["--max-versions", "10000"]);
+    let kills_total = kills;
+    let name = if power_loss { "powerloss" } else { "sigkill" };
+    let env = crate::util::TestEnv::new(&format!("{name}-ledger"));
+    let ledger = env.path("durable.ledger");
+    let ledger_arg = ledger.display().to_string();
+    let mut extra = vec!["--max-versions", "10000"];
+    if power_loss {
+        extra.extend(["--fault-power-loss-ledger", &ledger_arg]);
+    }
+    let mut srv = Served::start(name, &extra);
+    let mut unsynced_cut = 0u64;
     let cred = {
         let c = srv.client();
         let r = c.register_robot("r1", &builtin::puma560_nominal()).unwrap();
@@ -197,13 +222,17 @@ fn fifty_sigkills_during_ingest_and_calibration_lose_and_duplicate_nothing() {
             },
         )
         .unwrap();
-        for kill in 0..KILLS {
+        for kill in 0..kills_total {
             std::thread::sleep(Duration::from_millis(rng.random_range(10..120)));
             let at_kill = acked.load(SeqCst);
             let answered: Vec<u32> = versions.lock().unwrap().clone();
             kills_mid_solve += usize::from(calibrating.load(SeqCst));
             let t = std::time::Instant::now();
-            srv.d.restart();
+            if power_loss {
+                unsynced_cut += srv.d.power_loss(&ledger);
+            } else {
+                srv.d.restart();
+            }
             let st = checker.robot("r1").unwrap().status().unwrap();
             let up = t.elapsed();
             let after = acked.load(SeqCst);
@@ -263,7 +292,7 @@ fn fifty_sigkills_during_ingest_and_calibration_lose_and_duplicate_nothing() {
         .lines()
         .filter(|l| l.contains("store recovered"))
         .collect();
-    assert_eq!(recovered.len(), KILLS + 2, "one recovery per start");
+    assert_eq!(recovered.len(), kills_total + 2, "one recovery per start");
     assert!(
         recovered.last().unwrap().contains("cut_bytes=0"),
         "{}",
@@ -271,8 +300,9 @@ fn fifty_sigkills_during_ingest_and_calibration_lose_and_duplicate_nothing() {
     );
     let answered = versions.lock().unwrap().len();
     eprintln!(
-        "{KILLS} kills: {kills_mid_solve} during a calibration, {torn_tails} left a torn tail; \
-         {} samples and {answered} calibrations acknowledged",
+        "{kills_total} {}: {kills_mid_solve} during a calibration, {torn_tails} left a torn tail, \
+         {unsynced_cut} unsynced bytes cut; {} samples and {answered} calibrations acknowledged",
+        if power_loss { "power losses" } else { "kills" },
         acked.load(SeqCst)
     );
     assert!(answered > 0, "some calibrations were answered");

@@ -7,5 +7,7 @@ mod hardening;
 mod import_data;
 mod instrument;
 mod link;
+mod secrets;
+mod segments;
 mod urdf_real;
 mod util;

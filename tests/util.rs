@@ -205,6 +205,32 @@ impl Daemon {
         }
     }
 
+    /// A power loss: `kill -9`, then every log cut back to the length its last sync made
+    /// durable, as `ledger` (the daemon's `--fault-power-loss-ledger`) noted it, since the page
+    /// cache that a plain `kill -9` leaves in place is gone; then the daemon starts again.
+    /// Returns the bytes cut (written, never synced).
+    pub fn power_loss(&mut self, ledger: &Path) -> u64 {
+        self.kill9();
+        let mut durable = std::collections::HashMap::new();
+        for line in std::fs::read_to_string(ledger).unwrap_or_default().lines() {
+            if let Some((file, len)) = line.rsplit_once(' ') {
+                durable.insert(file.to_string(), len.parse::<u64>().expect("a length"));
+            }
+        }
+        let mut cut = 0;
+        for (file, len) in durable {
+            let path = self.data_dir.join(&file);
+            let f = std::fs::OpenOptions::new().write(true).open(&path).unwrap();
+            let now = f.metadata().unwrap().len();
+            if now > len {
+                f.set_len(len).unwrap();
+                cut += now - len;
+            }
+        }
+        self.spawn();
+        cut
+    }
+
     /// Starts the daemon again on the same namespace, data directory and flags.
     pub fn restart(&mut self) {
         self.kill9();

@@ -32,6 +32,9 @@ pub struct Args {
     /// Fault injection for tests: while FILE exists, journal writes fail as on a full disk.
     #[arg(long, value_name = "FILE", hide = true)]
     fault_disk_full_file: Option<PathBuf>,
+    /// Fault injection for tests: note every log's durable length in FILE (power-loss tests).
+    #[arg(long, value_name = "FILE", hide = true)]
+    fault_power_loss_ledger: Option<PathBuf>,
 }
 
 /// The namespace of a verb's `--namespace`.
@@ -55,6 +58,7 @@ pub fn run(a: Args) -> Result<()> {
     cfg.max_samples_per_robot = a.max_samples;
     cfg.max_versions = a.max_versions;
     cfg.fault_disk_full = a.fault_disk_full_file;
+    cfg.fault_power_loss_ledger = a.fault_power_loss_ledger;
     anyhow::ensure!(
         a.max_requests_per_second.is_finite() && a.max_requests_per_second >= 1.0,
         "--max-requests-per-second must be at least 1"

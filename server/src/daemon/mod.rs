@@ -83,6 +83,9 @@ pub struct DaemonConfig {
     /// fails as a full disk does (`ENOSPC`) after writing part of its first record. `None` in
     /// production.
     pub fault_disk_full: Option<PathBuf>,
+    /// Fault injection, for power-loss tests: every sync of a log notes the log's durable
+    /// length in this file ([`store::set_power_loss_ledger`]). `None` in production.
+    pub fault_power_loss_ledger: Option<PathBuf>,
     /// Control requests a client may send per second, sustained; bursts of a tenth of it. Past
     /// it requests are dropped and the client is told (`Limit`).
     pub max_requests_per_s: f64,
@@ -101,6 +104,7 @@ impl DaemonConfig {
             batch_budget: 4,
             sweep_interval_ms: 1000,
             fault_disk_full: None,
+            fault_power_loss_ledger: None,
             max_requests_per_s: 50_000.0,
         }
     }
@@ -409,7 +413,7 @@ fn writer(
             }
         }
         if error.is_none() {
-            if let Err(e) = file.sync_data() {
+            if let Err(e) = store::sync_durable(&file, &path) {
                 tracing::error!(file = %path.display(), error = %e, "journal sync failed");
                 error = Some(format!("{}: {e}", path.display()));
             }
@@ -417,7 +421,7 @@ fn writer(
         if error.is_some() {
             let cut = start
                 .and_then(|len| file.set_len(len))
-                .and_then(|()| file.sync_data());
+                .and_then(|()| store::sync_durable(&file, &path));
             if let Err(e) = cut {
                 tracing::error!(file = %path.display(), error = %e, "could not cut a failed group off the journal");
             }
@@ -518,6 +522,9 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
     }
     let cleaned = node.try_cleanup_dead_nodes();
     let opened = std::time::Instant::now();
+    if let Some(ledger) = &cfg.fault_power_loss_ledger {
+        store::set_power_loss_ledger(ledger.clone());
+    }
     let (store, recovery) = Store::open(&cfg.data_dir, cfg.max_versions)?;
     // An older daemon's registry held the robots' credentials: from now on only their verifiers
     // are on disk.

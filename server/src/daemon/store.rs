@@ -147,6 +147,34 @@ fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), StoreError> {
     })
 }
 
+/// Where [`sync_durable`] notes what it made durable, when set ([`set_power_loss_ledger`]).
+static POWER_LOSS_LEDGER: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+
+/// Fault injection for power-loss tests (`serve --fault-power-loss-ledger FILE`): from now on
+/// every [`sync_durable`] appends `<file name> <length>` to `ledger` (itself synced), so that a
+/// test can kill the daemon and cut each log back to what was durable, as a power loss would
+/// (the page cache holds more than the disk does).
+pub fn set_power_loss_ledger(ledger: PathBuf) {
+    let _ = POWER_LOSS_LEDGER.set(ledger);
+}
+
+/// Makes a log's writes durable (`fdatasync`). Every sync of `journal.log` and `models.log`
+/// goes through here, so that the power-loss ledger knows what a power loss would keep.
+pub fn sync_durable(file: &File, path: &Path) -> std::io::Result<()> {
+    file.sync_data()?;
+    if let Some(ledger) = POWER_LOSS_LEDGER.get() {
+        let len = file.metadata()?.len();
+        let name = path.file_name().map_or_else(
+            || path.display().to_string(),
+            |n| n.to_string_lossy().into_owned(),
+        );
+        let mut l = OpenOptions::new().create(true).append(true).open(ledger)?;
+        writeln!(l, "{name} {len}")?;
+        l.sync_data()?;
+    }
+    Ok(())
+}
+
 /// Appends encoded records to the journal; a failed write is cut back so that no partial
 /// record is left for the next one to follow.
 pub fn append<'a>(
@@ -1141,7 +1169,7 @@ impl Store {
                     "cutting a torn tail"
                 );
                 f.set_len(good as u64).map_err(io(&path))?;
-                f.sync_all().map_err(io(&path))?;
+                sync_durable(&f, &path).map_err(io(&path))?;
             }
             rec.cut_bytes += cut;
             Ok((f, path))
@@ -1178,6 +1206,11 @@ impl Store {
                 .open(&journal_path)
                 .map_err(io(&journal_path))?;
         }
+        // What was read back may have reached only the page cache (a killed daemon's last
+        // writes): made durable before anything is answered from it, so that a retransmission
+        // answered "duplicate" from it never rests on bytes a power loss would take.
+        sync_durable(&models, &models_path).map_err(io(&models_path))?;
+        sync_durable(&journal, &journal_path).map_err(io(&journal_path))?;
         rec.damaged_robots = mark_damaged(&dir.join("quarantine"), &mut robots);
         rec.robots = robots.len();
         rec.registry_fallback = registry_fallback;
@@ -1211,8 +1244,8 @@ impl Store {
 
     /// Makes everything appended durable (used at shutdown and in tests).
     pub fn sync(&self) -> Result<(), StoreError> {
-        self.journal.sync_data().map_err(io(&self.journal_path))?;
-        self.models.sync_data().map_err(io(&self.models_path))
+        sync_durable(&self.journal, &self.journal_path).map_err(io(&self.journal_path))?;
+        sync_durable(&self.models, &self.models_path).map_err(io(&self.models_path))
     }
 
     fn persist_registry(&self, next_incarnation: u64) -> Result<(), StoreError> {
