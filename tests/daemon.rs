@@ -724,6 +724,160 @@ fn a_push_repeated_by_another_process_stores_nothing_twice() {
     assert_eq!(samples(&srv), 60);
 }
 
+/// A push that timed out may have stored its samples: the daemon was stopped (SIGSTOP) while
+/// the batches sat in its queue, the push gave up, and the daemon then stored them. The retry,
+/// from another client, is answered `duplicate` for every batch and stores nothing twice.
+/// Catches deduplication that holds only within one client (the retry's client id and
+/// sequences are new), and a retry that duplicates what the timed-out push had stored.
+#[test]
+fn a_push_that_timed_out_and_is_retried_stores_nothing_twice() {
+    let srv = Served::start("retried", &[]);
+    let data = paper_dataset(9000, 3).samples; // three batches: 4096, 4096, 808
+    let cred = {
+        let c = srv.client();
+        c.register_robot("r", &builtin::puma560_nominal())
+            .unwrap()
+            .credential()
+    };
+    let first = Client::connect_with(
+        &srv.ns.ns,
+        ClientOptions {
+            timeout: Duration::from_secs(1),
+            retransmit_after: Duration::from_millis(300),
+        },
+    )
+    .unwrap();
+    let robot = first.robot("r").unwrap().with_credential(cred);
+    let pid = srv.d.pid().to_string();
+    let signal = |sig: &str| {
+        assert!(std::process::Command::new("kill")
+            .args([sig, &pid])
+            .status()
+            .unwrap()
+            .success())
+    };
+    signal("-STOP");
+    let timed_out = robot.push(&data);
+    signal("-CONT");
+    assert!(
+        matches!(timed_out, Err(ClientError::Timeout(..))),
+        "{timed_out:?}"
+    );
+    // The stopped daemon's queue held the batches: it stores them once it runs again.
+    let samples = || {
+        connect(&srv.ns)
+            .robot("r")
+            .unwrap()
+            .status()
+            .unwrap()
+            .samples
+    };
+    let t = Instant::now();
+    while samples() < 9000 && t.elapsed() < Duration::from_secs(20) {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    assert_eq!(samples(), 9000, "the timed-out push's batches were stored");
+    // The retry, as a new process would make it: every batch a duplicate.
+    let retry = srv.client();
+    let acks = retry
+        .robot("r")
+        .unwrap()
+        .with_credential(cred)
+        .push(&data)
+        .unwrap();
+    assert_eq!(acks.len(), 3);
+    assert!(acks.iter().all(|a| a.duplicate), "{acks:?}");
+    assert_eq!(samples(), 9000, "nothing stored twice");
+    drop(robot);
+}
+
+/// `poe-calib VERB ... | head` with the reader gone before the verb writes: every verb that
+/// prints, offline or against a daemon, ends on SIGPIPE (status 141) without a panic, and a
+/// change it makes still takes effect. Catches a verb that panics on the broken pipe (exit 101,
+/// as `status | head`, `solve | head` and `calibrate --json | head` did), which a test of one
+/// verb would not see.
+#[test]
+fn every_verb_with_output_ends_quietly_on_a_closed_stdout() {
+    let srv = Served::start("pipes", &[]);
+    let n = srv.ns.name().to_string();
+    let reg: serde_json::Value = serde_json::from_str(&srv.env.ok(&[
+        "register",
+        "--namespace",
+        &n,
+        "--robot",
+        "arm",
+        "--model",
+        "puma560-nominal",
+        "--json",
+    ]))
+    .unwrap();
+    let cred = reg["credential"].as_str().unwrap().to_string();
+    let data = srv
+        .env
+        .simulate("d.json", "puma560-actual", 20, &["--seed", "3"]);
+    let bin = env!("CARGO_BIN_EXE_poe-calib");
+    let closed = |args: &[&str]| {
+        let quoted: Vec<String> = args.iter().map(|a| format!("'{a}'")).collect();
+        let out = std::process::Command::new("bash")
+            .arg("-c")
+            .arg(format!(
+                "(sleep 0.3; '{bin}' {}) | true; echo \"status ${{PIPESTATUS[0]}}\"",
+                quoted.join(" ")
+            ))
+            .current_dir(srv.env.path(""))
+            .output()
+            .unwrap();
+        let (stdout, stderr) = (
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr),
+        );
+        assert!(
+            stdout.contains("status 141") && !stderr.contains("panicked"),
+            "{args:?}: {stdout}{stderr}"
+        );
+    };
+    let ns = ["--namespace", n.as_str()];
+    let robot = ["--robot", "arm"];
+    let auth = ["--credential", cred.as_str()];
+    fn with<'a>(parts: &[&[&'a str]]) -> Vec<&'a str> {
+        parts.concat()
+    }
+    closed(&["builtin", "--json"]);
+    let solved = srv.env.path("solved.json").display().to_string();
+    let solve = [
+        "solve",
+        "--model",
+        "puma560-nominal",
+        "--data",
+        &data,
+        "--out",
+        &solved,
+    ];
+    closed(&solve);
+    closed(&with(&[&solve, &["--json"]]));
+    closed(&with(&[&["push"], &ns, &robot, &auth, &["--data", &data]]));
+    closed(&with(&[&["calibrate"], &ns, &robot, &auth]));
+    closed(&with(&[&["calibrate"], &ns, &robot, &auth, &["--json"]]));
+    closed(&with(&[&["status"], &ns]));
+    closed(&with(&[&["status"], &ns, &["--json"]]));
+    closed(&with(&[&["history"], &ns, &robot]));
+    closed(&with(&[&["model"], &ns, &robot]));
+    closed(&[
+        "verify",
+        "--data-dir",
+        &srv.env.path("data").display().to_string(),
+    ]);
+    // The changes made with a closed stdout took effect: the push, and both calibrations.
+    let c = connect(&srv.ns);
+    let r = c.robot("arm").unwrap();
+    assert_eq!(r.status().unwrap().samples, 20);
+    assert_eq!(
+        r.history().unwrap().len(),
+        3,
+        "nominal and two calibrations"
+    );
+}
+
 /// A client that speaks the protocol by hand, floods requests and never reads a reply.
 fn stuck_client(ns: &TestNs) -> impl Drop {
     use iceoryx2::prelude::*;

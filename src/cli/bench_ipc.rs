@@ -504,6 +504,50 @@ pub struct Ingest {
     n_robots_mb_per_s: f64,
     n_robots_lost: u64,
     n_robots_ack_latency_us: Percentiles,
+    /// A batch's authentication (docs/PROTOCOL.md §5), in-process, median of 200: the client's
+    /// signing and the daemon's check of one `batch`-sample batch, in microseconds.
+    tag_sign_us: f64,
+    tag_verify_us: f64,
+    /// The daemon's time share spent checking tags at the one-robot rate measured above:
+    /// `tag_verify_us` times that rate's batches a second (the signing runs in the robots'
+    /// processes). What authentication costs ingest.
+    tag_share_of_one_robot_ingest: f64,
+}
+
+/// The median microseconds to sign and to check one batch of `batch` samples.
+fn tag_cost(batch: usize) -> (f64, f64) {
+    use poe_calib_proto::wire::{BatchHeader, Credential, DaemonSecret, SampleRecord};
+    let records: Vec<SampleRecord> = paper_dataset(batch, 1)
+        .samples
+        .iter()
+        .map(SampleRecord::from_sample)
+        .collect();
+    let (cred, daemon) = (Credential::random(), DaemonSecret::random());
+    let sign_key = cred.mac_key(&daemon.public()).expect("a key");
+    let check_key = daemon.mac_key(&cred.verifier()).expect("a key");
+    let session = [7u8; 16];
+    let mut h = BatchHeader::new("bench", 6, 1, records.len());
+    let median = |f: &mut dyn FnMut()| {
+        let mut t: Vec<f64> = (0..200)
+            .map(|_| {
+                let s = Instant::now();
+                f();
+                s.elapsed().as_secs_f64() * 1e6
+            })
+            .collect();
+        t.sort_by(f64::total_cmp);
+        t[t.len() / 2]
+    };
+    let sign = median(&mut || {
+        h.sign(&sign_key, &session, 9, &records);
+        std::hint::black_box(&h);
+    });
+    let mut ok = true;
+    let verify = median(&mut || {
+        ok &= check_key.verify_batch(&session, 9, std::hint::black_box(&h), &records);
+    });
+    assert!(ok, "the bench's own tags check");
+    (sign, verify)
 }
 
 /// Daemon memory.
@@ -651,7 +695,11 @@ pub fn ingest(batch: usize, n_robots: usize, secs: f64) -> Result<Ingest> {
     };
     let one = run(1, "bench-one")?;
     let many = run(n_robots, "bench-many")?;
+    let (tag_sign_us, tag_verify_us) = tag_cost(batch);
     Ok(Ingest {
+        tag_sign_us,
+        tag_verify_us,
+        tag_share_of_one_robot_ingest: tag_verify_us * 1e-6 * one.ingest_per_s() / batch as f64,
         batch,
         payload_bytes: payload,
         raw_iceoryx2_msgs_per_s: raw_msgs,
