@@ -209,7 +209,7 @@ impl Drop for Lab {
         ip(&["netns", "del", &self.a]);
         ip(&["netns", "del", &self.b]);
         for ns in [&self.ns_a, &self.ns_b] {
-            let prefix = format!("poe_{ns}_");
+            let prefix = format!("poe_{ns}.");
             if let Ok(rd) = std::fs::read_dir("/dev/shm") {
                 for e in rd.flatten() {
                     if e.file_name().to_string_lossy().starts_with(&prefix) {

@@ -216,6 +216,23 @@ impl Client {
         #[cfg(unix)]
         std::os::unix::fs::DirBuilderExt::mode(&mut dirs, 0o700);
         let _ = dirs.create(namespace.root_path());
+        // One another user made would let that user change what iceoryx2 reads there.
+        #[cfg(unix)]
+        if let Ok(m) = std::fs::metadata(namespace.root_path()) {
+            use std::os::unix::fs::MetadataExt;
+            // SAFETY: geteuid has no preconditions and cannot fail.
+            let me = unsafe { libc::geteuid() };
+            if m.uid() != me {
+                return Err(ClientError::Ipc(format!(
+                    "the runtime directory {} of namespace {:?} belongs to user {}, not to this \
+                     user ({me}): another user could change what iceoryx2 reads there; remove it \
+                     or set POE_CALIB_RUNTIME_DIR to a directory of your own",
+                    namespace.root_path().display(),
+                    namespace.name(),
+                    m.uid()
+                )));
+            }
+        }
         // A damaged or foreign iceoryx2 segment is named, not trusted (nor waited on for ever).
         namespace
             .check_segments(Duration::from_millis(500))

@@ -124,9 +124,11 @@ impl Namespace {
         base.join(&self.name)
     }
 
-    /// The shm file prefix: `poe_<namespace>_`.
+    /// The shm file prefix: `poe_<namespace>.`. It ends in a character no namespace name
+    /// holds, so that one namespace's files never start with another's prefix (`poe_a_` would
+    /// begin every file of namespace `a_b`).
     pub fn prefix(&self) -> String {
-        format!("poe_{}_", self.name)
+        format!("poe_{}.", self.name)
     }
 
     /// The iceoryx2 configuration of this namespace (prefix and root path).
@@ -197,7 +199,7 @@ impl Namespace {
         let me = unsafe { libc::geteuid() };
         let fix = |path: &std::path::Path| {
             format!(
-                "remove it (`rm {}`) once no poe-calib process of namespace {:?} runs, or use                  another namespace",
+                "remove it (`rm {}`) once no poe-calib process of namespace {:?} runs, or use another namespace",
                 path.display(),
                 self.name
             )
@@ -208,7 +210,7 @@ impl Namespace {
             for (path, m) in self.segments() {
                 if m.uid() != me {
                     return Err(format!(
-                        "the iceoryx2 segment {} of namespace {:?} belongs to user {}, not to                          this user ({me}): another user made it, and could write into it what                          iceoryx2 would believe; {}",
+                        "the iceoryx2 segment {} of namespace {:?} belongs to user {}, not to this user ({me}): another user made it, and could write into it what iceoryx2 would believe; {}",
                         path.display(),
                         self.name,
                         m.uid(),
@@ -223,7 +225,7 @@ impl Namespace {
                 None => return Ok(()),
                 Some(path) if std::time::Instant::now() >= deadline => {
                     return Err(format!(
-                        "the iceoryx2 segment {} of namespace {:?} is empty (truncated, or                          left by a process that died while making it), and iceoryx2 would wait                          for it without end; {}",
+                        "the iceoryx2 segment {} of namespace {:?} is empty (truncated, or left by a process that died while making it), and iceoryx2 would wait for it without end; {}",
                         path.display(),
                         self.name,
                         fix(&path)

@@ -37,11 +37,15 @@ type Ev = iceoryx2::service::port_factory::event::PortFactory<ipc::Service>;
 fn node(ns: &Namespace) -> Result<Node<ipc::Service>> {
     let cfg = ns.config().map_err(anyhow::Error::msg)?;
     std::fs::create_dir_all(ns.root_path())?;
-    NodeBuilder::new()
+    ns.check_segments(Duration::from_millis(500))
+        .map_err(anyhow::Error::msg)?;
+    let node = NodeBuilder::new()
         .config(&cfg)
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<ipc::Service>()
-        .map_err(|e| anyhow::anyhow!("node: {e:?}"))
+        .map_err(|e| anyhow::anyhow!("node: {e:?}"))?;
+    ns.close_segments();
+    Ok(node)
 }
 
 /// The same QoS the daemon's batch services use: no overflow, a 16-deep queue.
@@ -400,14 +404,30 @@ impl ServeChild {
     }
 
     fn spawn(ns: &Namespace, dir: &std::path::Path) -> Result<Child> {
+        // The daemon's log, for what it says of its recovery.
+        let log = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(dir.join("serve.log"))?;
         Ok(Command::new(std::env::current_exe()?)
             .args(["serve", "--namespace", ns.name(), "--data-dir"])
             .arg(dir.join("data"))
             .args(["--max-samples", "100000000"])
+            .env("RUST_LOG", "info")
             .stdin(Stdio::null())
             .stdout(Stdio::null())
-            .stderr(Stdio::null())
+            .stderr(log)
             .spawn()?)
+    }
+
+    /// The milliseconds the latest start's store recovery took, as the daemon logged it.
+    fn last_recovery_ms(&self) -> Option<u64> {
+        let log = std::fs::read_to_string(self._dir.path().join("serve.log")).ok()?;
+        let line = log.lines().rev().find(|l| l.contains("store recovered"))?;
+        line.split_whitespace()
+            .find_map(|w| w.strip_prefix("ms="))?
+            .parse()
+            .ok()
     }
 
     /// Stops the daemon (SIGTERM, as an operator would) and waits for it to exit.
@@ -768,15 +788,25 @@ pub fn memory() -> Result<Memory> {
 /// `samples` stored samples (four robots, 500-sample batches, the worst case for per-record
 /// work), with a fifth robot's samples removed beside them; then once more after the first
 /// restart has compacted the journal.
+/// Restart over many stored samples: SIGTERM, start, until `status` answers.
 #[derive(Serialize, Debug)]
 pub struct Restart {
+    /// Samples stored (in 4 robots), and those of a fifth robot removed (dead journal bytes).
     stored_samples: u64,
     removed_samples: u64,
     journal_bytes: u64,
-    first_restart_s: f64,
+    /// Two restarts over them (no compaction: the dead bytes are under a quarter), each from
+    /// the new process's start until it answers `status`, and of that the store's recovery as
+    /// the daemon logged it.
+    restart_s: [f64; 2],
+    recovery_ms: [Option<u64>; 2],
+    /// Then one more robot removed, so that the dead bytes pass a quarter: the next restart
+    /// compacts (writes and syncs the live bytes), the one after reads the compacted file.
+    compacting_restart_s: f64,
+    compacting_recovery_ms: Option<u64>,
     journal_bytes_after_compaction: u64,
-    second_restart_s: f64,
-    samples_after_restarts: u64,
+    restart_after_compaction_s: f64,
+    samples_after_compaction: u64,
 }
 
 /// Section 5: restart over `samples` stored samples.
@@ -787,7 +817,7 @@ pub fn restart(samples: u64) -> Result<Restart> {
     let robots = 4u64;
     let per_robot = samples / robots / 500 * 500;
     let removed = (samples / 10 / 500 * 500).max(500);
-    {
+    let credentials = {
         let client = Client::connect(&d.ns)?;
         let push = |name: &str, n: u64| -> Result<poe_calib_client::Robot<'_>> {
             let r = client.register_robot(name, &nominal)?.with_repeats(true);
@@ -798,33 +828,63 @@ pub fn restart(samples: u64) -> Result<Restart> {
             Ok(r)
         };
         let gone = push("restart-removed", removed)?;
+        let mut credentials = Vec::new();
         for k in 0..robots {
-            push(&format!("restart-{k}"), per_robot)?;
+            credentials.push(push(&format!("restart-{k}"), per_robot)?.credential());
             eprintln!("bench: restart: robot {k} stored");
         }
         gone.remove()?;
-    }
-    let journal_bytes = d.data_file_len("journal.log");
-    settle_disk();
-    let first_restart_s = d.restart()?;
-    let journal_bytes_after_compaction = d.data_file_len("journal.log");
-    let second_restart_s = d.restart()?;
-    let status = Client::connect(&d.ns)?.status()?;
-    let samples_after_restarts = status.robots.iter().map(|r| r.samples).sum();
+        credentials
+    };
     let stored_samples = per_robot * robots;
-    if samples_after_restarts != stored_samples {
+    let count = |d: &ServeChild| -> Result<u64> {
+        Ok(Client::connect(&d.ns)?
+            .status()?
+            .robots
+            .iter()
+            .map(|r| r.samples)
+            .sum())
+    };
+    let journal_bytes = d.data_file_len("journal.log");
+    let mut restart_s = [0.0; 2];
+    let mut recovery_ms = [None; 2];
+    for k in 0..2 {
+        settle_disk();
+        restart_s[k] = d.restart()?;
+        recovery_ms[k] = d.last_recovery_ms();
+    }
+    let after = count(&d)?;
+    if after != stored_samples {
+        bail!("restart: {after} samples after the restarts, {stored_samples} stored");
+    }
+    Client::connect(&d.ns)?
+        .robot("restart-3")?
+        .with_credential(credentials[3])
+        .remove()?;
+    settle_disk();
+    let compacting_restart_s = d.restart()?;
+    let compacting_recovery_ms = d.last_recovery_ms();
+    let journal_bytes_after_compaction = d.data_file_len("journal.log");
+    settle_disk();
+    let restart_after_compaction_s = d.restart()?;
+    let samples_after_compaction = count(&d)?;
+    if samples_after_compaction != stored_samples - per_robot {
         bail!(
-            "restart: {samples_after_restarts} samples after the restarts, {stored_samples} stored"
+            "restart: {samples_after_compaction} samples after the compaction, {} stored",
+            stored_samples - per_robot
         );
     }
     Ok(Restart {
         stored_samples,
         removed_samples: removed,
         journal_bytes,
-        first_restart_s,
+        restart_s,
+        recovery_ms,
+        compacting_restart_s,
+        compacting_recovery_ms,
         journal_bytes_after_compaction,
-        second_restart_s,
-        samples_after_restarts,
+        restart_after_compaction_s,
+        samples_after_compaction,
     })
 }
 

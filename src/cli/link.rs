@@ -175,11 +175,16 @@ pub fn run(a: Args) -> Result<()> {
     lock.lock_shared()
         .map_err(|e| anyhow::anyhow!("{}: {e}", lock_path.display()))?;
     let _link_lock = lock;
+    // As the daemon and the clients: a damaged or foreign segment is named, not waited on or
+    // trusted, and the namespace's segments are closed to other users once the node exists.
+    ns.check_segments(Duration::from_millis(500))
+        .map_err(anyhow::Error::msg)?;
     let node = NodeBuilder::new()
         .config(&config)
         .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
         .create::<ipc::Service>()
         .map_err(|e| anyhow::anyhow!("iceoryx2 node: {e:?}"))?;
+    ns.close_segments();
     let carrier = ZenohCarrier::create(zenoh_config(&s)?)
         .map_err(|e| anyhow::anyhow!("zenoh session: {e:?}"))?;
     let tunnel = Tunnel::new(carrier, &config);

@@ -68,7 +68,7 @@ pub fn run(a: Args) -> Result<()> {
         cfg.solver_threads = t.max(1);
     }
     eprintln!(
-        "poe-calib: serving namespace {:?}, data in {} (Ctrl-C to stop)",
+        "poe-calib: starting the daemon of namespace {:?}, data in {} (Ctrl-C to stop)",
         ns.name(),
         data_dir.display()
     );

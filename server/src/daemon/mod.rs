@@ -42,10 +42,11 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
+use iceoryx2::service::dynamic_config::publish_subscribe::PublisherDetails;
 use poe_calib_proto::formats::{model_to_json, parse_model};
 use poe_calib_proto::services::{
     self, open_batch_service, open_control, open_reply_event, open_reply_service,
-    open_request_service, open_wake, BytesService,
+    open_request_service, open_wake, BatchService, BytesService,
 };
 use poe_calib_proto::wire::{
     self, codec, BatchHeader, CalibrateOptions, Credential, Envelope, ErrorCode, Namespace, Reply,
@@ -221,7 +222,10 @@ struct ClientPorts {
     node: Option<iceoryx2::identifiers::UniqueNodeId>,
     /// The publisher on the request service found to be of `node` (looked up once).
     request_port: Option<iceoryx2::identifiers::UniquePublisherId>,
+    /// Likewise on the batch service.
+    batch_port: Option<iceoryx2::identifiers::UniquePublisherId>,
     batch: Subscriber<ipc::Service, [SampleRecord], BatchHeader>,
+    batch_svc: BatchService,
     requests: Subscriber<ipc::Service, [u8], ()>,
     request_svc: BytesService,
     reply: Publisher<ipc::Service, [u8], ()>,
@@ -320,6 +324,7 @@ struct Daemon {
     warn_undecodable: Throttle,
     warn_credential: Throttle,
     warn_spoofed: Throttle,
+    warn_spoofed_batch: Throttle,
     /// The daemon's key pair and the robots' MAC keys.
     keys: auth::Keys,
 }
@@ -625,6 +630,7 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
         warn_undecodable: Throttle::default(),
         warn_credential: Throttle::default(),
         warn_spoofed: Throttle::default(),
+        warn_spoofed_batch: Throttle::default(),
         keys,
     };
     tracing::info!(namespace = d.cfg.namespace.name(), "serving");
@@ -918,7 +924,7 @@ impl Daemon {
                 let theirs = c.request_port == Some(from) || {
                     // Another process may open this service (its name holds the client id):
                     // only a publisher of the node that said Hello speaks for the client.
-                    let node = node_of(&c.request_svc, from);
+                    let node = node_in(|f| c.request_svc.dynamic_config().list_publishers(f), from);
                     let same = node.is_some() && node == c.node;
                     if same {
                         c.request_port = Some(from);
@@ -1296,7 +1302,7 @@ impl Daemon {
             .create()
             .map_err(ipc("request subscriber"))?;
         // The node of the port that said Hello, from the control service's publishers.
-        let node = node_of(&self.control, sender);
+        let node = node_in(|f| self.control.dynamic_config().list_publishers(f), sender);
         let batch_svc = open_batch_service(&self.node, &batch_name, false)?;
         let batch = batch_svc
             .subscriber_builder()
@@ -1322,7 +1328,9 @@ impl Daemon {
             sender,
             node,
             request_port: None,
+            batch_port: None,
             batch,
+            batch_svc,
             requests,
             request_svc,
             reply,
@@ -1556,7 +1564,7 @@ impl Daemon {
                 self.release_acks();
             }
             for _ in 0..self.cfg.batch_budget {
-                let Some(c) = self.clients.get(&id) else {
+                let Some(c) = self.clients.get_mut(&id) else {
                     break;
                 };
                 let sample = match c.batch.receive() {
@@ -1568,6 +1576,25 @@ impl Daemon {
                     }
                 };
                 any = true;
+                // Only the node that said Hello publishes the client's batches: another process
+                // that opens the service (its name holds the client id) and replays a batch it
+                // recorded is dropped, unanswered (its tag would hold: it is the client's).
+                let from = sample.header().publisher_id();
+                if c.batch_port != Some(from) {
+                    let node = node_in(|f| c.batch_svc.dynamic_config().list_publishers(f), from);
+                    if node.is_none() || node != c.node {
+                        drop(sample);
+                        if let Some(more) = self.warn_spoofed_batch.admit(Instant::now()) {
+                            tracing::warn!(
+                                client = format!("{id:016x}"),
+                                suppressed_since_last = more,
+                                "a batch for a client from another process dropped"
+                            );
+                        }
+                        continue;
+                    }
+                    c.batch_port = Some(from);
+                }
                 let header = *sample.user_header();
                 let (reply, pending) = self.ingest(id, &header, sample.payload(), &mut touched);
                 drop(sample);
@@ -1935,14 +1962,17 @@ impl Daemon {
     }
 }
 
-/// The iceoryx2 node of `publisher`, one of `service`'s publishers (from the service's dynamic
-/// configuration), if it is one.
-fn node_of(
-    service: &BytesService,
+/// The callback a service's `dynamic_config().list_publishers` takes.
+type PublisherVisit<'a> = &'a mut dyn FnMut(&PublisherDetails) -> CallbackProgression;
+
+/// The iceoryx2 node of `publisher`, found by `list` (a service's `list_publishers`, from its
+/// dynamic configuration), if it is one of the service's publishers.
+fn node_in(
+    list: impl FnOnce(PublisherVisit<'_>),
     publisher: iceoryx2::identifiers::UniquePublisherId,
 ) -> Option<iceoryx2::identifiers::UniqueNodeId> {
     let mut node = None;
-    service.dynamic_config().list_publishers(|p| {
+    list(&mut |p| {
         if p.publisher_id == publisher {
             node = Some(p.node_id);
             CallbackProgression::Stop

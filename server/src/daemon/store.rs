@@ -20,11 +20,18 @@
 //!   `batches u64 | clients u32 | per client: client u64, exact u64, settled u64, touched u64,
 //!   above u32, above × u64 | digest algorithm u32 | digests u32 | digests × u64`, oldest first.
 //!
-//! **Compaction.** At start, once both logs are replayed, a journal that carries many records of
-//! removed robots or very many small batch records is rewritten (a new file, fsynced, renamed
-//! over the old one) as each robot's samples in large kind-4 records followed by its kind-5
-//! state, so that the next start reads about the live samples' own bytes and does per-record
-//! work for a few hundred records, not hundreds of thousands. Everything a client was told
+//! **Reading back.** Both logs are mapped read-only and replayed in place; the samples a robot
+//! holds stay in the journal's mapping ([`Samples`]), so a restart costs about one pass over the
+//! file's bytes (checksums and framing), not a copy of them: 0.25 s for 10 M samples (1.5 GB)
+//! on this kind of machine (`poe-calib bench --sections restart`).
+//!
+//! **Compaction.** At start, once both logs are replayed, a journal of which removed robots'
+//! records take a quarter (and at least 64 MiB), or which holds over a million batch records,
+//! is rewritten (a new file, fsynced, renamed over the old one) as each robot's samples in large
+//! kind-4 records followed by its kind-5 state, so that the disk holds about the live samples'
+//! own bytes and the next start does per-record work for a few hundred records. That start
+//! writes and syncs the live bytes once (4 s for 1.5 GB here), so it runs only when it frees a
+//! quarter of the file. Everything a client was told
 //! survives it: the samples in their order, and the sequences and digests that make a
 //! retransmission or a repeated push a duplicate. A journal holding records of a robot that the
 //! registry does not know (a registry that fell back to an older generation) is never
@@ -82,10 +89,10 @@ const DIGEST_XXH3_SEEDED: u32 = 1;
 /// At most this many bytes of samples per [`KIND_SAMPLES`] record.
 const CHUNK_BYTES: usize = 16 << 20;
 /// Compaction runs at start when removed robots' records take this many bytes and at least a
-/// sixteenth of the journal, or when the journal holds [`COMPACT_RECORDS`] batch records.
+/// quarter of the journal, or when the journal holds [`COMPACT_RECORDS`] batch records.
 const COMPACT_DEAD_BYTES: u64 = 64 << 20;
 /// See [`COMPACT_DEAD_BYTES`].
-const COMPACT_RECORDS: u64 = 65_536;
+const COMPACT_RECORDS: u64 = 1 << 20;
 
 // Sample records are journalled in their in-memory layout, which is the documented
 // little-endian layout only on little-endian hosts.
@@ -147,6 +154,106 @@ fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), StoreError> {
     })
 }
 
+/// Asks the kernel for transparent huge pages under a large buffer's spare capacity (where it
+/// allows them only on request, as `madvise` mode does): a restart fills gigabytes of samples,
+/// and with 4 KiB pages most of its time went to page faults (71 % of a 17 M-sample recovery
+/// was the kernel zeroing pages one fault at a time). Below 4 MiB, or where the kernel says no,
+/// nothing changes.
+fn advise_huge_pages(v: &Vec<u8>) {
+    #[cfg(target_os = "linux")]
+    {
+        const PAGE: usize = 4096;
+        if v.capacity() < 4 << 20 {
+            return;
+        }
+        let start = v.as_ptr() as usize;
+        let (from, to) = (
+            start.next_multiple_of(PAGE),
+            (start + v.capacity()) / PAGE * PAGE,
+        );
+        if to > from {
+            // SAFETY: the range lies within the vector's own allocation, page-aligned; the advice
+            // changes how the kernel backs the pages, never their contents.
+            unsafe {
+                libc::madvise(from as *mut libc::c_void, to - from, libc::MADV_HUGEPAGE);
+            }
+        }
+    }
+}
+
+/// A log file mapped read-only at start (the page cache's pages, populated at once, instead
+/// of a copy of the whole file in fresh memory); the samples it holds are read from it for as
+/// long as the daemon runs ([`Samples`]). The daemon only ever appends to the file or cuts a
+/// failed write's tail beyond what was mapped, and a compaction or quarantine replaces it by
+/// rename, so the mapped bytes never change; only a process that truncates the journal under a
+/// running daemon (the data directory is the daemon's alone) would make reading them fail.
+#[derive(Debug)]
+pub struct MappedLog {
+    ptr: *mut libc::c_void,
+    len: usize,
+}
+
+// SAFETY: the mapping is read-only and never changed through `ptr`; sharing its address
+// between threads (solver jobs read samples) is as safe as sharing a `&[u8]`.
+unsafe impl Send for MappedLog {}
+// SAFETY: as above: only reads.
+unsafe impl Sync for MappedLog {}
+
+impl MappedLog {
+    fn map(f: &File) -> std::io::Result<MappedLog> {
+        use std::os::fd::AsRawFd;
+        let len = usize::try_from(f.metadata()?.len()).map_err(std::io::Error::other)?;
+        if len == 0 {
+            return Ok(MappedLog {
+                ptr: std::ptr::null_mut(),
+                len: 0,
+            });
+        }
+        // SAFETY: a private read-only mapping of an open file; the store holds the data
+        // directory's lock, so no other poe-calib process changes the file while it is mapped,
+        // and the mapping is dropped before this process changes it.
+        let ptr = unsafe {
+            libc::mmap(
+                std::ptr::null_mut(),
+                len,
+                libc::PROT_READ,
+                libc::MAP_PRIVATE | libc::MAP_POPULATE,
+                f.as_raw_fd(),
+                0,
+            )
+        };
+        if ptr == libc::MAP_FAILED {
+            return Err(std::io::Error::last_os_error());
+        }
+        Ok(MappedLog { ptr, len })
+    }
+
+    fn bytes(&self) -> &[u8] {
+        if self.len == 0 {
+            return &[];
+        }
+        // SAFETY: `ptr` maps `len` readable bytes for as long as `self` lives.
+        unsafe { std::slice::from_raw_parts(self.ptr as *const u8, self.len) }
+    }
+
+    /// Whether `part` lies within the mapping.
+    fn contains(&self, part: &[u8]) -> bool {
+        let (all, p) = (self.bytes().as_ptr() as usize, part.as_ptr() as usize);
+        self.len > 0 && p >= all && p + part.len() <= all + self.len
+    }
+}
+
+impl Drop for MappedLog {
+    fn drop(&mut self) {
+        if self.len > 0 {
+            // SAFETY: unmaps exactly the mapping `map` made.
+            unsafe {
+                libc::munmap(self.ptr, self.len);
+            }
+        }
+    }
+}
+
 /// Where [`sync_durable`] notes what it made durable, when set ([`set_power_loss_ledger`]).
 static POWER_LOSS_LEDGER: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
 
@@ -168,8 +275,9 @@ pub fn sync_durable(file: &File, path: &Path) -> std::io::Result<()> {
             || path.display().to_string(),
             |n| n.to_string_lossy().into_owned(),
         );
+        // One write of one whole line (both writer threads note here, with O_APPEND).
         let mut l = OpenOptions::new().create(true).append(true).open(ledger)?;
-        writeln!(l, "{name} {len}")?;
+        l.write_all(format!("{name} {len}\n").as_bytes())?;
         l.sync_data()?;
     }
     Ok(())
@@ -196,9 +304,15 @@ pub fn append<'a>(
 /// A robot's stored samples, kept in the journal's compact encoding (152 bytes for a 6-joint
 /// pose rather than 256 for a decoded [`Sample`]): memory per stored sample is about the
 /// sample's own size, and a calibration decodes them once.
+///
+/// What a restart read back stays where it is: stretches of the journal's read-only mapping
+/// (the page cache's own pages, shared), so that a restart over millions of samples copies
+/// none of them into fresh memory (on this kind of VM, first-touching memory runs at about
+/// 1 GB/s and made a 17 M-sample restart take 5-9 s). Samples stored since are in `bytes`.
 #[derive(Debug, Default, Clone)]
 #[allow(clippy::len_without_is_empty)]
 pub struct Samples {
+    mapped: Vec<(Arc<MappedLog>, usize, usize)>,
     bytes: Vec<u8>,
     len: usize,
     n_joints: usize,
@@ -211,22 +325,53 @@ impl Samples {
     }
 
     fn extend(&mut self, compact: &[u8], count: usize) {
+        let before = self.bytes.capacity();
+        self.bytes.reserve(compact.len());
+        if self.bytes.capacity() != before {
+            advise_huge_pages(&self.bytes);
+        }
         self.bytes.extend_from_slice(compact);
         self.len += count;
+    }
+
+    /// Adds `compact`, which lies in `map` (the log being replayed), by reference; adjoining
+    /// stretches are merged. Without a map, copied.
+    fn extend_from(&mut self, map: Option<&Arc<MappedLog>>, compact: &[u8], count: usize) {
+        let Some(map) = map.filter(|m| m.contains(compact)) else {
+            return self.extend(compact, count);
+        };
+        let start = compact.as_ptr() as usize - map.bytes().as_ptr() as usize;
+        let end = start + compact.len();
+        match self.mapped.last_mut() {
+            Some((m, _, e)) if Arc::ptr_eq(m, map) && *e == start => *e = end,
+            _ => self.mapped.push((map.clone(), start, end)),
+        }
+        self.len += count;
+    }
+
+    /// The samples' compact bytes, in order: whole records in each chunk.
+    fn chunks(&self) -> impl Iterator<Item = &[u8]> {
+        self.mapped
+            .iter()
+            .map(|(m, a, b)| &m.bytes()[*a..*b])
+            .chain(std::iter::once(&self.bytes[..]))
+            .filter(|c| !c.is_empty())
     }
 
     /// Every sample, decoded (they were validated on the way in).
     pub fn decode(&self) -> Vec<Sample> {
         let mut out = Vec::with_capacity(self.len);
-        let mut at = 0;
-        while at < self.bytes.len() {
-            let (r, n) =
-                decode_compact(&self.bytes[at..], self.n_joints).expect("stored records decode");
-            out.push(
-                r.to_sample(out.len(), self.n_joints)
-                    .expect("stored records are valid"),
-            );
-            at += n;
+        for chunk in self.chunks() {
+            let mut at = 0;
+            while at < chunk.len() {
+                let (r, n) =
+                    decode_compact(&chunk[at..], self.n_joints).expect("stored records decode");
+                out.push(
+                    r.to_sample(out.len(), self.n_joints)
+                        .expect("stored records are valid"),
+                );
+                at += n;
+            }
         }
         out
     }
@@ -791,7 +936,7 @@ impl RobotStore {
         if !self.is_duplicate(client, sequence) {
             // The compact records follow the frame (12), kind and incarnation (9) and the
             // batch header (24).
-            self.apply_batch(client, sequence, &rec[12 + 9 + 24..], count);
+            self.apply_batch(client, sequence, &rec[12 + 9 + 24..], count, None);
         }
     }
 
@@ -808,9 +953,17 @@ impl RobotStore {
         self.pending_digests.remove(&record_digest(rec));
     }
 
-    fn apply_batch(&mut self, client: u64, sequence: u64, compact: &[u8], count: usize) {
+    /// Applies a batch's compact samples (in `map` when replayed from the journal's mapping).
+    fn apply_batch(
+        &mut self,
+        client: u64,
+        sequence: u64,
+        compact: &[u8],
+        count: usize,
+        map: Option<&Arc<MappedLog>>,
+    ) {
         self.remember_digest(batch_digest(self.nominal.dof(), compact));
-        self.samples.extend(compact, count);
+        self.samples.extend_from(map, compact, count);
         self.batches += 1;
         let seqs = self.stored_sequences.entry(client).or_default();
         seqs.insert(sequence);
@@ -1120,12 +1273,12 @@ impl Store {
                 .open(&path)
                 .map_err(io(&path))?;
             restrict(&f, &path)?;
-            let mut data = Vec::new();
-            f.read_to_end(&mut data).map_err(io(&path))?;
+            let mapped = Arc::new(MappedLog::map(&f).map_err(io(&path))?);
+            let data = mapped.bytes();
             let scan = {
                 let mut by_incarnation: HashMap<u64, &mut RobotStore> =
                     robots.values_mut().map(|r| (r.incarnation, r)).collect();
-                replay(&data, &mut by_incarnation, &mut rec)
+                replay(data, Some(&mapped), &mut by_incarnation, &mut rec)
             };
             if !scan.corrupt.is_empty() {
                 let qdir = dir.join("quarantine");
@@ -1188,13 +1341,13 @@ impl Store {
         }
         let journal_len = journal.metadata().map_err(io(&journal_path))?.len();
         let dead =
-            rec.skipped_bytes >= compaction.dead_bytes && rec.skipped_bytes * 16 >= journal_len;
+            rec.skipped_bytes >= compaction.dead_bytes && rec.skipped_bytes * 4 >= journal_len;
         if !rec.orphaned
             && registry_fallback.is_none()
             && (dead || rec.batch_records >= compaction.records)
         {
             drop(journal);
-            let after = compact_journal(&journal_path, &robots)?;
+            let (after, mut placed) = compact_journal(&journal_path, &robots)?;
             tracing::info!(
                 file = %journal_path.display(),
                 before = journal_len,
@@ -1205,6 +1358,32 @@ impl Store {
             journal = private(OpenOptions::new().read(true).append(true))
                 .open(&journal_path)
                 .map_err(io(&journal_path))?;
+            // The samples are read from the new file from now on, so that the old one (its
+            // removed robots' bytes among them) is freed now, not at the next start.
+            let map = Arc::new(MappedLog::map(&journal).map_err(io(&journal_path))?);
+            for (name, r) in robots.iter_mut() {
+                let ranges = placed.remove(name).unwrap_or_default();
+                let n: usize = ranges
+                    .iter()
+                    .map(|&(a, b)| {
+                        compact_walk(&map.bytes()[a..b], r.samples.n_joints).unwrap_or(0)
+                    })
+                    .sum();
+                if n != r.samples.len() {
+                    return Err(corrupt(
+                        &journal_path,
+                        format!(
+                            "the compacted journal holds {n} samples of robot {name}, not {}",
+                            r.samples.len()
+                        ),
+                    ));
+                }
+                r.samples.mapped = ranges
+                    .into_iter()
+                    .map(|(a, b)| (map.clone(), a, b))
+                    .collect();
+                r.samples.bytes = Vec::new();
+            }
         }
         // What was read back may have reached only the page cache (a killed daemon's last
         // writes): made durable before anything is answered from it, so that a retransmission
@@ -1473,8 +1652,15 @@ fn restrict(f: &File, path: &Path) -> Result<(), StoreError> {
 
 /// Rewrites the journal as each robot's samples in [`KIND_SAMPLES`] records followed by its
 /// [`KIND_DEDUP`] state (module doc); returns the new length. The old journal stays in place
-/// until the new one is complete and durable.
-fn compact_journal(path: &Path, robots: &HashMap<String, RobotStore>) -> Result<u64, StoreError> {
+/// until the new one is complete and durable. Also returns where each robot's sample bytes lie
+/// in the new file, so that its samples can be read from there (and the old file freed).
+#[allow(clippy::type_complexity)]
+fn compact_journal(
+    path: &Path,
+    robots: &HashMap<String, RobotStore>,
+) -> Result<(u64, HashMap<String, Vec<(usize, usize)>>), StoreError> {
+    let mut placed: HashMap<String, Vec<(usize, usize)>> = HashMap::new();
+    let mut pos = 0usize;
     let tmp = path.with_extension("log.compacting");
     let f = private(OpenOptions::new().write(true).create(true).truncate(true))
         .open(&tmp)
@@ -1484,27 +1670,37 @@ fn compact_journal(path: &Path, robots: &HashMap<String, RobotStore>) -> Result<
     names.sort();
     for name in names {
         let r = &robots[name];
-        let (bytes, n) = (&r.samples.bytes, r.samples.n_joints);
-        let mut at = 0;
-        while at < bytes.len() {
-            // Whole records, up to CHUNK_BYTES.
-            let (mut end, mut count) = (at, 0u32);
-            while end < bytes.len() && (end == at || end - at < CHUNK_BYTES) {
-                let kind = u32::from_le_bytes(bytes[end..end + 4].try_into().expect("4 bytes"));
-                let flags =
-                    u32::from_le_bytes(bytes[end + 4..end + 8].try_into().expect("4 bytes"));
-                end += compact_len_of(kind, flags, n);
-                count += 1;
+        let n = r.samples.n_joints;
+        for bytes in r.samples.chunks() {
+            let mut at = 0;
+            while at < bytes.len() {
+                // Whole records, up to CHUNK_BYTES.
+                let (mut end, mut count) = (at, 0u32);
+                while end < bytes.len() && (end == at || end - at < CHUNK_BYTES) {
+                    let kind = u32::from_le_bytes(bytes[end..end + 4].try_into().expect("4 bytes"));
+                    let flags =
+                        u32::from_le_bytes(bytes[end + 4..end + 8].try_into().expect("4 bytes"));
+                    end += compact_len_of(kind, flags, n);
+                    count += 1;
+                }
+                let rec = frame(KIND_SAMPLES, r.incarnation, 8 + end - at, |b| {
+                    b.extend_from_slice(&(n as u32).to_le_bytes());
+                    b.extend_from_slice(&count.to_le_bytes());
+                    b.extend_from_slice(&bytes[at..end]);
+                });
+                w.write_all(&rec).map_err(io(&tmp))?;
+                // After the frame's 12 bytes, kind and incarnation (9), joints and count (8).
+                placed
+                    .entry(name.clone())
+                    .or_default()
+                    .push((pos + 29, pos + rec.len()));
+                pos += rec.len();
+                at = end;
             }
-            let rec = frame(KIND_SAMPLES, r.incarnation, 8 + end - at, |b| {
-                b.extend_from_slice(&(n as u32).to_le_bytes());
-                b.extend_from_slice(&count.to_le_bytes());
-                b.extend_from_slice(&bytes[at..end]);
-            });
-            w.write_all(&rec).map_err(io(&tmp))?;
-            at = end;
         }
-        w.write_all(&r.dedup_record()).map_err(io(&tmp))?;
+        let dedup = r.dedup_record();
+        w.write_all(&dedup).map_err(io(&tmp))?;
+        pos += dedup.len();
     }
     w.flush().map_err(io(&tmp))?;
     drop(w);
@@ -1516,7 +1712,8 @@ fn compact_journal(path: &Path, robots: &HashMap<String, RobotStore>) -> Result<
             .and_then(|d| d.sync_all())
             .map_err(io(dir))?;
     }
-    Ok(len)
+    debug_assert_eq!(len as usize, pos);
+    Ok((len, placed))
 }
 
 /// `quarantine/<stem>.bin`, or `<stem>.<k>.bin` with the first free k: a quarantined file is
@@ -1697,14 +1894,19 @@ fn resync(data: &[u8], from: usize) -> Option<usize> {
 }
 
 /// Replays log records into the robots, stepping over damaged ones (module doc).
-fn replay(data: &[u8], robots: &mut HashMap<u64, &mut RobotStore>, rec: &mut Recovery) -> Scan {
+fn replay(
+    data: &[u8],
+    map: Option<&Arc<MappedLog>>,
+    robots: &mut HashMap<u64, &mut RobotStore>,
+    rec: &mut Recovery,
+) -> Scan {
     let mut scan = Scan {
         good: 0,
         corrupt: Vec::new(),
     };
     let mut at = 0;
     while at < data.len() {
-        match replay_one(data, at, robots, rec) {
+        match replay_one(data, map, at, robots, rec) {
             Some(end) => {
                 at = end;
                 scan.good = end;
@@ -1746,6 +1948,7 @@ fn reserve_version(data: &[u8], at: usize, robots: &mut HashMap<u64, &mut RobotS
 /// applied).
 fn replay_one(
     data: &[u8],
+    map: Option<&Arc<MappedLog>>,
     at: usize,
     robots: &mut HashMap<u64, &mut RobotStore>,
     rec: &mut Recovery,
@@ -1775,7 +1978,7 @@ fn replay_one(
                 if ok {
                     rec.batch_records += 1;
                     if !robot.is_duplicate(client, sequence) {
-                        robot.apply_batch(client, sequence, &data[p + 24..end], count);
+                        robot.apply_batch(client, sequence, &data[p + 24..end], count, map);
                     }
                 }
                 ok
@@ -1785,7 +1988,7 @@ fn replay_one(
                 let ok = n_joints == robot.nominal.dof()
                     && compact_walk(&data[p + 8..end], n_joints) == Some(count);
                 if ok {
-                    robot.samples.extend(&data[p + 8..end], count);
+                    robot.samples.extend_from(map, &data[p + 8..end], count);
                 }
                 ok
             }
