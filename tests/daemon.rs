@@ -792,8 +792,8 @@ fn a_push_that_timed_out_and_is_retried_stores_nothing_twice() {
 }
 
 /// `poe-calib VERB ... | head` with the reader gone before the verb writes: every verb that
-/// prints, offline or against a daemon, ends on SIGPIPE (status 141) without a panic, and a
-/// change it makes still takes effect. Catches a verb that panics on the broken pipe (exit 101,
+/// prints, offline or against a daemon, ends on SIGPIPE (status 141) without a panic or
+/// iceoryx2's config-file warning, and a change it makes still takes effect. Catches a verb that panics on the broken pipe (exit 101,
 /// as `status | head`, `solve | head` and `calibrate --json | head` did), which a test of one
 /// verb would not see.
 #[test]
@@ -834,6 +834,11 @@ fn every_verb_with_output_ends_quietly_on_a_closed_stdout() {
         assert!(
             stdout.contains("status 141") && !stderr.contains("panicked"),
             "{args:?}: {stdout}{stderr}"
+        );
+        // Nor does any verb print iceoryx2's warning about its missing config file.
+        assert!(
+            !stderr.contains("No config file was loaded"),
+            "{args:?}: {stderr}"
         );
     };
     let ns = ["--namespace", n.as_str()];
