@@ -647,12 +647,12 @@ fn a_passive_subscriber_learns_no_credential_and_cannot_use_what_it_saw() {
 /// A change tagged with a credential one byte off; a correctly tagged change with one field
 /// changed afterwards (the robot's name, to another robot under the same credential; the
 /// version; the options; the request id); and batches changed after signing (a record's value,
-/// a `q` entry past `n_joints`, the header's flags, robot and sequence): each is refused
+/// a field of its kind, the header's flags, robot and sequence): each is refused
 /// `Unauthorized` and nothing changes. The same client, tagging right, is then served, and its
 /// correctly tagged change sent again is dropped unanswered.
 ///
 /// Catches: a tag that does not cover the whole request or the whole batch (header and every
-/// record byte), a key that ignores part of the credential, and a change that can be applied
+/// stored field of every record), a key that ignores part of the credential, and a change that can be applied
 /// twice.
 #[test]
 fn a_forged_or_replayed_change_is_refused_and_the_robot_kept() {
@@ -726,9 +726,11 @@ fn a_forged_or_replayed_change_is_refused_and_the_robot_kept() {
 
     // Batches changed after signing.
     type Change = fn(&mut BatchHeader, &mut [SampleRecord]);
+    // (A `q` entry past `n_joints`, or a field the record's kind does not use, is neither
+    // stored nor covered: docs/PROTOCOL.md §5.)
     let changed: [(&str, Change); 5] = [
         ("a record's translation", |_, r| r[0].translation[0] += 1e-3),
-        ("a q entry past n_joints", |_, r| r[1].q[12] = 1.0),
+        ("a record's last joint value", |_, r| r[1].q[5] += 1e-3),
         ("the header's flags", |h, _| h.flags = FLAG_REPEAT),
         ("the header's robot", |h, _| h.robot[1] = b'2'),
         ("the header's sequence", |h, _| h.sequence += 1),

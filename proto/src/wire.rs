@@ -575,8 +575,40 @@ impl MacKey {
         .is_ok()
     }
 
-    /// The tag of a batch of `client` in `session`: the first 16 bytes of the HMAC of
-    /// [`TAG_DOMAIN_BATCH`], session, client, the header's sequence and [`batch_digest`].
+    /// The HMAC of a batch: [`TAG_DOMAIN_BATCH`], session, client, the header's sequence, then
+    /// the 112 header bytes with the tag zeroed and the content digest (u64 LE).
+    fn batch_mac(
+        &self,
+        session: &SessionId,
+        client: u64,
+        header: &BatchHeader,
+        digest: u64,
+    ) -> Hmac<Sha256> {
+        let mut h = *header;
+        h.tag = [0; 16];
+        let mut m = Vec::with_capacity(120);
+        m.extend_from_slice(bytemuck::bytes_of(&h));
+        m.extend_from_slice(&digest.to_le_bytes());
+        self.mac(TAG_DOMAIN_BATCH, session, client, header.sequence, &m)
+    }
+
+    /// The tag of a batch of `client` in `session` whose content digest is `digest`
+    /// ([`batch_digest`]): the first 16 bytes of its HMAC.
+    pub fn batch_tag_for(
+        &self,
+        session: &SessionId,
+        client: u64,
+        header: &BatchHeader,
+        digest: u64,
+    ) -> Tag {
+        let full = self
+            .batch_mac(session, client, header, digest)
+            .finalize()
+            .into_bytes();
+        full[..16].try_into().expect("16 of 32 bytes")
+    }
+
+    /// The tag of a batch of `client` in `session` carrying `records`.
     pub fn batch_tag(
         &self,
         session: &SessionId,
@@ -584,15 +616,24 @@ impl MacKey {
         header: &BatchHeader,
         records: &[SampleRecord],
     ) -> Tag {
-        let d = batch_digest(header, records);
-        let full = self
-            .mac(TAG_DOMAIN_BATCH, session, client, header.sequence, &d)
-            .finalize()
-            .into_bytes();
-        full[..16].try_into().expect("16 of 32 bytes")
+        self.batch_tag_for(session, client, header, batch_digest(header, records))
     }
 
-    /// Whether a batch carries its right tag (compared in constant time).
+    /// Whether a batch whose content digest is `digest` carries its right tag (compared in
+    /// constant time).
+    pub fn verify_batch_digest(
+        &self,
+        session: &SessionId,
+        client: u64,
+        header: &BatchHeader,
+        digest: u64,
+    ) -> bool {
+        self.batch_mac(session, client, header, digest)
+            .verify_truncated_left(&header.tag)
+            .is_ok()
+    }
+
+    /// Whether a batch carrying `records` carries its right tag.
     pub fn verify_batch(
         &self,
         session: &SessionId,
@@ -600,26 +641,56 @@ impl MacKey {
         header: &BatchHeader,
         records: &[SampleRecord],
     ) -> bool {
-        let d = batch_digest(header, records);
-        self.mac(TAG_DOMAIN_BATCH, session, client, header.sequence, &d)
-            .verify_truncated_left(&header.tag)
-            .is_ok()
+        self.verify_batch_digest(session, client, header, batch_digest(header, records))
     }
 }
 
-/// The content digest a batch's tag covers: XXH3-128 (seed 0) of the 112 header bytes with the
-/// tag zeroed, then the records' bytes, as 16 bytes little-endian (low 64 bits first). XXH3
-/// because it digests at memory speed (a batch is up to 1.1 MB, and the daemon reads every byte
-/// anyway); it is not collision-resistant against someone who can rewrite a batch in flight, but
-/// the tag's key, client, sequence and session are what keep another process from forging or
-/// replaying one (docs/PROTOCOL.md §5).
-pub fn batch_digest(header: &BatchHeader, records: &[SampleRecord]) -> [u8; 16] {
-    let mut h = *header;
-    h.tag = [0; 16];
-    let mut x = xxhash_rust::xxh3::Xxh3Default::new();
-    x.update(bytemuck::bytes_of(&h));
-    x.update(bytemuck::cast_slice(records));
-    x.digest128().to_le_bytes()
+/// Bytes of a sample record in the compact encoding ([`encode_compact`]) for its kind and flags.
+pub fn compact_len_of(kind: u32, flags: u32, n_joints: usize) -> usize {
+    let target = if kind == KIND_POSE { 12 } else { 6 };
+    let sigma = if flags & FLAG_SIGMA != 0 { 2 } else { 0 };
+    8 + 8 * (n_joints + target + sigma)
+}
+
+/// The compact encoding of a sample record, only what its kind uses: `kind u32 | flags u32 |
+/// q[n_joints] | pose: rotation[9] translation[3], else translation[3] point[3] | with
+/// FLAG_SIGMA: sigma[2]`, f64 little-endian (docs/PROTOCOL.md §3). What the daemon stores, and
+/// what a batch's content digest covers.
+pub fn encode_compact(r: &SampleRecord, n_joints: usize, out: &mut Vec<u8>) {
+    out.extend_from_slice(&r.kind.to_le_bytes());
+    out.extend_from_slice(&r.flags.to_le_bytes());
+    out.extend_from_slice(bytemuck::cast_slice(&r.q[..n_joints]));
+    if r.kind == KIND_POSE {
+        out.extend_from_slice(bytemuck::cast_slice(&r.rotation));
+        out.extend_from_slice(bytemuck::cast_slice(&r.translation));
+    } else {
+        out.extend_from_slice(bytemuck::cast_slice(&r.translation));
+        out.extend_from_slice(bytemuck::cast_slice(&r.point));
+    }
+    if r.flags & FLAG_SIGMA != 0 {
+        out.extend_from_slice(bytemuck::cast_slice(&r.sigma));
+    }
+}
+
+/// XXH3-64 of compact records, seeded with the joint count.
+pub fn compact_digest(n_joints: usize, compact: &[u8]) -> u64 {
+    xxhash_rust::xxh3::xxh3_64_with_seed(compact, n_joints as u64)
+}
+
+/// The content digest a batch's tag covers: [`compact_digest`] of its records' compact
+/// encoding with the header's joint count (at most [`MAX_JOINTS`] of `q` each). The daemon
+/// computes the same digest once per batch for what it stores and for its deduplication, so
+/// checking the tag reads no byte twice. XXH3 is not collision-resistant against someone who can
+/// rewrite a batch in shared memory, but the tag's key, client, sequence and session are what
+/// keep another process from forging or replaying one (docs/PROTOCOL.md §5).
+pub fn batch_digest(header: &BatchHeader, records: &[SampleRecord]) -> u64 {
+    let n_joints = header.n_joints as usize;
+    let n = n_joints.min(MAX_JOINTS);
+    let mut b = Vec::with_capacity(records.len() * compact_len_of(KIND_POSE, FLAG_SIGMA, n));
+    for r in records {
+        encode_compact(r, n, &mut b);
+    }
+    compact_digest(n_joints, &b)
 }
 
 /// The user header of every batch: which robot, which batch, how many samples.
@@ -1520,17 +1591,16 @@ mod tests {
         };
         r.q[0] = 0.5;
         let mut h = BatchHeader::new("r1", 6, 3, 1);
-        assert_eq!(
-            hex(&batch_digest(&h, &[r])),
-            "8fb3f45bb528aa3737a0594845a565eb"
-        );
+        // The compact encoding: kind, flags, q[6], translation, point (104 bytes).
+        let mut compact = Vec::new();
+        encode_compact(&r, 6, &mut compact);
+        assert_eq!(compact.len(), 104);
+        let digest = "a80cf15218aa315a";
+        assert_eq!(format!("{:016x}", batch_digest(&h, &[r])), digest);
         h.sign(&key, &session, client, &[r]);
-        assert_eq!(hex(&h.tag), "125e208f1946e11071852586042f1f82");
-        // The digest ignores the tag's own bytes.
-        assert_eq!(
-            hex(&batch_digest(&h, &[r])),
-            "8fb3f45bb528aa3737a0594845a565eb"
-        );
+        assert_eq!(hex(&h.tag), "ed7df879e4a5ca25abea82d6ca66fa57");
+        // The digest does not depend on the tag's own bytes.
+        assert_eq!(format!("{:016x}", batch_digest(&h, &[r])), digest);
         let theirs = daemon.mac_key(&cred.verifier()).unwrap();
         assert!(theirs.verify_batch(&session, client, &h, &[r]));
         let mut other = r;

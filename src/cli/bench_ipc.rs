@@ -524,8 +524,10 @@ pub struct Ingest {
     n_robots_mb_per_s: f64,
     n_robots_lost: u64,
     n_robots_ack_latency_us: Percentiles,
-    /// A batch's authentication (docs/PROTOCOL.md §5), in-process, median of 200: the client's
-    /// signing and the daemon's check of one `batch`-sample batch, in microseconds.
+    /// A batch's authentication (docs/PROTOCOL.md §5), in-process, median of 200, in
+    /// microseconds: the client's signing of one `batch`-sample batch (compact encoding, its
+    /// digest, the HMAC) and the daemon's check (the HMAC: the digest is the one it computes for
+    /// storing the batch anyway).
     tag_sign_us: f64,
     tag_verify_us: f64,
     /// The daemon's time share spent checking tags at the one-robot rate measured above:
@@ -562,9 +564,10 @@ fn tag_cost(batch: usize) -> (f64, f64) {
         h.sign(&sign_key, &session, 9, &records);
         std::hint::black_box(&h);
     });
+    let digest = poe_calib_proto::wire::batch_digest(&h, &records);
     let mut ok = true;
     let verify = median(&mut || {
-        ok &= check_key.verify_batch(&session, 9, std::hint::black_box(&h), &records);
+        ok &= check_key.verify_batch_digest(&session, 9, std::hint::black_box(&h), digest);
     });
     assert!(ok, "the bench's own tags check");
     (sign, verify)

@@ -339,11 +339,12 @@ struct Change {
 }
 
 enum ChangeKind {
-    /// A batch of `count` samples.
+    /// A batch of `count` samples, its record's digest `digest`.
     Batch {
         client: u64,
         sequence: u64,
         count: usize,
+        digest: u64,
     },
     /// A calibrated version (becomes current).
     Version(StoredVersion),
@@ -1559,7 +1560,12 @@ impl Daemon {
             // pass over every client's batches.
             if k > 0 {
                 self.drain_control(control);
-                self.drain_requests();
+                // Every client's request queue is looked at once per eight batch clients, not
+                // after each (that made a pass over n clients n^2 empty receives: a tenth of
+                // ingest at 32 robots).
+                if k % 8 == 0 {
+                    self.drain_requests();
+                }
                 self.drain_workers(workers);
                 self.release_acks();
             }
@@ -1715,12 +1721,13 @@ impl Daemon {
                 client,
                 sequence,
                 count,
+                digest,
             } => {
                 if ok {
-                    r.commit_batch(client, sequence, &change.record, count);
+                    r.commit_batch_digest(client, sequence, &change.record, count, digest);
                 } else {
                     r.abandon_batch(client, sequence, count);
-                    r.abandon_digest(&change.record);
+                    r.abandon_digest(digest);
                 }
             }
             ChangeKind::Version(v) if ok => r.commit_version(v),
@@ -1810,10 +1817,20 @@ impl Daemon {
         };
         // The tag, under the robot's key for this client's session, covers the whole header and
         // every record: a batch recorded for another client or session, or changed, fails it.
+        // Its content digest is that of the journal record the batch would be stored as, made
+        // here once and used again for deduplication and the commit.
+        let record = store::batch_record(
+            r.incarnation(),
+            client,
+            sequence,
+            h.n_joints as usize,
+            records,
+        );
+        let digest = store::record_digest(&record);
         let authentic = self.clients.get(&client).is_some_and(|c| {
             self.keys
                 .mac(&robot, &r.verifier)
-                .is_some_and(|k| k.verify_batch(&c.session, client, h, records))
+                .is_some_and(|k| k.verify_batch_digest(&c.session, client, h, digest))
         });
         if !authentic {
             if let Some(more) = self.warn_credential.admit(Instant::now()) {
@@ -1895,11 +1912,12 @@ impl Daemon {
         }
         let incarnation = r.incarnation();
         let allow_repeat = h.flags & wire::FLAG_REPEAT != 0;
-        let record = match r.stage_unique(
+        let record = match r.stage_unique_record(
             client,
             sequence,
-            h.n_joints as usize,
-            records,
+            record,
+            digest,
+            records.len(),
             gen,
             allow_repeat,
         ) {
@@ -1917,6 +1935,7 @@ impl Daemon {
                 client,
                 sequence,
                 count: records.len(),
+                digest,
             },
         });
         (

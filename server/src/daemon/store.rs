@@ -154,33 +154,6 @@ fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), StoreError> {
     })
 }
 
-/// Asks the kernel for transparent huge pages under a large buffer's spare capacity (where it
-/// allows them only on request, as `madvise` mode does): a restart fills gigabytes of samples,
-/// and with 4 KiB pages most of its time went to page faults (71 % of a 17 M-sample recovery
-/// was the kernel zeroing pages one fault at a time). Below 4 MiB, or where the kernel says no,
-/// nothing changes.
-fn advise_huge_pages(v: &Vec<u8>) {
-    #[cfg(target_os = "linux")]
-    {
-        const PAGE: usize = 4096;
-        if v.capacity() < 4 << 20 {
-            return;
-        }
-        let start = v.as_ptr() as usize;
-        let (from, to) = (
-            start.next_multiple_of(PAGE),
-            (start + v.capacity()) / PAGE * PAGE,
-        );
-        if to > from {
-            // SAFETY: the range lies within the vector's own allocation, page-aligned; the advice
-            // changes how the kernel backs the pages, never their contents.
-            unsafe {
-                libc::madvise(from as *mut libc::c_void, to - from, libc::MADV_HUGEPAGE);
-            }
-        }
-    }
-}
-
 /// A log file mapped read-only at start (the page cache's pages, populated at once, instead
 /// of a copy of the whole file in fresh memory); the samples it holds are read from it for as
 /// long as the daemon runs ([`Samples`]). The daemon only ever appends to the file or cuts a
@@ -325,11 +298,6 @@ impl Samples {
     }
 
     fn extend(&mut self, compact: &[u8], count: usize) {
-        let before = self.bytes.capacity();
-        self.bytes.reserve(compact.len());
-        if self.bytes.capacity() != before {
-            advise_huge_pages(&self.bytes);
-        }
         self.bytes.extend_from_slice(compact);
         self.len += count;
     }
@@ -512,12 +480,34 @@ pub const DIGEST_MEMORY: usize = 4096;
 /// count; the same bytes live and at replay, never persisted (so its algorithm may change). At
 /// 4096 remembered digests a new batch is taken for another by chance with odds of 2e-16.
 fn batch_digest(n_joints: usize, compact: &[u8]) -> u64 {
-    xxhash_rust::xxh3::xxh3_64_with_seed(compact, n_joints as u64)
+    poe_calib_proto::wire::compact_digest(n_joints, compact)
+}
+
+/// The journal record of a batch of robot registration `incarnation` (module doc, kind 1).
+pub fn batch_record(
+    incarnation: u64,
+    client: u64,
+    sequence: u64,
+    n_joints: usize,
+    records: &[SampleRecord],
+) -> Vec<u8> {
+    let n = n_joints.min(poe_calib_proto::MAX_JOINTS);
+    let body: usize = records.iter().map(|r| compact_len(r, n)).sum();
+    frame(KIND_BATCH, incarnation, 24 + body, |b| {
+        b.extend_from_slice(&client.to_le_bytes());
+        b.extend_from_slice(&sequence.to_le_bytes());
+        b.extend_from_slice(&(n_joints as u32).to_le_bytes());
+        b.extend_from_slice(&(records.len() as u32).to_le_bytes());
+        for r in records {
+            encode_compact(r, n, b);
+        }
+    })
 }
 
 /// [`batch_digest`] of a staged batch record (frame 12, kind and incarnation 9, then
-/// `client | sequence | n_joints | count` and the compact records).
-fn record_digest(rec: &[u8]) -> u64 {
+/// `client | sequence | n_joints | count` and the compact records): the digest a batch's tag
+/// covers too (`wire::batch_digest`).
+pub fn record_digest(rec: &[u8]) -> u64 {
     let n_joints = u32::from_le_bytes(rec[12 + 9 + 16..12 + 9 + 20].try_into().expect("4 bytes"));
     batch_digest(n_joints as usize, &rec[12 + 9 + 24..])
 }
@@ -628,36 +618,13 @@ fn compact_len(r: &SampleRecord, n_joints: usize) -> usize {
 
 /// [`compact_len`] of a record's kind and flags.
 fn compact_len_of(kind: u32, flags: u32, n_joints: usize) -> usize {
-    let target = if kind == poe_calib_proto::wire::KIND_POSE {
-        12
-    } else {
-        6
-    };
-    let sigma = if flags & poe_calib_proto::wire::FLAG_SIGMA != 0 {
-        2
-    } else {
-        0
-    };
-    8 + 8 * (n_joints + target + sigma)
+    poe_calib_proto::wire::compact_len_of(kind, flags, n_joints)
 }
 
-/// `kind u32 | flags u32 | q[n_joints] | pose: rotation[9] translation[3], else translation[3]
-/// point[3] | with FLAG_SIGMA: sigma[2]`, f64 little-endian. The record was validated first,
-/// so its kind is one of the two.
+/// The compact encoding (`wire::encode_compact`): the record was validated first, so its kind
+/// is one of the two.
 fn encode_compact(r: &SampleRecord, n_joints: usize, out: &mut Vec<u8>) {
-    out.extend_from_slice(&r.kind.to_le_bytes());
-    out.extend_from_slice(&r.flags.to_le_bytes());
-    out.extend_from_slice(bytemuck::cast_slice(&r.q[..n_joints]));
-    if r.kind == poe_calib_proto::wire::KIND_POSE {
-        out.extend_from_slice(bytemuck::cast_slice(&r.rotation));
-        out.extend_from_slice(bytemuck::cast_slice(&r.translation));
-    } else {
-        out.extend_from_slice(bytemuck::cast_slice(&r.translation));
-        out.extend_from_slice(bytemuck::cast_slice(&r.point));
-    }
-    if r.flags & poe_calib_proto::wire::FLAG_SIGMA != 0 {
-        out.extend_from_slice(bytemuck::cast_slice(&r.sigma));
-    }
+    poe_calib_proto::wire::encode_compact(r, n_joints, out)
 }
 
 /// The number of whole compact records that `b` holds exactly, by their kinds and flags alone;
@@ -834,6 +801,7 @@ impl RobotStore {
         Some(())
     }
 
+    #[cfg(test)]
     /// [`RobotStore::stage`], unless a batch of the same content is stored or being stored
     /// already (whoever sent it) and `allow_repeat` is false.
     pub fn stage_unique(
@@ -845,8 +813,25 @@ impl RobotStore {
         gen: u64,
         allow_repeat: bool,
     ) -> Option<Staged> {
-        let rec = self.stage(client, sequence, n_joints, records, gen)?;
+        let rec = batch_record(self.incarnation, client, sequence, n_joints, records);
         let d = record_digest(&rec);
+        self.stage_unique_record(client, sequence, rec, d, records.len(), gen, allow_repeat)
+    }
+
+    /// [`RobotStore::stage_unique`] of a record made by [`batch_record`] for this robot, whose
+    /// [`record_digest`] is `d` (computed once: the daemon checks the batch's tag with it).
+    #[allow(clippy::too_many_arguments)]
+    pub fn stage_unique_record(
+        &mut self,
+        client: u64,
+        sequence: u64,
+        rec: Vec<u8>,
+        d: u64,
+        count: usize,
+        gen: u64,
+        allow_repeat: bool,
+    ) -> Option<Staged> {
+        let rec = self.stage_record(client, sequence, rec, count, gen)?;
         if !allow_repeat {
             let held = if self.digests.contains(&d) {
                 Some(None)
@@ -854,7 +839,7 @@ impl RobotStore {
                 self.pending_digests.get(&d).map(|&g| Some(g))
             };
             if let Some(g) = held {
-                self.abandon_batch(client, sequence, records.len());
+                self.abandon_batch(client, sequence, count);
                 return Some(Staged::Held(g));
             }
         }
@@ -896,6 +881,7 @@ impl RobotStore {
         self.incarnation
     }
 
+    #[cfg(test)]
     /// Stages a batch for the commit of generation `gen` and returns its journal record; the
     /// batch joins the robot's samples only when [`RobotStore::commit_batch`] says the record
     /// is durable, and never if [`RobotStore::abandon_batch`] says it failed. `None` for a
@@ -908,35 +894,50 @@ impl RobotStore {
         records: &[SampleRecord],
         gen: u64,
     ) -> Option<Vec<u8>> {
+        let rec = batch_record(self.incarnation, client, sequence, n_joints, records);
+        self.stage_record(client, sequence, rec, records.len(), gen)
+    }
+
+    /// [`RobotStore::stage`] of a record made by [`batch_record`] for this robot.
+    fn stage_record(
+        &mut self,
+        client: u64,
+        sequence: u64,
+        rec: Vec<u8>,
+        count: usize,
+        gen: u64,
+    ) -> Option<Vec<u8>> {
         if self.is_duplicate(client, sequence) || self.pending.contains_key(&(client, sequence)) {
             return None;
         }
-        let n = n_joints.min(poe_calib_proto::MAX_JOINTS);
-        let body: usize = records.iter().map(|r| compact_len(r, n)).sum();
-        let rec = frame(KIND_BATCH, self.incarnation, 24 + body, |b| {
-            b.extend_from_slice(&client.to_le_bytes());
-            b.extend_from_slice(&sequence.to_le_bytes());
-            b.extend_from_slice(&(n_joints as u32).to_le_bytes());
-            b.extend_from_slice(&(records.len() as u32).to_le_bytes());
-            for r in records {
-                encode_compact(r, n, b);
-            }
-        });
         self.pending.insert((client, sequence), gen);
-        self.pending_samples += records.len();
+        self.pending_samples += count;
         Some(rec)
     }
 
+    #[cfg(test)]
     /// A staged batch's record is durable: its samples join the robot's.
     pub fn commit_batch(&mut self, client: u64, sequence: u64, rec: &[u8], count: usize) {
+        self.commit_batch_digest(client, sequence, rec, count, record_digest(rec));
+    }
+
+    /// [`RobotStore::commit_batch`] with the record's [`record_digest`] known.
+    pub fn commit_batch_digest(
+        &mut self,
+        client: u64,
+        sequence: u64,
+        rec: &[u8],
+        count: usize,
+        d: u64,
+    ) {
         if self.pending.remove(&(client, sequence)).is_some() {
             self.pending_samples -= count;
         }
-        self.pending_digests.remove(&record_digest(rec));
+        self.pending_digests.remove(&d);
         if !self.is_duplicate(client, sequence) {
             // The compact records follow the frame (12), kind and incarnation (9) and the
             // batch header (24).
-            self.apply_batch(client, sequence, &rec[12 + 9 + 24..], count, None);
+            self.apply_batch_digest(client, sequence, &rec[12 + 9 + 24..], count, None, d);
         }
     }
 
@@ -949,8 +950,8 @@ impl RobotStore {
     }
 
     /// A staged batch's write failed: forget its digest too (a retry is new).
-    pub fn abandon_digest(&mut self, rec: &[u8]) {
-        self.pending_digests.remove(&record_digest(rec));
+    pub fn abandon_digest(&mut self, d: u64) {
+        self.pending_digests.remove(&d);
     }
 
     /// Applies a batch's compact samples (in `map` when replayed from the journal's mapping).
@@ -962,7 +963,21 @@ impl RobotStore {
         count: usize,
         map: Option<&Arc<MappedLog>>,
     ) {
-        self.remember_digest(batch_digest(self.nominal.dof(), compact));
+        let d = batch_digest(self.nominal.dof(), compact);
+        self.apply_batch_digest(client, sequence, compact, count, map, d);
+    }
+
+    /// [`RobotStore::apply_batch`] with the samples' digest known.
+    fn apply_batch_digest(
+        &mut self,
+        client: u64,
+        sequence: u64,
+        compact: &[u8],
+        count: usize,
+        map: Option<&Arc<MappedLog>>,
+        d: u64,
+    ) {
+        self.remember_digest(d);
         self.samples.extend_from(map, compact, count);
         self.batches += 1;
         let seqs = self.stored_sequences.entry(client).or_default();
