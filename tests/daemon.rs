@@ -872,7 +872,24 @@ fn every_verb_with_output_ends_quietly_on_a_closed_stdout() {
         "--data-dir",
         &srv.env.path("data").display().to_string(),
     ]);
-    // The changes made with a closed stdout took effect: the push, and both calibrations.
+    closed(&with(&[
+        &["rollback"],
+        &ns,
+        &robot,
+        &auth,
+        &["--version", "1"],
+    ]));
+    closed(&with(&[
+        &["register"],
+        &ns,
+        &["--robot", "arm2", "--model", "puma560-nominal"],
+    ]));
+    closed(&["plan", "--model", "puma560-nominal", "--count", "4"]);
+    let urdf = concat!(env!("CARGO_MANIFEST_DIR"), "/examples/puma560.urdf");
+    let imported = srv.env.path("imported.json").display().to_string();
+    closed(&["import", "--urdf", urdf, "--out", &imported]);
+    // The changes made with a closed stdout took effect: the push, both calibrations, the
+    // rollback and the registration.
     let c = connect(&srv.ns);
     let r = c.robot("arm").unwrap();
     assert_eq!(r.status().unwrap().samples, 20);
@@ -881,6 +898,8 @@ fn every_verb_with_output_ends_quietly_on_a_closed_stdout() {
         3,
         "nominal and two calibrations"
     );
+    assert_eq!(r.status().unwrap().model_version, 1, "rolled back");
+    assert!(c.robot("arm2").is_ok(), "registered");
 }
 
 /// A client that speaks the protocol by hand, floods requests and never reads a reply.
