@@ -20,7 +20,7 @@ cleanup() {
   sleep 0.5
   ip netns del poe-host-a 2>/dev/null || true
   ip netns del poe-host-b 2>/dev/null || true
-  rm -f /dev/shm/poe_lka_* /dev/shm/poe_lkb_*
+  rm -f /dev/shm/poe_lka.* /dev/shm/poe_lkb.*
   rm -rf "$work"
 }
 trap cleanup EXIT

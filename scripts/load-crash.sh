@@ -20,7 +20,7 @@ DAEMON=""
 cleanup() {
   [ -n "$DAEMON" ] && kill -TERM "$DAEMON" 2>/dev/null && wait "$DAEMON" 2>/dev/null || true
   rm -rf "$DIR" "/tmp/poe-calib-${USER:-user}/$NS" "${XDG_RUNTIME_DIR:-/nonexistent}/poe-calib/$NS"
-  rm -f /dev/shm/poe_"$NS"_* 2>/dev/null || true
+  rm -f /dev/shm/poe_"$NS".* 2>/dev/null || true
 }
 trap cleanup EXIT
 
