@@ -2,7 +2,7 @@
 //! other robots' processes.
 
 use crate::daemon::Served;
-use crate::util::TestNs;
+use crate::util::{RawClient, TestNs};
 use std::process::Command;
 
 #[test]
@@ -443,7 +443,7 @@ fn garbage_on_every_service_is_refused_and_good_clients_keep_being_served() {
     let wake = &raw.wake;
     let envelope = |request: u64, body: Request| raw.envelope(request, body);
     let batch_name = services::name(&wire::batch_service(id)).unwrap();
-    let node = &raw.node;
+    let node = raw.node.as_ref().unwrap();
 
     let mut codes: BTreeMap<String, usize> = BTreeMap::new();
     let drain = |codes: &mut BTreeMap<String, usize>| {
@@ -494,7 +494,7 @@ fn garbage_on_every_service_is_refused_and_good_clients_keep_being_served() {
                 robot: "r1".into(),
                 tag: rng.random(),
             };
-            send(&raw.signed(10, remove, Credential::random()));
+            send(&codec::encode(&raw.signed(10, remove, Credential::random())).unwrap());
             let mut spoof = envelope(11, Request::Status);
             spoof.client = rng.random();
             send(&codec::encode(&spoof).unwrap());
@@ -766,219 +766,6 @@ fn a_thousand_crashing_clients_leak_nothing() {
     victim
         .push(&poe_calib_client::paper_dataset(3, 1).samples)
         .unwrap();
-}
-
-/// A client made by hand from the protocol's services (as another language's client would be):
-/// for sending what the client library never sends.
-struct RawClient {
-    node: iceoryx2::prelude::Node<iceoryx2::prelude::ipc::Service>,
-    id: u64,
-    control: iceoryx2::port::publisher::Publisher<iceoryx2::prelude::ipc::Service, [u8], ()>,
-    /// On the client's own request service (every request but Hello).
-    requests: iceoryx2::port::publisher::Publisher<iceoryx2::prelude::ipc::Service, [u8], ()>,
-    wake: iceoryx2::port::notifier::Notifier<iceoryx2::prelude::ipc::Service>,
-    batch: iceoryx2::port::publisher::Publisher<
-        iceoryx2::prelude::ipc::Service,
-        [poe_calib_proto::wire::SampleRecord],
-        poe_calib_proto::wire::BatchHeader,
-    >,
-    replies: iceoryx2::port::subscriber::Subscriber<iceoryx2::prelude::ipc::Service, [u8], ()>,
-    /// The daemon's key and this client's session, from its `Welcome` (zero for an impostor,
-    /// which gets none).
-    key: poe_calib_proto::wire::PublicKey,
-    session: poe_calib_proto::wire::SessionId,
-    _services: (
-        poe_calib_proto::services::BytesService,
-        poe_calib_proto::services::EventService,
-        poe_calib_proto::services::BatchService,
-        poe_calib_proto::services::BytesService,
-        poe_calib_proto::services::EventService,
-        poe_calib_proto::services::BytesService,
-    ),
-}
-
-impl RawClient {
-    /// Opens the control service and this client's own services, says `Hello` (request 0, as
-    /// a re-attaching client does) and waits for the `Welcome` that a client id new to the
-    /// daemon gets, with the daemon's key and the client's session.
-    fn new(ns: &crate::util::TestNs, id: u64) -> RawClient {
-        let mut raw = RawClient::impostor(ns, id);
-        let t = std::time::Instant::now();
-        let mut last = t;
-        loop {
-            if let Ok(Some(s)) = raw.replies.receive() {
-                use poe_calib_proto::wire::{codec, Reply, ReplyEnvelope};
-                match codec::decode::<ReplyEnvelope>(s.payload()).unwrap().body {
-                    Reply::Welcome { key, session, .. } => {
-                        (raw.key, raw.session) = (key, session);
-                        return raw;
-                    }
-                    other => panic!("before the Welcome: {other:?}"),
-                }
-            }
-            assert!(t.elapsed().as_secs() < 10, "no Welcome in 10 s");
-            if last.elapsed().as_millis() > 200 {
-                raw.hello();
-                last = std::time::Instant::now();
-            }
-            std::thread::sleep(std::time::Duration::from_millis(2));
-        }
-    }
-
-    /// [`RawClient::new`] without waiting for a `Welcome`: for a port that speaks for another
-    /// process's client id, which gets none.
-    fn impostor(ns: &crate::util::TestNs, id: u64) -> RawClient {
-        use iceoryx2::prelude::*;
-        use poe_calib_proto::{services, wire};
-        let cfg = ns.ns.config().unwrap();
-        let node = NodeBuilder::new()
-            .config(&cfg)
-            .signal_handling_mode(SignalHandlingMode::Disabled)
-            .create::<ipc::Service>()
-            .unwrap();
-        let control_name = services::name(wire::CONTROL_SERVICE).unwrap();
-        let control_svc = services::open_control(&node, &control_name).unwrap();
-        let wake_svc = services::open_wake(&node, &control_name).unwrap();
-        let batch_name = services::name(&wire::batch_service(id)).unwrap();
-        let reply_name = services::name(&wire::reply_service(id)).unwrap();
-        let batch_svc = services::open_batch_service(&node, &batch_name, true).unwrap();
-        let reply_svc = services::open_reply_service(&node, &reply_name, true).unwrap();
-        let reply_ev = services::open_reply_event(&node, &reply_name, true).unwrap();
-        let request_name = services::name(&wire::request_service(id)).unwrap();
-        let request_svc = services::open_request_service(&node, &request_name, true).unwrap();
-        let requests = request_svc
-            .publisher_builder()
-            .initial_max_slice_len(1 << 16)
-            .allocation_strategy(AllocationStrategy::PowerOfTwo)
-            .backpressure_strategy(BackpressureStrategy::DiscardData)
-            .create()
-            .unwrap();
-        let replies = reply_svc
-            .subscriber_builder()
-            .buffer_size(wire::REPLY_BUFFER)
-            .create()
-            .unwrap();
-        let control = control_svc
-            .publisher_builder()
-            .initial_max_slice_len(1 << 16)
-            .allocation_strategy(AllocationStrategy::PowerOfTwo)
-            .backpressure_strategy(BackpressureStrategy::DiscardData)
-            .create()
-            .unwrap();
-        let batch = batch_svc
-            .publisher_builder()
-            .initial_max_slice_len(64)
-            .allocation_strategy(AllocationStrategy::PowerOfTwo)
-            .backpressure_strategy(BackpressureStrategy::DiscardData)
-            .create()
-            .unwrap();
-        let wake = wake_svc.notifier_builder().create().unwrap();
-        let raw = RawClient {
-            node,
-            id,
-            control,
-            requests,
-            wake,
-            batch,
-            replies,
-            key: Default::default(),
-            session: Default::default(),
-            _services: (
-                control_svc,
-                wake_svc,
-                batch_svc,
-                reply_svc,
-                reply_ev,
-                request_svc,
-            ),
-        };
-        raw.hello();
-        raw
-    }
-
-    fn hello(&self) {
-        let hello = poe_calib_proto::wire::Request::Hello {
-            pid: std::process::id(),
-        };
-        self.send(&poe_calib_proto::wire::codec::encode(&self.envelope(0, hello)).unwrap());
-    }
-
-    /// A change request, tagged with `credential`'s key as the client library tags it.
-    fn signed(
-        &self,
-        request: u64,
-        body: poe_calib_proto::wire::Request,
-        credential: poe_calib_proto::wire::Credential,
-    ) -> Vec<u8> {
-        let mut env = self.envelope(request, body);
-        if let Some(k) = credential.mac_key(&self.key) {
-            env.sign(&k, &self.session);
-        }
-        poe_calib_proto::wire::codec::encode(&env).unwrap()
-    }
-
-    fn envelope(
-        &self,
-        request: u64,
-        body: poe_calib_proto::wire::Request,
-    ) -> poe_calib_proto::wire::Envelope {
-        poe_calib_proto::wire::Envelope {
-            version: poe_calib_proto::wire::PROTOCOL_VERSION,
-            client: self.id,
-            request,
-            body,
-        }
-    }
-
-    /// Sends bytes on the shared control service (where only `Hello` belongs) and wakes the
-    /// daemon.
-    fn send(&self, bytes: &[u8]) {
-        let s = self.control.loan_slice_uninit(bytes.len()).unwrap();
-        s.write_from_slice(bytes).send().unwrap();
-        let _ = self.wake.notify();
-    }
-
-    /// Sends bytes on the client's own request service and wakes the daemon; returns the number
-    /// of receivers (0: the daemon's queue for this client was full, or it is not listening).
-    fn send_request(&self, bytes: &[u8]) -> usize {
-        let s = self.requests.loan_slice_uninit(bytes.len()).unwrap();
-        let n = s.write_from_slice(bytes).send().unwrap();
-        let _ = self.wake.notify();
-        n
-    }
-
-    /// Sends a batch with any sequence number, as a client that breaks the protocol would.
-    fn send_batch(
-        &self,
-        robot: &str,
-        credential: poe_calib_proto::wire::Credential,
-        sequence: u64,
-        samples: &[poe_calib_proto::Sample],
-    ) {
-        use poe_calib_proto::wire::{BatchHeader, SampleRecord};
-        let loan = self.batch.loan_slice_uninit(samples.len()).unwrap();
-        let mut h = BatchHeader::new(robot, 6, sequence, samples.len());
-        let mut loan = loan.write_from_fn(|i| SampleRecord::from_sample(&samples[i]));
-        if let Some(k) = credential.mac_key(&self.key) {
-            h.sign(&k, &self.session, self.id, loan.payload());
-        }
-        *loan.user_header_mut() = h;
-        loan.send().unwrap();
-        let _ = self.wake.notify();
-    }
-
-    /// The next reply, waiting up to 10 s.
-    fn reply(&self) -> poe_calib_proto::wire::Reply {
-        use poe_calib_proto::wire::{codec, ReplyEnvelope};
-        let t = std::time::Instant::now();
-        while t.elapsed() < std::time::Duration::from_secs(10) {
-            if let Ok(Some(s)) = self.replies.receive() {
-                return codec::decode::<ReplyEnvelope>(s.payload()).unwrap().body;
-            }
-            std::thread::sleep(std::time::Duration::from_millis(2));
-        }
-        panic!("no reply in 10 s");
-    }
 }
 
 /// A client id is visible in service names, but only the process that said `Hello` acts for

@@ -7,17 +7,18 @@
 //! registry kept it): a snooper read it off the wire and used it.
 
 use crate::daemon::Served;
+use crate::util::RawClient;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use poe_calib_client::{paper_dataset, Credential};
-use poe_calib_proto::services::{self, BatchService, BytesService, EventService};
+use poe_calib_proto::builtin;
+use poe_calib_proto::services::{self, BatchService, BytesService};
 use poe_calib_proto::wire::{
-    self, codec, BatchHeader, CalibrateOptions, Envelope, ErrorCode, PublicKey, Reply,
-    ReplyEnvelope, Request, SampleRecord, SessionId, FLAG_REPEAT, PROTOCOL_VERSION,
+    self, codec, BatchHeader, CalibrateOptions, Envelope, ErrorCode, Reply, ReplyEnvelope, Request,
+    SampleRecord, FLAG_REPEAT,
 };
-use poe_calib_proto::{builtin, Sample};
 use std::time::{Duration, Instant};
 
 type Bytes = [u8];
@@ -66,211 +67,40 @@ fn assert_absent(c: &Credential, hay: &[u8], place: &str) {
     }
 }
 
-/// A minimal protocol client made by hand (as another language's would be), on a node of the
-/// caller's: its own client id, its own services, the daemon's key and its session from its
-/// `Welcome`.
-struct Raw {
-    id: u64,
-    control: Publisher<ipc::Service, Bytes, ()>,
-    requests: Publisher<ipc::Service, Bytes, ()>,
-    wake: Notifier<ipc::Service>,
-    batch: Publisher<ipc::Service, [SampleRecord], BatchHeader>,
-    replies: Subscriber<ipc::Service, Bytes, ()>,
-    key: PublicKey,
-    session: SessionId,
-    _services: (
-        BytesService,
-        EventService,
-        BatchService,
-        BytesService,
-        EventService,
-        BytesService,
-    ),
+/// Sends `env` from `raw` and requires its answer to be `Unauthorized`, nothing changed.
+fn refused(raw: &RawClient, env: &Envelope, what: &str) {
+    raw.send_env(env);
+    let r = raw.reply_envelope();
+    assert_eq!(r.request, env.request, "{what}: {:?}", r.body);
+    match r.body {
+        Reply::Error { code, message } => {
+            assert_eq!(code, ErrorCode::Unauthorized, "{what}: {message}");
+            assert!(
+                message.contains("wrong credential") && message.contains("nothing was changed"),
+                "{what}: {message}"
+            );
+        }
+        other => panic!("{what}: expected Unauthorized, got {other:?}"),
+    }
 }
 
-impl Raw {
-    /// Opens the client's services, says `Hello` and waits for its `Welcome`.
-    fn new(node: &Node<ipc::Service>, id: u64) -> Raw {
-        let name = |s: &str| services::name(s).unwrap();
-        let control_svc = services::open_control(node, &name(wire::CONTROL_SERVICE)).unwrap();
-        let wake_svc = services::open_wake(node, &name(wire::CONTROL_SERVICE)).unwrap();
-        let batch_svc =
-            services::open_batch_service(node, &name(&wire::batch_service(id)), true).unwrap();
-        let reply_name = name(&wire::reply_service(id));
-        let reply_svc = services::open_reply_service(node, &reply_name, true).unwrap();
-        let reply_ev = services::open_reply_event(node, &reply_name, true).unwrap();
-        let request_svc =
-            services::open_request_service(node, &name(&wire::request_service(id)), true).unwrap();
-        let bytes_publisher = |svc: &BytesService| {
-            svc.publisher_builder()
-                .initial_max_slice_len(1 << 16)
-                .allocation_strategy(AllocationStrategy::PowerOfTwo)
-                .backpressure_strategy(BackpressureStrategy::DiscardData)
-                .create()
-                .unwrap()
-        };
-        let mut raw = Raw {
-            id,
-            control: bytes_publisher(&control_svc),
-            requests: bytes_publisher(&request_svc),
-            wake: wake_svc.notifier_builder().create().unwrap(),
-            batch: batch_svc
-                .publisher_builder()
-                .initial_max_slice_len(64)
-                .allocation_strategy(AllocationStrategy::PowerOfTwo)
-                .backpressure_strategy(BackpressureStrategy::DiscardData)
-                .create()
-                .unwrap(),
-            replies: reply_svc
-                .subscriber_builder()
-                .buffer_size(wire::REPLY_BUFFER)
-                .create()
-                .unwrap(),
-            key: PublicKey::default(),
-            session: SessionId::default(),
-            _services: (
-                control_svc,
-                wake_svc,
-                batch_svc,
-                reply_svc,
-                reply_ev,
-                request_svc,
-            ),
-        };
-        let t = Instant::now();
-        let mut said = None::<Instant>;
-        loop {
-            if said.is_none_or(|s| s.elapsed() > Duration::from_millis(200)) {
-                let hello = raw.envelope(
-                    0,
-                    Request::Hello {
-                        pid: std::process::id(),
-                    },
-                );
-                let bytes = codec::encode(&hello).unwrap();
-                let s = raw.control.loan_slice_uninit(bytes.len()).unwrap();
-                s.write_from_slice(&bytes).send().unwrap();
-                let _ = raw.wake.notify();
-                said = Some(Instant::now());
-            }
-            if let Ok(Some(s)) = raw.replies.receive() {
-                match codec::decode::<ReplyEnvelope>(s.payload()).unwrap().body {
-                    Reply::Welcome { key, session, .. } => {
-                        (raw.key, raw.session) = (key, session);
-                        return raw;
-                    }
-                    other => panic!("before the Welcome: {other:?}"),
-                }
-            }
-            assert!(t.elapsed() < Duration::from_secs(10), "no Welcome in 10 s");
-            std::thread::sleep(Duration::from_millis(2));
+/// Sends a batch from `raw` as given and requires it to be rejected `Unauthorized`.
+fn batch_refused(raw: &RawClient, h: &BatchHeader, records: &[SampleRecord], what: &str) {
+    assert_eq!(raw.send_batch_as_is(h, records), 1, "the daemon listens");
+    match raw.reply() {
+        Reply::BatchRejected {
+            sequence,
+            code,
+            message,
+        } => {
+            assert_eq!(
+                (sequence, code),
+                (h.sequence, ErrorCode::Unauthorized),
+                "{what}: {message}"
+            );
+            assert!(message.contains("wrong credential"), "{what}: {message}");
         }
-    }
-
-    fn envelope(&self, request: u64, body: Request) -> Envelope {
-        Envelope {
-            version: PROTOCOL_VERSION,
-            client: self.id,
-            request,
-            body,
-        }
-    }
-
-    /// A change request tagged with `credential`'s key for this client and session, as the
-    /// client library tags it.
-    fn signed(&self, request: u64, body: Request, credential: Credential) -> Envelope {
-        let mut env = self.envelope(request, body);
-        env.sign(&credential.mac_key(&self.key).unwrap(), &self.session);
-        env
-    }
-
-    /// Sends bytes on this client's own request service and wakes the daemon.
-    fn send_bytes(&self, bytes: &[u8]) {
-        let s = self.requests.loan_slice_uninit(bytes.len()).unwrap();
-        assert_eq!(
-            s.write_from_slice(bytes).send().unwrap(),
-            1,
-            "the daemon listens"
-        );
-        let _ = self.wake.notify();
-    }
-
-    fn send(&self, env: &Envelope) {
-        self.send_bytes(&codec::encode(env).unwrap());
-    }
-
-    /// A batch of `samples` for `robot`, tagged with `credential`'s key for this client and
-    /// session (change it afterwards to send what was not signed).
-    fn signed_batch(
-        &self,
-        robot: &str,
-        credential: Credential,
-        sequence: u64,
-        samples: &[Sample],
-    ) -> (BatchHeader, Vec<SampleRecord>) {
-        let records: Vec<SampleRecord> = samples.iter().map(SampleRecord::from_sample).collect();
-        let mut h = BatchHeader::new(robot, 6, sequence, records.len());
-        h.sign(
-            &credential.mac_key(&self.key).unwrap(),
-            &self.session,
-            self.id,
-            &records,
-        );
-        (h, records)
-    }
-
-    /// Sends a batch as given, byte for byte.
-    fn send_batch(&self, h: &BatchHeader, records: &[SampleRecord]) {
-        send_batch_on(&self.batch, &self.wake, h, records, 1);
-    }
-
-    /// The next reply, waiting up to 10 s.
-    fn reply(&self) -> ReplyEnvelope {
-        let t = Instant::now();
-        while t.elapsed() < Duration::from_secs(10) {
-            if let Ok(Some(s)) = self.replies.receive() {
-                return codec::decode::<ReplyEnvelope>(s.payload()).unwrap();
-            }
-            std::thread::sleep(Duration::from_millis(2));
-        }
-        panic!("no reply in 10 s");
-    }
-
-    /// Sends `env` and requires its answer to be `Unauthorized`, nothing changed.
-    fn refused(&self, env: &Envelope, what: &str) {
-        self.send(env);
-        let r = self.reply();
-        assert_eq!(r.request, env.request, "{what}: {:?}", r.body);
-        match r.body {
-            Reply::Error { code, message } => {
-                assert_eq!(code, ErrorCode::Unauthorized, "{what}: {message}");
-                assert!(
-                    message.contains("wrong credential") && message.contains("nothing was changed"),
-                    "{what}: {message}"
-                );
-            }
-            other => panic!("{what}: expected Unauthorized, got {other:?}"),
-        }
-    }
-
-    /// Sends a batch and requires it to be rejected `Unauthorized`.
-    fn batch_refused(&self, h: &BatchHeader, records: &[SampleRecord], what: &str) {
-        self.send_batch(h, records);
-        match self.reply().body {
-            Reply::BatchRejected {
-                sequence,
-                code,
-                message,
-            } => {
-                assert_eq!(
-                    (sequence, code),
-                    (h.sequence, ErrorCode::Unauthorized),
-                    "{what}: {message}"
-                );
-                assert!(message.contains("wrong credential"), "{what}: {message}");
-            }
-            other => panic!("{what}: expected Unauthorized, got {other:?}"),
-        }
+        other => panic!("{what}: expected Unauthorized, got {other:?}"),
     }
 }
 
@@ -568,14 +398,19 @@ fn a_passive_subscriber_learns_no_credential_and_cannot_use_what_it_saw() {
     drop(tap);
 
     // (b) Under its own client id, after its own Hello and Welcome.
-    let mine = Raw::new(&snoop, 0x5000_0000_0000_0001);
+    let mine = RawClient::on(&snoop, 0x5000_0000_0000_0001);
     for (_, env) in &changes {
         let mut e = env.clone();
         e.client = mine.id;
-        mine.refused(&e, &format!("{:?} with a recorded tag", e.body));
+        refused(&mine, &e, &format!("{:?} with a recorded tag", e.body));
     }
     for (h, records) in &batches {
-        mine.batch_refused(h, records, "a recorded batch under another client id");
+        batch_refused(
+            &mine,
+            h,
+            records,
+            "a recorded batch under another client id",
+        );
     }
 
     // (c) It registers the victim's robot again with what it saw: allowed (idempotent)...
@@ -585,8 +420,8 @@ fn a_passive_subscriber_learns_no_credential_and_cannot_use_what_it_saw() {
             model: model.clone(),
             verifier,
         };
-        mine.send(&mine.envelope(100, register));
-        assert_eq!(mine.reply().body, Reply::Done, "{robot}");
+        mine.send_env(&mine.envelope(100, register));
+        assert_eq!(mine.reply(), Reply::Done, "{robot}");
     }
     // ...and still cannot change it.
     let remove = |tag| Request::Remove {
@@ -594,20 +429,28 @@ fn a_passive_subscriber_learns_no_credential_and_cannot_use_what_it_saw() {
         tag,
     };
     let guess = Credential::random();
-    mine.refused(
+    refused(
+        &mine,
         &mine.signed(101, remove([0; 16]), guess),
         "Remove tagged with a guessed credential",
     );
-    mine.refused(
+    refused(
+        &mine,
         &mine.envelope(102, remove(remove_tag)),
         "Remove with the recorded Remove's tag",
     );
-    mine.refused(
+    refused(
+        &mine,
         &mine.envelope(103, remove(calibrate_tag)),
         "Remove with the recorded Calibrate's tag",
     );
     let (h, records) = mine.signed_batch("arm", guess, 1, &paper_dataset(3, 9).samples);
-    mine.batch_refused(&h, &records, "a batch tagged with a guessed credential");
+    batch_refused(
+        &mine,
+        &h,
+        &records,
+        "a batch tagged with a guessed credential",
+    );
 
     // Nothing of the victim's changed, and it carries on.
     let st = arm.status().unwrap();
@@ -672,7 +515,7 @@ fn a_forged_or_replayed_change_is_refused_and_the_robot_kept() {
         assert_eq!(c.version, v);
     }
     let snoop = node(&srv);
-    let raw = Raw::new(&snoop, 0xf0f0_0000_0000_0001);
+    let raw = RawClient::on(&snoop, 0xf0f0_0000_0000_0001);
     let samples = paper_dataset(5, 3).samples;
 
     // A credential one byte off.
@@ -692,37 +535,43 @@ fn a_forged_or_replayed_change_is_refused_and_the_robot_kept() {
         robot: robot.into(),
         tag: [0; 16],
     };
-    raw.refused(
+    refused(
+        &raw,
         &raw.signed(1, calibrate.clone(), off),
         "Calibrate, one byte off",
     );
-    raw.refused(
+    refused(
+        &raw,
         &raw.signed(2, rollback("r1", 1), off),
         "Rollback, one byte off",
     );
-    raw.refused(&raw.signed(3, remove("r1"), off), "Remove, one byte off");
+    refused(
+        &raw,
+        &raw.signed(3, remove("r1"), off),
+        "Remove, one byte off",
+    );
     let (h, records) = raw.signed_batch("r1", off, 1, &samples);
-    raw.batch_refused(&h, &records, "batch, one byte off");
+    batch_refused(&raw, &h, &records, "batch, one byte off");
 
     // Right tags, one field changed after signing.
     let mut e = raw.signed(4, remove("r1"), cred);
     if let Request::Remove { robot, .. } = &mut e.body {
         *robot = "r2".into();
     }
-    raw.refused(&e, "Remove of r1 sent for r2");
+    refused(&raw, &e, "Remove of r1 sent for r2");
     let mut e = raw.signed(5, rollback("r1", 1), cred);
     if let Request::Rollback { version, .. } = &mut e.body {
         *version = 0;
     }
-    raw.refused(&e, "Rollback to 1 sent for 0");
+    refused(&raw, &e, "Rollback to 1 sent for 0");
     let mut e = raw.signed(6, calibrate.clone(), cred);
     if let Request::Calibrate { options, .. } = &mut e.body {
         options.max_iterations = Some(1);
     }
-    raw.refused(&e, "Calibrate with changed options");
+    refused(&raw, &e, "Calibrate with changed options");
     let mut e = raw.signed(7, rollback("r1", 1), cred);
     e.request = 8;
-    raw.refused(&e, "Rollback with a changed request id");
+    refused(&raw, &e, "Rollback with a changed request id");
 
     // Batches changed after signing.
     type Change = fn(&mut BatchHeader, &mut [SampleRecord]);
@@ -738,7 +587,7 @@ fn a_forged_or_replayed_change_is_refused_and_the_robot_kept() {
     for (k, (what, change)) in changed.into_iter().enumerate() {
         let (mut h, mut records) = raw.signed_batch("r1", cred, 10 + 2 * k as u64, &samples);
         change(&mut h, &mut records);
-        raw.batch_refused(&h, &records, what);
+        batch_refused(&raw, &h, &records, what);
     }
 
     // Nothing changed.
@@ -753,22 +602,22 @@ fn a_forged_or_replayed_change_is_refused_and_the_robot_kept() {
     assert_eq!((st.samples, st.model_version, st.rejected), (5, 0, 1), "r2");
 
     // The same client tagging right is served: its tags were refused for what was changed.
-    raw.send(&raw.signed(20, rollback("r1", 1), cred));
-    let r = raw.reply();
+    raw.send_env(&raw.signed(20, rollback("r1", 1), cred));
+    let r = raw.reply_envelope();
     assert_eq!((r.request, r.body), (20, Reply::Done));
     assert_eq!(r1.status().unwrap().model_version, 1);
     // Sent again, it is a replay, dropped unanswered: the next answer is the next change's (a
     // rollback's answer waits for its write, in order, so a second Done for 20 would come first).
     let again = codec::encode(&raw.signed(20, rollback("r1", 1), cred)).unwrap();
-    raw.send_bytes(&again);
-    raw.send(&raw.signed(21, rollback("r1", 2), cred));
-    let r = raw.reply();
+    assert_eq!(raw.send_request(&again), 1);
+    raw.send_env(&raw.signed(21, rollback("r1", 2), cred));
+    let r = raw.reply_envelope();
     assert_eq!((r.request, r.body), (21, Reply::Done));
     assert_eq!(r1.status().unwrap().model_version, 2);
     let (h, records) = raw.signed_batch("r1", cred, 100, &samples);
-    raw.send_batch(&h, &records);
+    assert_eq!(raw.send_batch_as_is(&h, &records), 1);
     assert_eq!(
-        raw.reply().body,
+        raw.reply(),
         Reply::BatchAck {
             sequence: 100,
             stored: 5,

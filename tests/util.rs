@@ -258,3 +258,255 @@ impl Drop for Daemon {
         self.kill9();
     }
 }
+
+/// A client made by hand from the protocol's services (as another language's client would be,
+/// docs/PROTOCOL.md): for sending what the client library never sends.
+pub struct RawClient {
+    /// Its own iceoryx2 node ([`RawClient::new`], [`RawClient::impostor`]); `None` when it was
+    /// made on another's ([`RawClient::on`]).
+    pub node: Option<iceoryx2::prelude::Node<iceoryx2::prelude::ipc::Service>>,
+    pub id: u64,
+    /// On the shared control service (where only `Hello` belongs).
+    pub control: Publisher<ipc::Service, [u8], ()>,
+    /// On the client's own request service (every request but `Hello`).
+    pub requests: Publisher<ipc::Service, [u8], ()>,
+    pub wake: iceoryx2::port::notifier::Notifier<ipc::Service>,
+    pub batch: Publisher<ipc::Service, [SampleRecord], BatchHeader>,
+    pub replies: iceoryx2::port::subscriber::Subscriber<ipc::Service, [u8], ()>,
+    /// The daemon's key and this client's session, from its `Welcome` (zero for an impostor,
+    /// which gets none).
+    pub key: wire::PublicKey,
+    pub session: wire::SessionId,
+    _services: (
+        services::BytesService,
+        services::EventService,
+        services::BatchService,
+        services::BytesService,
+        services::EventService,
+        services::BytesService,
+    ),
+}
+
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::prelude::ipc;
+use poe_calib_proto::services;
+use poe_calib_proto::wire::{self, BatchHeader, Credential, Envelope, Reply, SampleRecord};
+
+impl RawClient {
+    /// On a node of its own: opens the control service and this client's own services, says
+    /// `Hello` (request 0, as a re-attaching client does) and waits for the `Welcome` that a
+    /// client id new to the daemon gets, with the daemon's key and the client's session.
+    pub fn new(ns: &TestNs, id: u64) -> RawClient {
+        let mut raw = RawClient::impostor(ns, id);
+        raw.welcome();
+        raw
+    }
+
+    /// [`RawClient::new`] on another's node (which then speaks for this client id too).
+    pub fn on(node: &iceoryx2::prelude::Node<ipc::Service>, id: u64) -> RawClient {
+        let mut raw = RawClient::ports(node, id);
+        raw.hello();
+        raw.welcome();
+        raw
+    }
+
+    /// [`RawClient::new`] without waiting for a `Welcome`: for a port that speaks for another
+    /// process's client id, which gets none.
+    pub fn impostor(ns: &TestNs, id: u64) -> RawClient {
+        use iceoryx2::prelude::*;
+        let node = NodeBuilder::new()
+            .config(&ns.ns.config().unwrap())
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<ipc::Service>()
+            .unwrap();
+        let mut raw = RawClient::ports(&node, id);
+        raw.node = Some(node);
+        raw.hello();
+        raw
+    }
+
+    fn ports(node: &iceoryx2::prelude::Node<ipc::Service>, id: u64) -> RawClient {
+        use iceoryx2::prelude::*;
+        let name = |s: &str| services::name(s).unwrap();
+        let control_svc = services::open_control(node, &name(wire::CONTROL_SERVICE)).unwrap();
+        let wake_svc = services::open_wake(node, &name(wire::CONTROL_SERVICE)).unwrap();
+        let batch_svc =
+            services::open_batch_service(node, &name(&wire::batch_service(id)), true).unwrap();
+        let reply_name = name(&wire::reply_service(id));
+        let reply_svc = services::open_reply_service(node, &reply_name, true).unwrap();
+        let reply_ev = services::open_reply_event(node, &reply_name, true).unwrap();
+        let request_svc =
+            services::open_request_service(node, &name(&wire::request_service(id)), true).unwrap();
+        let bytes_publisher = |svc: &services::BytesService| {
+            svc.publisher_builder()
+                .initial_max_slice_len(1 << 16)
+                .allocation_strategy(AllocationStrategy::PowerOfTwo)
+                .backpressure_strategy(BackpressureStrategy::DiscardData)
+                .create()
+                .unwrap()
+        };
+        RawClient {
+            node: None,
+            id,
+            control: bytes_publisher(&control_svc),
+            requests: bytes_publisher(&request_svc),
+            wake: wake_svc.notifier_builder().create().unwrap(),
+            batch: batch_svc
+                .publisher_builder()
+                .initial_max_slice_len(64)
+                .allocation_strategy(AllocationStrategy::PowerOfTwo)
+                .backpressure_strategy(BackpressureStrategy::DiscardData)
+                .create()
+                .unwrap(),
+            replies: reply_svc
+                .subscriber_builder()
+                .buffer_size(wire::REPLY_BUFFER)
+                .create()
+                .unwrap(),
+            key: Default::default(),
+            session: Default::default(),
+            _services: (
+                control_svc,
+                wake_svc,
+                batch_svc,
+                reply_svc,
+                reply_ev,
+                request_svc,
+            ),
+        }
+    }
+
+    /// Waits for the `Welcome`, saying `Hello` again every 200 ms (the daemon may not listen
+    /// yet).
+    fn welcome(&mut self) {
+        let t = std::time::Instant::now();
+        let mut last = t;
+        loop {
+            if let Ok(Some(s)) = self.replies.receive() {
+                match wire::codec::decode::<wire::ReplyEnvelope>(s.payload())
+                    .unwrap()
+                    .body
+                {
+                    Reply::Welcome { key, session, .. } => {
+                        (self.key, self.session) = (key, session);
+                        return;
+                    }
+                    other => panic!("before the Welcome: {other:?}"),
+                }
+            }
+            assert!(t.elapsed().as_secs() < 10, "no Welcome in 10 s");
+            if last.elapsed().as_millis() > 200 {
+                self.hello();
+                last = std::time::Instant::now();
+            }
+            std::thread::sleep(std::time::Duration::from_millis(2));
+        }
+    }
+
+    fn hello(&self) {
+        let hello = wire::Request::Hello {
+            pid: std::process::id(),
+        };
+        self.send(&wire::codec::encode(&self.envelope(0, hello)).unwrap());
+    }
+
+    pub fn envelope(&self, request: u64, body: wire::Request) -> Envelope {
+        Envelope {
+            version: wire::PROTOCOL_VERSION,
+            client: self.id,
+            request,
+            body,
+        }
+    }
+
+    /// A change request, tagged with `credential`'s key as the client library tags it (left
+    /// untagged for a credential that gives none).
+    pub fn signed(&self, request: u64, body: wire::Request, credential: Credential) -> Envelope {
+        let mut env = self.envelope(request, body);
+        if let Some(k) = credential.mac_key(&self.key) {
+            env.sign(&k, &self.session);
+        }
+        env
+    }
+
+    /// Sends bytes on the shared control service (where only `Hello` belongs) and wakes the
+    /// daemon.
+    pub fn send(&self, bytes: &[u8]) {
+        let s = self.control.loan_slice_uninit(bytes.len()).unwrap();
+        s.write_from_slice(bytes).send().unwrap();
+        let _ = self.wake.notify();
+    }
+
+    /// Sends bytes on the client's own request service and wakes the daemon; returns the number
+    /// of receivers (0: the daemon's queue for this client was full, or it is not listening).
+    pub fn send_request(&self, bytes: &[u8]) -> usize {
+        let s = self.requests.loan_slice_uninit(bytes.len()).unwrap();
+        let n = s.write_from_slice(bytes).send().unwrap();
+        let _ = self.wake.notify();
+        n
+    }
+
+    /// Sends an envelope on the client's own request service, which the daemon must receive.
+    pub fn send_env(&self, env: &Envelope) {
+        let n = self.send_request(&wire::codec::encode(env).unwrap());
+        assert_eq!(n, 1, "the daemon listens");
+    }
+
+    /// A batch of `samples` (6 joints) for `robot` with any sequence number, tagged with
+    /// `credential`'s key for this client and session (untagged for a credential that gives
+    /// none); change it afterwards to send what was not signed.
+    pub fn signed_batch(
+        &self,
+        robot: &str,
+        credential: Credential,
+        sequence: u64,
+        samples: &[poe_calib_proto::Sample],
+    ) -> (BatchHeader, Vec<SampleRecord>) {
+        let records: Vec<SampleRecord> = samples.iter().map(SampleRecord::from_sample).collect();
+        let mut h = BatchHeader::new(robot, 6, sequence, records.len());
+        if let Some(k) = credential.mac_key(&self.key) {
+            h.sign(&k, &self.session, self.id, &records);
+        }
+        (h, records)
+    }
+
+    /// Sends a batch as given, byte for byte; returns the number of receivers.
+    pub fn send_batch_as_is(&self, h: &BatchHeader, records: &[SampleRecord]) -> usize {
+        let loan = self.batch.loan_slice_uninit(records.len()).unwrap();
+        let mut s = loan.write_from_fn(|i| records[i]);
+        *s.user_header_mut() = *h;
+        let n = s.send().unwrap();
+        let _ = self.wake.notify();
+        n
+    }
+
+    /// Sends a signed batch with any sequence number, as a client that breaks the protocol
+    /// would.
+    pub fn send_batch(
+        &self,
+        robot: &str,
+        credential: Credential,
+        sequence: u64,
+        samples: &[poe_calib_proto::Sample],
+    ) {
+        let (h, records) = self.signed_batch(robot, credential, sequence, samples);
+        self.send_batch_as_is(&h, &records);
+    }
+
+    /// The next reply with its request id, waiting up to 10 s.
+    pub fn reply_envelope(&self) -> wire::ReplyEnvelope {
+        let t = std::time::Instant::now();
+        while t.elapsed() < std::time::Duration::from_secs(10) {
+            if let Ok(Some(s)) = self.replies.receive() {
+                return wire::codec::decode(s.payload()).unwrap();
+            }
+            std::thread::sleep(std::time::Duration::from_millis(2));
+        }
+        panic!("no reply in 10 s");
+    }
+
+    /// The next reply, waiting up to 10 s.
+    pub fn reply(&self) -> Reply {
+        self.reply_envelope().body
+    }
+}
