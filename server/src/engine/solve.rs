@@ -555,7 +555,6 @@ pub(crate) fn solve_core(
     let mut step_s = vec![0.0; n];
     let mut step = vec![0.0; n];
 
-    let rank_tol = opts.rank_threshold * opts.rank_threshold;
     let mut rank;
     // Initial damping tau * max diag(A) with tau = 1e-6 (Nielsen's choice for a good start: the
     // nominal model is close to the truth); the scaled A has max diag <= 1.
@@ -590,9 +589,7 @@ pub(crate) fn solve_core(
         };
         // The identifiable set S (rank and pivot order) comes from the pivoted factorisation of
         // A at every iteration; Gauss-Newton solves with that factor, LM factors A_SS + lambda I.
-        // Pivots are squared singular-value scales: threshold them relative to the largest.
-        let pivot_tol = rank_tol * (0..n).fold(0.0f64, |m, j| m.max(a_s[j * n + j]));
-        rank = pivoted_cholesky(&a_s, n, pivot_tol, &mut chol, &mut perm);
+        rank = scaled_rank(&a_s, n, opts.rank_threshold, &mut chol, &mut perm);
         let mut solved = false;
         if lam != 0.0 && rank == n {
             // Every column is identifiable: (A + lambda I) s = -g needs no permutation, and the
@@ -855,6 +852,28 @@ fn sorted_eigen(a: DMatrix<f64>) -> SymmetricEigen<f64, nalgebra::Dyn> {
 }
 
 /// Pseudo-inverse on the `rank` strongest eigen-directions of a sorted decomposition.
+/// The rank of the scaled normal matrix `a_s` (`n x n`, column-major), as the solver and the
+/// report decide it: a diagonally pivoted Cholesky factorisation (into `chol`, `perm`) that
+/// accepts pivots above `rank_threshold^2` times the largest diagonal entry. Pivots are squared
+/// singular-value scales, so this is a relative singular-value threshold of `rank_threshold`
+/// (QR with column pivoting at that threshold).
+pub(crate) fn scaled_rank(
+    a_s: &[f64],
+    n: usize,
+    rank_threshold: f64,
+    chol: &mut [f64],
+    perm: &mut [usize],
+) -> usize {
+    let maxdiag = (0..n).fold(0.0f64, |m, j| m.max(a_s[j * n + j]));
+    pivoted_cholesky(
+        a_s,
+        n,
+        rank_threshold * rank_threshold * maxdiag,
+        chol,
+        perm,
+    )
+}
+
 fn pinv(e: &SymmetricEigen<f64, nalgebra::Dyn>, rank: usize) -> DMatrix<f64> {
     let mut vs = e.eigenvectors.clone();
     for (k, &l) in e.eigenvalues.iter().enumerate() {
@@ -915,7 +934,6 @@ fn diagnose(dg: Diagnosis<'_>) -> (SolveReport, DMatrix<f64>) {
         })
         .collect();
     let a_s = gram_matrix(&[(gp, 1.0), (gr, 1.0)], ld, n, &dsc);
-    let eig_tol = opts.rank_threshold * opts.rank_threshold;
     let sv = singular_values(&a_s);
     let smax = sv.first().copied().unwrap_or(0.0);
     // The rank is decided exactly as the solver decides it (diagonally pivoted Cholesky of the
@@ -924,16 +942,13 @@ fn diagnose(dg: Diagnosis<'_>) -> (SolveReport, DMatrix<f64>) {
     // the inverse below.
     let mut factor_l = vec![0.0; n * n];
     let mut perm = vec![0usize; n];
-    let rank = {
-        let maxdiag = (0..n).fold(0.0f64, |m, j| m.max(a_s[(j, j)]));
-        pivoted_cholesky(
-            a_s.as_slice(),
-            n,
-            eig_tol * maxdiag,
-            &mut factor_l,
-            &mut perm,
-        )
-    };
+    let rank = scaled_rank(
+        a_s.as_slice(),
+        n,
+        opts.rank_threshold,
+        &mut factor_l,
+        &mut perm,
+    );
     let condition_number = if rank > 0 {
         smax / sv[rank - 1]
     } else {

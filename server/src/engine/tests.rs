@@ -808,3 +808,31 @@ fn three_named_targets_with_unknown_offsets() {
     // 54 components: a z-score above 4 would be a 1-in-300 event each.
     assert!(worst < 4.0, "largest z-score {worst}");
 }
+
+/// The rank decision is pinned: in a scaled normal matrix whose directions the data observe at
+/// relative singular values 1, 0.5, 0.1, 1e-2, 1e-4 and 1e-8 (in a general orientation, not
+/// along the parameter axes), the default threshold, 1e-6, keeps the direction at 1e-4 and drops
+/// the one at 1e-8: rank 5. Catches a changed default, and a threshold applied to the squared
+/// scale (eigenvalues) instead of the singular values, which would drop the 1e-4 direction too.
+#[test]
+fn the_rank_threshold_keeps_1e_4_and_drops_1e_8() {
+    use nalgebra::{DMatrix, DVector};
+    let threshold = SolveOptions::default().rank_threshold;
+    assert_eq!(threshold, 1e-6, "the documented default");
+    let n = 6;
+    let sv = [1.0, 0.5, 0.1, 1e-2, 1e-4, 1e-8];
+    // An orthogonal basis in a general orientation, deterministic.
+    let m = DMatrix::from_fn(n, n, |i, j| ((7 * i + 3 * j) as f64 * 0.37 + 0.1).sin());
+    let v = m.qr().q();
+    let a = &v
+        * DMatrix::from_diagonal(&DVector::from_iterator(n, sv.iter().map(|s| s * s)))
+        * v.transpose();
+    let rank = |t: f64| {
+        let (mut chol, mut perm) = (vec![0.0; n * n], vec![0usize; n]);
+        super::solve::scaled_rank(a.as_slice(), n, t, &mut chol, &mut perm)
+    };
+    assert_eq!(rank(threshold), 5);
+    // The threshold is one of singular values: at 1e-3 the 1e-4 direction goes too.
+    assert_eq!(rank(1e-3), 4);
+    assert_eq!(rank(1e-5), 5);
+}
