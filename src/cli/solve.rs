@@ -252,7 +252,13 @@ pub fn summary(r: &SolveReport, unit: &str, distances: Option<(f64, f64)>) -> St
         r.weights.sigma_rotation,
         r.weights.source
     );
-    let _ = writeln!(s, "result      {}", r.message);
+    let _ = writeln!(
+        s,
+        "result      {} ({} iterations in {:.1} ms)",
+        r.message,
+        r.iterations,
+        r.elapsed_us as f64 / 1e3
+    );
     let id = &r.identifiability;
     let _ = writeln!(
         s,

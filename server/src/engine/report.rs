@@ -224,6 +224,11 @@ pub struct SolveReport {
     /// The named targets' offsets on the tool, estimated with the model.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub targets: Vec<TargetEstimate>,
+    /// Wall-clock microseconds of the whole solve (the registration of a `--base estimate`,
+    /// every iteration and this report), so that users can time their own models. Not part of
+    /// the result: two solves of the same data differ only here.
+    #[serde(default)]
+    pub elapsed_us: u64,
 }
 
 /// The estimated base pose `measurement_from_base`.

@@ -415,6 +415,19 @@ pub fn calibrate_with_progress(
     opts: &SolveOptions,
     progress: &mut dyn FnMut(&IterationRecord),
 ) -> Result<Calibration, SolveError> {
+    let started = std::time::Instant::now();
+    let mut cal = calibrate_timed(initial, data, opts, progress)?;
+    cal.report.elapsed_us = started.elapsed().as_micros() as u64;
+    Ok(cal)
+}
+
+/// [`calibrate_with_progress`] without its clock.
+fn calibrate_timed(
+    initial: &PoeModel,
+    data: &MeasurementSet,
+    opts: &SolveOptions,
+    progress: &mut dyn FnMut(&IterationRecord),
+) -> Result<Calibration, SolveError> {
     initial.validate()?;
     if data.samples.is_empty() {
         return Err(SolveError::NoSamples);
@@ -1290,6 +1303,7 @@ fn diagnose(dg: Diagnosis<'_>) -> (SolveReport, DMatrix<f64>) {
         base: None,
         frame: None,
         targets: Vec::new(),
+        elapsed_us: 0,
     };
     (report, c_red)
 }

@@ -836,3 +836,26 @@ fn the_rank_threshold_keeps_1e_4_and_drops_1e_8() {
     assert_eq!(rank(1e-3), 4);
     assert_eq!(rank(1e-5), 5);
 }
+
+/// The report times the solve itself (`elapsed_us`): not zero, and within the wall time of
+/// the call around it. Catches a clock that is never read, or read around a part of the solve
+/// only (the report's own covariance work included, it is at least a good share of the call).
+#[test]
+fn the_report_gives_the_solves_own_time() {
+    let data = paper_dataset(20, 3);
+    let t = std::time::Instant::now();
+    let cal = calibrate(&builtin::puma560_nominal(), &data, &SolveOptions::default()).unwrap();
+    let wall = t.elapsed().as_micros() as u64;
+    let r = &cal.report;
+    assert!(r.elapsed_us > 0, "{}", r.elapsed_us);
+    assert!(
+        r.elapsed_us <= wall,
+        "{} us of a {wall} us call",
+        r.elapsed_us
+    );
+    assert!(
+        2 * r.elapsed_us >= wall,
+        "{} us of a {wall} us call",
+        r.elapsed_us
+    );
+}
