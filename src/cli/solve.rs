@@ -254,9 +254,8 @@ pub fn summary(r: &SolveReport, unit: &str, distances: Option<(f64, f64)>) -> St
     );
     let _ = writeln!(
         s,
-        "result      {} ({} iterations in {:.1} ms)",
+        "result      {}; solved in {:.1} ms",
         r.message,
-        r.iterations,
         r.elapsed_us as f64 / 1e3
     );
     let id = &r.identifiability;
