@@ -1052,3 +1052,53 @@ fn hostile_data_gives_a_diagnostic_and_never_a_non_finite_model() {
         assert!(finite(&m), "{name}");
     }
 }
+
+/// A client that missed its session's `Welcome` (a restarted daemon's answer lost in an
+/// overflowing reply queue, or on a link) signs with a session the daemon no longer has. Its
+/// first refusal comes after the `Welcome` sent again, so it can sign anew: here its batch is
+/// stored once it does. Catches a client locked out for as long as it lives.
+#[test]
+fn a_client_that_missed_its_welcome_gets_it_again_with_the_refusal() {
+    use poe_calib_proto::wire::{codec, ErrorCode, Reply, ReplyEnvelope};
+    let srv = Served::start("rewelcome", &[]);
+    let cred = srv
+        .client()
+        .register_robot("r1", &poe_calib_proto::builtin::puma560_nominal())
+        .unwrap()
+        .credential();
+    let mut raw = RawClient::new(&srv.ns, 0x7e1c_0000_0000_0001);
+    let session = raw.session;
+    raw.session = [0xee; 16]; // the one it would have kept from the daemon before
+    let samples = poe_calib_client::paper_dataset(4, 1).samples;
+    raw.send_batch("r1", cred, 1, &samples);
+    let next = || -> Reply {
+        let t = std::time::Instant::now();
+        loop {
+            if let Ok(Some(s)) = raw.replies.receive() {
+                return codec::decode::<ReplyEnvelope>(s.payload()).unwrap().body;
+            }
+            assert!(t.elapsed().as_secs() < 10, "no reply in 10 s");
+            std::thread::sleep(std::time::Duration::from_millis(2));
+        }
+    };
+    match next() {
+        Reply::Welcome { session: s, .. } => assert_eq!(s, session),
+        other => panic!("expected the Welcome again first, got {other:?}"),
+    }
+    assert!(matches!(
+        next(),
+        Reply::BatchRejected {
+            code: ErrorCode::Unauthorized,
+            ..
+        }
+    ));
+    raw.session = session;
+    raw.send_batch("r1", cred, 1, &samples);
+    assert!(matches!(
+        next(),
+        Reply::BatchAck {
+            duplicate: false,
+            ..
+        }
+    ));
+}

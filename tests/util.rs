@@ -493,12 +493,19 @@ impl RawClient {
         self.send_batch_as_is(&h, &records);
     }
 
-    /// The next reply with its request id, waiting up to 10 s.
+    /// The next reply with its request id, waiting up to 10 s. A `Welcome` the daemon sends
+    /// again ahead of a refusal (to a client that may have missed it) is skipped: the daemon
+    /// did not restart, so it carries the session this client has.
     pub fn reply_envelope(&self) -> wire::ReplyEnvelope {
         let t = std::time::Instant::now();
         while t.elapsed() < std::time::Duration::from_secs(10) {
             if let Ok(Some(s)) = self.replies.receive() {
-                return wire::codec::decode(s.payload()).unwrap();
+                let r: wire::ReplyEnvelope = wire::codec::decode(s.payload()).unwrap();
+                if let Reply::Welcome { session, .. } = &r.body {
+                    assert_eq!(*session, self.session, "a Welcome of another session");
+                    continue;
+                }
+                return r;
             }
             std::thread::sleep(std::time::Duration::from_millis(2));
         }

@@ -238,6 +238,11 @@ struct ClientPorts {
     /// The highest request id of an authentic change of this session: a change must come with
     /// a higher one, so a recorded change cannot be sent again even through the link's port.
     last_change: u64,
+    /// Whether an authentic change or batch came in this session: until one does, a refused
+    /// one may be a client that missed this session's `Welcome` ([`Daemon::rewelcome`]).
+    authentic: bool,
+    /// When the daemon last sent this client its `Welcome` again.
+    rewelcomed: Option<Instant>,
 }
 
 /// Control requests a client may send: a token bucket of `burst` refilled at `rate` a second
@@ -1185,6 +1190,7 @@ impl Daemon {
                 return false;
             }
             c.last_change = request;
+            c.authentic = true;
             return true;
         }
         tracing::warn!(
@@ -1192,6 +1198,7 @@ impl Daemon {
             robot,
             "request refused: wrong credential"
         );
+        self.rewelcome(client);
         let tag = body.tag().copied().unwrap_or_default();
         self.error(
             client,
@@ -1200,6 +1207,35 @@ impl Daemon {
             unauthorised_message(robot, &tag),
         );
         false
+    }
+
+    /// Sends a client that has not yet sent anything authentic in this session its `Welcome`
+    /// again (at most once a second), ahead of the refusal that follows: a client whose
+    /// `Welcome` from a restarted daemon was lost (its reply queue overflowed, or a link dropped
+    /// it) signs with its old session, and would otherwise be refused for as long as it lives.
+    /// The client library takes the new session from it and sends again what was refused.
+    fn rewelcome(&mut self, client: u64) {
+        let now = Instant::now();
+        let Some(c) = self.clients.get_mut(&client) else {
+            return;
+        };
+        if c.authentic
+            || c.rewelcomed
+                .is_some_and(|t| now - t < Duration::from_secs(1))
+        {
+            return;
+        }
+        c.rewelcomed = Some(now);
+        let session = c.session;
+        self.reply(
+            client,
+            0,
+            Reply::Welcome {
+                pid: std::process::id(),
+                key: self.keys.public(),
+                session,
+            },
+        );
     }
 
     fn unknown_robot(&mut self, client: u64, request: u64, robot: &str) {
@@ -1339,6 +1375,8 @@ impl Daemon {
             limiter: RequestLimiter::new(self.cfg.max_requests_per_s),
             session: wire::random_session(),
             last_change: 0,
+            authentic: false,
+            rewelcomed: None,
         })
     }
 
@@ -1604,6 +1642,18 @@ impl Daemon {
                 let header = *sample.user_header();
                 let (reply, pending) = self.ingest(id, &header, sample.payload(), &mut touched);
                 drop(sample);
+                match &reply {
+                    Reply::BatchRejected {
+                        code: ErrorCode::Unauthorized,
+                        ..
+                    } => self.rewelcome(id),
+                    Reply::BatchAck { .. } => {
+                        if let Some(c) = self.clients.get_mut(&id) {
+                            c.authentic = true;
+                        }
+                    }
+                    _ => {}
+                }
                 match pending {
                     // A retransmission of a batch still being written: answered with that
                     // write (acknowledged if it succeeds, rejected if it fails).

@@ -1362,42 +1362,54 @@ impl Store {
             && (dead || rec.batch_records >= compaction.records)
         {
             drop(journal);
-            let (after, mut placed) = compact_journal(&journal_path, &robots)?;
-            tracing::info!(
-                file = %journal_path.display(),
-                before = journal_len,
-                after,
-                "journal compacted"
-            );
-            rec.compacted = Some([journal_len, after]);
+            // Compaction only saves space and time: when it fails (a full disk, say), the
+            // daemon starts on the journal as it is, and says so.
+            let compacted = compact_journal(&journal_path, &robots);
+            if let Err(e) = &compacted {
+                let _ = std::fs::remove_file(journal_path.with_extension("log.compacting"));
+                tracing::error!(
+                    file = %journal_path.display(),
+                    error = %e,
+                    "journal compaction failed; starting on the journal as it is"
+                );
+            }
             journal = private(OpenOptions::new().read(true).append(true))
                 .open(&journal_path)
                 .map_err(io(&journal_path))?;
-            // The samples are read from the new file from now on, so that the old one (its
-            // removed robots' bytes among them) is freed now, not at the next start.
-            let map = Arc::new(MappedLog::map(&journal).map_err(io(&journal_path))?);
-            for (name, r) in robots.iter_mut() {
-                let ranges = placed.remove(name).unwrap_or_default();
-                let n: usize = ranges
-                    .iter()
-                    .map(|&(a, b)| {
-                        compact_walk(&map.bytes()[a..b], r.samples.n_joints).unwrap_or(0)
-                    })
-                    .sum();
-                if n != r.samples.len() {
-                    return Err(corrupt(
-                        &journal_path,
-                        format!(
-                            "the compacted journal holds {n} samples of robot {name}, not {}",
-                            r.samples.len()
-                        ),
-                    ));
+            if let Ok((after, mut placed)) = compacted {
+                tracing::info!(
+                    file = %journal_path.display(),
+                    before = journal_len,
+                    after,
+                    "journal compacted"
+                );
+                rec.compacted = Some([journal_len, after]);
+                // The samples are read from the new file from now on, so that the old one (its
+                // removed robots' bytes among them) is freed now, not at the next start.
+                let map = Arc::new(MappedLog::map(&journal).map_err(io(&journal_path))?);
+                for (name, r) in robots.iter_mut() {
+                    let ranges = placed.remove(name).unwrap_or_default();
+                    let n: usize = ranges
+                        .iter()
+                        .map(|&(a, b)| {
+                            compact_walk(&map.bytes()[a..b], r.samples.n_joints).unwrap_or(0)
+                        })
+                        .sum();
+                    if n != r.samples.len() {
+                        return Err(corrupt(
+                            &journal_path,
+                            format!(
+                                "the compacted journal holds {n} samples of robot {name}, not {}",
+                                r.samples.len()
+                            ),
+                        ));
+                    }
+                    r.samples.mapped = ranges
+                        .into_iter()
+                        .map(|(a, b)| (map.clone(), a, b))
+                        .collect();
+                    r.samples.bytes = Vec::new();
                 }
-                r.samples.mapped = ranges
-                    .into_iter()
-                    .map(|(a, b)| (map.clone(), a, b))
-                    .collect();
-                r.samples.bytes = Vec::new();
             }
         }
         // What was read back may have reached only the page cache (a killed daemon's last
