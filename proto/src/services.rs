@@ -71,20 +71,28 @@ pub fn open_batch_service(
     }
 }
 
+/// The builder of a client's own `[u8]` service (request or reply): the per-client port limits
+/// and a subscriber queue of `buffer`.
+fn per_client_bytes(
+    node: &Node<ipc::Service>,
+    name: &ServiceName,
+    buffer: usize,
+) -> iceoryx2::service::builder::publish_subscribe::Builder<[u8], (), ipc::Service> {
+    node.service_builder(name)
+        .publish_subscribe::<[u8]>()
+        .max_publishers(PER_CLIENT_PORTS)
+        .max_subscribers(PER_CLIENT_PORTS)
+        .max_nodes(2 * PER_CLIENT_PORTS)
+        .subscriber_max_buffer_size(buffer)
+}
+
 /// Opens a client's request service; with `create` (the client) creates it if missing.
 pub fn open_request_service(
     node: &Node<ipc::Service>,
     name: &ServiceName,
     create: bool,
 ) -> Result<BytesService, String> {
-    let b = node
-        .service_builder(name)
-        .publish_subscribe::<[u8]>()
-        .max_publishers(PER_CLIENT_PORTS)
-        .max_subscribers(PER_CLIENT_PORTS)
-        .max_nodes(2 * PER_CLIENT_PORTS)
-        .subscriber_max_buffer_size(wire::REQUEST_BUFFER)
-        .enable_safe_overflow(false);
+    let b = per_client_bytes(node, name, wire::REQUEST_BUFFER).enable_safe_overflow(false);
     if create {
         b.open_or_create().map_err(err("request service"))
     } else {
@@ -98,13 +106,7 @@ pub fn open_reply_service(
     name: &ServiceName,
     create: bool,
 ) -> Result<BytesService, String> {
-    let b = node
-        .service_builder(name)
-        .publish_subscribe::<[u8]>()
-        .max_publishers(PER_CLIENT_PORTS)
-        .max_subscribers(PER_CLIENT_PORTS)
-        .max_nodes(2 * PER_CLIENT_PORTS)
-        .subscriber_max_buffer_size(wire::REPLY_BUFFER);
+    let b = per_client_bytes(node, name, wire::REPLY_BUFFER);
     if create {
         // The client's replies overwrite the oldest when it does not read: a stalled client
         // never holds the daemon up.

@@ -586,10 +586,15 @@ impl MacKey {
     ) -> Hmac<Sha256> {
         let mut h = *header;
         h.tag = [0; 16];
-        let mut m = Vec::with_capacity(120);
-        m.extend_from_slice(bytemuck::bytes_of(&h));
-        m.extend_from_slice(&digest.to_le_bytes());
-        self.mac(TAG_DOMAIN_BATCH, session, client, header.sequence, &m)
+        let mut m = self.mac(
+            TAG_DOMAIN_BATCH,
+            session,
+            client,
+            header.sequence,
+            bytemuck::bytes_of(&h),
+        );
+        m.update(&digest.to_le_bytes());
+        m
     }
 
     /// The tag of a batch of `client` in `session` whose content digest is `digest`

@@ -927,16 +927,11 @@ impl Daemon {
                 any = true;
                 let from = sample.header().publisher_id();
                 let hello_port = c.sender;
-                let theirs = c.request_port == Some(from) || {
-                    // Another process may open this service (its name holds the client id):
-                    // only a publisher of the node that said Hello speaks for the client.
-                    let node = node_in(|f| c.request_svc.dynamic_config().list_publishers(f), from);
-                    let same = node.is_some() && node == c.node;
-                    if same {
-                        c.request_port = Some(from);
-                    }
-                    same
-                };
+                // Another process may open this service (its name holds the client id): only a
+                // publisher of the node that said Hello speaks for the client.
+                let theirs = of_hello_node(&mut c.request_port, c.node, from, |f| {
+                    c.request_svc.dynamic_config().list_publishers(f)
+                });
                 let decoded = codec::decode::<Envelope>(sample.payload());
                 drop(sample);
                 let env = match decoded {
@@ -1624,20 +1619,18 @@ impl Daemon {
                 // that opens the service (its name holds the client id) and replays a batch it
                 // recorded is dropped, unanswered (its tag would hold: it is the client's).
                 let from = sample.header().publisher_id();
-                if c.batch_port != Some(from) {
-                    let node = node_in(|f| c.batch_svc.dynamic_config().list_publishers(f), from);
-                    if node.is_none() || node != c.node {
-                        drop(sample);
-                        if let Some(more) = self.warn_spoofed_batch.admit(Instant::now()) {
-                            tracing::warn!(
-                                client = format!("{id:016x}"),
-                                suppressed_since_last = more,
-                                "a batch for a client from another process dropped"
-                            );
-                        }
-                        continue;
+                if !of_hello_node(&mut c.batch_port, c.node, from, |f| {
+                    c.batch_svc.dynamic_config().list_publishers(f)
+                }) {
+                    drop(sample);
+                    if let Some(more) = self.warn_spoofed_batch.admit(Instant::now()) {
+                        tracing::warn!(
+                            client = format!("{id:016x}"),
+                            suppressed_since_last = more,
+                            "a batch for a client from another process dropped"
+                        );
                     }
-                    c.batch_port = Some(from);
+                    continue;
                 }
                 let header = *sample.user_header();
                 let (reply, pending) = self.ingest(id, &header, sample.payload(), &mut touched);
@@ -2050,6 +2043,26 @@ fn node_in(
         }
     });
     node
+}
+
+/// Whether publisher `from` of a client's service is of the client's `node` (the one that said
+/// `Hello`), found by `list` (the service's `list_publishers`) and remembered in `port`, the
+/// service's publisher known to be the client's.
+fn of_hello_node(
+    port: &mut Option<iceoryx2::identifiers::UniquePublisherId>,
+    node: Option<iceoryx2::identifiers::UniqueNodeId>,
+    from: iceoryx2::identifiers::UniquePublisherId,
+    list: impl FnOnce(PublisherVisit<'_>),
+) -> bool {
+    if *port == Some(from) {
+        return true;
+    }
+    let found = node_in(list, from);
+    let same = found.is_some() && found == node;
+    if same {
+        *port = Some(from);
+    }
+    same
 }
 
 /// Why a change to `robot` was refused, for the client.
