@@ -1207,3 +1207,89 @@ fn a_small_load_runs_end_to_end_and_loses_nothing() {
         .sum();
     assert_eq!(stored, v["samples_acked"].as_u64().unwrap());
 }
+
+/// A tracker's CSV export (metres, degrees, the instrument's frame), imported as the README's
+/// walk-through does, pushed to a daemon robot made from the UR5's published URDF: converted to
+/// the model's millimetres on the way, and pushed again it is said to be stored already and
+/// stores nothing twice. Catches deduplication that holds only for our simulator's files (the
+/// daemon does not take named targets yet, so the SMR column is left out here).
+#[test]
+fn a_tracker_export_pushed_twice_is_stored_once() {
+    let srv = Served::start("trackerpush", &[]);
+    let n = srv.ns.name().to_string();
+    let root = env!("CARGO_MANIFEST_DIR");
+    let model = srv.env.path("ur5.json").display().to_string();
+    let urdf = format!("{root}/tests/data/urdf/ur5_robot.urdf");
+    srv.env.ok(&[
+        "import",
+        "--urdf",
+        &urdf,
+        "--tip",
+        "tool0",
+        "--length-unit",
+        "mm",
+        "--out",
+        &model,
+    ]);
+    let data = srv.env.path("data.json").display().to_string();
+    let csv = format!("{root}/examples/ur5-tracker.csv");
+    srv.env.ok(&[
+        "import-data",
+        "--csv",
+        &csv,
+        "--joints",
+        "J1 [deg],J2 [deg],J3 [deg],J4 [deg],J5 [deg],J6 [deg]",
+        "--angle-unit",
+        "deg",
+        "--position",
+        "X [m],Y [m],Z [m]",
+        "--length-unit",
+        "m",
+        "--model",
+        &model,
+        "--out",
+        &data,
+    ]);
+    let reg: serde_json::Value = serde_json::from_str(&srv.env.ok(&[
+        "register",
+        "--namespace",
+        &n,
+        "--robot",
+        "ur5",
+        "--model",
+        &model,
+        "--json",
+    ]))
+    .unwrap();
+    let cred = reg["credential"].as_str().unwrap().to_string();
+    let push = || {
+        srv.env.ok(&[
+            "push",
+            "--namespace",
+            &n,
+            "--robot",
+            "ur5",
+            "--credential",
+            &cred,
+            "--data",
+            &data,
+        ])
+    };
+    let samples = || {
+        connect(&srv.ns)
+            .robot("ur5")
+            .unwrap()
+            .status()
+            .unwrap()
+            .samples
+    };
+    push();
+    let stored = samples();
+    assert!(stored > 0);
+    let again = push();
+    assert!(
+        again.contains(&format!("{stored} of them were stored already")),
+        "{again}"
+    );
+    assert_eq!(samples(), stored, "nothing stored twice");
+}
