@@ -7,6 +7,7 @@ mod hardening;
 mod import_data;
 mod instrument;
 mod link;
+mod plan_loop;
 mod secrets;
 mod segments;
 mod urdf_real;

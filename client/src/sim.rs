@@ -207,6 +207,47 @@ impl<'a> Simulator<'a> {
 
 /// Simulates a whole measurement set.
 pub fn simulate(truth: &PoeModel, cfg: &SimConfig) -> MeasurementSet {
+    measure_set(truth, cfg, cfg.poses, |sim, _, q| sim.configuration(q))
+}
+
+/// Simulates measurements of `truth` at the given joint configurations (`cfg.poses` is
+/// ignored), in their order, with `cfg`'s noise, targets and sigma: a measurement plan (as
+/// `poe-calib plan` writes it) carried out. The noise stream is the one of [`simulate`] without
+/// the joint draws, so a seed names one data set here too. Fails, naming the configuration, when
+/// one does not have the model's joint count or holds a non-finite value.
+pub fn simulate_at(
+    truth: &PoeModel,
+    configurations: &[Vec<f64>],
+    cfg: &SimConfig,
+) -> Result<MeasurementSet, String> {
+    let n = truth.dof();
+    for (i, q) in configurations.iter().enumerate() {
+        if q.len() != n {
+            return Err(format!(
+                "configuration {i} has {} joint values; the model {} has {n} joints",
+                q.len(),
+                truth.name
+            ));
+        }
+        if let Some(j) = q.iter().position(|x| !x.is_finite()) {
+            return Err(format!(
+                "configuration {i}: joint {j} is not finite ({})",
+                q[j]
+            ));
+        }
+    }
+    Ok(measure_set(truth, cfg, configurations.len(), |_, i, q| {
+        q.copy_from_slice(&configurations[i])
+    }))
+}
+
+/// Measures `count` configurations, the `i`-th written into its slice by `configuration`.
+fn measure_set(
+    truth: &PoeModel,
+    cfg: &SimConfig,
+    count: usize,
+    mut configuration: impl FnMut(&mut Simulator<'_>, usize, &mut [f64]),
+) -> MeasurementSet {
     let mut sim = Simulator::new(truth, cfg.noise, cfg.seed, cfg.position_only);
     let points = if cfg.position_only && !cfg.tool_points.is_empty() {
         cfg.tool_points.clone()
@@ -215,10 +256,10 @@ pub fn simulate(truth: &PoeModel, cfg: &SimConfig) -> MeasurementSet {
     };
     let named = cfg.named_targets && cfg.position_only && !cfg.tool_points.is_empty();
     let n = truth.dof();
-    let mut samples = Vec::with_capacity(cfg.poses * points.len());
+    let mut samples = Vec::with_capacity(count * points.len());
     let mut q = [0.0; poe_calib_proto::MAX_JOINTS];
-    for _ in 0..cfg.poses {
-        sim.configuration(&mut q[..n]);
+    for i in 0..count {
+        configuration(&mut sim, i, &mut q[..n]);
         for (k, p) in points.iter().enumerate() {
             let mut target = sim.measure(&q[..n], p);
             if let (true, Target::Position { position, .. }) = (named, target) {
@@ -352,6 +393,42 @@ mod tests {
         assert_eq!(format!("{q0:.12}"), format!("{:.12}", PINNED_Q0));
     }
     const PINNED_Q0: f64 = -0.612700645300;
+
+    #[test]
+    fn simulate_at_measures_exactly_the_given_configurations() {
+        let m = builtin::puma560_actual();
+        let qs = [
+            vec![0.1, -0.2, 0.3, -0.4, 0.5, -0.6],
+            vec![1.0, 0.5, -0.5, 0.2, 0.1, 0.0],
+        ];
+        let cfg = SimConfig {
+            noise: Noise::None,
+            position_only: true,
+            tool_points: vec![
+                nalgebra::Vector3::zeros(),
+                nalgebra::Vector3::new(100.0, 0.0, 0.0),
+            ],
+            ..Default::default()
+        };
+        let s = simulate_at(&m, &qs, &cfg).unwrap();
+        assert_eq!(s.samples.len(), 4);
+        for (k, smp) in s.samples.iter().enumerate() {
+            let q = &qs[k / 2];
+            assert_eq!(&smp.q[..6], &q[..]);
+            let Target::Position { position, point } = smp.target else {
+                panic!("position only")
+            };
+            assert_eq!(position, m.forward(q).transform_point(&point));
+        }
+        assert!(simulate_at(&m, &[vec![0.0; 5]], &cfg)
+            .unwrap_err()
+            .contains("configuration 0 has 5"));
+        assert!(
+            simulate_at(&m, &[vec![0.0, f64::NAN, 0.0, 0.0, 0.0, 0.0]], &cfg)
+                .unwrap_err()
+                .contains("joint 1")
+        );
+    }
 
     #[test]
     fn noise_free_samples_are_exact_and_within_limits() {

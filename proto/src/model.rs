@@ -102,6 +102,23 @@ impl Joint {
         lie::linear(&self.screw)
     }
 
+    /// The joint's gain: `|w|` (`|v|` for a prismatic joint), 1 for a unit screw.
+    pub fn gain(&self) -> f64 {
+        match self.kind {
+            JointKind::Prismatic => self.v().norm(),
+            _ => self.w().norm(),
+        }
+    }
+
+    /// Scales the screw to `gain`, keeping its axis (line and pitch): the whole screw is scaled,
+    /// as `v = -w x q` scales with `w`.
+    pub fn set_gain(&mut self, gain: f64) {
+        let g = self.gain();
+        if g > 0.0 && gain.is_finite() {
+            self.screw *= gain / g;
+        }
+    }
+
     /// Re-imposes the kind's constraint exactly: revolute `v <- v - (w.v / w.w) w`, prismatic
     /// `w <- 0`. Called after every solver step (paper eq. 3.21, linearised).
     pub fn project(&mut self) {

@@ -3,17 +3,25 @@
 //! what it buys against as many random configurations: the observability index and the
 //! predicted standard deviations of the calibration (the solver's own covariance, at the model,
 //! with the given noise).
+//!
+//! With `--samples`, the plan tops up a data set already measured: the selection starts from
+//! the information of those samples, and both promises count them in.
 
 use super::simulate::{parse_points, Points};
 use anyhow::{Context, Result};
+use nalgebra::Vector3;
 use poe_calib_client::{Noise, Simulator};
-use poe_calib_proto::{MeasurementSet, PoeModel, Sample, Sigma};
+use poe_calib_proto::{MeasurementSet, PoeModel, Sample, Sigma, Target};
 use poe_calib_server::engine::{calibrate, plan, PlanOptions, SolveOptions};
 use serde::Serialize;
 use std::path::PathBuf;
 
 /// Arguments of `plan`.
 #[derive(clap::Args, Debug)]
+#[command(
+    after_help = "--out writes the configurations for `poe-calib simulate --poses FILE` (or the \
+                  robot); --samples DATA plans the configurations to add to data already measured."
+)]
 pub struct Args {
     /// The model to plan for (file or built-in name), usually the nominal.
     #[arg(long)]
@@ -21,7 +29,7 @@ pub struct Args {
     /// Random candidate configurations, uniform within the model's joint limits.
     #[arg(long, default_value_t = 1000)]
     candidates: usize,
-    /// Configurations to choose.
+    /// Configurations to choose (new ones, to add to --samples when given).
     #[arg(long)]
     count: usize,
     /// RNG seed of the candidates (and of the random comparison set).
@@ -37,12 +45,22 @@ pub struct Args {
     /// "x,y,z;x,y,z;..." (default for full poses: none).
     #[arg(long, value_parser = parse_points)]
     tool_points: Option<Points>,
-    /// Write the chosen configurations here (poe-poses/1 JSON).
     /// Joint ranges to draw candidates in, one `LO:HI` per joint separated by commas (e.g.
     /// `-1.5:1.5,-2:0.5,...`; rad, or the length unit for a prismatic joint). Default: the
     /// model's joint limits.
     #[arg(long, value_parser = parse_limits)]
     limits: Option<Limits>,
+    /// Samples already measured (poe-measurements/1, loaded as `solve --data` loads it): choose
+    /// the --count configurations that add most to them. The selection starts from their
+    /// information at the model (each weighted by its own sigma, else the file's, else
+    /// --sigma-pos/--sigma-rot; position samples with their own target points, named targets at
+    /// the model's or the file's offsets, else where the samples place them).
+    #[arg(long, value_name = "DATA")]
+    samples: Option<PathBuf>,
+    /// With --samples: use them even if they do not look like measurements of the model.
+    #[arg(long, requires = "samples")]
+    force: bool,
+    /// Write the chosen configurations here (poe-poses/1 JSON, for `simulate --poses`).
     #[arg(long)]
     out: Option<PathBuf>,
     /// Print the comparison as JSON.
@@ -70,6 +88,7 @@ fn promise(
     qs: &[&Vec<f64>],
     sigma: Sigma,
     points: &[nalgebra::Vector3<f64>],
+    existing: &[Sample],
 ) -> Result<Promise> {
     let mut exact = Simulator::new(model, Noise::None, 0, !points.is_empty());
     let origin = [nalgebra::Vector3::zeros()];
@@ -78,10 +97,14 @@ fn promise(
     } else {
         points
     };
-    let samples = qs
+    let samples = existing
         .iter()
-        .flat_map(|q| targets.iter().map(|p| (*q, *p)).collect::<Vec<_>>())
-        .map(|(q, p)| Sample::new(q, exact.measure(q, &p), None))
+        .copied()
+        .chain(
+            qs.iter()
+                .flat_map(|q| targets.iter().map(|p| (*q, *p)).collect::<Vec<_>>())
+                .map(|(q, p)| Sample::new(q, exact.measure(q, &p), None)),
+        )
         .collect();
     let data = MeasurementSet {
         robot: model.name.clone(),
@@ -103,6 +126,77 @@ fn promise(
         max_parameter_std: stds.last().copied(),
         tool_position_std: r.tool_position_std,
     })
+}
+
+/// `--samples`: the measured samples, each with the sigma it is weighted with (its own, else
+/// the file's), and the named targets' places on the tool.
+struct Existing {
+    samples: Vec<Sample>,
+    targets: Vec<Vector3<f64>>,
+}
+
+/// Loads `--samples` for `model`. A named target's place: the model's offset for it, else the
+/// file's nominal, else the mean of where its samples put it in the tool frame at the model.
+fn load_existing(path: &std::path::Path, model: &PoeModel, force: bool) -> Result<Existing> {
+    let (data, _unit) = super::solve::load_data(path, model, force)?;
+    anyhow::ensure!(
+        !data.samples.is_empty(),
+        "{}: samples: none to plan from",
+        path.display()
+    );
+    let targets = data
+        .targets
+        .iter()
+        .enumerate()
+        .map(|(k, t)| {
+            model
+                .target_offset(&t.name)
+                .or(t.nominal)
+                .unwrap_or_else(|| {
+                    let seen: Vec<Vector3<f64>> = data
+                        .samples
+                        .iter()
+                        .filter_map(|s| match s.target {
+                            Target::Named { position, target } if target == k => {
+                                Some(model.forward(&s.q).inverse().transform_point(&position))
+                            }
+                            _ => None,
+                        })
+                        .collect();
+                    seen.iter().sum::<Vector3<f64>>() / seen.len().max(1) as f64
+                })
+        })
+        .collect();
+    let samples = data
+        .samples
+        .iter()
+        .map(|s| Sample {
+            sigma: s.sigma.or(data.sigma),
+            ..*s
+        })
+        .collect();
+    Ok(Existing { samples, targets })
+}
+
+/// `s` as measured exactly at `model` (named targets at `targets`, as known points): what the
+/// promise counts the existing samples as.
+fn exact(model: &PoeModel, s: &Sample, targets: &[Vector3<f64>]) -> Sample {
+    let t = model.forward(&s.q);
+    let target = match s.target {
+        Target::Pose(_) => Target::Pose(t),
+        Target::Position { point, .. } => Target::Position {
+            position: t.transform_point(&point),
+            point,
+        },
+        Target::Named { target, .. } => {
+            let point = targets[target];
+            Target::Position {
+                position: t.transform_point(&point),
+                point,
+            }
+        }
+    };
+    Sample { target, ..*s }
 }
 
 /// `--limits`: one `[lo, hi]` per joint.
@@ -134,6 +228,11 @@ fn parse_limits(s: &str) -> Result<Limits, String> {
 /// Runs `plan`.
 pub fn run(a: Args) -> Result<()> {
     let mut model = super::load_model(&a.model)?;
+    // Loaded (and judged plausible) against the model's own limits, before --limits.
+    let existing = match &a.samples {
+        Some(p) => Some(load_existing(p, &model, a.force)?),
+        None => None,
+    };
     if let Some(Limits(l)) = &a.limits {
         anyhow::ensure!(
             l.len() == model.dof(),
@@ -164,10 +263,13 @@ pub fn run(a: Args) -> Result<()> {
             q
         })
         .collect();
+    let (existing, existing_targets) = existing.map(|e| (e.samples, e.targets)).unwrap_or_default();
     let opts = PlanOptions {
         count: a.count,
         sigma,
         tool_points: points.clone(),
+        existing,
+        existing_targets,
     };
     let bar = super::spinner(&format!(
         "choosing {} of {} configurations",
@@ -178,8 +280,16 @@ pub fn run(a: Args) -> Result<()> {
     let chosen: Vec<&Vec<f64>> = p.chosen.iter().map(|&i| &candidates[i]).collect();
     // The random comparison: as many candidates, in the order drawn.
     let random: Vec<&Vec<f64>> = candidates.iter().take(a.count).collect();
-    let planned = promise(&model, &chosen, sigma, &points).context("predicting the planned set")?;
-    let random = promise(&model, &random, sigma, &points).context("predicting the random set")?;
+    let measured: Vec<Sample> = opts
+        .existing
+        .iter()
+        .map(|s| exact(&model, s, &opts.existing_targets))
+        .collect();
+    let planned = promise(&model, &chosen, sigma, &points, &measured)
+        .context("predicting the planned set")?;
+    let random =
+        promise(&model, &random, sigma, &points, &measured).context("predicting the random set")?;
+    let log_det_after = p.log_det.last().copied().unwrap_or(p.initial_log_det);
     if let Some(out) = &a.out {
         let doc = serde_json::json!({
             "format": "poe-poses/1",
@@ -192,7 +302,12 @@ pub fn run(a: Args) -> Result<()> {
         println!(
             "{}",
             serde_json::to_string_pretty(&serde_json::json!({
-                "chosen": p.chosen, "planned": planned, "random": random,
+                "chosen": p.chosen,
+                "existing_samples": opts.existing.len(),
+                "log_det_before": p.initial_log_det,
+                "log_det_after": log_det_after,
+                "planned": planned,
+                "random": random,
             }))?
         );
         return Ok(());
@@ -202,6 +317,19 @@ pub fn run(a: Args) -> Result<()> {
         "{} configurations of {} ({} candidates, seed {}), sigma {} / {} rad",
         a.count, model.name, a.candidates, a.seed, a.sigma_pos, a.sigma_rot
     );
+    match &a.samples {
+        Some(path) => println!(
+            "added to {} existing samples of {}: log det F {:.3} -> {:.3}",
+            opts.existing.len(),
+            path.display(),
+            p.initial_log_det,
+            log_det_after
+        ),
+        None => println!(
+            "no existing samples: log det F {:.3} (regularised) -> {:.3}",
+            p.initial_log_det, log_det_after
+        ),
+    }
     println!("{:<28} {:>14} {:>14}", "", "planned", "random");
     println!(
         "{:<28} {:>14} {:>14}",

@@ -196,6 +196,8 @@ pub(crate) struct BatchModel {
     /// `J_l(Gamma)`, the home block's columns in the frame after the joints.
     home_jl: [[f64; 6]; 6],
     home_col: Option<usize>,
+    /// Columns of the home block (6 unless half of `M` is held).
+    home_dim: usize,
     /// The named targets' columns (zero in full-pose rows).
     target_cols: std::ops::Range<usize>,
     dim: usize,
@@ -261,7 +263,12 @@ impl BatchModel {
         }
         self.n = cache.n;
         self.home = Pose4::splat(&cache.home);
-        self.home_jl = std::array::from_fn(|r| std::array::from_fn(|c| cache.home_jl[(r, c)]));
+        let home_cols = match &layout.home_basis {
+            Some((_, b)) => cache.home_jl * b,
+            None => cache.home_jl,
+        };
+        self.home_jl = std::array::from_fn(|r| std::array::from_fn(|c| home_cols[(r, c)]));
+        self.home_dim = layout.home_basis.as_ref().map_or(6, |h| h.0);
         self.home_col = layout.home_col;
         let t0 = layout.target_cols.first().copied().unwrap_or(0);
         self.target_cols = t0..t0 + 3 * layout.target_cols.len();
@@ -293,6 +300,7 @@ impl BatchScratch {
                 home: Pose4::identity(),
                 home_jl: [[0.0; 6]; 6],
                 home_col: None,
+                home_dim: 6,
                 target_cols: 0..0,
                 dim: 0,
             },
@@ -516,7 +524,7 @@ fn eval_batch_body(
     }
     if let Some(hc) = bm.home_col {
         let s = frame(&prev[n]);
-        for cc in 0..6 {
+        for cc in 0..bm.home_dim {
             let h = &bm.home_jl;
             let y = [0, 1, 2, 3, 4, 5].map(|r| F4::splat(h[r][cc]));
             put(hc + cc, column(&s, &map, y));

@@ -30,7 +30,7 @@
 
 use super::params::{Estimated, Layout};
 use super::report::{BaseEstimate, FrameCheck, SolveReport};
-use super::solve::{solve_core, Core, SolveError, SolveOptions};
+use super::solve::{solve_core, Core, Extra, SolveError, SolveOptions};
 use nalgebra::{DMatrix, Matrix3, Rotation3, Vector3, Vector6};
 use poe_calib_proto::formats::unit_metres;
 use poe_calib_proto::lie::{self, Se3};
@@ -285,6 +285,7 @@ pub(crate) fn split_base(
     core: Core,
     opts: &SolveOptions,
     est: Estimated,
+    extra: &Extra<'_>,
 ) -> Result<(PoeModel, SolveReport), SolveError> {
     let d = gauge(nominal, &core.model);
     let mut robot = rebase(&core.model, &d.inverse());
@@ -301,6 +302,7 @@ pub(crate) fn split_base(
             ..opts.clone()
         },
         est,
+        extra,
         &mut |_| {},
     )?;
     let layout = Layout::with(&robot, est);
@@ -373,6 +375,53 @@ pub(crate) fn split_base(
             .into(),
     });
     Ok((robot, report))
+}
+
+/// The fit `core` of a solve with a base block (the correction `E` of the first guess `b0` in
+/// `core.model.base`) as the robot in its own frame and the base pose `b0 E`, its uncertainty
+/// from the block's covariance: a perturbation `xi` of `E` is `Ad(b0) xi` in the measurement
+/// frame, which moves the base's translation `t` by `v + w x t` and its rotation by `w`.
+pub(crate) fn base_from_block(b0: Se3, core: Core) -> (PoeModel, SolveReport) {
+    let mut robot = core.model;
+    let base = b0.compose(&robot.base);
+    robot.base = base;
+    let mut report = core.report;
+    report.parameters.retain(|p| !p.name.starts_with("base."));
+    let free = report.unidentifiable.is_empty();
+    let bc = core.layout.base_col.expect("a base block");
+    let cb = core.cov.view((bc, bc), (6, 6)).into_owned();
+    let ad = b0.adjoint();
+    let t = base.trans;
+    let mut map = nalgebra::Matrix6::<f64>::zeros();
+    // Rows 0..3: translation (-[t] w + v); rows 3..6: rotation (w).
+    let ht = lie::hat(&t);
+    for r in 0..3 {
+        for c in 0..3 {
+            map[(r, c)] = -ht[(r, c)];
+        }
+        map[(r, 3 + r)] = 1.0;
+        map[(3 + r, r)] = 1.0;
+    }
+    let j = map * ad;
+    let var = (j * cb * j.transpose()).diagonal();
+    let sd = |k: usize| var[k].max(0.0).sqrt();
+    let rows = |t: &Se3| -> [[f64; 4]; 4] {
+        let m = t.to_matrix();
+        std::array::from_fn(|r| std::array::from_fn(|c| m[(r, c)]))
+    };
+    let (roll, pitch, yaw) = Rotation3::from_matrix_unchecked(base.rot).euler_angles();
+    report.base = Some(BaseEstimate {
+        pose: rows(&base),
+        translation: base.trans.into(),
+        rpy: [roll, pitch, yaw],
+        translation_std: free.then(|| [sd(0), sd(1), sd(2)]),
+        rotation_std: free.then(|| [sd(3), sd(4), sd(5)]),
+        first_guess: rows(&b0),
+        gauge: "none needed: with parameters held or a prior, the base pose is estimated with the \
+                robot's parameters in one fit"
+            .into(),
+    });
+    (robot, report)
 }
 
 #[cfg(test)]

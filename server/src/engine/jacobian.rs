@@ -64,6 +64,8 @@ pub(crate) struct ModelCache {
     pub offsets: [f64; MAX_JOINTS],
     pub home: Se3,
     pub home_jl: Matrix6<f64>,
+    /// `model.base^-1`: with a base block, measurements are moved into the robot's frame by it.
+    pub base_inv: Se3,
     /// Named targets' offsets in the tool frame (`model.targets`, in the data's order).
     pub targets: [Vector3<f64>; MAX_TARGETS],
 }
@@ -87,6 +89,7 @@ impl ModelCache {
             offsets,
             home: model.home,
             home_jl: lie::se3_left_jacobian(&model.home_twist()),
+            base_inv: model.base.inverse(),
         }
     }
 }
@@ -206,7 +209,25 @@ pub(crate) fn eval_sample(
     let tinv = t.inverse();
     // The measured point in the base frame (position samples only).
     let mut pw = t.trans;
-    let (rows, map, errors) = match &sample.target {
+    // With a base block the measurement frame is `E` (`model.base`) from the robot's.
+    let moved;
+    let target = if layout.base_col.is_some() {
+        moved = match &sample.target {
+            Target::Pose(tm) => Target::Pose(cache.base_inv.compose(tm)),
+            Target::Position { position, point } => Target::Position {
+                position: cache.base_inv.transform_point(position),
+                point: *point,
+            },
+            Target::Named { position, target } => Target::Named {
+                position: cache.base_inv.transform_point(position),
+                target: *target,
+            },
+        };
+        &moved
+    } else {
+        &sample.target
+    };
+    let (rows, map, errors) = match target {
         Target::Pose(tm) => {
             let (res, map) = match kind {
                 ResidualKind::Tool => {
@@ -259,9 +280,28 @@ pub(crate) fn eval_sample(
     // Home block in the frame after all joints.
     scratch.prev[n] = p;
     if let Some(hc) = layout.home_col {
+        match &layout.home_basis {
+            None => {
+                for k in 0..6 {
+                    for c in 0..6 {
+                        scratch.y[k][hc + c] = cache.home_jl[(k, c)];
+                    }
+                }
+            }
+            Some((hd, b)) => {
+                let cols = cache.home_jl * b;
+                for k in 0..6 {
+                    for c in 0..*hd {
+                        scratch.y[k][hc + c] = cols[(k, c)];
+                    }
+                }
+            }
+        }
+    }
+    if let Some(bc) = layout.base_col {
         for k in 0..6 {
             for c in 0..6 {
-                scratch.y[k][hc + c] = cache.home_jl[(k, c)];
+                scratch.y[k][bc + c] = if k == c { 1.0 } else { 0.0 };
             }
         }
     }
@@ -281,7 +321,13 @@ pub(crate) fn eval_sample(
     }
     if let Some(hc) = layout.home_col {
         let s = frame(&scratch.prev[n]);
-        adjoint_columns(&s, &scratch.y, &mut scratch.z, hc, hc + 6);
+        let hd = layout.home_basis.as_ref().map_or(6, |h| h.0);
+        adjoint_columns(&s, &scratch.y, &mut scratch.z, hc, hc + hd);
+    }
+    if let Some(bc) = layout.base_col {
+        // A perturbation xi of E in the measurement frame is Ad(E^-1) xi in the robot's.
+        let s = frame(&cache.base_inv);
+        adjoint_columns(&s, &scratch.y, &mut scratch.z, bc, bc + 6);
     }
 
     // The residual's derivative, weighted: dr = -W map d.

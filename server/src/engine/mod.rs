@@ -54,18 +54,22 @@ mod plan;
 mod plausible;
 mod report;
 mod solve;
+mod steer;
 #[cfg(test)]
 mod tests;
+#[cfg(test)]
+mod tests_steer;
 
 pub use frame::{register, BaseMode, Registration};
 pub use jacobian::ResidualKind;
 pub use plan::{plan, Plan, PlanOptions};
 pub use plausible::{plausibility, Implausible, LIMIT_MARGIN, SCALE_FACTOR_LIMIT};
 pub use report::{
-    BaseEstimate, Correlation, ErrorStats, FrameCheck, Identifiability, IterationRecord, Method,
-    Outlier, ParameterEstimate, ProblemSize, SolveReport, TargetEstimate, Termination, Validation,
-    VarianceFactors, WeightsUsed,
+    BaseEstimate, Correlation, CrossValidation, CvCandidate, ErrorStats, FrameCheck,
+    Identifiability, IterationRecord, Method, Outlier, ParameterEstimate, ProblemSize, RobustFit,
+    SolveReport, TargetEstimate, Termination, Validation, VarianceFactors, Verdict, WeightsUsed,
 };
+pub use steer::{set_level, Fixed, Level, Loss, Prior, Steering};
 pub use solve::{
     assess, calibrate, calibrate_with_progress, error_stats, sample_errors, validate, Calibration,
     SolveError, SolveOptions,

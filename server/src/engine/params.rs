@@ -7,6 +7,14 @@
 //! of its linearised constraint `v . dw + w . dv = 0` (paper eq. 3.21-3.22, per joint), a
 //! prismatic screw only in `v` (3), a helical screw and `Gamma` freely (6), an offset freely (1).
 //! After each step the revolute constraint is re-imposed exactly by projection.
+//!
+//! Held parameters ([`Estimated`]) shrink the blocks instead of constraining the solver: a held
+//! joint's screw block has no coordinates (its parameters leave the report), a held gain adds
+//! the linearised constraint `w . dw = 0` (`v . dv = 0` for a prismatic joint) to the block's
+//! basis and `|w|` is restored exactly after each step, and a held half of the home pose leaves
+//! `M` three coordinates whose span keeps that half fixed to first order (restored exactly after
+//! each step). A base block (`--base estimate` with held parameters or a prior) moves the
+//! measurement frame: `T_meas = E base_from_tool`, `E <- exp(xi) E`.
 
 use nalgebra::Matrix6;
 use poe_calib_proto::lie::{self, Twist};
@@ -26,8 +34,12 @@ pub(crate) enum Block {
         dim: usize,
         basis: Matrix6<f64>,
     },
-    /// `Gamma = log M`: 6 physical, 6 reduced.
-    Home,
+    /// `Gamma = log M`: 6 physical, moved by the first `dim` columns of `basis` (the identity
+    /// when all of `M` is free).
+    Home { dim: usize, basis: Matrix6<f64> },
+    /// The measurement frame's correction `E` (`model.base`): 6 physical (`log E`), 6 reduced,
+    /// a spatial perturbation in the measurement frame.
+    Base,
     /// Joint `joint`'s offset: 1 physical, 1 reduced.
     Offset { joint: usize },
     /// Named target `target`'s offset in the tool frame (`model.targets[target]`): 3 physical,
@@ -37,9 +49,11 @@ pub(crate) enum Block {
 
 impl Block {
     /// Physical parameters the block moves.
+    /// Physical parameters the block moves (none for a held joint).
     pub(crate) fn physical_dim(&self) -> usize {
         match self {
-            Block::Screw { .. } | Block::Home => 6,
+            Block::Screw { dim: 0, .. } => 0,
+            Block::Screw { .. } | Block::Home { .. } | Block::Base => 6,
             Block::Offset { .. } => 1,
             Block::Target { .. } => 3,
         }
@@ -47,8 +61,8 @@ impl Block {
 
     pub(crate) fn dim(&self) -> usize {
         match self {
-            Block::Screw { dim, .. } => *dim,
-            Block::Home => 6,
+            Block::Screw { dim, .. } | Block::Home { dim, .. } => *dim,
+            Block::Base => 6,
             Block::Offset { .. } => 1,
             Block::Target { .. } => 3,
         }
@@ -73,6 +87,94 @@ fn complement_basis(c: &Twist) -> Matrix6<f64> {
     out
 }
 
+/// Orthonormal basis of the orthogonal complement of the span of `cs` (non-zero, independent) in
+/// R^6: its first `6 - cs.len()` columns (the rest zero).
+fn complement_of(cs: &[Twist]) -> (usize, Matrix6<f64>) {
+    if cs.len() == 1 {
+        return (5, complement_basis(&cs[0]));
+    }
+    // Orthonormalise the constraints, then the unit vectors against them (twice, for rounding),
+    // keeping the largest remainders.
+    let mut q: Vec<Twist> = Vec::with_capacity(6);
+    let push = |q: &mut Vec<Twist>, v: Twist| {
+        let mut u = v;
+        for _ in 0..2 {
+            for b in q.iter() {
+                u -= b * b.dot(&u);
+            }
+        }
+        let n = u.norm();
+        (n > 1e-9 * v.norm().max(1e-300)).then(|| q.push(u / n)).is_some()
+    };
+    for c in cs {
+        push(&mut q, *c);
+    }
+    let k = q.len();
+    let mut units: Vec<(f64, usize)> = (0..6)
+        .map(|i| {
+            let e = Twist::from_fn(|r, _| if r == i { 1.0 } else { 0.0 });
+            let mut u = e;
+            for b in &q {
+                u -= b * b.dot(&u);
+            }
+            (u.norm(), i)
+        })
+        .collect();
+    units.sort_by(|a, b| b.0.total_cmp(&a.0));
+    for (_, i) in units {
+        if q.len() == 6 {
+            break;
+        }
+        push(&mut q, Twist::from_fn(|r, _| if r == i { 1.0 } else { 0.0 }));
+    }
+    let mut out = Matrix6::zeros();
+    for (c, b) in q[k..].iter().enumerate() {
+        out.set_column(c, b);
+    }
+    (q.len() - k, out)
+}
+
+/// Which half of the home pose `M` is held.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub(crate) enum HomeHold {
+    /// All of `M` moves (or none, when [`Estimated::home`] is false).
+    #[default]
+    None,
+    /// The rotation of `M` is held; its translation moves.
+    Rotation,
+    /// The translation of `M` is held; its rotation moves.
+    Position,
+}
+
+/// A basis, in `Gamma` coordinates, of the home moves that keep `hold`'s half of `M` to first
+/// order, and its dimension. The kernels' home columns are `J_l(Gamma) dGamma`, the spatial
+/// perturbation `(dw, dv)` of `M` in the frame after the joints, which moves the translation `p`
+/// by `dw x p + dv` and the rotation by `dw`: a held rotation leaves `(0, dv)`, a held position
+/// `(dw, p x dw)`.
+fn home_basis(model: &PoeModel, hold: HomeHold) -> (usize, Matrix6<f64>) {
+    if hold == HomeHold::None {
+        return (6, Matrix6::identity());
+    }
+    let jinv = lie::se3_left_jacobian_inv(&model.home_twist());
+    let p = model.home.trans;
+    let mut xi = nalgebra::Matrix6x3::zeros();
+    for k in 0..3 {
+        let mut e = nalgebra::Vector3::zeros();
+        e[k] = 1.0;
+        let col = match hold {
+            HomeHold::Rotation => lie::twist(&nalgebra::Vector3::zeros(), &e),
+            _ => lie::twist(&e, &p.cross(&e)),
+        };
+        xi.set_column(k, &col);
+    }
+    let q = (jinv * xi).qr().q();
+    let mut out = Matrix6::zeros();
+    for k in 0..3 {
+        out.set_column(k, &q.column(k));
+    }
+    (3, out)
+}
+
 /// Every physical parameter name a model can have, formatted once per process.
 struct NameTable {
     screw: Vec<[String; 6]>,
@@ -80,15 +182,39 @@ struct NameTable {
     offset: Vec<String>,
 }
 
-/// Which parameters a solve estimates besides the screws.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+/// Which parameters a solve estimates.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
 pub(crate) struct Estimated {
     /// The home pose `M` (held at its initial value when false).
     pub home: bool,
+    /// Half of `M` held while the other half moves (with `home`).
+    pub home_hold: HomeHold,
     /// One zero offset per joint.
     pub offsets: bool,
     /// The first `targets` named targets' offsets on the tool.
     pub targets: usize,
+    /// Bit `i`: joint `i`'s screw is held whole.
+    pub held_joints: u32,
+    /// Every joint's gain (`|w|`, `|v|` for a prismatic joint) is held.
+    pub gains: bool,
+    /// The measurement frame's correction `E` is estimated (a base block).
+    pub base: bool,
+}
+
+impl Estimated {
+    /// `M` and the screws free, as `offsets` says for the offsets, no targets.
+    pub fn screws_and_home(offsets: bool) -> Self {
+        Estimated {
+            home: true,
+            offsets,
+            ..Default::default()
+        }
+    }
+
+    /// Whether joint `i`'s screw is held.
+    pub fn joint_held(&self, i: usize) -> bool {
+        self.held_joints & (1 << i) != 0
+    }
 }
 
 fn name_table() -> &'static NameTable {
@@ -117,12 +243,19 @@ pub(crate) struct Layout {
     pub dim: usize,
     /// Number of physical parameters (`6n + 6`, plus `n` with offsets).
     pub physical: usize,
-    /// Number of scalar constraints (one per revolute joint, three per prismatic).
+    /// Number of scalar constraints (one per revolute joint, three per prismatic, one more per
+    /// held gain, three per held half of `M`).
     pub constraints: usize,
     /// Per joint: first column of its screw block, and its offset column if offsets are estimated.
     pub joint_cols: Vec<(usize, Option<usize>)>,
     /// First column of the home block (`None` when `M` is held).
     pub home_col: Option<usize>,
+    /// The home block's dimension and basis (`Gamma` coordinates), when it has one.
+    pub home_basis: Option<(usize, Matrix6<f64>)>,
+    /// First column of the base block.
+    pub base_col: Option<usize>,
+    /// What is estimated.
+    pub est: Estimated,
     /// First column of each named target's block.
     pub target_cols: Vec<usize>,
 }
@@ -131,43 +264,73 @@ impl Layout {
     /// Builds the layout at the current model (revolute bases depend on the current screw),
     /// with `M` estimated and no targets.
     pub fn new(model: &PoeModel, offsets: bool) -> Self {
-        Self::with(
-            model,
-            Estimated {
-                home: true,
-                offsets,
-                targets: 0,
-            },
-        )
+        Self::with(model, Estimated::screws_and_home(offsets))
+    }
+
+    /// The basis of joint `joint`'s screw block at `model`.
+    fn screw_basis(model: &PoeModel, joint: usize, est: &Estimated) -> (usize, Matrix6<f64>) {
+        let j = &model.joints[joint];
+        if est.joint_held(joint) {
+            return (0, Matrix6::zeros());
+        }
+        let z = nalgebra::Vector3::zeros();
+        match j.kind {
+            JointKind::Revolute => {
+                // Gradient of w . v with respect to (w, v) is (v, w); of |w|^2/2, (w, 0).
+                let c = lie::twist(&j.v(), &j.w());
+                if est.gains {
+                    complement_of(&[c, lie::twist(&j.w(), &z)])
+                } else {
+                    (5, complement_basis(&c))
+                }
+            }
+            JointKind::Prismatic => {
+                let mut b = Matrix6::zeros();
+                if est.gains {
+                    // v moves perpendicular to itself.
+                    let (d, c) = complement_of(&[
+                        lie::twist(&nalgebra::Vector3::x(), &z),
+                        lie::twist(&nalgebra::Vector3::y(), &z),
+                        lie::twist(&nalgebra::Vector3::z(), &z),
+                        lie::twist(&z, &j.v()),
+                    ]);
+                    return (d, c);
+                }
+                for k in 0..3 {
+                    b[(3 + k, k)] = 1.0;
+                }
+                (3, b)
+            }
+            JointKind::Helical => {
+                if est.gains {
+                    complement_of(&[lie::twist(&j.w(), &z)])
+                } else {
+                    (6, Matrix6::identity())
+                }
+            }
+        }
     }
 
     /// Builds the layout for the parameters `est` says are estimated.
     pub fn with(model: &PoeModel, est: Estimated) -> Self {
         let offsets = est.offsets;
-        let mut blocks = Vec::with_capacity(2 * model.dof() + 1);
+        let mut blocks = Vec::with_capacity(2 * model.dof() + 2);
         let mut constraints = 0;
-        for (joint, j) in model.joints.iter().enumerate() {
-            let (dim, basis) = match j.kind {
-                JointKind::Revolute => {
-                    constraints += 1;
-                    // Gradient of w . v with respect to (w, v) is (v, w).
-                    let c = lie::twist(&j.v(), &j.w());
-                    (5, complement_basis(&c))
-                }
-                JointKind::Prismatic => {
-                    constraints += 3;
-                    let mut b = Matrix6::zeros();
-                    for k in 0..3 {
-                        b[(3 + k, k)] = 1.0;
-                    }
-                    (3, b)
-                }
-                JointKind::Helical => (6, Matrix6::identity()),
-            };
+        for joint in 0..model.dof() {
+            let (dim, basis) = Self::screw_basis(model, joint, &est);
+            if dim > 0 {
+                constraints += 6 - dim;
+            }
             blocks.push(Block::Screw { joint, dim, basis });
         }
+        let mut home_basis = None;
         if est.home {
-            blocks.push(Block::Home);
+            let (dim, basis) = self::home_basis(model, est.home_hold);
+            constraints += 6 - dim;
+            if dim < 6 {
+                home_basis = Some((dim, basis));
+            }
+            blocks.push(Block::Home { dim, basis });
         }
         if offsets {
             for joint in 0..model.dof() {
@@ -176,6 +339,9 @@ impl Layout {
         }
         for target in 0..est.targets {
             blocks.push(Block::Target { target });
+        }
+        if est.base {
+            blocks.push(Block::Base);
         }
         let mut starts = Vec::with_capacity(blocks.len());
         let mut dim = 0;
@@ -186,18 +352,23 @@ impl Layout {
         let physical = blocks.iter().map(Block::physical_dim).sum();
         let mut joint_cols = vec![(0, None); model.dof()];
         let mut home_col = None;
+        let mut base_col = None;
         let mut target_cols = vec![0; est.targets];
         for (b, &s) in blocks.iter().zip(&starts) {
             match b {
                 Block::Screw { joint, .. } => joint_cols[*joint].0 = s,
                 Block::Offset { joint } => joint_cols[*joint].1 = Some(s),
-                Block::Home => home_col = Some(s),
+                Block::Home { .. } => home_col = Some(s),
                 Block::Target { target } => target_cols[*target] = s,
+                Block::Base => base_col = Some(s),
             }
         }
         Layout {
             joint_cols,
             home_col,
+            home_basis,
+            base_col,
+            est,
             target_cols,
             blocks,
             starts,
@@ -209,12 +380,17 @@ impl Layout {
 
     /// Refreshes the revolute null-space bases at the current model.
     pub fn refresh(&mut self, model: &PoeModel) {
+        let est = self.est;
         for b in &mut self.blocks {
-            if let Block::Screw { joint, basis, .. } = b {
-                let j = &model.joints[*joint];
-                if j.kind == JointKind::Revolute {
-                    *basis = complement_basis(&lie::twist(&j.v(), &j.w()));
+            match b {
+                Block::Screw { joint, basis, dim } if *dim > 0 => {
+                    *basis = Self::screw_basis(model, *joint, &est).1;
                 }
+                Block::Home { dim, basis } if *dim < 6 => {
+                    *basis = self::home_basis(model, est.home_hold).1;
+                    self.home_basis = Some((*dim, *basis));
+                }
+                _ => {}
             }
         }
     }
@@ -225,20 +401,37 @@ impl Layout {
         for (b, &s) in self.blocks.iter().zip(&self.starts) {
             match b {
                 Block::Screw { joint, dim, basis } => {
+                    if *dim == 0 {
+                        continue;
+                    }
                     let mut d = Twist::zeros();
                     for k in 0..*dim {
                         d += basis.column(k) * step[s + k];
                     }
                     let j = &mut model.joints[*joint];
+                    let gain = j.gain();
                     j.screw += d;
                     j.project();
-                }
-                Block::Home => {
-                    let mut g = model.home_twist();
-                    for k in 0..6 {
-                        g[k] += step[s + k];
+                    if self.est.gains {
+                        j.set_gain(gain);
                     }
+                }
+                Block::Home { dim, basis } => {
+                    let mut g = model.home_twist();
+                    for k in 0..*dim {
+                        g += basis.column(k) * step[s + k];
+                    }
+                    let held = model.home;
                     model.home = lie::se3_exp(&g);
+                    match self.est.home_hold {
+                        HomeHold::None => {}
+                        HomeHold::Rotation => model.home.rot = held.rot,
+                        HomeHold::Position => model.home.trans = held.trans,
+                    }
+                }
+                Block::Base => {
+                    let xi = Twist::from_fn(|k, _| step[s + k]);
+                    model.base = lie::se3_exp(&xi).compose(&model.base);
                 }
                 Block::Offset { joint } => model.joints[*joint].offset += step[s],
                 Block::Target { target } => {
@@ -266,8 +459,10 @@ impl Layout {
         let mut out = Vec::with_capacity(self.physical);
         for b in &self.blocks {
             match b {
+                Block::Screw { dim: 0, .. } => {}
                 Block::Screw { joint, .. } => out.extend(model.joints[*joint].screw.iter()),
-                Block::Home => out.extend(model.home_twist().iter()),
+                Block::Home { .. } => out.extend(model.home_twist().iter()),
+                Block::Base => out.extend(lie::se3_log(&model.base).iter()),
                 Block::Offset { joint } => out.push(model.joints[*joint].offset),
                 Block::Target { target } => out.extend(model.targets[*target].offset.iter()),
             }
@@ -283,6 +478,7 @@ impl Layout {
             match b {
                 // A joint with a name (a URDF's) is reported by it; unnamed ones come from the
                 // table, so a solve of an unnamed model allocates no names.
+                Block::Screw { dim: 0, .. } => {}
                 Block::Screw { joint, .. } => match &model.joints[*joint].name {
                     Some(n) => out.extend(
                         ["w.x", "w.y", "w.z", "v.x", "v.y", "v.z"]
@@ -290,7 +486,15 @@ impl Layout {
                     ),
                     None => out.extend(t.screw[*joint].iter().map(|s| Cow::Borrowed(s.as_str()))),
                 },
-                Block::Home => out.extend(t.home.iter().map(|s| Cow::Borrowed(s.as_str()))),
+                Block::Home { .. } => {
+                    out.extend(t.home.iter().map(|s| Cow::Borrowed(s.as_str())))
+                }
+                Block::Base => out.extend(
+                    [
+                        "base.w.x", "base.w.y", "base.w.z", "base.v.x", "base.v.y", "base.v.z",
+                    ]
+                    .map(Cow::Borrowed),
+                ),
                 Block::Offset { joint } => out.push(match &model.joints[*joint].name {
                     Some(n) => Cow::Owned(format!("{n}.offset")),
                     None => Cow::Borrowed(t.offset[*joint].as_str()),
@@ -314,7 +518,8 @@ impl Layout {
         let mut out = vec![0.0; self.physical];
         for (b, s, p) in self.physical_starts() {
             match b {
-                Block::Screw { dim, basis, .. } => {
+                Block::Screw { dim: 0, .. } => {}
+                Block::Screw { dim, basis, .. } | Block::Home { dim, basis } => {
                     for r in 0..6 {
                         let mut v = 0.0;
                         for k in 0..*dim {
@@ -327,7 +532,7 @@ impl Layout {
                         out[p + r] = v;
                     }
                 }
-                Block::Home | Block::Offset { .. } | Block::Target { .. } => {
+                Block::Base | Block::Offset { .. } | Block::Target { .. } => {
                     for r in 0..b.dim() {
                         out[p + r] = at(s + r, s + r);
                     }
@@ -343,14 +548,14 @@ impl Layout {
         let mut t = nalgebra::DMatrix::zeros(self.physical, self.dim);
         for (b, s, p) in self.physical_starts() {
             match b {
-                Block::Screw { dim, basis, .. } => {
+                Block::Screw { dim, basis, .. } | Block::Home { dim, basis } => {
                     for k in 0..*dim {
                         for r in 0..6 {
                             t[(p + r, s + k)] = basis[(r, k)];
                         }
                     }
                 }
-                Block::Home | Block::Offset { .. } | Block::Target { .. } => {
+                Block::Base | Block::Offset { .. } | Block::Target { .. } => {
                     for r in 0..b.dim() {
                         t[(p + r, s + r)] = 1.0;
                     }

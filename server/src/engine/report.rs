@@ -229,6 +229,88 @@ pub struct SolveReport {
     /// the result: two solves of the same data differ only here.
     #[serde(default)]
     pub elapsed_us: u64,
+    /// Parameter groups held at their initial values (`--fix`, `--level`); they are not in
+    /// [`Self::parameters`] and not counted in [`Self::problem`].
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub held: Vec<String>,
+    /// The calibration level, when the groups came from one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub level: Option<super::Level>,
+    /// The prior toward the initial model, when one was used (its sigmas).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub prior: Option<String>,
+    /// The robust fit, when the loss was not least squares.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub robust: Option<RobustFit>,
+    /// Samples dropped as outliers (`--exclude-outliers`), indices into the given set, with
+    /// their errors in sigmas when they were dropped. Every other figure is of the rest.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub excluded: Vec<Outlier>,
+    /// K-fold cross-validation, when requested.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cross_validation: Option<CrossValidation>,
+    /// Whether the model is fit for use, why, and what to do next.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub verdict: Option<Verdict>,
+}
+
+/// How an iteratively reweighted (robust) fit went.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RobustFit {
+    /// The loss, `huber:K` or `cauchy:K` (K in standardised units).
+    pub loss: String,
+    /// Reweighting rounds (each a full solve).
+    pub rounds: usize,
+    /// Whether the weights settled (no weight moved by more than 1e-3 in the last round).
+    pub converged: bool,
+    /// The scale position errors were standardised by (1: the given sigmas; otherwise the
+    /// robust estimate of the sigma, in sigmas of the default).
+    pub scale_position: f64,
+    /// Likewise for rotation errors; absent without full-pose samples.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scale_rotation: Option<f64>,
+    /// Samples whose weight fell below 0.5 (indices into the set used).
+    pub downweighted: Vec<usize>,
+}
+
+/// One candidate of a cross-validation: its K-fold held-out errors.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CvCandidate {
+    /// `nominal` (registered the same way), `level offsets`, `prior default`, `chosen`, ...
+    pub name: String,
+    /// The command-line flags that select it (empty for the nominal).
+    pub flags: String,
+    /// RMS of the held-out position errors over all folds (length unit).
+    pub position_rms: f64,
+    /// Largest held-out position error (length unit).
+    pub position_max: f64,
+    /// RMS of the held-out rotation errors (rad); absent without full-pose samples.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rotation_rms: Option<f64>,
+    /// Folds whose solve failed (the candidate is then not comparable).
+    pub failed_folds: usize,
+}
+
+/// K-fold cross-validation of the chosen options against the nominal and the levels.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CrossValidation {
+    /// Folds.
+    pub folds: usize,
+    /// The chosen options first, then the nominal, then the alternatives.
+    pub candidates: Vec<CvCandidate>,
+    /// The candidate with the lowest held-out position RMS.
+    pub best: String,
+}
+
+/// Whether a model is fit for use.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Verdict {
+    /// Good to use.
+    pub usable: bool,
+    /// Why (each a sentence with its numbers).
+    pub reasons: Vec<String>,
+    /// What to do next, each with its command where there is one.
+    pub next_steps: Vec<String>,
 }
 
 /// The estimated base pose `measurement_from_base`.

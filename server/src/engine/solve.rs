@@ -18,9 +18,10 @@ use super::linalg::{
     cholesky_in_place, cholesky_solve, dot, inverse_from_cholesky, pivoted_cholesky, spd_inverse,
     symmetric_eigenvalues,
 };
-use super::params::Estimated;
 use super::params::Layout;
+use super::params::{Estimated, HomeHold};
 use super::report::*;
+use super::steer::{self, Fixed, Level, Loss, Prior};
 use nalgebra::Vector3;
 use nalgebra::{DMatrix, SymmetricEigen};
 use poe_calib_proto::lie;
@@ -59,6 +60,17 @@ pub struct SolveOptions {
     /// Where the measurement frame is: the initial model's `base` (the default; identity when
     /// the data are in the robot's base frame), or estimated with the model.
     pub base: BaseMode,
+    /// Parameter groups held at their initial values ([`Steering`] sets them).
+    pub fixed: Fixed,
+    /// The calibration level the groups were set from, if they were (for the report).
+    pub level: Option<Level>,
+    /// A prior pulling the parameters toward the initial model (a regularised fit).
+    pub prior: Option<Prior>,
+    /// The loss: least squares (the default) or a robust one, iteratively reweighted.
+    pub loss: Loss,
+    /// Drop the samples flagged as outliers and solve again (until none is flagged, at most a
+    /// quarter of the samples), listing them in the report.
+    pub exclude_outliers: bool,
 }
 
 impl Default for SolveOptions {
@@ -76,6 +88,11 @@ impl Default for SolveOptions {
             outlier_threshold: 5.0,
             correlation_threshold: None,
             base: BaseMode::Given,
+            fixed: Fixed::default(),
+            level: None,
+            prior: None,
+            loss: Loss::L2,
+            exclude_outliers: false,
         }
     }
 }
@@ -100,6 +117,9 @@ pub enum SolveError {
     /// The measurements cannot place the robot in their frame.
     #[error("--base estimate: {0}")]
     Base(String),
+    /// The held or freed parameters do not fit the model.
+    #[error("{0}")]
+    Steering(String),
     /// A sample's residual is not finite at the initial model (absurd values).
     #[error("samples[{sample}]: the residual at the initial model overflows (non-finite); are its values in the model's length unit?")]
     NonFinite {
@@ -188,6 +208,8 @@ fn resolve_weights(
 pub(crate) struct Normal {
     pos: Accumulator,
     rot: Accumulator,
+    /// The prior's rows (none without a prior).
+    prior: Accumulator,
     n_pos: usize,
     n_rot: usize,
     /// Each sample's physical errors at the evaluated model (for the report's statistics and
@@ -201,6 +223,7 @@ impl Normal {
         Normal {
             pos: Accumulator::new(dim, rows),
             rot: Accumulator::new(dim, rows),
+            prior: Accumulator::new(dim, 1),
             n_pos: 0,
             n_rot: 0,
             errors: vec![(0.0, None); data.samples.len()],
@@ -209,32 +232,39 @@ impl Normal {
 
     #[inline]
     fn a(&self, i: usize, j: usize) -> f64 {
-        self.pos.a(i, j) + self.rot.a(i, j)
+        self.pos.a(i, j) + self.rot.a(i, j) + self.prior.a(i, j)
     }
 
     #[inline]
     fn g(&self, i: usize) -> f64 {
-        self.pos.g(i) + self.rot.g(i)
+        self.pos.g(i) + self.rot.g(i) + self.prior.g(i)
     }
 
     fn cost(&self) -> f64 {
-        self.pos.cost() + self.rot.cost()
+        self.pos.cost() + self.rot.cost() + self.prior.cost()
     }
+
 }
 
 /// Accumulates the normal equations over every sample; returns the cost and, if a sample's
 /// residual overflows, its index.
+#[allow(clippy::too_many_arguments)]
 fn evaluate(
     model: &PoeModel,
     layout: &Layout,
     data: &MeasurementSet,
     weights: &[Weights],
     kind: ResidualKind,
+    prior: Option<&PriorRows>,
     normal: &mut Normal,
     scratch: &mut Scratch,
 ) -> (f64, Option<usize>) {
     normal.pos.reset();
     normal.rot.reset();
+    normal.prior.reset();
+    if let Some(p) = prior {
+        p.push(model, layout, &mut normal.prior);
+    }
     normal.n_pos = 0;
     normal.n_rot = 0;
     let cache = ModelCache::new(model);
@@ -246,7 +276,11 @@ fn evaluate(
     let mut i = 0;
     while i < samples.len() {
         // Four full-pose samples in a row go through the batched pass.
-        if i + LANES <= samples.len() && samples[i..i + LANES].iter().all(is_pose) {
+        // (The batched pass has no base block: with one, every sample goes one by one.)
+        if layout.base_col.is_none()
+            && i + LANES <= samples.len()
+            && samples[i..i + LANES].iter().all(is_pose)
+        {
             let batch: [&Sample; LANES] = std::array::from_fn(|l| &samples[i + l]);
             let w: [Weights; LANES] = std::array::from_fn(|l| weights[i + l]);
             let evs = eval_batch(
@@ -296,7 +330,38 @@ fn evaluate(
     }
     normal.pos.flush();
     normal.rot.flush();
+    normal.prior.flush();
     (normal.cost(), bad)
+}
+
+/// A prior pulling the physical parameters toward an anchor: `sum ((p_i - p0_i) / s_i)^2` over
+/// the parameters with a finite `s_i`, in the layout's physical order.
+pub(crate) struct PriorRows {
+    /// The anchor's physical values.
+    pub center: Vec<f64>,
+    /// Each physical parameter's prior sigma (`inf`: no prior).
+    pub sigma: Vec<f64>,
+}
+
+impl PriorRows {
+    /// The rows `[T_i / s_i, (p_i - p0_i) / s_i]` of every parameter with a prior, into `acc`
+    /// (`T` the reduced-to-physical map, block-diagonal).
+    fn push(&self, model: &PoeModel, layout: &Layout, acc: &mut Accumulator) {
+        let values = layout.physical_values(model);
+        let t = layout.reduced_to_physical();
+        let mut row = vec![0.0; layout.dim + 1];
+        for i in 0..layout.physical {
+            let s = self.sigma[i];
+            if !s.is_finite() {
+                continue;
+            }
+            for (c, x) in row.iter_mut().take(layout.dim).enumerate() {
+                *x = t[(i, c)] / s;
+            }
+            row[layout.dim] = (values[i] - self.center[i]) / s;
+            acc.push(&row);
+        }
+    }
 }
 
 /// Physical (unweighted) position and rotation error of one sample at joint values `q`:
@@ -384,17 +449,21 @@ fn scale(acc: &Normal, n: usize, d: &mut [f64], a_s: &mut [f64], g_s: &mut [f64]
     }
     // Walk the accumulators' lower triangles (row-major, stride `ld`) once, mirroring.
     let c = acc.pos.ld;
-    let (gp, gr) = (&acc.pos.gram, &acc.rot.gram);
+    let (gp, gr, gq) = (&acc.pos.gram, &acc.rot.gram, &acc.prior.gram);
     let mut inv_buf = [0.0f64; MAX_DIM];
     let inv_d = &mut inv_buf[..n];
     for (x, dj) in inv_d.iter_mut().zip(&d[..n]) {
         *x = 1.0 / dj;
     }
     for i in 0..n {
-        let (rp, rr) = (&gp[i * c..i * c + i + 1], &gr[i * c..i * c + i + 1]);
+        let (rp, rr, rq) = (
+            &gp[i * c..i * c + i + 1],
+            &gr[i * c..i * c + i + 1],
+            &gq[i * c..i * c + i + 1],
+        );
         let di = inv_d[i];
         for j in 0..=i {
-            let v = (rp[j] + rr[j]) * (di * inv_d[j]);
+            let v = (rp[j] + rr[j] + rq[j]) * (di * inv_d[j]);
             a_s[j * n + i] = v;
             a_s[i * n + j] = v;
         }
@@ -421,11 +490,156 @@ pub fn calibrate_with_progress(
     Ok(cal)
 }
 
-/// [`calibrate_with_progress`] without its clock.
+/// [`calibrate_with_progress`] without its clock: the outlier exclusion rounds, each a
+/// [`calibrate_robust`].
 fn calibrate_timed(
     initial: &PoeModel,
     data: &MeasurementSet,
     opts: &SolveOptions,
+    progress: &mut dyn FnMut(&IterationRecord),
+) -> Result<Calibration, SolveError> {
+    if !opts.exclude_outliers {
+        return calibrate_robust(initial, data, opts, progress);
+    }
+    let m = data.samples.len();
+    let mut keep: Vec<usize> = (0..m).collect();
+    let mut excluded: Vec<Outlier> = Vec::new();
+    loop {
+        let subset = MeasurementSet {
+            samples: keep.iter().map(|&i| data.samples[i].clone()).collect(),
+            ..data.without_samples()
+        };
+        let mut cal = calibrate_robust(initial, &subset, opts, progress)?;
+        let flagged = std::mem::take(&mut cal.report.outliers);
+        // At most a quarter of the samples go: past that the data or the model is wrong, and
+        // dropping more would hide it.
+        if flagged.is_empty() || excluded.len() + flagged.len() > m / 4 {
+            cal.report.outliers = flagged
+                .into_iter()
+                .map(|o| Outlier {
+                    sample: keep[o.sample],
+                    ..o
+                })
+                .collect();
+            excluded.sort_by_key(|o| o.sample);
+            cal.report.excluded = excluded;
+            return Ok(cal);
+        }
+        let drop: std::collections::HashSet<usize> =
+            flagged.iter().map(|o| keep[o.sample]).collect();
+        excluded.extend(flagged.into_iter().map(|o| Outlier {
+            sample: keep[o.sample],
+            ..o
+        }));
+        keep.retain(|i| !drop.contains(i));
+    }
+}
+
+/// One solve under `opts.loss`: least squares directly, a robust loss by iteratively
+/// reweighted least squares. Each round solves from `initial` again with the weights of the
+/// last round's residuals (standardised by the samples' sigmas, or by a robust scale when no
+/// sigma was given), until no weight moves by more than 1e-3 (at most 30 rounds).
+fn calibrate_robust(
+    initial: &PoeModel,
+    data: &MeasurementSet,
+    opts: &SolveOptions,
+    progress: &mut dyn FnMut(&IterationRecord),
+) -> Result<Calibration, SolveError> {
+    if opts.loss == Loss::L2 {
+        return calibrate_once(initial, data, opts, None, progress);
+    }
+    let (weights, _, defaulted) = resolve_weights(data, opts);
+    let mut factors: Option<Vec<(f64, f64)>> = None;
+    let mut rounds = 0;
+    loop {
+        let mut cal = calibrate_once(initial, data, opts, factors.as_deref(), progress)?;
+        rounds += 1;
+        let (new, scale) = irls_factors(&cal.model, data, &weights, defaulted, opts.loss);
+        let change = new
+            .iter()
+            .enumerate()
+            .map(|(i, &(p, r))| {
+                let (op, or) = factors.as_ref().map_or((1.0, 1.0), |f| f[i]);
+                (p * p - op * op).abs().max((r * r - or * or).abs())
+            })
+            .fold(0.0f64, f64::max);
+        if change < 1e-3 || rounds >= 30 {
+            let used = factors.unwrap_or_else(|| vec![(1.0, 1.0); data.samples.len()]);
+            let downweighted = used
+                .iter()
+                .enumerate()
+                .filter(|(_, &(p, r))| p * p < 0.5 || r * r < 0.5)
+                .map(|(i, _)| i)
+                .collect();
+            cal.report.robust = Some(RobustFit {
+                loss: opts.loss.to_string(),
+                rounds,
+                converged: change < 1e-3,
+                scale_position: scale.0,
+                scale_rotation: scale.1,
+                downweighted,
+            });
+            return Ok(cal);
+        }
+        factors = Some(new);
+    }
+}
+
+/// The IRLS multipliers `sqrt(w(e))` of each sample's (position, rotation) weights at `model`,
+/// and the scales the errors were standardised by (1 when the samples' sigmas were given).
+fn irls_factors(
+    model: &PoeModel,
+    data: &MeasurementSet,
+    weights: &[Weights],
+    defaulted: bool,
+    loss: Loss,
+) -> (Vec<(f64, f64)>, (f64, Option<f64>)) {
+    let points = data.target_points(model);
+    let errors: Vec<(f64, Option<f64>)> = data
+        .samples
+        .iter()
+        .enumerate()
+        .map(|(i, s)| sample_errors(model, data.q(i), s, &points))
+        .zip(weights)
+        .map(|((ep, er), w)| (ep * w.pos, er.map(|e| e * w.rot)))
+        .collect();
+    // Without given sigmas the scale is estimated robustly: the median standardised error over
+    // the median of the chi distribution with 3 degrees of freedom (1.538).
+    let scale = |mut xs: Vec<f64>| -> f64 {
+        if !defaulted || xs.is_empty() {
+            return 1.0;
+        }
+        let mid = xs.len() / 2;
+        let (_, &mut med, _) = xs.select_nth_unstable_by(mid, f64::total_cmp);
+        let s = med / 1.538;
+        if s.is_finite() && s > 0.0 {
+            s
+        } else {
+            1.0
+        }
+    };
+    let sp = scale(errors.iter().map(|e| e.0).collect());
+    let rot: Vec<f64> = errors.iter().filter_map(|e| e.1).collect();
+    let has_rot = !rot.is_empty();
+    let sr = scale(rot);
+    let f = errors
+        .iter()
+        .map(|&(ep, er)| {
+            (
+                loss.weight(ep / sp).sqrt(),
+                er.map_or(1.0, |e| loss.weight(e / sr).sqrt()),
+            )
+        })
+        .collect();
+    (f, (sp, has_rot.then_some(sr)))
+}
+
+/// One weighted least-squares calibration (`factors` multiply the samples' weights).
+fn calibrate_once(
+    initial: &PoeModel,
+    data: &MeasurementSet,
+    opts: &SolveOptions,
+    factors: Option<&[(f64, f64)]>,
     progress: &mut dyn FnMut(&IterationRecord),
 ) -> Result<Calibration, SolveError> {
     initial.validate()?;
@@ -437,6 +651,13 @@ fn calibrate_timed(
             model: initial.dof(),
             data: data.n_joints,
         });
+    }
+    if let Some(&j) = opts.fixed.joints.iter().find(|&&j| j >= initial.dof()) {
+        return Err(SolveError::Steering(format!(
+            "joint {} is held but the model has {} joints",
+            j + 1,
+            initial.dof()
+        )));
     }
     // The working model: the robot in its own frame, with the data's targets, seeded.
     let mut work = initial.clone();
@@ -450,19 +671,30 @@ fn calibrate_timed(
             offset,
         })
         .collect();
-    let est = Estimated {
-        home: !frame::tool_frame_unobservable(data),
-        offsets: opts.estimate_offsets,
-        targets: work.targets.len(),
-    };
+    let unobservable = frame::tool_frame_unobservable(data);
+    let mut est = steer::estimated(opts, !unobservable, work.targets.len());
     let guess = frame::register(&work, data);
     let base = match opts.base {
         BaseMode::Given => initial.base,
         BaseMode::Estimate => guess.clone().map_err(SolveError::Base)?.base,
     };
+    // The split after the fit moves every screw and `M` rigidly: with some of them held, or a
+    // prior on them, the base is a block of the solve instead.
+    est.base = opts.base == BaseMode::Estimate
+        && (est.held_joints != 0
+            || est.home_hold != HomeHold::None
+            || (!est.home && !unobservable)
+            || opts.prior.is_some());
     let mut robot_data = data.clone();
     robot_data.transform(&base.inverse());
-    let core = solve_core(&work, &robot_data, opts, est, progress)?;
+    let prior = opts
+        .prior
+        .map(|p| p.rows(&Layout::with(&work, est), &work));
+    let extra = Extra {
+        factors,
+        prior: prior.as_ref(),
+    };
+    let core = solve_core(&work, &robot_data, opts, est, &extra, progress)?;
     let mut start = work.clone();
     start.base = base;
     let (mut model, mut report) = match opts.base {
@@ -471,8 +703,15 @@ fn calibrate_timed(
             m.base = base;
             (m, core.report)
         }
-        BaseMode::Estimate => frame::split_base(&work, data, base, core, opts, est)?,
+        BaseMode::Estimate if est.base => frame::base_from_block(base, core),
+        BaseMode::Estimate => frame::split_base(&work, data, base, core, opts, est, &extra)?,
     };
+    report.held = opts.fixed.names(initial);
+    if !opts.estimate_offsets && opts.level == Some(Level::Offsets) {
+        report.held.push("offsets".into());
+    }
+    report.level = opts.level;
+    report.prior = opts.prior.map(|p| p.to_string());
     report.frame = guess.ok().map(|g| g.check(&work, opts.base));
     report.targets = model
         .targets
@@ -514,6 +753,14 @@ fn calibrate_timed(
     })
 }
 
+/// What a solve adds to the plain weighted least squares: per-sample multipliers of the
+/// `(position, rotation)` weights (the robust loss's), and a prior.
+#[derive(Clone, Copy, Default)]
+pub(crate) struct Extra<'a> {
+    pub factors: Option<&'a [(f64, f64)]>,
+    pub prior: Option<&'a PriorRows>,
+}
+
 /// What [`solve_core`] hands back besides the model and report: what the base split needs.
 pub(crate) struct Core {
     pub model: PoeModel,
@@ -530,10 +777,18 @@ pub(crate) fn solve_core(
     data: &MeasurementSet,
     opts: &SolveOptions,
     est: Estimated,
+    extra: &Extra<'_>,
     progress: &mut dyn FnMut(&IterationRecord),
 ) -> Result<Core, SolveError> {
     let kind = opts.residual;
-    let (weights, weights_used, defaulted) = resolve_weights(data, opts);
+    let (mut weights, weights_used, defaulted) = resolve_weights(data, opts);
+    if let Some(f) = extra.factors {
+        for (w, &(fp, fr)) in weights.iter_mut().zip(f) {
+            w.pos *= fp;
+            w.rot *= fr;
+        }
+    }
+    let prior = extra.prior;
     let mut model = initial.clone();
     model.project();
     let mut layout = Layout::with(&model, est);
@@ -549,6 +804,7 @@ pub(crate) fn solve_core(
         data,
         &weights,
         kind,
+        prior,
         &mut acc,
         &mut scratch,
     );
@@ -557,6 +813,7 @@ pub(crate) fn solve_core(
     }
     let initial_cost = cost;
     let before = stats_of(acc.errors.iter().copied());
+    let start_values = layout.physical_values(&model);
 
     let mut d = vec![0.0; n];
     let mut a_s = vec![0.0; n * n];
@@ -619,31 +876,29 @@ pub(crate) fn solve_core(
                 solved = true;
             }
         }
-        if !solved {
-            for k in 0..rank {
+        if !solved && rank == n {
+            // Full rank, Gauss-Newton (or a damped factorisation lost to rounding): the pivoted
+            // factor solves the whole system.
+            for k in 0..n {
                 y[k] = -g_s[perm[k]];
             }
-            if lam == 0.0 {
-                cholesky_solve(&chol, n, rank, &mut y);
-            } else {
-                for c in 0..rank {
-                    for r in 0..rank {
-                        sub[c * rank + r] =
-                            a_s[perm[c] * n + perm[r]] + if r == c { lam } else { 0.0 };
-                    }
-                }
-                if cholesky_in_place(&mut sub[..rank * rank], rank) {
-                    cholesky_solve(&sub, rank, rank, &mut y);
-                } else {
-                    // Pivots above the threshold plus lambda are positive: only rounding gets
-                    // here.
-                    cholesky_solve(&chol, n, rank, &mut y);
-                }
-            }
-            step_s.iter_mut().for_each(|x| *x = 0.0);
-            for k in 0..rank {
+            cholesky_solve(&chol, n, n, &mut y);
+            for k in 0..n {
                 step_s[perm[k]] = y[k];
             }
+        } else if !solved {
+            // Rank deficient: the minimum-norm step in scaled coordinates, on the `rank`
+            // strongest eigen-directions of A only. Directions the data cannot identify get no
+            // component, so they stay where the solve started (the nominal) instead of being
+            // moved by whatever the identifiable set's basic solution would push into them.
+            // The displacement from the start, in scaled reduced coordinates: its unidentifiable
+            // part is taken back, so that the iterates stay the fit closest to the start.
+            let now = layout.physical_values(&model);
+            let t = layout.reduced_to_physical();
+            let diff = DMatrix::from_fn(now.len(), 1, |i, _| now[i] - start_values[i]);
+            let red = t.transpose() * diff;
+            let delta: Vec<f64> = (0..n).map(|j| red[j] * d[j]).collect();
+            min_norm_step(&a_s, &g_s, n, rank, lam, Some(&delta), &mut step_s);
         }
         let step_norm = step_s.iter().map(|x| x * x).sum::<f64>().sqrt();
         // Predicted cost reduction of the linear model: -(2 s.g + s^T A s).
@@ -673,6 +928,7 @@ pub(crate) fn solve_core(
             data,
             &weights,
             kind,
+            prior,
             &mut trial_acc,
             &mut scratch,
         );
@@ -770,6 +1026,7 @@ pub(crate) fn solve_core(
             data,
             &weights,
             kind,
+            prior,
             &mut acc,
             &mut scratch,
         );
@@ -798,6 +1055,52 @@ pub(crate) fn solve_core(
         layout,
         cov,
     })
+}
+
+/// `s = -sum_{k < rank} u_k (u_k . g) / (l_k + lam) - sum_{k >= rank} u_k (u_k . delta)` over
+/// the eigenpairs `(l_k, u_k)` of the scaled normal matrix `a` (`n x n`, column-major),
+/// strongest first: the minimum-norm solution of `(A + lam I) s = -g` on A's `rank`
+/// identifiable directions, plus taking back the part of `delta` (the displacement from the
+/// start, when given) along the unidentifiable ones. Iterated, that converges to the fit
+/// closest to the start in scaled coordinates (the minimum-norm solution of the nonlinear
+/// problem), not merely to a fit reached by minimum-norm steps: measured on the Puma at m = 5
+/// (paper noise, 200 seeds), the tool pose at zero ends further from the truth than the
+/// nominal's in 13 of 200 seeds with the pull (at most 1.55x) and in 24 without it (1.62x);
+/// the held-out error is lower than the nominal's in all 200 either way.
+fn min_norm_step(
+    a: &[f64],
+    g: &[f64],
+    n: usize,
+    rank: usize,
+    lam: f64,
+    delta: Option<&[f64]>,
+    out: &mut [f64],
+) {
+    let e = sorted_eigen(DMatrix::from_column_slice(n, n, a));
+    out[..n].iter_mut().for_each(|x| *x = 0.0);
+    if let Some(delta) = delta {
+        // Damped like the rest of the step (the scaled A has diagonal <= 1), so that a pull the
+        // cost does not accept shrinks as LM raises lambda instead of stalling the solve.
+        let damp = 1.0 / (1.0 + lam);
+        for k in rank..n {
+            let u = e.eigenvectors.column(k);
+            let c = -damp * (0..n).map(|i| u[i] * delta[i]).sum::<f64>();
+            for i in 0..n {
+                out[i] += c * u[i];
+            }
+        }
+    }
+    for k in 0..rank {
+        let l = e.eigenvalues[k];
+        if l + lam <= 0.0 {
+            continue;
+        }
+        let u = e.eigenvectors.column(k);
+        let c = -(0..n).map(|i| u[i] * g[i]).sum::<f64>() / (l + lam);
+        for i in 0..n {
+            out[i] += c * u[i];
+        }
+    }
 }
 
 struct Diagnosis<'a> {
@@ -934,11 +1237,12 @@ fn diagnose(dg: Diagnosis<'_>) -> (SolveReport, DMatrix<f64>) {
     let (acc_pos, acc_rot, n_pos, n_rot) = (&normal.pos, &normal.rot, normal.n_pos, normal.n_rot);
     let final_cost = normal.cost();
     let ld = acc_pos.ld;
-    let (gp, gr) = (&acc_pos.gram[..], &acc_rot.gram[..]);
-    // Column scales: the column norms of the weighted Jacobian (zero columns get 1).
+    let (gp, gr, gq) = (&acc_pos.gram[..], &acc_rot.gram[..], &normal.prior.gram[..]);
+    // Column scales: the column norms of the weighted Jacobian, the prior's rows included
+    // (zero columns get 1).
     let dsc: Vec<f64> = (0..n)
         .map(|j| {
-            let c = (gp[j * ld + j] + gr[j * ld + j]).max(0.0).sqrt();
+            let c = (gp[j * ld + j] + gr[j * ld + j] + gq[j * ld + j]).max(0.0).sqrt();
             if c > 0.0 {
                 c
             } else {
@@ -946,7 +1250,7 @@ fn diagnose(dg: Diagnosis<'_>) -> (SolveReport, DMatrix<f64>) {
             }
         })
         .collect();
-    let a_s = gram_matrix(&[(gp, 1.0), (gr, 1.0)], ld, n, &dsc);
+    let a_s = gram_matrix(&[(gp, 1.0), (gr, 1.0), (gq, 1.0)], ld, n, &dsc);
     let sv = singular_values(&a_s);
     let smax = sv.first().copied().unwrap_or(0.0);
     // The rank is decided exactly as the solver decides it (diagonally pivoted Cholesky of the
@@ -984,7 +1288,12 @@ fn diagnose(dg: Diagnosis<'_>) -> (SolveReport, DMatrix<f64>) {
     let log_product = if rank == n {
         dsc.iter().map(|d| d.ln()).sum::<f64>() + sv.iter().map(|s| s.max(1e-300).ln()).sum::<f64>()
     } else {
-        let svu = singular_values(&gram_matrix(&[(gp, 1.0), (gr, 1.0)], ld, n, &vec![1.0; n]));
+        let svu = singular_values(&gram_matrix(
+            &[(gp, 1.0), (gr, 1.0), (gq, 1.0)],
+            ld,
+            n,
+            &vec![1.0; n],
+        ));
         svu[..rank.max(1)]
             .iter()
             .map(|s| s.max(1e-300).ln())
@@ -1018,7 +1327,12 @@ fn diagnose(dg: Diagnosis<'_>) -> (SolveReport, DMatrix<f64>) {
     let c_scaled = if defaulted && (f_pos.is_some() || f_rot.is_some()) {
         let fp = f_pos.unwrap_or(1.0).max(1e-300);
         let fr = f_rot.unwrap_or(1.0).max(1e-300);
-        inverse(gram_matrix(&[(gp, 1.0 / fp), (gr, 1.0 / fr)], ld, n, &dsc))
+        inverse(gram_matrix(
+            &[(gp, 1.0 / fp), (gr, 1.0 / fr), (gq, 1.0)],
+            ld,
+            n,
+            &dsc,
+        ))
     } else {
         c0
     };
@@ -1304,6 +1618,13 @@ fn diagnose(dg: Diagnosis<'_>) -> (SolveReport, DMatrix<f64>) {
         frame: None,
         targets: Vec::new(),
         elapsed_us: 0,
+        held: Vec::new(),
+        level: None,
+        prior: None,
+        robust: None,
+        excluded: Vec::new(),
+        cross_validation: None,
+        verdict: None,
     };
     (report, c_red)
 }

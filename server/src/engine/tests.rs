@@ -548,6 +548,8 @@ fn planned_poses_calibrate_better_than_random_ones() {
             count: k,
             sigma: paper,
             tool_points: vec![],
+            existing: Vec::new(),
+            existing_targets: Vec::new(),
         };
         let p = plan(&nominal, &candidates, &opts).unwrap();
         assert_eq!(p.chosen.len(), k);
