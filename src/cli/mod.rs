@@ -14,6 +14,7 @@ mod reproduce;
 mod serve;
 mod simulate;
 mod solve;
+mod steer;
 mod urdf;
 mod verify;
 

@@ -3,8 +3,8 @@
 use anyhow::{bail, Result};
 use poe_calib_proto::{formats, MeasurementSet, PoeModel, Sigma};
 use poe_calib_server::engine::{
-    calibrate_with_progress, plausibility, validate, BaseMode, Method, ResidualKind, SolveOptions,
-    SolveReport,
+    angle, calibrate_with_progress, cross_validate, length, plausibility, validate, verdict,
+    BaseMode, Commands, Method, ResidualKind, SolveOptions, SolveReport,
 };
 use std::path::{Path, PathBuf};
 
@@ -134,6 +134,9 @@ pub struct Args {
     /// joint values far outside the limits), warning instead of refusing.
     #[arg(long)]
     force: bool,
+    /// What is estimated, and how.
+    #[command(flatten)]
+    steer: super::steer::SteerArgs,
     /// Print the report as JSON on stdout instead of the summary.
     #[arg(long)]
     json: bool,
@@ -163,7 +166,7 @@ pub fn run(a: Args) -> Result<()> {
         }
         _ => None,
     };
-    let opts = SolveOptions {
+    let mut opts = SolveOptions {
         method: match a.method {
             MethodArg::Lm => Method::Lm,
             MethodArg::Gn => Method::Gn,
@@ -179,6 +182,7 @@ pub fn run(a: Args) -> Result<()> {
         base: a.base.into(),
         ..Default::default()
     };
+    a.steer.apply(&mut opts, &initial)?;
     let truth = a.truth.as_deref().map(super::load_model).transpose()?;
     let mut cal = calibrate_with_progress(&initial, &data, &opts, &mut |r| {
         tracing::info!(
@@ -194,6 +198,22 @@ pub fn run(a: Args) -> Result<()> {
         // with --base estimate, and with the named targets' seeds.
         cal.report.validation = Some(validate(&cal.initial, &cal.model, h));
     }
+    if let Some(k) = a.steer.cv {
+        cal.report.cross_validation = Some(
+            cross_validate(&initial, &data, &opts, k)
+                .map_err(|e| anyhow::anyhow!("{}: --cv: {e}", a.data.display()))?,
+        );
+    }
+    let cmds = Commands {
+        plan: format!(
+            "poe-calib plan --model {} --samples {} --out more-poses.json",
+            a.model,
+            a.data.display()
+        ),
+        rerun: super::steer::rerun_command(super::steer::STEER_FLAGS),
+        unit: initial.length_unit.clone(),
+    };
+    cal.report.verdict = Some(verdict(&cal.report, &data, &cmds));
     if !cal.model.name.ends_with("-calibrated") {
         cal.model.name = format!("{}-calibrated", initial.name);
     }
@@ -245,11 +265,11 @@ pub fn summary(r: &SolveReport, unit: &str, distances: Option<(f64, f64)>) -> St
     );
     let _ = writeln!(
         s,
-        "solver      {}, {} residual, weights sigma {} {unit} / {} rad ({})",
+        "solver      {}, {} residual, weights sigma {} / {} ({})",
         format!("{:?}", r.method).to_lowercase(),
         format!("{:?}", r.residual).to_lowercase(),
-        r.weights.sigma_position,
-        r.weights.sigma_rotation,
+        length(r.weights.sigma_position, unit),
+        angle(r.weights.sigma_rotation),
         r.weights.source
     );
     let _ = writeln!(
@@ -270,72 +290,101 @@ pub fn summary(r: &SolveReport, unit: &str, distances: Option<(f64, f64)>) -> St
         r.initial_cost, r.final_cost
     );
     let _ = writeln!(s, "                         before        after");
-    let row = |s: &mut String, name: &str, b: f64, a: f64, u: &str| {
-        let _ = writeln!(s, "  {name:<18} {b:>12.4} {a:>12.4}  {u}");
+    let row = |s: &mut String, name: &str, b: String, a: String| {
+        let _ = writeln!(s, "  {name:<18} {b:>14} {a:>14}");
     };
+    let len = |x: f64| length(x, unit);
     row(
         &mut s,
         "position rms",
-        r.before.position_rms,
-        r.after.position_rms,
-        unit,
+        len(r.before.position_rms),
+        len(r.after.position_rms),
     );
     row(
         &mut s,
         "position max",
-        r.before.position_max,
-        r.after.position_max,
-        unit,
+        len(r.before.position_max),
+        len(r.after.position_max),
     );
-    if p.pose_samples > 0 {
+    let ang = |x: Option<f64>| x.map_or("-".to_string(), angle);
+    if r.after.rotation_rms.is_some() {
         row(
             &mut s,
             "rotation rms",
-            r.before.rotation_rms,
-            r.after.rotation_rms,
-            "rad",
+            ang(r.before.rotation_rms),
+            ang(r.after.rotation_rms),
         );
         row(
             &mut s,
             "rotation max",
-            r.before.rotation_max,
-            r.after.rotation_max,
-            "rad",
+            ang(r.before.rotation_max),
+            ang(r.after.rotation_max),
         );
     }
     if let Some((b, a)) = distances {
-        row(&mut s, "zero-pose distance", b, a, "(paper eq. 4.2)");
+        // The paper's eq. 4.2 mixes the position (length unit) and rotation (rad) of the tool
+        // at zero in one number; it is printed as it is, in the model's length unit.
+        row(
+            &mut s,
+            "zero-pose distance",
+            format!("{b:.4} {unit}"),
+            format!("{a:.4} {unit}"),
+        );
     }
     if let Some(v) = &r.validation {
         let _ = writeln!(s, "validation  {} held-out samples", v.calibrated.samples);
         row(
             &mut s,
             "position mean",
-            v.initial.position_mean,
-            v.calibrated.position_mean,
-            unit,
+            len(v.initial.position_mean),
+            len(v.calibrated.position_mean),
         );
         row(
             &mut s,
             "position rms",
-            v.initial.position_rms,
-            v.calibrated.position_rms,
-            unit,
+            len(v.initial.position_rms),
+            len(v.calibrated.position_rms),
         );
         row(
             &mut s,
             "position max",
-            v.initial.position_max,
-            v.calibrated.position_max,
-            unit,
+            len(v.initial.position_max),
+            len(v.calibrated.position_max),
         );
-        if v.calibrated.rotation_rms > 0.0 {
+        if v.calibrated.rotation_rms.is_some() {
             row(
                 &mut s,
                 "rotation rms",
-                v.initial.rotation_rms,
-                v.calibrated.rotation_rms,
-                "rad",
+                ang(v.initial.rotation_rms),
+                ang(v.calibrated.rotation_rms),
+            );
+        }
+    }
+    if let Some(cv) = &r.cross_validation {
+        let _ = writeln!(
+            s,
+            "cross-val.  {}-fold, held-out position RMS (max){}",
+            cv.folds,
+            if cv.candidates.iter().any(|c| c.rotation_rms.is_some()) {
+                ", rotation RMS"
+            } else {
+                ""
+            }
+        );
+        for c in &cv.candidates {
+            let _ = writeln!(
+                s,
+                "  {:<28} {:>12} ({}){}{}{}",
+                c.name,
+                len(c.position_rms),
+                len(c.position_max),
+                c.rotation_rms.map_or(String::new(), |x| format!(", {}", angle(x))),
+                if c.failed_folds > 0 {
+                    format!(", {} folds failed", c.failed_folds)
+                } else {
+                    String::new()
+                },
+                if c.name == cv.best { "  <- best" } else { "" }
             );
         }
     }
@@ -354,8 +403,47 @@ pub fn summary(r: &SolveReport, unit: &str, distances: Option<(f64, f64)>) -> St
     if let Some(t) = r.tool_position_std {
         let _ = writeln!(
             s,
-            "tool at 0   position std ({:.4}, {:.4}, {:.4}) {unit}",
-            t[0], t[1], t[2]
+            "tool at 0   position std ({}, {}, {})",
+            len(t[0]),
+            len(t[1]),
+            len(t[2])
+        );
+    }
+    if !r.held.is_empty() {
+        let _ = writeln!(
+            s,
+            "held        {} (at their initial values){}",
+            r.held.join(", "),
+            r.level
+                .map_or(String::new(), |l| format!("; level {}", l.name()))
+        );
+    }
+    if let Some(p) = &r.prior {
+        let _ = writeln!(s, "prior       toward the initial model: {p}");
+    }
+    if let Some(rb) = &r.robust {
+        let _ = writeln!(
+            s,
+            "loss        {}: {} reweighting rounds{}, {} samples down-weighted below 0.5",
+            rb.loss,
+            rb.rounds,
+            if rb.converged { "" } else { " (weights still moving)" },
+            rb.downweighted.len()
+        );
+    }
+    if !r.excluded.is_empty() {
+        let list: Vec<String> = r
+            .excluded
+            .iter()
+            .take(10)
+            .map(|o| format!("{} ({:.1} sigma)", o.sample, o.position_sigmas.max(o.rotation_sigmas)))
+            .collect();
+        let _ = writeln!(
+            s,
+            "excluded    {} outliers: samples {}{}",
+            r.excluded.len(),
+            list.join(", "),
+            if r.excluded.len() > 10 { ", ..." } else { "" }
         );
     }
     for u in &r.unidentifiable {
@@ -409,6 +497,23 @@ pub fn summary(r: &SolveReport, unit: &str, distances: Option<(f64, f64)>) -> St
             list.join(", "),
             if r.outliers.len() > 10 { ", ..." } else { "" }
         );
+    }
+    if let Some(v) = &r.verdict {
+        let _ = writeln!(
+            s,
+            "verdict     {}",
+            if v.usable {
+                "usable: the model is good to use"
+            } else {
+                "NOT usable: do not deploy this model yet"
+            }
+        );
+        for reason in &v.reasons {
+            let _ = writeln!(s, "  because   {reason}");
+        }
+        for step in &v.next_steps {
+            let _ = writeln!(s, "  next      {step}");
+        }
     }
     s
 }

@@ -46,6 +46,7 @@ macro_rules! multiversion {
 }
 
 mod batch;
+mod cv;
 mod frame;
 mod jacobian;
 mod linalg;
@@ -55,6 +56,7 @@ mod plausible;
 mod report;
 mod solve;
 mod steer;
+mod verdict;
 #[cfg(test)]
 mod tests;
 #[cfg(test)]
@@ -69,7 +71,9 @@ pub use report::{
     Identifiability, IterationRecord, Method, Outlier, ParameterEstimate, ProblemSize, RobustFit,
     SolveReport, TargetEstimate, Termination, Validation, VarianceFactors, Verdict, WeightsUsed,
 };
+pub use cv::cross_validate;
 pub use steer::{set_level, Fixed, Level, Loss, Prior, Steering};
+pub use verdict::{angle, length, verdict, Commands};
 pub use solve::{
     assess, calibrate, calibrate_with_progress, error_stats, sample_errors, validate, Calibration,
     SolveError, SolveOptions,

@@ -62,10 +62,13 @@ pub struct ErrorStats {
     pub position_max: f64,
     /// Mean tool position error (length unit), ISO 9283 style accuracy.
     pub position_mean: f64,
-    /// RMS of the rotation error `|log(R_model^T R_meas)|` over full-pose samples (rad).
-    pub rotation_rms: f64,
-    /// Largest rotation error (rad).
-    pub rotation_max: f64,
+    /// RMS of the rotation error `|log(R_model^T R_meas)|` over full-pose samples (rad);
+    /// absent without full-pose samples (a rotation that was not measured is not zero).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rotation_rms: Option<f64>,
+    /// Largest rotation error (rad); absent without full-pose samples.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rotation_max: Option<f64>,
 }
 
 /// The weights the solve used.
@@ -298,7 +301,9 @@ pub struct CrossValidation {
     pub folds: usize,
     /// The chosen options first, then the nominal, then the alternatives.
     pub candidates: Vec<CvCandidate>,
-    /// The candidate with the lowest held-out position RMS.
+    /// The recommended candidate: the lowest held-out position RMS among the chosen options,
+    /// the nominal, and the alternatives that beat the nominal by more than the standard error
+    /// of the paired difference of their squared errors.
     pub best: String,
 }
 

@@ -404,7 +404,7 @@ pub fn error_stats(model: &PoeModel, data: &MeasurementSet) -> ErrorStats {
 /// Summary statistics of per-sample `(position, rotation)` errors.
 fn stats_of(errors: impl Iterator<Item = (f64, Option<f64>)>) -> ErrorStats {
     let mut st = ErrorStats::default();
-    let (mut p2, mut psum, mut r2, mut nr) = (0.0, 0.0, 0.0, 0usize);
+    let (mut p2, mut psum, mut r2, mut nr, mut rmax) = (0.0, 0.0, 0.0, 0usize, 0.0f64);
     for (ep, er) in errors {
         st.samples += 1;
         p2 += ep * ep;
@@ -413,7 +413,7 @@ fn stats_of(errors: impl Iterator<Item = (f64, Option<f64>)>) -> ErrorStats {
         if let Some(er) = er {
             r2 += er * er;
             nr += 1;
-            st.rotation_max = st.rotation_max.max(er);
+            rmax = rmax.max(er);
         }
     }
     if st.samples > 0 {
@@ -421,7 +421,8 @@ fn stats_of(errors: impl Iterator<Item = (f64, Option<f64>)>) -> ErrorStats {
         st.position_mean = psum / st.samples as f64;
     }
     if nr > 0 {
-        st.rotation_rms = (r2 / nr as f64).sqrt();
+        st.rotation_rms = Some((r2 / nr as f64).sqrt());
+        st.rotation_max = Some(rmax);
     }
     st
 }
@@ -438,10 +439,24 @@ pub fn validate(
     }
 }
 
+/// A column's norm from its `A_jj`, with columns at rounding level of the largest (`cmax`, an
+/// `A_jj` too) taken as zero: a parameter that moves nothing (the offset of a joint whose axis
+/// passes through the only measured point, say) has a column of rounding noise, which scaling
+/// to unit norm would turn into a direction that looks identifiable, and a step along it
+/// divided by its tiny scale would be huge.
+fn column_norm(ajj: f64, cmax: f64) -> f64 {
+    if ajj <= 1e-20 * cmax {
+        0.0
+    } else {
+        ajj.max(0.0).sqrt()
+    }
+}
+
 /// Column scales `d_j = max(d_j, sqrt(A_jj))` (zero columns get 1) and the scaled system.
 fn scale(acc: &Normal, n: usize, d: &mut [f64], a_s: &mut [f64], g_s: &mut [f64]) {
+    let cmax = (0..n).fold(0.0f64, |m, j| m.max(acc.a(j, j)));
     for j in 0..n {
-        let c = acc.a(j, j).max(0.0).sqrt();
+        let c = column_norm(acc.a(j, j), cmax);
         d[j] = d[j].max(c);
         if d[j] == 0.0 {
             d[j] = 1.0;
@@ -1240,9 +1255,11 @@ fn diagnose(dg: Diagnosis<'_>) -> (SolveReport, DMatrix<f64>) {
     let (gp, gr, gq) = (&acc_pos.gram[..], &acc_rot.gram[..], &normal.prior.gram[..]);
     // Column scales: the column norms of the weighted Jacobian, the prior's rows included
     // (zero columns get 1).
+    let diag = |j: usize| gp[j * ld + j] + gr[j * ld + j] + gq[j * ld + j];
+    let cmax = (0..n).fold(0.0f64, |m, j| m.max(diag(j)));
     let dsc: Vec<f64> = (0..n)
         .map(|j| {
-            let c = (gp[j * ld + j] + gr[j * ld + j] + gq[j * ld + j]).max(0.0).sqrt();
+            let c = column_norm(diag(j), cmax);
             if c > 0.0 {
                 c
             } else {

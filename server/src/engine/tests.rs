@@ -40,8 +40,8 @@ fn assert_stats_match(
             (got.position_rms, want.position_rms),
             (got.position_max, want.position_max),
             (got.position_mean, want.position_mean),
-            (got.rotation_rms, want.rotation_rms),
-            (got.rotation_max, want.rotation_max),
+            (got.rotation_rms.unwrap_or(-1.0), want.rotation_rms.unwrap_or(-1.0)),
+            (got.rotation_max.unwrap_or(-1.0), want.rotation_max.unwrap_or(-1.0)),
         ] {
             assert!((g - w).abs() <= 1e-12 * w.max(1.0), "{got:?} vs {want:?}");
         }

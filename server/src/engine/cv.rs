@@ -1,0 +1,235 @@
+//! K-fold cross-validation: how well the chosen options, the nominal and the alternatives
+//! (each calibration level, and the full model under the default prior and 0.1, 0.3 and 3 times
+//! it) predict measurements
+//! they were not fitted to.
+//!
+//! Folds are made of configurations, not samples: every sample taken at one joint configuration
+//! (the several targets of a tracker, say) is in the same fold, so a fold's targets never help
+//! fit the model that predicts them. Configurations are dealt round-robin in their order in the
+//! file, so a sweep's neighbours land in different folds. The nominal is "registered the same
+//! way": with `--base estimate`, its base is registered onto each training set; otherwise it is
+//! the given model.
+
+use poe_calib_proto::{MeasurementSet, PoeModel};
+
+use super::frame::{self, BaseMode};
+use super::report::{CrossValidation, CvCandidate};
+use super::solve::{calibrate, sample_errors, SolveError, SolveOptions};
+use super::steer::{set_level, Level, Prior};
+
+/// The folds: for each, the indices of its samples.
+fn folds(data: &MeasurementSet, k: usize) -> Vec<Vec<usize>> {
+    let mut groups: Vec<(Vec<f64>, Vec<usize>)> = Vec::new();
+    for i in 0..data.samples.len() {
+        let q = data.q(i);
+        match groups.iter_mut().find(|(g, _)| g.as_slice() == q) {
+            Some((_, v)) => v.push(i),
+            None => groups.push((q.to_vec(), vec![i])),
+        }
+    }
+    let mut out = vec![Vec::new(); k];
+    for (j, (_, v)) in groups.into_iter().enumerate() {
+        out[j % k].extend(v);
+    }
+    out
+}
+
+fn subset(data: &MeasurementSet, idx: &[usize]) -> MeasurementSet {
+    MeasurementSet {
+        samples: idx.iter().map(|&i| data.samples[i].clone()).collect(),
+        ..data.without_samples()
+    }
+}
+
+/// Held-out error sums of one candidate.
+#[derive(Default)]
+struct Tally {
+    /// Each held-out sample's squared position error, folds in order (the same order for every
+    /// candidate, so that two candidates' errors pair up).
+    sq: Vec<f64>,
+    p2: f64,
+    pmax: f64,
+    n: usize,
+    r2: f64,
+    nr: usize,
+    failed: usize,
+}
+
+impl Tally {
+    fn add(&mut self, model: &PoeModel, test: &MeasurementSet) {
+        let points = test.target_points(model);
+        for (i, s) in test.samples.iter().enumerate() {
+            let (ep, er) = sample_errors(model, test.q(i), s, &points);
+            self.sq.push(ep * ep);
+            self.p2 += ep * ep;
+            self.pmax = self.pmax.max(ep);
+            self.n += 1;
+            if let Some(er) = er {
+                self.r2 += er * er;
+                self.nr += 1;
+            }
+        }
+    }
+
+    /// Whether this candidate's mean squared held-out error is below `other`'s by more than the
+    /// standard error of their paired difference.
+    fn clearly_better_than(&self, other: &Tally) -> bool {
+        let n = self.sq.len();
+        if self.failed > 0 || other.failed > 0 || n < 2 || other.sq.len() != n {
+            return false;
+        }
+        let d: Vec<f64> = self.sq.iter().zip(&other.sq).map(|(a, b)| a - b).collect();
+        let mean = d.iter().sum::<f64>() / n as f64;
+        let var = d.iter().map(|x| (x - mean) * (x - mean)).sum::<f64>() / (n - 1) as f64;
+        mean + (var / n as f64).sqrt() < 0.0
+    }
+
+    fn candidate(self, name: String, flags: String) -> CvCandidate {
+        CvCandidate {
+            name,
+            flags,
+            position_rms: if self.n > 0 {
+                (self.p2 / self.n as f64).sqrt()
+            } else {
+                f64::NAN
+            },
+            position_max: self.pmax,
+            rotation_rms: (self.nr > 0).then(|| (self.r2 / self.nr as f64).sqrt()),
+            failed_folds: self.failed,
+        }
+    }
+}
+
+/// The alternatives to the chosen options: each level, and the full model under the default
+/// prior and a sweep of its strength, with the chosen options' other settings (base, loss, offsets, sigma).
+fn alternatives(opts: &SolveOptions, model: &PoeModel) -> Vec<(String, String, SolveOptions)> {
+    let mut out = Vec::new();
+    for level in Level::ALL {
+        let mut o = SolveOptions {
+            prior: None,
+            ..opts.clone()
+        };
+        set_level(&mut o, model, level);
+        out.push((
+            format!("level {}", level.name()),
+            format!("--level {}", level.name()),
+            o,
+        ));
+    }
+    // The prior's strength is what a small data set needs chosen: a sweep around the default.
+    for (factor, flag) in [(0.1, "x0.1"), (0.3, "x0.3"), (1.0, ""), (3.0, "x3")] {
+        let d = Prior::default();
+        let p = Prior {
+            axis_mrad: d.axis_mrad * factor,
+            location_mm: d.location_mm * factor,
+            home_rotation_mrad: d.home_rotation_mrad * factor,
+            home_position_mm: d.home_position_mm * factor,
+            offset_mrad: d.offset_mrad * factor,
+        };
+        let mut o = SolveOptions {
+            prior: Some(p),
+            ..opts.clone()
+        };
+        set_level(&mut o, model, Level::Full);
+        let (name, flags) = if flag.is_empty() {
+            ("full with the default prior".to_string(), "--prior".to_string())
+        } else {
+            (
+                format!("full with the prior {flag}"),
+                format!("--prior {flag}"),
+            )
+        };
+        out.push((name, flags, o));
+    }
+    // The chosen options are listed first on their own; an identical alternative is not solved
+    // twice.
+    out.retain(|(_, _, o)| o != opts);
+    out
+}
+
+/// K-fold cross-validation of `opts` on `data` from `initial` (K >= 2, at most the number of
+/// configurations).
+pub fn cross_validate(
+    initial: &PoeModel,
+    data: &MeasurementSet,
+    opts: &SolveOptions,
+    k: usize,
+) -> Result<CrossValidation, SolveError> {
+    let folds = folds(data, k.max(2));
+    let folds: Vec<Vec<usize>> = folds.into_iter().filter(|f| !f.is_empty()).collect();
+    let inner = SolveOptions {
+        exclude_outliers: opts.exclude_outliers,
+        ..opts.clone()
+    };
+    let mut cands: Vec<(String, String, Option<SolveOptions>)> =
+        vec![("chosen".into(), String::new(), Some(inner.clone()))];
+    cands.push(("nominal".into(), String::new(), None));
+    cands.extend(
+        alternatives(&inner, initial)
+            .into_iter()
+            .map(|(n, f, o)| (n, f, Some(o))),
+    );
+    let mut tallies: Vec<Tally> = cands.iter().map(|_| Tally::default()).collect();
+    for fold in &folds {
+        let mut held = vec![false; data.samples.len()];
+        for &i in fold {
+            held[i] = true;
+        }
+        let train_idx: Vec<usize> = (0..data.samples.len()).filter(|&i| !held[i]).collect();
+        let fold_sorted: Vec<usize> = (0..data.samples.len()).filter(|&i| held[i]).collect();
+        let train = subset(data, &train_idx);
+        let test = subset(data, &fold_sorted);
+        for ((_, _, o), tally) in cands.iter().zip(&mut tallies) {
+            match o {
+                None => {
+                    let mut nominal = initial.clone();
+                    if opts.base == BaseMode::Estimate {
+                        let mut work = initial.clone();
+                        work.base = poe_calib_proto::lie::Se3::IDENTITY;
+                        match frame::register(&work, &train) {
+                            Ok(r) => nominal.base = r.base,
+                            Err(_) => {
+                                tally.failed += 1;
+                                continue;
+                            }
+                        }
+                    }
+                    tally.add(&nominal, &test);
+                }
+                Some(o) => match calibrate(initial, &train, o) {
+                    Ok(cal) => tally.add(&cal.model, &test),
+                    Err(_) => tally.failed += 1,
+                },
+            }
+        }
+    }
+    // The recommendation: the lowest held-out error among the chosen options, the nominal and
+    // the alternatives that beat the nominal by more than the standard error of the paired
+    // difference. With few samples the folds are noisy, and of nine candidates one will look
+    // better than the nominal by chance; a recommendation has to be clear of that noise.
+    let eligible: Vec<bool> = (0..cands.len())
+        .map(|i| i <= 1 || tallies[i].clearly_better_than(&tallies[1]))
+        .collect();
+    let mse = |t: &Tally| {
+        if t.failed > 0 || t.n == 0 {
+            f64::INFINITY
+        } else {
+            t.p2 / t.n as f64
+        }
+    };
+    let best_i = (0..cands.len())
+        .filter(|&i| eligible[i])
+        .min_by(|&a, &b| mse(&tallies[a]).total_cmp(&mse(&tallies[b])))
+        .unwrap_or(0);
+    let best = cands[best_i].0.clone();
+    let candidates: Vec<CvCandidate> = cands
+        .into_iter()
+        .zip(tallies)
+        .map(|((name, flags, _), t)| t.candidate(name, flags))
+        .collect();
+    Ok(CrossValidation {
+        folds: folds.len(),
+        candidates,
+        best,
+    })
+}
