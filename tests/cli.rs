@@ -129,6 +129,107 @@ fn solve_prints_a_readable_summary_with_validation() {
 }
 
 #[test]
+fn solve_steers_the_estimate_and_gives_a_verdict() {
+    let env = TestEnv::new("steer");
+    let d = env.simulate("d.json", "puma560-actual", 20, &["--seed", "3"]);
+    // Held gains: 6 fewer free directions, listed, and the rest as usual.
+    let r = env.solve_json("puma560-nominal", &d, &["--fix", "gains", "--cv", "3"]);
+    assert_eq!(r["held"], serde_json::json!(["gains"]));
+    assert_eq!(r["problem"]["free"], 30);
+    assert_eq!(r["cross_validation"]["folds"], 3);
+    let names: Vec<&str> = r["cross_validation"]["candidates"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c["name"].as_str().unwrap())
+        .collect();
+    assert!(names.starts_with(&["chosen", "nominal"]), "{names:?}");
+    assert!(names.contains(&"level offsets"), "{names:?}");
+    assert!(r["verdict"]["usable"].is_boolean());
+    // A robust loss, a prior and a level parse and are reported.
+    let r = env.solve_json(
+        "puma560-nominal",
+        &d,
+        &[
+            "--loss",
+            "cauchy:4",
+            "--prior",
+            "x0.5",
+            "--level",
+            "geometric",
+        ],
+    );
+    assert_eq!(r["robust"]["loss"], "cauchy:4");
+    assert!(r["prior"].as_str().unwrap().contains("axis=0.5mrad"));
+    assert_eq!(r["level"], "geometric");
+    // One point on the tool: not usable, and the summary says what to measure, with the
+    // command; rotation figures of position-only data are absent, not zero.
+    let p = env.simulate(
+        "p.json",
+        "puma560-actual",
+        20,
+        &["--seed", "4", "--position-only"],
+    );
+    let r = env.solve_json("puma560-nominal", &p, &[]);
+    assert!(r["after"].get("rotation_rms").is_none(), "{}", r["after"]);
+    assert_eq!(r["verdict"]["usable"], false);
+    let c = env.path("c.json");
+    let s = env.ok(&[
+        "solve",
+        "--model",
+        "puma560-nominal",
+        "--data",
+        &p,
+        "--out",
+        c.to_str().unwrap(),
+        "--loss",
+        "huber",
+    ]);
+    for needle in [
+        "verdict     NOT usable",
+        "tool's orientation",
+        "--tool-points",
+        &format!("poe-calib plan --model puma560-nominal --samples {p}"),
+    ] {
+        assert!(s.contains(needle), "missing {needle:?} in\n{s}");
+    }
+    assert!(!s.contains("rotation rms"), "{s}");
+    // The rerun commands keep the user's options but not the steering ones they replace.
+    assert!(s.contains(&format!("--data {p} --out")), "{s}");
+    assert!(!s.contains("--loss huber --level"), "{s}");
+    let err = env.fails(&[
+        "solve",
+        "--model",
+        "puma560-nominal",
+        "--data",
+        &d,
+        "--out",
+        c.to_str().unwrap(),
+        "--fix",
+        "elbow",
+    ]);
+    assert!(err.contains("unknown parameter group 'elbow'"), "{err}");
+    // The plan informs only what will be estimated.
+    let plan = |extra: &[&str]| -> serde_json::Value {
+        let mut args = vec![
+            "plan",
+            "--model",
+            "puma560-nominal",
+            "--count",
+            "8",
+            "--candidates",
+            "200",
+            "--json",
+        ];
+        args.extend_from_slice(extra);
+        serde_json::from_str(&env.ok(&args)).unwrap()
+    };
+    assert_eq!(plan(&[])["planned"]["parameters"], 36);
+    assert_eq!(plan(&["--fix", "gains"])["planned"]["parameters"], 30);
+    assert_eq!(plan(&["--level", "offsets"])["planned"]["parameters"], 12);
+}
+
+#[test]
 fn position_only_and_spatial_residual_options_work() {
     let env = TestEnv::new("options");
     let d = env.simulate(

@@ -8,7 +8,7 @@ use poe_calib_client::{
 use poe_calib_proto::formats::{load_model, model_to_json};
 use poe_calib_proto::wire::{CalibrateOptions, ErrorCode};
 use poe_calib_proto::{builtin, PoeModel, Sample};
-use poe_calib_server::engine::{calibrate, SolveOptions};
+use poe_calib_server::engine::{calibrate, Fixed, Loss, SolveOptions};
 use std::time::{Duration, Instant};
 
 pub(crate) fn connect(ns: &TestNs) -> Client {
@@ -108,6 +108,79 @@ fn round_trip_matches_an_offline_solve() {
             ..
         })
     ));
+}
+
+#[test]
+fn a_daemon_calibration_holds_what_it_is_told_to_and_gives_a_verdict() {
+    let srv = Served::start("steer", &[]);
+    let client = srv.client();
+    let nominal = builtin::puma560_nominal();
+    let robot = client.register_robot("r1", &nominal).unwrap();
+    let data = paper_dataset(20, 8);
+    robot.push(&data.samples).unwrap();
+    let opts = CalibrateOptions {
+        fix: vec!["gains".into(), "joint:2".into()],
+        loss: Some("huber".into()),
+        cv: Some(3),
+        ..Default::default()
+    };
+    let got = robot.calibrate(&opts, |_, _| {}).unwrap();
+    // The same options offline give the same model.
+    let offline_opts = SolveOptions {
+        fixed: Fixed {
+            gains: true,
+            joints: vec![1],
+            ..Default::default()
+        },
+        loss: Loss::Huber(3.0),
+        ..Default::default()
+    };
+    let offline = calibrate(&nominal, &data, &offline_opts).unwrap();
+    let diff = max_param_diff(&got.model, &offline.model);
+    assert!(diff < 1e-9, "daemon and offline solve differ by {diff:e}");
+    assert_eq!(got.model.joints[1].screw, nominal.joints[1].screw);
+    let r = &got.report;
+    assert_eq!(r["held"], serde_json::json!(["gains", "joint:2"]));
+    assert_eq!(r["problem"]["free"].as_u64(), Some(36 - 6 - 4));
+    assert!(r["robust"]["loss"].as_str().unwrap().starts_with("huber"));
+    assert_eq!(r["cross_validation"]["folds"].as_u64(), Some(3));
+    assert!(r["verdict"]["usable"].is_boolean(), "{}", r["verdict"]);
+    assert!(r["verdict"]["reasons"]
+        .as_array()
+        .is_some_and(|v| !v.is_empty()));
+    // What the daemon cannot parse is refused, naming the field, and nothing is stored.
+    for (opts, field) in [
+        (
+            CalibrateOptions {
+                fix: vec!["elbow".into()],
+                ..Default::default()
+            },
+            "options.fix/free",
+        ),
+        (
+            CalibrateOptions {
+                level: Some("most".into()),
+                ..Default::default()
+            },
+            "options.level",
+        ),
+        (
+            CalibrateOptions {
+                cv: Some(1),
+                ..Default::default()
+            },
+            "options.cv",
+        ),
+    ] {
+        match robot.calibrate(&opts, |_, _| {}) {
+            Err(ClientError::Daemon { code, message }) => {
+                assert_eq!(code, ErrorCode::InvalidArgument);
+                assert!(message.contains(field), "{message}");
+            }
+            other => panic!("expected InvalidArgument, got {other:?}"),
+        }
+    }
+    assert_eq!(robot.history().unwrap().len(), 2);
 }
 
 #[test]

@@ -27,7 +27,7 @@ use sha2::{Digest, Sha256};
 
 /// Protocol version, in every batch header and control envelope. Bumped on any layout change
 /// (4: registration carries a verifier, changes and batches a tag, instead of the credential).
-pub const PROTOCOL_VERSION: u32 = 4;
+pub const PROTOCOL_VERSION: u32 = 5;
 
 /// Most samples in one batch (the batch service's largest slice).
 pub const MAX_BATCH_SAMPLES: usize = 4096;
@@ -981,6 +981,21 @@ pub struct CalibrateOptions {
     /// `"given"` (default: the samples are in the frame the nominal assumes) or `"estimate"`
     /// (they are in an instrument's frame: the robot base's pose in it is estimated).
     pub base: Option<String>,
+    /// Calibration level: `"offsets"`, `"geometric"` or `"full"` (default).
+    pub level: Option<String>,
+    /// Parameter groups held at their nominal values (`"gains"`, `"joint:N"`, a joint's name,
+    /// `"home-rotation"`, ...), applied after the level.
+    pub fix: Vec<String>,
+    /// Parameter groups freed, applied after `fix`.
+    pub free: Vec<String>,
+    /// A prior toward the nominal: `"default"`, `"xF"` or `"axis=MRAD,location=MM,..."`.
+    pub prior: Option<String>,
+    /// The loss: `"l2"` (default), `"huber[:K]"` or `"cauchy[:K]"`.
+    pub loss: Option<String>,
+    /// Drop the samples flagged as outliers and solve again.
+    pub exclude_outliers: bool,
+    /// K-fold cross-validation against the nominal and the levels (2..=20), in the report.
+    pub cv: Option<u32>,
 }
 
 /// A control request (client -> daemon).
@@ -1441,7 +1456,7 @@ mod tests {
         assert_eq!(
             codec::encode(&env).unwrap(),
             [
-                4, // version
+                5, // version
                 253, 8, 7, 6, 5, 4, 3, 2, 1, // client: u64 marker + little-endian
                 7, // request
                 4, // variant GetModel
@@ -1458,8 +1473,8 @@ mod tests {
                 message: "x".into(),
             },
         };
-        assert_eq!(codec::encode(&reply).unwrap(), [4, 0, 2, 3, 5, 1, b'x']);
-        assert!(codec::decode::<ReplyEnvelope>(&[4, 0, 2, 3, 99, 1, b'x'])
+        assert_eq!(codec::encode(&reply).unwrap(), [5, 0, 2, 3, 5, 1, b'x']);
+        assert!(codec::decode::<ReplyEnvelope>(&[5, 0, 2, 3, 99, 1, b'x'])
             .unwrap_err()
             .contains("unknown error code 99"));
     }
@@ -1579,7 +1594,7 @@ mod tests {
         env.sign(&key, &session);
         let tag = "d6f4899b3e8f298adca3373687df179e";
         assert_eq!(hex(env.body.tag().unwrap()), tag);
-        let mut want = vec![4, 253, 8, 7, 6, 5, 4, 3, 2, 1, 7, 7, 2, b'r', b'1'];
+        let mut want = vec![5, 253, 8, 7, 6, 5, 4, 3, 2, 1, 7, 7, 2, b'r', b'1'];
         want.extend((0..16).map(|i| u8::from_str_radix(&tag[2 * i..2 * i + 2], 16).unwrap()));
         assert_eq!(codec::encode(&env).unwrap(), want);
         assert!(daemon
@@ -1603,7 +1618,7 @@ mod tests {
         let digest = "a80cf15218aa315a";
         assert_eq!(format!("{:016x}", batch_digest(&h, &[r])), digest);
         h.sign(&key, &session, client, &[r]);
-        assert_eq!(hex(&h.tag), "ed7df879e4a5ca25abea82d6ca66fa57");
+        assert_eq!(hex(&h.tag), "4201c26f79e137376af813097eefe6b8");
         // The digest does not depend on the tag's own bytes.
         assert_eq!(format!("{:016x}", batch_digest(&h, &[r])), digest);
         let theirs = daemon.mac_key(&cred.verifier()).unwrap();

@@ -63,6 +63,9 @@ pub struct Args {
     /// Write the chosen configurations here (poe-poses/1 JSON, for `simulate --poses`).
     #[arg(long)]
     out: Option<PathBuf>,
+    /// The parameters the calibration will estimate (as for `solve`): the plan informs those.
+    #[command(flatten)]
+    groups: super::steer::GroupArgs,
     /// Print the comparison as JSON.
     #[arg(long)]
     json: bool,
@@ -89,6 +92,7 @@ fn promise(
     sigma: Sigma,
     points: &[nalgebra::Vector3<f64>],
     existing: &[Sample],
+    estimate: &SolveOptions,
 ) -> Result<Promise> {
     let mut exact = Simulator::new(model, Noise::None, 0, !points.is_empty());
     let origin = [nalgebra::Vector3::zeros()];
@@ -113,7 +117,7 @@ fn promise(
         samples,
         ..Default::default()
     };
-    let r = calibrate(model, &data, &SolveOptions::default())?.report;
+    let r = calibrate(model, &data, estimate)?.report;
     let mut stds: Vec<f64> = r.parameters.iter().filter_map(|p| p.std).collect();
     stds.sort_by(f64::total_cmp);
     Ok(Promise {
@@ -264,8 +268,11 @@ pub fn run(a: Args) -> Result<()> {
         })
         .collect();
     let (existing, existing_targets) = existing.map(|e| (e.samples, e.targets)).unwrap_or_default();
+    let mut estimate = SolveOptions::default();
+    a.groups.apply(&mut estimate, &model)?;
     let opts = PlanOptions {
         count: a.count,
+        estimate: estimate.clone(),
         sigma,
         tool_points: points.clone(),
         existing,
@@ -285,10 +292,10 @@ pub fn run(a: Args) -> Result<()> {
         .iter()
         .map(|s| exact(&model, s, &opts.existing_targets))
         .collect();
-    let planned = promise(&model, &chosen, sigma, &points, &measured)
+    let planned = promise(&model, &chosen, sigma, &points, &measured, &estimate)
         .context("predicting the planned set")?;
-    let random =
-        promise(&model, &random, sigma, &points, &measured).context("predicting the random set")?;
+    let random = promise(&model, &random, sigma, &points, &measured, &estimate)
+        .context("predicting the random set")?;
     let log_det_after = p.log_det.last().copied().unwrap_or(p.initial_log_det);
     if let Some(out) = &a.out {
         let doc = serde_json::json!({

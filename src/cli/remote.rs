@@ -224,6 +224,9 @@ pub struct CalibrateArgs {
     /// with the new version).
     #[arg(long, value_enum, default_value = "given")]
     base: super::solve::BaseArg,
+    /// What is estimated, and how (as for `solve`).
+    #[command(flatten)]
+    steer: super::steer::SteerArgs,
 }
 
 /// Runs `calibrate`, with a progress line on a terminal.
@@ -240,6 +243,13 @@ pub fn calibrate(a: CalibrateArgs) -> Result<()> {
         estimate_offsets: false,
         max_iterations: a.max_iterations,
         base: (a.base == super::solve::BaseArg::Estimate).then(|| "estimate".to_string()),
+        level: a.steer.groups.level.map(|l| l.name().to_string()),
+        fix: a.steer.groups.fix.clone(),
+        free: a.steer.groups.free.clone(),
+        prior: a.steer.prior.map(|p| p.to_string()),
+        loss: Some(a.steer.loss.to_string()),
+        exclude_outliers: a.steer.exclude_outliers,
+        cv: a.steer.cv.map(|k| k as u32),
     };
     let bar = super::spinner(&format!("calibrating {}", a.robot));
     let result = robot.calibrate(&options, |it, cost| {
@@ -281,6 +291,22 @@ pub fn calibrate(a: CalibrateArgs) -> Result<()> {
         }
         if let Some(m) = r["frame"]["message"].as_str() {
             println!("  note: {m}");
+        }
+        if let Some(v) = r.get("verdict") {
+            let usable = v["usable"].as_bool().unwrap_or(false);
+            println!(
+                "  verdict: {}",
+                if usable {
+                    "usable: the model is good to use"
+                } else {
+                    "NOT usable: do not deploy this version yet (it is stored; `rollback` returns to the previous one)"
+                }
+            );
+            for (key, label) in [("reasons", "because"), ("next_steps", "next")] {
+                for x in v[key].as_array().into_iter().flatten() {
+                    println!("    {label:<8} {}", x.as_str().unwrap_or(""));
+                }
+            }
         }
         if let Some(out) = &a.out {
             println!("  wrote {}", out.display());

@@ -378,7 +378,8 @@ pub fn summary(r: &SolveReport, unit: &str, distances: Option<(f64, f64)>) -> St
                 c.name,
                 len(c.position_rms),
                 len(c.position_max),
-                c.rotation_rms.map_or(String::new(), |x| format!(", {}", angle(x))),
+                c.rotation_rms
+                    .map_or(String::new(), |x| format!(", {}", angle(x))),
                 if c.failed_folds > 0 {
                     format!(", {} folds failed", c.failed_folds)
                 } else {
@@ -427,7 +428,11 @@ pub fn summary(r: &SolveReport, unit: &str, distances: Option<(f64, f64)>) -> St
             "loss        {}: {} reweighting rounds{}, {} samples down-weighted below 0.5",
             rb.loss,
             rb.rounds,
-            if rb.converged { "" } else { " (weights still moving)" },
+            if rb.converged {
+                ""
+            } else {
+                " (weights still moving)"
+            },
             rb.downweighted.len()
         );
     }
@@ -436,7 +441,13 @@ pub fn summary(r: &SolveReport, unit: &str, distances: Option<(f64, f64)>) -> St
             .excluded
             .iter()
             .take(10)
-            .map(|o| format!("{} ({:.1} sigma)", o.sample, o.position_sigmas.max(o.rotation_sigmas)))
+            .map(|o| {
+                format!(
+                    "{} ({:.1} sigma)",
+                    o.sample,
+                    o.position_sigmas.max(o.rotation_sigmas)
+                )
+            })
             .collect();
         let _ = writeln!(
             s,

@@ -5,9 +5,9 @@ use anyhow::{anyhow, Result};
 use poe_calib_proto::PoeModel;
 use poe_calib_server::engine::{Level, Loss, Prior, SolveOptions, Steering};
 
-/// What is estimated, and how.
+/// Which parameters are estimated.
 #[derive(clap::Args, Debug, Clone, Default)]
-pub struct SteerArgs {
+pub struct GroupArgs {
     /// Calibration level: `offsets` (joint offsets and the base and tool frames only),
     /// `geometric` (axes and tool frame, gains held) or `full` (everything; the default).
     #[arg(long, value_name = "LEVEL")]
@@ -19,6 +19,27 @@ pub struct SteerArgs {
     /// Free parameter groups (same names as --fix), applied after --level and --fix.
     #[arg(long, value_name = "GROUP,...")]
     pub free: Vec<String>,
+}
+
+impl GroupArgs {
+    /// Applies the level and groups to `opts` for `model`.
+    pub fn apply(&self, opts: &mut SolveOptions, model: &PoeModel) -> Result<()> {
+        Steering {
+            level: self.level,
+            fix: self.fix.clone(),
+            free: self.free.clone(),
+        }
+        .apply(opts, model)
+        .map_err(|e| anyhow!("--fix/--free/--level: {e}"))
+    }
+}
+
+/// What is estimated, and how.
+#[derive(clap::Args, Debug, Clone, Default)]
+pub struct SteerArgs {
+    /// The parameter groups.
+    #[command(flatten)]
+    pub groups: GroupArgs,
     /// Pull the parameters toward the nominal with a prior: `default` (1 mrad and 1 mm per
     /// parameter), `xF` (the defaults times F) or axis=MRAD,location=MM,home-rotation=MRAD,
     /// home-position=MM,offsets=MRAD.
@@ -41,13 +62,7 @@ pub struct SteerArgs {
 impl SteerArgs {
     /// Applies the options to `opts` for `model`.
     pub fn apply(&self, opts: &mut SolveOptions, model: &PoeModel) -> Result<()> {
-        Steering {
-            level: self.level,
-            fix: self.fix.clone(),
-            free: self.free.clone(),
-        }
-        .apply(opts, model)
-        .map_err(|e| anyhow!("--fix/--free/--level: {e}"))?;
+        self.groups.apply(opts, model)?;
         opts.prior = self.prior;
         opts.loss = self.loss;
         opts.exclude_outliers = self.exclude_outliers;
@@ -75,11 +90,11 @@ pub fn rerun_command(drop: &[&str]) -> String {
             i += 1;
             // A value follows unless given with '=' or the flag is a switch.
             let switch = matches!(flag, "--exclude-outliers");
-            if !a.contains('=')
-                && !switch
-                && i < args.len()
-                && !(flag == "--prior" && args[i].starts_with("--"))
-            {
+            let takes_next = !(a.contains('=')
+                || switch
+                || i >= args.len()
+                || flag == "--prior" && args[i].starts_with("--"));
+            if takes_next {
                 i += 1;
             }
             continue;

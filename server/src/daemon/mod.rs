@@ -37,7 +37,10 @@ mod store;
 use store::Seen;
 pub use store::{verify, LogVerification, StoreError, Verification};
 
-use crate::engine::{calibrate_with_progress, BaseMode, Method, ResidualKind, SolveOptions};
+use crate::engine::{
+    calibrate_with_progress, cross_validate, verdict, BaseMode, Commands, Level, Loss, Method,
+    Prior, ResidualKind, SolveOptions, Steering,
+};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
@@ -200,6 +203,8 @@ struct Job {
     /// A copy of the robot's compact samples: decoded on the solver thread, not the loop's.
     samples: store::Samples,
     options: SolveOptions,
+    /// K-fold cross-validation requested with it.
+    cv: Option<usize>,
 }
 
 /// Who waits for a calibration: (client, request).
@@ -757,7 +762,25 @@ fn worker(
                 last = Instant::now();
             }
         })
-        .map_err(|e| e.to_string());
+        .map_err(|e| e.to_string())
+        .and_then(|mut cal| {
+            if let Some(k) = job.cv {
+                cal.report.cross_validation = Some(
+                    cross_validate(&job.nominal, &data, &job.options, k)
+                        .map_err(|e| format!("cross-validation: {e}"))?,
+                );
+            }
+            let cmds = Commands {
+                plan: format!(
+                    "poe-calib model --robot {r} --version 0 --out nominal.json && poe-calib plan --model nominal.json --out more-poses.json",
+                    r = job.robot
+                ),
+                rerun: format!("poe-calib calibrate --robot {}", job.robot),
+                unit: job.nominal.length_unit.clone(),
+            };
+            cal.report.verdict = Some(verdict(&cal.report, &data, &cmds));
+            Ok(cal)
+        });
         let _ = out.send(WorkerMsg::Done {
             robot: job.robot,
             samples,
@@ -767,7 +790,12 @@ fn worker(
     }
 }
 
-fn solve_options(o: &CalibrateOptions) -> Result<SolveOptions, String> {
+/// The solver options of a request for a robot with nominal `model`, and its cross-validation
+/// folds.
+fn solve_options(
+    o: &CalibrateOptions,
+    model: &PoeModel,
+) -> Result<(SolveOptions, Option<usize>), String> {
     let mut s = SolveOptions::default();
     match o.method.as_deref() {
         None | Some("lm") => s.method = Method::Lm,
@@ -803,7 +831,40 @@ fn solve_options(o: &CalibrateOptions) -> Result<SolveOptions, String> {
         }
         s.max_iterations = m as usize;
     }
-    Ok(s)
+    if o.fix.len() + o.free.len() > 64 {
+        return Err("options.fix/free: at most 64 groups".into());
+    }
+    let level = o
+        .level
+        .as_deref()
+        .map(str::parse::<Level>)
+        .transpose()
+        .map_err(|e| format!("options.level: {e}"))?;
+    Steering {
+        level,
+        fix: o.fix.clone(),
+        free: o.free.clone(),
+    }
+    .apply(&mut s, model)
+    .map_err(|e| format!("options.fix/free: {e}"))?;
+    s.prior = o
+        .prior
+        .as_deref()
+        .map(str::parse::<Prior>)
+        .transpose()
+        .map_err(|e| format!("options.prior: {e}"))?;
+    if let Some(l) = &o.loss {
+        s.loss = l
+            .parse::<Loss>()
+            .map_err(|e| format!("options.loss: {e}"))?;
+    }
+    s.exclude_outliers = o.exclude_outliers;
+    let cv = match o.cv {
+        None => None,
+        Some(k @ 2..=20) => Some(k as usize),
+        Some(k) => return Err(format!("options.cv: {k} is not in 2..=20")),
+    };
+    Ok((s, cv))
 }
 
 impl Daemon {
@@ -1450,7 +1511,7 @@ impl Daemon {
         if !self.store.robots.contains_key(&robot) {
             return self.unknown_robot(client, request, &robot);
         }
-        if let Err(e) = solve_options(&options) {
+        if let Err(e) = solve_options(&options, &self.store.robots[&robot].nominal) {
             return self.error(client, request, ErrorCode::InvalidArgument, e);
         }
         let s = self.solving.entry(robot.clone()).or_default();
@@ -1470,11 +1531,13 @@ impl Daemon {
 
     fn start_solve(&mut self, robot: &str, options: CalibrateOptions, waiters: Waiters) {
         let r = &self.store.robots[robot];
+        let (options, cv) = solve_options(&options, &r.nominal).expect("checked on arrival");
         let job = Job {
             robot: robot.to_string(),
             nominal: r.nominal.clone(),
             samples: r.samples.clone(),
-            options: solve_options(&options).expect("checked on arrival"),
+            options,
+            cv,
         };
         let sent = self.jobs.as_ref().is_some_and(|tx| tx.send(job).is_ok());
         if !sent {

@@ -36,7 +36,7 @@ fn folds(data: &MeasurementSet, k: usize) -> Vec<Vec<usize>> {
 
 fn subset(data: &MeasurementSet, idx: &[usize]) -> MeasurementSet {
     MeasurementSet {
-        samples: idx.iter().map(|&i| data.samples[i].clone()).collect(),
+        samples: idx.iter().map(|&i| data.samples[i]).collect(),
         ..data.without_samples()
     }
 }
@@ -132,7 +132,10 @@ fn alternatives(opts: &SolveOptions, model: &PoeModel) -> Vec<(String, String, S
         };
         set_level(&mut o, model, Level::Full);
         let (name, flags) = if flag.is_empty() {
-            ("full with the default prior".to_string(), "--prior".to_string())
+            (
+                "full with the default prior".to_string(),
+                "--prior".to_string(),
+            )
         } else {
             (
                 format!("full with the prior {flag}"),

@@ -56,12 +56,13 @@ mod plausible;
 mod report;
 mod solve;
 mod steer;
-mod verdict;
 #[cfg(test)]
 mod tests;
 #[cfg(test)]
 mod tests_steer;
+mod verdict;
 
+pub use cv::cross_validate;
 pub use frame::{register, BaseMode, Registration};
 pub use jacobian::ResidualKind;
 pub use plan::{plan, Plan, PlanOptions};
@@ -71,10 +72,9 @@ pub use report::{
     Identifiability, IterationRecord, Method, Outlier, ParameterEstimate, ProblemSize, RobustFit,
     SolveReport, TargetEstimate, Termination, Validation, VarianceFactors, Verdict, WeightsUsed,
 };
-pub use cv::cross_validate;
-pub use steer::{set_level, Fixed, Level, Loss, Prior, Steering};
-pub use verdict::{angle, length, verdict, Commands};
 pub use solve::{
     assess, calibrate, calibrate_with_progress, error_stats, sample_errors, validate, Calibration,
     SolveError, SolveOptions,
 };
+pub use steer::{set_level, Fixed, Level, Loss, Prior, Steering};
+pub use verdict::{angle, length, verdict, Commands};

@@ -104,7 +104,9 @@ fn complement_of(cs: &[Twist]) -> (usize, Matrix6<f64>) {
             }
         }
         let n = u.norm();
-        (n > 1e-9 * v.norm().max(1e-300)).then(|| q.push(u / n)).is_some()
+        (n > 1e-9 * v.norm().max(1e-300))
+            .then(|| q.push(u / n))
+            .is_some()
     };
     for c in cs {
         push(&mut q, *c);
@@ -125,7 +127,10 @@ fn complement_of(cs: &[Twist]) -> (usize, Matrix6<f64>) {
         if q.len() == 6 {
             break;
         }
-        push(&mut q, Twist::from_fn(|r, _| if r == i { 1.0 } else { 0.0 }));
+        push(
+            &mut q,
+            Twist::from_fn(|r, _| if r == i { 1.0 } else { 0.0 }),
+        );
     }
     let mut out = Matrix6::zeros();
     for (c, b) in q[k..].iter().enumerate() {
@@ -203,6 +208,7 @@ pub(crate) struct Estimated {
 
 impl Estimated {
     /// `M` and the screws free, as `offsets` says for the offsets, no targets.
+    #[cfg(test)]
     pub fn screws_and_home(offsets: bool) -> Self {
         Estimated {
             home: true,
@@ -263,6 +269,7 @@ pub(crate) struct Layout {
 impl Layout {
     /// Builds the layout at the current model (revolute bases depend on the current screw),
     /// with `M` estimated and no targets.
+    #[cfg(test)]
     pub fn new(model: &PoeModel, offsets: bool) -> Self {
         Self::with(model, Estimated::screws_and_home(offsets))
     }
@@ -486,9 +493,7 @@ impl Layout {
                     ),
                     None => out.extend(t.screw[*joint].iter().map(|s| Cow::Borrowed(s.as_str()))),
                 },
-                Block::Home { .. } => {
-                    out.extend(t.home.iter().map(|s| Cow::Borrowed(s.as_str())))
-                }
+                Block::Home { .. } => out.extend(t.home.iter().map(|s| Cow::Borrowed(s.as_str()))),
                 Block::Base => out.extend(
                     [
                         "base.w.x", "base.w.y", "base.w.z", "base.v.x", "base.v.y", "base.v.z",

@@ -17,6 +17,7 @@
 
 use super::jacobian::{eval_sample, ModelCache, ResidualKind, Rows, Scratch, Weights, MAX_DIM};
 use super::params::Layout;
+use super::solve::SolveOptions;
 use nalgebra::{DMatrix, Vector3};
 use poe_calib_proto::{PoeModel, Sample, Sigma, Target};
 
@@ -25,6 +26,9 @@ use poe_calib_proto::{PoeModel, Sample, Sigma, Target};
 pub struct PlanOptions {
     /// How many configurations to choose.
     pub count: usize,
+    /// What the calibration will estimate ([`SolveOptions::fixed`], `estimate_offsets`): the
+    /// plan informs only those parameters.
+    pub estimate: SolveOptions,
     /// The measurement noise (weights the rows; position against rotation matters).
     pub sigma: Sigma,
     /// Position-only measurements (a laser tracker) of these targets in the tool frame; empty
@@ -70,7 +74,7 @@ pub fn plan(model: &PoeModel, candidates: &[Vec<f64>], opts: &PlanOptions) -> Re
     opts.sigma.check()?;
     let mut m = model.clone();
     m.project();
-    let layout = Layout::new(&m, false);
+    let layout = Layout::with(&m, super::steer::estimated(&opts.estimate, true, 0));
     let n = layout.dim;
     let cache = ModelCache::new(&m);
     let mut scratch = Scratch::new();
@@ -217,6 +221,7 @@ mod tests {
     fn opts(count: usize, tool_points: Vec<Vector3<f64>>) -> PlanOptions {
         PlanOptions {
             count,
+            estimate: SolveOptions::default(),
             sigma: Sigma::default(),
             tool_points,
             existing: Vec::new(),

@@ -253,22 +253,17 @@ impl Prior {
 
 /// The loss of the fit, on standardised per-sample errors `e` (position and rotation apart:
 /// the error's norm over its sigma).
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase", tag = "kind", content = "k")]
 pub enum Loss {
     /// Least squares (the default): the maximum-likelihood estimate under Gaussian noise, with
     /// the covariance that goes with it.
+    #[default]
     L2,
     /// Huber: weight `min(1, k / e)`; default `k = 3`.
     Huber(f64),
     /// Cauchy: weight `1 / (1 + (e / k)^2)`; default `k = 3`.
     Cauchy(f64),
-}
-
-impl Default for Loss {
-    fn default() -> Self {
-        Loss::L2
-    }
 }
 
 impl Loss {
@@ -551,11 +546,17 @@ mod tests {
     #[test]
     fn prior_and_loss_parse() {
         let p: Prior = "axis=2mrad,location=0.5".parse().unwrap();
-        assert_eq!((p.axis_mrad, p.location_mm, p.home_position_mm), (2.0, 0.5, 1.0));
+        assert_eq!(
+            (p.axis_mrad, p.location_mm, p.home_position_mm),
+            (2.0, 0.5, 1.0)
+        );
         let p: Prior = "x3".parse().unwrap();
         assert_eq!(p.offset_mrad, 3.0);
         assert!("axis=-1".parse::<Prior>().is_err());
-        assert!("speed=1".parse::<Prior>().unwrap_err().contains("unknown key"));
+        assert!("speed=1"
+            .parse::<Prior>()
+            .unwrap_err()
+            .contains("unknown key"));
         assert_eq!("huber".parse::<Loss>().unwrap(), Loss::Huber(3.0));
         assert_eq!("cauchy:2".parse::<Loss>().unwrap(), Loss::Cauchy(2.0));
         assert!("huber:0".parse::<Loss>().is_err());

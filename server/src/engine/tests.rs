@@ -40,8 +40,14 @@ fn assert_stats_match(
             (got.position_rms, want.position_rms),
             (got.position_max, want.position_max),
             (got.position_mean, want.position_mean),
-            (got.rotation_rms.unwrap_or(-1.0), want.rotation_rms.unwrap_or(-1.0)),
-            (got.rotation_max.unwrap_or(-1.0), want.rotation_max.unwrap_or(-1.0)),
+            (
+                got.rotation_rms.unwrap_or(-1.0),
+                want.rotation_rms.unwrap_or(-1.0),
+            ),
+            (
+                got.rotation_max.unwrap_or(-1.0),
+                want.rotation_max.unwrap_or(-1.0),
+            ),
         ] {
             assert!((g - w).abs() <= 1e-12 * w.max(1.0), "{got:?} vs {want:?}");
         }
@@ -546,6 +552,7 @@ fn planned_poses_calibrate_better_than_random_ones() {
             .collect();
         let opts = PlanOptions {
             count: k,
+            estimate: SolveOptions::default(),
             sigma: paper,
             tool_points: vec![],
             existing: Vec::new(),

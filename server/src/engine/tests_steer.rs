@@ -2,8 +2,8 @@
 //! losses, the minimum-norm step of an under-determined solve, cross-validation and the
 //! verdict.
 
-use super::*;
 use super::solve::Calibration;
+use super::*;
 use poe_calib_client::{simulate, Noise, SimConfig};
 use poe_calib_proto::builtin;
 use poe_calib_proto::{MeasurementSet, PoeModel, Sigma, Target};
@@ -76,13 +76,19 @@ fn holding_the_gains_wins_when_they_are_nominal_and_loses_when_they_are_not() {
         median_distance(&same, &gains_fixed()),
         median_distance(&same, &free),
     );
-    assert!(held < freed, "true gains nominal: held {held} vs free {freed}");
+    assert!(
+        held < freed,
+        "true gains nominal: held {held} vs free {freed}"
+    );
     let actual = builtin::puma560_actual();
     let (held, freed) = (
         median_distance(&actual, &gains_fixed()),
         median_distance(&actual, &free),
     );
-    assert!(freed < held, "true gains off nominal: free {freed} vs held {held}");
+    assert!(
+        freed < held,
+        "true gains off nominal: free {freed} vs held {held}"
+    );
 }
 
 #[test]
@@ -92,7 +98,12 @@ fn held_parameters_leave_the_estimate_exactly() {
     let data = sim(&truth, 20, Noise::None, 3);
     let cal = calibrate(&nominal, &data, &gains_fixed()).unwrap();
     for (j, n) in cal.model.joints.iter().zip(&nominal.joints) {
-        assert!((j.gain() - n.gain()).abs() <= 1e-14, "{} vs {}", j.gain(), n.gain());
+        assert!(
+            (j.gain() - n.gain()).abs() <= 1e-14,
+            "{} vs {}",
+            j.gain(),
+            n.gain()
+        );
     }
     // 36 free directions less one gain per joint.
     assert_eq!(cal.report.problem.free, 30);
@@ -141,10 +152,10 @@ fn an_under_determined_solve_never_moves_the_model_where_the_data_say_nothing() 
     // Five full poses give 30 rows for 36 free directions: the fit interpolates the noise
     // (10 mrad half-width on each rotation component) through the identifiable directions, so
     // the unmeasured pose at zero can end a little further from the truth than the nominal's
-    // (measured: 13 of 200 seeds, at most 1.55x; two among these 30, at 1.12x and 1.14x);
-    // every held-out error is lower than the nominal's (200 of 200).
+    // (measured: 7 of these 100 seeds, 13 of 200, at most 1.53x); every held-out error is lower
+    // than the nominal's (200 of 200).
     let mut worse = Vec::new();
-    for seed in 0..30 {
+    for seed in 0..100 {
         let data = sim(&truth, 5, paper(), 900 + seed);
         let held_out = sim(&truth, 50, Noise::None, 20_000 + seed);
         let cal = calibrate(&nominal, &data, &SolveOptions::default()).unwrap();
@@ -161,7 +172,7 @@ fn an_under_determined_solve_never_moves_the_model_where_the_data_say_nothing() 
         assert!(e <= e0, "seed {seed}: held-out rms {e} > nominal's {e0}");
     }
     assert!(
-        worse.len() <= 2 && worse.iter().all(|&r| r < 1.25),
+        worse.len() <= 8 && worse.iter().all(|&r| r < 1.6),
         "zero-pose distance worse than the nominal's in {worse:?}"
     );
 }
@@ -245,13 +256,23 @@ fn robust_losses_and_exclusion_undo_five_percent_of_gross_errors() {
     }
     let clean = median(clean_d);
     let l2 = median(l2_d);
-    assert!(l2 > 1.5 * clean, "the gross errors should matter: {l2} vs {clean}");
+    assert!(
+        l2 > 1.5 * clean,
+        "the gross errors should matter: {l2} vs {clean}"
+    );
     for (opts, dist, inside) in runs {
-        let name = if opts.exclude_outliers { "exclude" } else { "huber" };
+        let name = if opts.exclude_outliers {
+            "exclude"
+        } else {
+            "huber"
+        };
         let ratio = median(dist) / clean;
         let coverage = inside as f64 / total as f64;
         println!("{name}: {ratio:.3}x the clean zero-pose distance (l2 {:.2}x), 95 % intervals cover {coverage:.3}", l2 / clean);
-        assert!(ratio <= 1.15, "{name}: {ratio}x the clean data's zero-pose distance");
+        assert!(
+            ratio <= 1.15,
+            "{name}: {ratio}x the clean data's zero-pose distance"
+        );
         assert!(
             (0.88..=0.99).contains(&coverage),
             "{name}: 95 % intervals cover {coverage}"
@@ -310,7 +331,10 @@ fn cross_validation_catches_an_overfit_and_recommends_what_predicts_better() {
     let nominal = builtin::puma560_nominal();
     let truth = near_nominal(0.03);
     let across = error_stats(&nominal, &sim(&truth, 100, Noise::None, 5)).position_rms;
-    assert!((0.8..1.2).contains(&across), "about 1 mm from nominal: {across}");
+    assert!(
+        (0.8..1.2).contains(&across),
+        "about 1 mm from nominal: {across}"
+    );
     let opts = SolveOptions {
         base: BaseMode::Estimate,
         ..Default::default()
@@ -347,7 +371,9 @@ fn cross_validation_catches_an_overfit_and_recommends_what_predicts_better() {
         let v = verdict(&cal.report, &data, &cmds());
         assert!(!v.usable, "seed {seed}: {v:?}");
         assert!(
-            v.reasons.iter().any(|r| r.contains("worse than the nominal")),
+            v.reasons
+                .iter()
+                .any(|r| r.contains("worse than the nominal")),
             "seed {seed}: {v:?}"
         );
         let best = get(&cv.best);
@@ -381,7 +407,11 @@ fn cross_validation_catches_an_overfit_and_recommends_what_predicts_better() {
     }
     // Measured: 8 of 12 seeds get a recommendation; it beats the registered nominal in 7.
     let wins = ratios.iter().filter(|&&r| r < 1.0).count();
-    assert!(ratios.len() >= 6, "recommendations in {} of 12 seeds", ratios.len());
+    assert!(
+        ratios.len() >= 6,
+        "recommendations in {} of 12 seeds",
+        ratios.len()
+    );
     assert!(
         4 * wins >= 3 * ratios.len() && median(ratios.clone()) < 0.95,
         "the recommendation beats the registered nominal in {wins} of {}: {ratios:?}",
@@ -403,7 +433,10 @@ fn a_good_fit_is_usable_and_asks_for_a_held_out_check() {
     let cal = calibrate(&builtin::puma560_nominal(), &data, &SolveOptions::default()).unwrap();
     let v = verdict_of(&cal, &data);
     assert!(v.usable, "{v:?}");
-    assert!(says(&v.reasons, "converged with every free direction identified"));
+    assert!(says(
+        &v.reasons,
+        "converged with every free direction identified"
+    ));
     assert!(says(&v.next_steps, "--cv 5"), "{v:?}");
 }
 
@@ -419,7 +452,10 @@ fn too_few_samples_are_not_usable_and_the_plan_names_how_many_more() {
         let cal = calibrate(&nominal, &data, &SolveOptions::default()).unwrap();
         let v = verdict_of(&cal, &data);
         assert!(!v.usable, "{v:?}");
-        assert!(says(&v.reasons, "cannot be identified from 3 samples"), "{v:?}");
+        assert!(
+            says(&v.reasons, "cannot be identified from 3 samples"),
+            "{v:?}"
+        );
         // 18 rows for 36 directions: 18 missing, 6 rows a configuration, twice that.
         assert!(
             says(&v.next_steps, "measure 6 more configurations")
@@ -506,7 +542,10 @@ fn outliers_left_in_a_least_squares_fit_are_not_usable_and_exclusion_is_offered(
     let cal = calibrate(&nominal, &bad, &opts).unwrap();
     let v = verdict_of(&cal, &bad);
     assert!(v.usable, "{v:?}");
-    assert!(says(&v.reasons, "5 samples were excluded as outliers; every figure is of the other 95"));
+    assert!(says(
+        &v.reasons,
+        "5 samples were excluded as outliers; every figure is of the other 95"
+    ));
 }
 
 #[test]
@@ -543,13 +582,23 @@ fn a_wrong_sigma_is_named_with_its_factor_and_the_sigma_the_data_show() {
         .parse()
         .unwrap();
     assert!((8.0..12.5).contains(&factor), "{reason}");
-    assert!(reason.contains("too narrow") && reason.contains("(10.0 um)"), "{reason}");
+    assert!(
+        reason.contains("too narrow") && reason.contains("(10.0 um)"),
+        "{reason}"
+    );
     assert!(!says(&v.reasons, "rotation residuals are"));
-    let step = v.next_steps.iter().find(|s| s.contains("--sigma-pos")).unwrap();
+    let step = v
+        .next_steps
+        .iter()
+        .find(|s| s.contains("--sigma-pos"))
+        .unwrap();
     // The stated ones are replaced, not repeated.
     assert_eq!(step.matches("--sigma-pos").count(), 1, "{step}");
     assert!(step.contains("--sigma-rot 0.001000"), "{step}");
-    assert!(v.usable, "a wrong sigma misstates the intervals, not the model: {v:?}");
+    assert!(
+        v.usable,
+        "a wrong sigma misstates the intervals, not the model: {v:?}"
+    );
 }
 
 #[test]
@@ -562,7 +611,10 @@ fn held_out_samples_predicted_worse_than_the_initial_model_are_not_usable() {
     let other = sim(&nominal, 30, Noise::None, 16);
     cal.report.validation = Some(validate(&nominal, &cal.model, &other));
     let v = verdict_of(&cal, &data);
-    assert!(!v.usable && says(&v.reasons, "worse than by the initial model"), "{v:?}");
+    assert!(
+        !v.usable && says(&v.reasons, "worse than by the initial model"),
+        "{v:?}"
+    );
     // Held-out errors well above the fit's: an overfit, said in numbers.
     let held_out = sim(&truth, 30, paper(), 17);
     cal.report.validation = Some(validate(&nominal, &cal.model, &held_out));

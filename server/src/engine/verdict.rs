@@ -168,7 +168,7 @@ pub fn verdict(report: &SolveReport, data: &MeasurementSet, cmd: &Commands) -> V
     // as much as a wrong sigma does; they are told apart by how many samples stand out (a
     // wrong sigma makes most of them outliers), and a few are dealt with first.
     let few_outliers = !report.outliers.is_empty() && 4 * report.outliers.len() <= p.samples;
-    if !report.variance_factors.applied && !(few_outliers && report.robust.is_none()) {
+    if !(report.variance_factors.applied || few_outliers && report.robust.is_none()) {
         let vf = &report.variance_factors;
         let w = &report.weights;
         let ratio = |f: Option<f64>| f.map(|f| f.max(0.0).sqrt());
@@ -219,7 +219,11 @@ pub fn verdict(report: &SolveReport, data: &MeasurementSet, cmd: &Commands) -> V
             report.outliers.len(),
             report.outlier_threshold,
             list.join(", "),
-            if report.outliers.len() > 8 { ", ..." } else { "" }
+            if report.outliers.len() > 8 {
+                ", ..."
+            } else {
+                ""
+            }
         ));
         next.push(format!(
             "solve again without them: `{} --exclude-outliers`, or down-weight them with `{} --loss huber`",
@@ -273,9 +277,7 @@ pub fn verdict(report: &SolveReport, data: &MeasurementSet, cmd: &Commands) -> V
                          configurations"
                             .into(),
                     );
-                } else if best.name != "chosen"
-                    && best.position_rms < 0.95 * chosen.position_rms
-                {
+                } else if best.name != "chosen" && best.position_rms < 0.95 * chosen.position_rms {
                     next.push(format!(
                         "{} predicts best ({} held-out RMS against {}): `{} {}`",
                         best.name,
