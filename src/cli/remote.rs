@@ -269,14 +269,19 @@ pub fn calibrate(a: CalibrateArgs) -> Result<()> {
         println!("{}", serde_json::to_string_pretty(&v)?);
     } else {
         let r = &result.report;
+        let len = |v: &serde_json::Value| {
+            poe_calib_server::engine::length(
+                v.as_f64().unwrap_or(f64::NAN),
+                &result.model.length_unit,
+            )
+        };
         println!(
-            "{}: version {} — {}\n  position RMS {:.4} -> {:.4} {}, rank {} of {}",
+            "{}: version {} — {}\n  position RMS {} -> {}, rank {} of {}",
             a.robot,
             result.version,
             r["message"].as_str().unwrap_or(""),
-            r["before"]["position_rms"].as_f64().unwrap_or(f64::NAN),
-            r["after"]["position_rms"].as_f64().unwrap_or(f64::NAN),
-            result.model.length_unit,
+            len(&r["before"]["position_rms"]),
+            len(&r["after"]["position_rms"]),
             r["problem"]["rank"],
             r["problem"]["parameters"],
         );
