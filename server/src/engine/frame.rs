@@ -357,24 +357,34 @@ pub(crate) fn split_base(
     report.after = at.report.after;
     report.outliers = at.report.outliers;
     robot.base = base;
+    report.base = Some(base_estimate(
+        base,
+        b0,
+        free.then(|| std::array::from_fn(|k| var_b[k])),
+        "the robot's parameters change least from nominal (axis directions weighted by the \
+         arm's reach); the base pose takes the rest",
+    ));
+    Ok((robot, report))
+}
+
+/// The report's base estimate: `base` with its variances (translation, then rotation), the first
+/// guess `b0` and how the gauge was chosen.
+fn base_estimate(base: Se3, b0: Se3, var: Option<[f64; 6]>, gauge: &str) -> BaseEstimate {
     let rows = |t: &Se3| -> [[f64; 4]; 4] {
         let m = t.to_matrix();
         std::array::from_fn(|r| std::array::from_fn(|c| m[(r, c)]))
     };
     let (roll, pitch, yaw) = Rotation3::from_matrix_unchecked(base.rot).euler_angles();
-    let sd = |k: usize| var_b[k].max(0.0).sqrt();
-    report.base = Some(BaseEstimate {
+    let sd = |v: &[f64; 6], k: usize| v[k].max(0.0).sqrt();
+    BaseEstimate {
         pose: rows(&base),
         translation: base.trans.into(),
         rpy: [roll, pitch, yaw],
-        translation_std: free.then(|| [sd(0), sd(1), sd(2)]),
-        rotation_std: free.then(|| [sd(3), sd(4), sd(5)]),
+        translation_std: var.map(|v| [sd(&v, 0), sd(&v, 1), sd(&v, 2)]),
+        rotation_std: var.map(|v| [sd(&v, 3), sd(&v, 4), sd(&v, 5)]),
         first_guess: rows(&b0),
-        gauge: "the robot's parameters change least from nominal (axis directions weighted by the \
-                arm's reach); the base pose takes the rest"
-            .into(),
-    });
-    Ok((robot, report))
+        gauge: gauge.into(),
+    }
 }
 
 /// The fit `core` of a solve with a base block (the correction `E` of the first guess `b0` in
@@ -404,23 +414,13 @@ pub(crate) fn base_from_block(b0: Se3, core: Core) -> (PoeModel, SolveReport) {
     }
     let j = map * ad;
     let var = (j * cb * j.transpose()).diagonal();
-    let sd = |k: usize| var[k].max(0.0).sqrt();
-    let rows = |t: &Se3| -> [[f64; 4]; 4] {
-        let m = t.to_matrix();
-        std::array::from_fn(|r| std::array::from_fn(|c| m[(r, c)]))
-    };
-    let (roll, pitch, yaw) = Rotation3::from_matrix_unchecked(base.rot).euler_angles();
-    report.base = Some(BaseEstimate {
-        pose: rows(&base),
-        translation: base.trans.into(),
-        rpy: [roll, pitch, yaw],
-        translation_std: free.then(|| [sd(0), sd(1), sd(2)]),
-        rotation_std: free.then(|| [sd(3), sd(4), sd(5)]),
-        first_guess: rows(&b0),
-        gauge: "none needed: with parameters held or a prior, the base pose is estimated with the \
-                robot's parameters in one fit"
-            .into(),
-    });
+    report.base = Some(base_estimate(
+        base,
+        b0,
+        free.then(|| std::array::from_fn(|k| var[k])),
+        "none needed: with parameters held or a prior, the base pose is estimated with the \
+         robot's parameters in one fit",
+    ));
     (robot, report)
 }
 

@@ -894,17 +894,12 @@ pub(crate) fn solve_core(
             for j in 0..n {
                 step[j] = step_s[j] / d[j];
             }
-            let mut trial = model.clone();
-            layout.apply(&mut trial, &step);
-            trial_layout.clone_from(&layout);
-            trial_layout.refresh(&trial);
-            let (trial_cost, _) = evaluate(
-                &trial,
-                &trial_layout,
-                data,
-                &weights,
-                kind,
-                prior,
+            let (trial, trial_cost) = trial_point(
+                &model,
+                &layout,
+                &step,
+                &mut trial_layout,
+                (data, &weights, kind, prior),
                 &mut trial_acc,
                 &mut scratch,
             );
@@ -999,17 +994,12 @@ pub(crate) fn solve_core(
         }
         iteration += 1;
 
-        let mut trial = model.clone();
-        layout.apply(&mut trial, &step);
-        trial_layout.clone_from(&layout);
-        trial_layout.refresh(&trial);
-        let (trial_cost, _) = evaluate(
-            &trial,
-            &trial_layout,
-            data,
-            &weights,
-            kind,
-            prior,
+        let (trial, trial_cost) = trial_point(
+            &model,
+            &layout,
+            &step,
+            &mut trial_layout,
+            (data, &weights, kind, prior),
             &mut trial_acc,
             &mut scratch,
         );
@@ -1171,6 +1161,42 @@ fn null_pull(a: &[f64], n: usize, rank: usize, delta: &[f64], out: &mut [f64]) {
             out[i] += c * u[i];
         }
     }
+}
+
+/// What every evaluation of one solve shares: the data, their weights, the residual, the prior.
+type Problem<'a> = (
+    &'a MeasurementSet,
+    &'a [Weights],
+    ResidualKind,
+    Option<&'a PriorRows>,
+);
+
+/// The model `step` (reduced coordinates) away from `model`, its layout (in `trial_layout`),
+/// its normal equations (in `acc`) and its cost.
+fn trial_point(
+    model: &PoeModel,
+    layout: &Layout,
+    step: &[f64],
+    trial_layout: &mut Layout,
+    (data, weights, kind, prior): Problem<'_>,
+    acc: &mut Normal,
+    scratch: &mut Scratch,
+) -> (PoeModel, f64) {
+    let mut trial = model.clone();
+    layout.apply(&mut trial, step);
+    trial_layout.clone_from(layout);
+    trial_layout.refresh(&trial);
+    let (cost, _) = evaluate(
+        &trial,
+        trial_layout,
+        data,
+        weights,
+        kind,
+        prior,
+        acc,
+        scratch,
+    );
+    (trial, cost)
 }
 
 struct Diagnosis<'a> {
