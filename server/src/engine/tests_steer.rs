@@ -76,6 +76,7 @@ fn holding_the_gains_wins_when_they_are_nominal_and_loses_when_they_are_not() {
         median_distance(&same, &gains_fixed()),
         median_distance(&same, &free),
     );
+    println!("true gains nominal: median zero-pose distance held {held:.3}, free {freed:.3}");
     assert!(
         held < freed,
         "true gains nominal: held {held} vs free {freed}"
@@ -85,6 +86,7 @@ fn holding_the_gains_wins_when_they_are_nominal_and_loses_when_they_are_not() {
         median_distance(&actual, &gains_fixed()),
         median_distance(&actual, &free),
     );
+    println!("true gains off nominal: median zero-pose distance held {held:.3}, free {freed:.3}");
     assert!(
         freed < held,
         "true gains off nominal: free {freed} vs held {held}"
@@ -467,6 +469,7 @@ fn too_few_samples_are_not_usable_and_the_plan_names_how_many_more() {
         rms0.push(error_stats(&nominal, &held_out).position_rms);
     }
     let (m, m0) = (median(rms), median(rms0));
+    println!("m = 3: median held-out rms {m:.3} against the nominal's {m0:.3}");
     assert!(m < m0, "median held-out rms {m} against the nominal's {m0}");
 }
 
