@@ -1,0 +1,229 @@
+//! Durability and commits: the changes a loop pass makes (batches, versions, rollbacks, removals),
+//! handed to one writer thread per lane as a generation; the writers append and `fdatasync`; the
+//! loop answers a generation's requests only once its writer reports it durable, and settles each
+//! change (kept, or undone if its write failed). Batches and model versions have separate lanes,
+//! so a version never waits behind the journal's writes.
+//!
+//! May call: the store (to write and sync, on the writer threads) and the reply path.
+
+use super::*;
+
+/// One change to a robot that takes effect once its journal record is durable.
+pub(super) struct Change {
+    pub(super) robot: String,
+    /// The registration it belongs to (a robot removed and registered again is another).
+    pub(super) incarnation: u64,
+    pub(super) record: Arc<Vec<u8>>,
+    pub(super) kind: ChangeKind,
+}
+
+pub(super) enum ChangeKind {
+    /// A batch of `count` samples, its record's digest `digest`.
+    Batch {
+        client: u64,
+        sequence: u64,
+        count: usize,
+        digest: u64,
+    },
+    /// A calibrated version (becomes current).
+    Version(StoredVersion),
+    /// A rollback to a version.
+    Current(u32),
+}
+
+/// Which journal (and writer thread) a commit goes to.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(super) enum Lane {
+    /// Measurement batches: `journal.log`.
+    Batches = 0,
+    /// Model versions and rollbacks: `models.log`.
+    Models = 1,
+}
+
+/// Journal records of one drain pass (or one model change), to be made durable together.
+pub(super) struct SyncJob {
+    pub(super) gen: u64,
+    pub(super) records: Vec<Arc<Vec<u8>>>,
+}
+
+/// Every generation of `lane` up to `gen` is durable, or `error` says why not.
+pub(super) struct SyncDone {
+    pub(super) lane: usize,
+    pub(super) gen: u64,
+    pub(super) error: Option<String>,
+}
+
+/// The writer: takes every job queued (group commit across passes), appends their records to
+/// the journal in order, syncs it once, and reports the highest generation covered. The event
+/// loop keeps draining while a write and sync are in flight, so the kernel's copy into the page
+/// cache runs on another core and one fsync is shared by every batch, of every robot, that
+/// arrived meanwhile instead of stalling ingest.
+pub(super) fn writer(
+    lane: usize,
+    journal: (Arc<std::fs::File>, PathBuf),
+    jobs: mpsc::Receiver<SyncJob>,
+    out: mpsc::Sender<SyncDone>,
+    icfg: Config,
+    wake_name: ServiceName,
+    fault_disk_full: Option<PathBuf>,
+) {
+    let (file, path) = journal;
+    let wake = waker(&icfg, &wake_name);
+    if lane == Lane::Models as usize {
+        raise_priority("model writer");
+    }
+    while let Ok(first) = jobs.recv() {
+        let mut gen = first.gen;
+        let mut error = None;
+        // Where this group starts: a group that fails is cut off whole, so that the journal
+        // never holds a record that was answered as not stored.
+        let start = file.metadata().map(|m| m.len());
+        let mut job = Some(first);
+        while let Some(j) = job.take().or_else(|| jobs.try_recv().ok()) {
+            gen = gen.max(j.gen);
+            if error.is_none() && fault_disk_full.as_ref().is_some_and(|f| f.exists()) {
+                // The injected fault: part of a record reaches the file, then the disk is full.
+                let part = j.records.first().map_or(&[][..], |r| &r[..r.len() / 2]);
+                let _ = store::append(&file, &path, [part]);
+                let e = std::io::Error::from_raw_os_error(28);
+                tracing::error!(error = %e, "journal write failed (injected fault)");
+                error = Some(format!("{}: {e}", path.display()));
+            }
+            if error.is_none() {
+                if let Err(e) = store::append(&file, &path, j.records.iter().map(|r| r.as_slice()))
+                {
+                    tracing::error!(error = %e, "journal write failed");
+                    error = Some(e.to_string());
+                }
+            }
+        }
+        if error.is_none() {
+            if let Err(e) = store::sync_durable(&file, &path) {
+                tracing::error!(file = %path.display(), error = %e, "journal sync failed");
+                error = Some(format!("{}: {e}", path.display()));
+            }
+        }
+        if error.is_some() {
+            let cut = start
+                .and_then(|len| file.set_len(len))
+                .and_then(|()| store::sync_durable(&file, &path));
+            if let Err(e) = cut {
+                tracing::error!(file = %path.display(), error = %e, "could not cut a failed group off the journal");
+            }
+        }
+        if out.send(SyncDone { lane, gen, error }).is_err() {
+            return;
+        }
+        wake();
+    }
+}
+
+impl Daemon {
+    /// Hands journal records to a lane's writer as one generation; `replies` are sent once it
+    /// is durable.
+    pub(super) fn commit(
+        &mut self,
+        lane: Lane,
+        changes: Vec<Change>,
+        replies: Vec<(u64, u64, Reply)>,
+    ) {
+        let l = lane as usize;
+        let gen = self.next_gen[l];
+        self.next_gen[l] += 1;
+        for (c, q, r) in replies {
+            self.pending_acks[l].push_back((gen, c, q, r));
+        }
+        let records = changes.iter().map(|c| c.record.clone()).collect();
+        self.staged[l].extend(changes.into_iter().map(|c| (gen, c)));
+        if self.syncs[l].send(SyncJob { gen, records }).is_err() {
+            tracing::error!(?lane, "a writer is gone; nothing more can be made durable");
+        }
+    }
+
+    /// Sends the replies whose generation a writer reported durable.
+    pub(super) fn release_acks(&mut self) -> bool {
+        let mut any = false;
+        while let Ok(done) = self.synced.try_recv() {
+            any = true;
+            // The changes first, so that every reply released below sees them.
+            while self.staged[done.lane]
+                .front()
+                .is_some_and(|(g, _)| *g <= done.gen)
+            {
+                let (_, change) = self.staged[done.lane].pop_front().expect("front exists");
+                self.settle(change, done.error.is_none());
+            }
+            let mut ready = Vec::new();
+            while self.pending_acks[done.lane]
+                .front()
+                .is_some_and(|(g, ..)| *g <= done.gen)
+            {
+                ready.push(
+                    self.pending_acks[done.lane]
+                        .pop_front()
+                        .expect("front exists"),
+                );
+            }
+            // Retransmissions answered with an earlier write are queued out of order.
+            if done.lane == Lane::Batches as usize && !self.late_acks.is_empty() {
+                let (now, later) = std::mem::take(&mut self.late_acks)
+                    .into_iter()
+                    .partition(|(g, ..)| *g <= done.gen);
+                self.late_acks = later;
+                ready.extend(now);
+            }
+            for (_, id, request, reply) in ready {
+                let reply = match (&done.error, reply) {
+                    (Some(e), Reply::BatchAck { sequence, .. }) => Reply::BatchRejected {
+                        sequence,
+                        code: ErrorCode::Storage,
+                        message: format!(
+                            "batch {sequence}: not stored, the journal write failed ({e}); \
+                             nothing of the batch was stored: send it again later"
+                        ),
+                    },
+                    (Some(e), Reply::Done | Reply::Calibrated { .. }) => Reply::Error {
+                        code: ErrorCode::Storage,
+                        message: format!(
+                            "not stored, the model journal write failed ({e}); nothing was changed"
+                        ),
+                    },
+                    (_, r) => r,
+                };
+                self.reply(id, request, reply);
+            }
+        }
+        any
+    }
+
+    /// Applies a change whose record is durable (`ok`), or drops it.
+    pub(super) fn settle(&mut self, change: Change, ok: bool) {
+        let Some(r) = self
+            .store
+            .robots
+            .get_mut(&change.robot)
+            .filter(|r| r.incarnation() == change.incarnation)
+        else {
+            return; // removed meanwhile
+        };
+        match change.kind {
+            ChangeKind::Batch {
+                client,
+                sequence,
+                count,
+                digest,
+            } => {
+                if ok {
+                    r.commit_batch_digest(client, sequence, &change.record, count, digest);
+                } else {
+                    r.abandon_batch(client, sequence, count);
+                    r.abandon_digest(digest);
+                }
+            }
+            ChangeKind::Version(v) if ok => r.commit_version(v),
+            ChangeKind::Version(v) => r.abandon_version(&v),
+            ChangeKind::Current(v) if ok => r.commit_current(v),
+            ChangeKind::Current(_) => {}
+        }
+    }
+}

@@ -1,0 +1,278 @@
+//! The loop and its wake-ups: the daemon's setup (namespace lock, segments, node, store, keys,
+//! the control service and the one wake-up listener, solver and writer threads), the loop that
+//! drains every source once woken and sleeps on the listener when idle, housekeeping, and the
+//! shutdown that finishes running solves and flushes what was acknowledged.
+//!
+//! May call: every other part; it owns the [`super::Daemon`] and runs on one thread.
+
+use super::*;
+
+/// Takes the namespace's `daemon.lock` (an exclusive `flock` in its runtime directory, released
+/// by the kernel however the holder ends), writing this daemon's pid and data directory into it:
+/// one daemon per namespace, whatever data directories they are given.
+pub(super) fn lock_namespace(cfg: &DaemonConfig) -> Result<std::fs::File, DaemonError> {
+    let path = cfg.namespace.root_path().join("daemon.lock");
+    let dir = std::fs::canonicalize(&cfg.data_dir).unwrap_or_else(|_| cfg.data_dir.clone());
+    let note = format!(
+        "process {}, data directory {}",
+        std::process::id(),
+        dir.display()
+    );
+    match store::hold_lock(&path, &note)
+        .map_err(|e| DaemonError::Ipc(format!("{}: {e}", path.display())))?
+    {
+        Ok(f) => Ok(f),
+        Err(holder) => Err(DaemonError::NamespaceTaken {
+            namespace: cfg.namespace.name().to_string(),
+            holder: holder.unwrap_or_else(|| "a process that holds its lock".into()),
+        }),
+    }
+}
+
+/// A closure that wakes the event loop from another thread (its own node and notifier, since
+/// iceoryx2 ports are not Send).
+pub(super) fn waker(icfg: &Config, wake_name: &ServiceName) -> impl Fn() {
+    let notifier = NodeBuilder::new()
+        .config(icfg)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .ok()
+        .and_then(|n| {
+            let ev = open_wake(&n, wake_name).ok()?;
+            let nt = ev.notifier_builder().create().ok()?;
+            Some((n, ev, nt))
+        });
+    if notifier.is_none() {
+        tracing::warn!(
+            "a daemon thread has no wake-up notifier; its results wait for the next tick"
+        );
+    }
+    move || {
+        if let Some((_, _, n)) = &notifier {
+            let _ = n.notify();
+        }
+    }
+}
+
+/// Runs the daemon until `shutdown` is set or the process gets SIGINT/SIGTERM. On the way out
+/// it stops accepting, lets running solves finish, flushes and drops its ports.
+pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonError> {
+    let icfg = cfg.namespace.config().map_err(DaemonError::Ipc)?;
+    let root = cfg.namespace.root_path();
+    {
+        let mut b = std::fs::DirBuilder::new();
+        b.recursive(true);
+        #[cfg(unix)]
+        std::os::unix::fs::DirBuilderExt::mode(&mut b, 0o700);
+        b.create(&root)
+            .map_err(|e| DaemonError::Ipc(format!("{}: {e}", root.display())))?;
+    }
+    // The namespace's runtime directory must be this user's alone: another user who could write
+    // there could break or impersonate the daemon. (The directory above it may be shared, such
+    // as `/tmp` given as $POE_CALIB_RUNTIME_DIR, and is left as it is.)
+    store::check_own_dir(&root, "namespace's runtime directory")?;
+    let _namespace_lock = lock_namespace(&cfg)?;
+    // A damaged or foreign iceoryx2 segment is named, not trusted (nor waited on for ever).
+    cfg.namespace
+        .check_segments(Duration::from_millis(500))
+        .map_err(DaemonError::Ipc)?;
+    let node = NodeBuilder::new()
+        .name(&NodeName::new("poe-calib-daemon").map_err(ipc("node name"))?)
+        .config(&icfg)
+        .create::<ipc::Service>()
+        .map_err(|e| {
+            DaemonError::Ipc(format!(
+                "node: {e:?}; if a segment of namespace {:?} in /dev/shm was damaged, stop its \
+                 processes and remove its files (/dev/shm/{}*)",
+                cfg.namespace.name(),
+                cfg.namespace.prefix()
+            ))
+        })?;
+    for f in cfg.namespace.close_segments() {
+        tracing::info!(file = %f.display(), "iceoryx2 segment closed to other users (0600)");
+    }
+    let cleaned = node.try_cleanup_dead_nodes();
+    let opened = std::time::Instant::now();
+    if let Some(ledger) = &cfg.fault_power_loss_ledger {
+        store::set_power_loss_ledger(ledger.clone());
+    }
+    let (store, recovery) = Store::open(&cfg.data_dir, cfg.max_versions)?;
+    // An older daemon's registry held the robots' credentials: from now on only their verifiers
+    // are on disk.
+    if store.migrate_registry()? {
+        tracing::info!("registry migrated: the robots' credentials replaced by their verifiers");
+    }
+    let keys = auth::Keys::load(&cfg.data_dir)?;
+    tracing::info!(
+        data_dir = %cfg.data_dir.display(),
+        robots = recovery.robots,
+        samples = recovery.samples,
+        ms = opened.elapsed().as_millis() as u64,
+        skipped_records = recovery.skipped,
+        compacted = ?recovery.compacted,
+        cut_bytes = recovery.cut_bytes,
+        corrupt_records = recovery.corrupt_records,
+        quarantined_bytes = recovery.quarantined_bytes,
+        dead_nodes_cleaned = cleaned.cleanups,
+        "store recovered"
+    );
+    let storage = wire::StorageStatus {
+        corrupt_records: recovery.corrupt_records as u64,
+        quarantined_bytes: recovery.quarantined_bytes,
+        cut_bytes: recovery.cut_bytes,
+        registry_fallback: recovery.registry_fallback.clone(),
+        orphaned_records: recovery.orphaned,
+        compacted: recovery.compacted,
+    };
+
+    let control_name = services::name(wire::CONTROL_SERVICE)?;
+    let control = open_control(&node, &control_name)?;
+    let control_sub = control
+        .subscriber_builder()
+        .buffer_size(wire::CONTROL_BUFFER)
+        .create()
+        .map_err(ipc("control subscriber"))?;
+    let wake = open_wake(&node, &control_name)?;
+    let listener = wake
+        .listener_builder()
+        .create()
+        .map_err(ipc("wake listener"))?;
+
+    // Solver threads: each owns its own node and notifier (iceoryx2 ports are not Send).
+    let (job_tx, job_rx) = mpsc::channel::<Job>();
+    let job_rx = Arc::new(Mutex::new(job_rx));
+    let (msg_tx, msg_rx) = mpsc::channel::<WorkerMsg>();
+    let mut workers = Vec::new();
+    for k in 0..cfg.solver_threads.max(1) {
+        let (job_rx, msg_tx, icfg, name) =
+            (job_rx.clone(), msg_tx.clone(), icfg.clone(), control_name);
+        workers.push(
+            std::thread::Builder::new()
+                .name(format!("solver-{k}"))
+                .spawn(move || worker(job_rx, msg_tx, icfg, name))
+                .map_err(|e| DaemonError::Ipc(format!("solver thread: {e}")))?,
+        );
+    }
+    drop(msg_tx);
+    let (synced_tx, synced_rx) = mpsc::channel::<SyncDone>();
+    let mut syncs = Vec::new();
+    let mut sync_threads = Vec::new();
+    for (lane, name, file) in [
+        (Lane::Batches, "writer", store.journal()),
+        (Lane::Models, "model-writer", store.models()),
+    ] {
+        let (tx, rx) = mpsc::channel::<SyncJob>();
+        let (icfg, done) = (icfg.clone(), synced_tx.clone());
+        let fault = cfg.fault_disk_full.clone();
+        syncs.push(tx);
+        sync_threads.push(
+            std::thread::Builder::new()
+                .name(name.into())
+                .spawn(move || writer(lane as usize, file, rx, done, icfg, control_name, fault))
+                .map_err(|e| DaemonError::Ipc(format!("{name} thread: {e}")))?,
+        );
+    }
+    drop(synced_tx);
+    let syncs: [mpsc::Sender<SyncJob>; 2] = syncs.try_into().expect("two lanes");
+
+    let mut d = Daemon {
+        cfg,
+        node,
+        control,
+        store,
+        clients: HashMap::new(),
+        order: VecDeque::new(),
+        solving: HashMap::new(),
+        rejected: HashMap::new(),
+        jobs: Some(job_tx),
+        shutting_down: false,
+        syncs,
+        synced: synced_rx,
+        next_gen: [1, 1],
+        pending_acks: [VecDeque::new(), VecDeque::new()],
+        staged: [VecDeque::new(), VecDeque::new()],
+        late_acks: Vec::new(),
+        storage,
+        warn_undecodable: Throttle::default(),
+        warn_credential: Throttle::default(),
+        warn_spoofed: Throttle::default(),
+        warn_spoofed_batch: Throttle::default(),
+        keys,
+    };
+    tracing::info!(namespace = d.cfg.namespace.name(), "serving");
+    let mut last_sweep = Instant::now();
+    let mut last_full_sweep = Instant::now();
+    loop {
+        if shutdown.load(Ordering::Relaxed) || d.node.wait(Duration::ZERO).is_err() {
+            break;
+        }
+        let _ = listener.try_wait(|_| {});
+        let mut busy = d.drain_control(&control_sub);
+        busy |= d.drain_requests();
+        busy |= d.drain_batches(&control_sub, &msg_rx);
+        busy |= d.drain_workers(&msg_rx);
+        busy |= d.release_acks();
+        if last_sweep.elapsed() >= Duration::from_millis(d.cfg.sweep_interval_ms) {
+            let full =
+                last_full_sweep.elapsed() >= Duration::from_millis(10 * d.cfg.sweep_interval_ms);
+            d.sweep(full);
+            if full {
+                last_full_sweep = Instant::now();
+            }
+            last_sweep = Instant::now();
+        }
+        if !busy {
+            // Idle: sleep until a wake-up, or until housekeeping is due.
+            let _ = listener.timed_wait(|_| {}, Duration::from_millis(d.cfg.sweep_interval_ms));
+        }
+    }
+
+    // Shutdown: stop accepting, finish running solves, flush, drop ports.
+    tracing::info!("shutting down");
+    d.shutting_down = true;
+    d.jobs = None;
+    for (_, s) in d.solving.iter_mut() {
+        s.queued = None;
+    }
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while d.solving.values().any(|s| s.running.is_some()) && Instant::now() < deadline {
+        match msg_rx.recv_timeout(Duration::from_millis(100)) {
+            Ok(m) => d.handle_worker(m),
+            Err(mpsc::RecvTimeoutError::Timeout) => {}
+            Err(mpsc::RecvTimeoutError::Disconnected) => break,
+        }
+    }
+    // Answer what is already written once it is durable, then sync everything once more.
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while (d.pending_acks.iter().any(|q| !q.is_empty()) || !d.late_acks.is_empty())
+        && Instant::now() < deadline
+    {
+        if !d.release_acks() {
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    }
+    if let Err(e) = d.store.sync() {
+        tracing::error!(error = %e, "final sync failed");
+    }
+    drop(d);
+    for t in sync_threads {
+        let _ = t.join();
+    }
+    for w in workers {
+        let _ = w.join();
+    }
+    tracing::info!("stopped");
+    Ok(())
+}
+
+/// Asks a daemon running in this process (started with `shutdown`) to stop: sets the flag and
+/// wakes its loop, which otherwise notices only at its next housekeeping tick.
+pub fn stop(namespace: &Namespace, shutdown: &AtomicBool) {
+    shutdown.store(true, Ordering::SeqCst);
+    if let Ok(cfg) = namespace.config() {
+        if let Ok(name) = services::name(wire::CONTROL_SERVICE) {
+            let wake = waker(&cfg, &name);
+            wake();
+        }
+    }
+}

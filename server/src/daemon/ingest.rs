@@ -1,0 +1,324 @@
+//! Ingest: one pass over every client's batch queue, round-robin with a per-client budget,
+//! interleaved with requests, solver results and durable acknowledgements so that none waits for
+//! a whole pass; and the validation of one batch (version, sender, tag, robot, joint count,
+//! records, duplicates, the robot's bound) before it is taken into memory and staged for the
+//! journal.
+//!
+//! May call: the store (in memory only: staging), the reply path and [`super::durability`]'s
+//! commit. Writes nothing to disk itself.
+
+use super::*;
+
+impl Daemon {
+    /// One round-robin pass over the clients' batch services with a per-client budget; the
+    /// batches taken are appended, each touched robot is synced once, then all are answered.
+    pub(super) fn drain_batches(
+        &mut self,
+        control: &Subscriber<ipc::Service, [u8], ()>,
+        workers: &mpsc::Receiver<WorkerMsg>,
+    ) -> bool {
+        let mut answers: Vec<(u64, Reply)> = Vec::new();
+        let mut touched: Vec<Change> = Vec::new();
+        let mut any = false;
+        let ids: Vec<u64> = self.order.iter().copied().collect();
+        for (k, id) in ids.into_iter().enumerate() {
+            // Requests, solver results and durable acknowledgements do not wait for a whole
+            // pass over every client's batches.
+            if k > 0 {
+                self.drain_control(control);
+                // Every client's request queue is looked at once per eight batch clients, not
+                // after each (that made a pass over n clients n^2 empty receives: a tenth of
+                // ingest at 32 robots).
+                if k % 8 == 0 {
+                    self.drain_requests();
+                }
+                self.drain_workers(workers);
+                self.release_acks();
+            }
+            for _ in 0..self.cfg.batch_budget {
+                let Some(c) = self.clients.get_mut(&id) else {
+                    break;
+                };
+                let sample = match c.batch.receive() {
+                    Ok(Some(s)) => s,
+                    Ok(None) => break,
+                    Err(e) => {
+                        tracing::warn!(client = format!("{id:016x}"), error = ?e, "batch receive failed");
+                        break;
+                    }
+                };
+                any = true;
+                // Only the node that said Hello publishes the client's batches: another process
+                // that opens the service (its name holds the client id) and replays a batch it
+                // recorded is dropped, unanswered (its tag would hold: it is the client's).
+                let from = sample.header().publisher_id();
+                if !of_hello_node(&mut c.batch_port, c.node, from, |f| {
+                    c.batch_svc.dynamic_config().list_publishers(f)
+                }) {
+                    drop(sample);
+                    if let Some(more) = self.warn_spoofed_batch.admit(Instant::now()) {
+                        tracing::warn!(
+                            client = format!("{id:016x}"),
+                            suppressed_since_last = more,
+                            "a batch for a client from another process dropped"
+                        );
+                    }
+                    continue;
+                }
+                let header = *sample.user_header();
+                let (reply, pending) = self.ingest(id, &header, sample.payload(), &mut touched);
+                drop(sample);
+                match &reply {
+                    Reply::BatchRejected {
+                        code: ErrorCode::Unauthorized,
+                        ..
+                    } => self.rewelcome(id),
+                    Reply::BatchAck { .. } => {
+                        if let Some(c) = self.clients.get_mut(&id) {
+                            c.authentic = true;
+                        }
+                    }
+                    _ => {}
+                }
+                match pending {
+                    // A retransmission of a batch still being written: answered with that
+                    // write (acknowledged if it succeeds, rejected if it fails).
+                    Some(gen) => self.late_acks.push((gen, id, 0, reply)),
+                    None => answers.push((id, reply)),
+                }
+            }
+        }
+        // Durable before acknowledged: the pass's logs go to the syncer as one generation, and
+        // its acknowledgements wait for it (rejections need no durability and go now).
+        if !answers.is_empty() {
+            let mut waiting = Vec::new();
+            for (id, reply) in answers {
+                if matches!(reply, Reply::BatchAck { .. }) {
+                    waiting.push((id, 0, reply));
+                } else {
+                    self.reply(id, 0, reply);
+                }
+            }
+            if !waiting.is_empty() {
+                self.commit(Lane::Batches, touched, waiting);
+            }
+        }
+        // Rotate so that the next pass starts with another client.
+        if let Some(first) = self.order.pop_front() {
+            self.order.push_back(first);
+        }
+        any
+    }
+
+    pub(super) fn ingest(
+        &mut self,
+        client: u64,
+        h: &BatchHeader,
+        records: &[SampleRecord],
+        touched: &mut Vec<Change>,
+    ) -> (Reply, Option<u64>) {
+        let sequence = h.sequence;
+        let reject = |code, message: String| Reply::BatchRejected {
+            sequence,
+            code,
+            message,
+        };
+        let gen = self.next_gen[Lane::Batches as usize];
+        if h.version != PROTOCOL_VERSION {
+            return (
+                reject(
+                    ErrorCode::UnsupportedVersion,
+                    format!(
+                        "batch {sequence}: protocol version {} (daemon speaks {PROTOCOL_VERSION})",
+                        h.version
+                    ),
+                ),
+                None,
+            );
+        }
+        if h.flags & !wire::FLAG_REPEAT != 0 || h.reserved != 0 {
+            return (
+                reject(
+                    ErrorCode::Malformed,
+                    format!(
+                        "batch {sequence}: header flags {:#x} / reserved {:#x} must be 0",
+                        h.flags, h.reserved
+                    ),
+                ),
+                None,
+            );
+        }
+        let robot = match h.robot() {
+            Ok(r) => r.to_string(),
+            Err(e) => {
+                return (
+                    reject(ErrorCode::Malformed, format!("batch {sequence}: {e}")),
+                    None,
+                )
+            }
+        };
+        if h.count as usize != records.len()
+            || records.is_empty()
+            || records.len() > wire::MAX_BATCH_SAMPLES
+        {
+            return (
+                reject(
+                    ErrorCode::Malformed,
+                    format!(
+                        "batch {sequence}: header count {} but {} records (1 to {})",
+                        h.count,
+                        records.len(),
+                        wire::MAX_BATCH_SAMPLES
+                    ),
+                ),
+                None,
+            );
+        }
+        let max = self.cfg.max_samples_per_robot;
+        let Some(r) = self.store.robots.get_mut(&robot) else {
+            return (
+                reject(
+                    ErrorCode::UnknownRobot,
+                    format!("batch {sequence}: no robot named {robot:?} is registered"),
+                ),
+                None,
+            );
+        };
+        let mut count_reject = |code, message| {
+            *self.rejected.entry(robot.clone()).or_default() += 1;
+            (reject(code, message), None)
+        };
+        // The tag, under the robot's key for this client's session, covers the whole header and
+        // every record: a batch recorded for another client or session, or changed, fails it.
+        // Its content digest is that of the journal record the batch would be stored as, made
+        // here once and used again for deduplication and the commit.
+        let record = store::batch_record(
+            r.incarnation(),
+            client,
+            sequence,
+            h.n_joints as usize,
+            records,
+        );
+        let digest = store::record_digest(&record);
+        let authentic = self.clients.get(&client).is_some_and(|c| {
+            self.keys
+                .mac(&robot, &r.verifier)
+                .is_some_and(|k| k.verify_batch_digest(&c.session, client, h, digest))
+        });
+        if !authentic {
+            if let Some(more) = self.warn_credential.admit(Instant::now()) {
+                tracing::warn!(
+                    client = format!("{client:016x}"),
+                    robot = %robot,
+                    suppressed_since_last = more,
+                    "batch refused: wrong credential"
+                );
+            }
+            return count_reject(
+                ErrorCode::Unauthorized,
+                format!("batch {sequence}: {}", unauthorised_message(&robot, &h.tag)),
+            );
+        }
+        if h.n_joints as usize != r.nominal.dof() {
+            return count_reject(
+                ErrorCode::JointCount,
+                format!(
+                    "batch {sequence}: samples have {} joints but robot {robot:?} has {}",
+                    h.n_joints,
+                    r.nominal.dof()
+                ),
+            );
+        }
+        // A retransmission: stored already (acknowledged now), or still being written
+        // (answered with that write).
+        let total = (r.samples.len() + r.pending_samples) as u64;
+        let duplicate = Reply::BatchAck {
+            sequence,
+            stored: h.count,
+            total,
+            duplicate: true,
+        };
+        match r.seen(client, sequence) {
+            _ if sequence == 0 => {
+                return count_reject(
+                    ErrorCode::InvalidSequence,
+                    "batch 0: sequences start at 1; nothing of the batch was stored".into(),
+                )
+            }
+            Seen::Stored => return (duplicate, None),
+            Seen::Unknown => {
+                return count_reject(
+                    ErrorCode::InvalidSequence,
+                    format!(
+                        "batch {sequence}: more than {} below the highest sequence this client stored for robot {robot:?}, \
+                         so it cannot be told from a retransmission; nothing of the batch was stored",
+                        store::DEDUP_WINDOW
+                    ),
+                )
+            }
+            Seen::New => {}
+        }
+        if let Some(g) = r.pending_gen(client, sequence) {
+            return (duplicate, Some(g));
+        }
+        // Every record is checked before any is stored (the decoded samples are not kept: the
+        // store holds the compact records).
+        for (i, rec) in records.iter().enumerate() {
+            match rec.to_sample(i, r.nominal.dof()) {
+                Ok(_) => {}
+                Err(e) => {
+                    return count_reject(
+                        ErrorCode::InvalidSample,
+                        format!("batch {sequence}: {e}; nothing of the batch was stored"),
+                    )
+                }
+            }
+        }
+        let held = r.samples.len() + r.pending_samples;
+        if held + records.len() > max {
+            return count_reject(
+                ErrorCode::StoreFull,
+                format!(
+                    "batch {sequence}: robot {robot:?} holds {held} samples and its bound is {max}; nothing of the batch was stored",
+                ),
+            );
+        }
+        let incarnation = r.incarnation();
+        let allow_repeat = h.flags & wire::FLAG_REPEAT != 0;
+        let record = match r.stage_unique_record(
+            client,
+            sequence,
+            record,
+            digest,
+            records.len(),
+            gen,
+            allow_repeat,
+        ) {
+            Some(store::Staged::New(rec)) => rec,
+            // The same samples are stored already (a retried push, the same file again, from
+            // any process): answered as a duplicate once that copy is durable.
+            Some(store::Staged::Held(g)) => return (duplicate, g),
+            None => unreachable!("stored and pending batches were answered above"),
+        };
+        touched.push(Change {
+            robot,
+            incarnation,
+            record: Arc::new(record),
+            kind: ChangeKind::Batch {
+                client,
+                sequence,
+                count: records.len(),
+                digest,
+            },
+        });
+        (
+            Reply::BatchAck {
+                sequence,
+                stored: h.count,
+                total: total + records.len() as u64,
+                duplicate: false,
+            },
+            None,
+        )
+    }
+}

@@ -1,0 +1,323 @@
+//! The solver pool: the jobs the loop hands to solver threads, the threads themselves (each with
+//! its own iceoryx2 node, to wake the loop), the options of a calibration request checked against
+//! the robot's nominal, the coalescing of requests for a robot whose solve is running, and the
+//! handling of a finished solve (stored as a version through [`super::durability`], answered once
+//! durable).
+//!
+//! May call: the engine (on the solver threads only) and the store's version preparation (on the
+//! loop). A solve never runs on the loop.
+
+use super::*;
+
+/// What solver threads send back to the loop.
+pub(super) enum WorkerMsg {
+    Progress {
+        robot: String,
+        iteration: u32,
+        cost: f64,
+    },
+    Done {
+        robot: String,
+        samples: u64,
+        result: Box<Result<crate::engine::Calibration, String>>,
+    },
+}
+
+pub(super) struct Job {
+    pub(super) robot: String,
+    pub(super) nominal: PoeModel,
+    /// A copy of the robot's compact samples: decoded on the solver thread, not the loop's.
+    pub(super) samples: store::Samples,
+    pub(super) options: SolveOptions,
+    /// K-fold cross-validation requested with it.
+    pub(super) cv: Option<usize>,
+}
+
+/// Who waits for a calibration: (client, request).
+pub(super) type Waiters = Vec<(u64, u64)>;
+
+#[derive(Default)]
+pub(super) struct Solving {
+    pub(super) running: Option<Waiters>,
+    pub(super) queued: Option<(CalibrateOptions, Waiters)>,
+}
+
+pub(super) fn worker(
+    jobs: Arc<Mutex<mpsc::Receiver<Job>>>,
+    out: mpsc::Sender<WorkerMsg>,
+    icfg: Config,
+    wake_name: ServiceName,
+) {
+    let wake = waker(&icfg, &wake_name);
+    raise_priority("solver");
+    loop {
+        let job = match jobs.lock().map(|rx| rx.recv()) {
+            Ok(Ok(job)) => job,
+            _ => return,
+        };
+        let data = MeasurementSet {
+            robot: job.robot.clone(),
+            n_joints: job.nominal.dof(),
+            sigma: None,
+            samples: job.samples.decode(),
+            ..Default::default()
+        };
+        let samples = data.samples.len() as u64;
+        let mut last = Instant::now() - Duration::from_secs(1);
+        let result = calibrate_with_progress(&job.nominal, &data, &job.options, &mut |it| {
+            let _ = out.send(WorkerMsg::Progress {
+                robot: job.robot.clone(),
+                iteration: it.iteration as u32,
+                cost: it.cost,
+            });
+            // Wake the loop at most every 20 ms for progress: it forwards in batches.
+            if last.elapsed() > Duration::from_millis(20) {
+                wake();
+                last = Instant::now();
+            }
+        })
+        .map_err(|e| e.to_string())
+        .and_then(|mut cal| {
+            if let Some(k) = job.cv {
+                cal.report.cross_validation = Some(
+                    cross_validate(&job.nominal, &data, &job.options, k)
+                        .map_err(|e| format!("cross-validation: {e}"))?,
+                );
+            }
+            let cmds = Commands {
+                plan: format!(
+                    "poe-calib model --robot {r} --version 0 --out nominal.json && poe-calib plan --model nominal.json --out more-poses.json",
+                    r = job.robot
+                ),
+                rerun: format!("poe-calib calibrate --robot {}", job.robot),
+                unit: job.nominal.length_unit.clone(),
+            };
+            cal.report.verdict = Some(verdict(&cal.report, &data, &cmds));
+            Ok(cal)
+        });
+        let _ = out.send(WorkerMsg::Done {
+            robot: job.robot,
+            samples,
+            result: Box::new(result),
+        });
+        wake();
+    }
+}
+
+/// The solver options of a request for a robot with nominal `model`, and its cross-validation
+/// folds.
+pub(super) fn solve_options(
+    o: &CalibrateOptions,
+    model: &PoeModel,
+) -> Result<(SolveOptions, Option<usize>), String> {
+    let mut s = SolveOptions::default();
+    match o.method.as_deref() {
+        None | Some("lm") => s.method = Method::Lm,
+        Some("gn") => s.method = Method::Gn,
+        Some(m) => return Err(format!("options.method: {m:?} is not \"lm\" or \"gn\"")),
+    }
+    match o.residual.as_deref() {
+        None | Some("tool") => s.residual = ResidualKind::Tool,
+        Some("spatial") => s.residual = ResidualKind::Spatial,
+        Some(r) => {
+            return Err(format!(
+                "options.residual: {r:?} is not \"tool\" or \"spatial\""
+            ))
+        }
+    }
+    if let Some(sg) = o.sigma {
+        sg.check().map_err(|e| format!("options.{e}"))?;
+        s.sigma = Some(sg);
+    }
+    s.estimate_offsets = o.estimate_offsets;
+    match o.base.as_deref() {
+        None | Some("given") => s.base = BaseMode::Given,
+        Some("estimate") => s.base = BaseMode::Estimate,
+        Some(b) => {
+            return Err(format!(
+                "options.base: {b:?} is not \"given\" or \"estimate\""
+            ))
+        }
+    }
+    if let Some(m) = o.max_iterations {
+        if m == 0 || m > 10_000 {
+            return Err(format!("options.max_iterations: {m} is not in 1..=10000"));
+        }
+        s.max_iterations = m as usize;
+    }
+    if o.fix.len() + o.free.len() > 64 {
+        return Err("options.fix/free: at most 64 groups".into());
+    }
+    let level = o
+        .level
+        .as_deref()
+        .map(str::parse::<Level>)
+        .transpose()
+        .map_err(|e| format!("options.level: {e}"))?;
+    Steering {
+        level,
+        fix: o.fix.clone(),
+        free: o.free.clone(),
+    }
+    .apply(&mut s, model)
+    .map_err(|e| format!("options.fix/free: {e}"))?;
+    s.prior = o
+        .prior
+        .as_deref()
+        .map(str::parse::<Prior>)
+        .transpose()
+        .map_err(|e| format!("options.prior: {e}"))?;
+    if let Some(l) = &o.loss {
+        s.loss = l
+            .parse::<Loss>()
+            .map_err(|e| format!("options.loss: {e}"))?;
+    }
+    s.exclude_outliers = o.exclude_outliers;
+    let cv = match o.cv {
+        None => None,
+        Some(k @ 2..=20) => Some(k as usize),
+        Some(k) => return Err(format!("options.cv: {k} is not in 2..=20")),
+    };
+    Ok((s, cv))
+}
+
+impl Daemon {
+    pub(super) fn calibrate(
+        &mut self,
+        client: u64,
+        request: u64,
+        robot: String,
+        options: CalibrateOptions,
+    ) {
+        if !self.store.robots.contains_key(&robot) {
+            return self.unknown_robot(client, request, &robot);
+        }
+        if let Err(e) = solve_options(&options, &self.store.robots[&robot].nominal) {
+            return self.error(client, request, ErrorCode::InvalidArgument, e);
+        }
+        let s = self.solving.entry(robot.clone()).or_default();
+        if s.running.is_some() {
+            // Coalesce: one queued slot per robot; later requests join it (and its options win).
+            match &mut s.queued {
+                Some((opts, waiters)) => {
+                    *opts = options;
+                    waiters.push((client, request));
+                }
+                None => s.queued = Some((options, vec![(client, request)])),
+            }
+            return;
+        }
+        self.start_solve(&robot, options, vec![(client, request)]);
+    }
+
+    pub(super) fn start_solve(&mut self, robot: &str, options: CalibrateOptions, waiters: Waiters) {
+        let r = &self.store.robots[robot];
+        let (options, cv) = solve_options(&options, &r.nominal).expect("checked on arrival");
+        let job = Job {
+            robot: robot.to_string(),
+            nominal: r.nominal.clone(),
+            samples: r.samples.clone(),
+            options,
+            cv,
+        };
+        let sent = self.jobs.as_ref().is_some_and(|tx| tx.send(job).is_ok());
+        if !sent {
+            for (c, q) in waiters {
+                self.error(
+                    c,
+                    q,
+                    ErrorCode::ShuttingDown,
+                    "the daemon is shutting down".into(),
+                );
+            }
+            return;
+        }
+        tracing::info!(robot, samples = r.samples.len(), "calibration started");
+        self.solving.entry(robot.to_string()).or_default().running = Some(waiters);
+    }
+
+    pub(super) fn drain_workers(&mut self, rx: &mpsc::Receiver<WorkerMsg>) -> bool {
+        let mut any = false;
+        while let Ok(m) = rx.try_recv() {
+            any = true;
+            self.handle_worker(m);
+        }
+        any
+    }
+
+    pub(super) fn handle_worker(&mut self, m: WorkerMsg) {
+        match m {
+            WorkerMsg::Progress {
+                robot,
+                iteration,
+                cost,
+            } => {
+                let waiters = self
+                    .solving
+                    .get(&robot)
+                    .and_then(|s| s.running.clone())
+                    .unwrap_or_default();
+                for (c, q) in waiters {
+                    self.reply(c, q, Reply::Progress { iteration, cost });
+                }
+            }
+            WorkerMsg::Done {
+                robot,
+                samples,
+                result,
+            } => {
+                let (waiters, queued) = match self.solving.get_mut(&robot) {
+                    Some(s) => (s.running.take().unwrap_or_default(), s.queued.take()),
+                    None => (Vec::new(), None),
+                };
+                match (*result, self.store.robots.get_mut(&robot)) {
+                    (Ok(mut cal), Some(r)) => {
+                        // Named as `poe-calib solve` names its output.
+                        if !cal.model.name.ends_with("-calibrated") {
+                            cal.model.name = format!("{}-calibrated", r.nominal.name);
+                        }
+                        let report = serde_json::to_string(&cal.report).expect("report serialises");
+                        let rms = Some(cal.report.after.position_rms);
+                        let (stored, rec) = r.prepare_version(&cal.model, &report, samples, rms);
+                        let version = stored.version;
+                        let change = Change {
+                            robot: robot.clone(),
+                            incarnation: r.incarnation(),
+                            record: Arc::new(rec),
+                            kind: ChangeKind::Version(stored),
+                        };
+                        tracing::info!(robot = %robot, version, samples, "calibration done; storing it");
+                        let body = Reply::Calibrated {
+                            version,
+                            model: model_to_json(&cal.model),
+                            report,
+                        };
+                        // In the history, and answered, once durable (one group commit).
+                        let replies = waiters
+                            .into_iter()
+                            .map(|(c, q)| (c, q, body.clone()))
+                            .collect();
+                        self.commit(Lane::Models, vec![change], replies);
+                    }
+                    (result, _) => {
+                        let (code, msg) = match result {
+                            Err(e) => (ErrorCode::CalibrationFailed, e),
+                            Ok(_) => (
+                                ErrorCode::UnknownRobot,
+                                format!("robot {robot:?} was removed"),
+                            ),
+                        };
+                        for (c, q) in waiters {
+                            self.error(c, q, code, msg.clone());
+                        }
+                    }
+                }
+                if let Some((opts, w)) = queued {
+                    if self.store.robots.contains_key(&robot) && !self.shutting_down {
+                        self.start_solve(&robot, opts, w);
+                    }
+                }
+            }
+        }
+    }
+}
