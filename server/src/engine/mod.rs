@@ -47,6 +47,7 @@ macro_rules! multiversion {
 
 mod batch;
 mod cv;
+mod diagnose;
 mod frame;
 mod jacobian;
 mod linalg;

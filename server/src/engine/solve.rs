@@ -9,15 +9,13 @@
 //! singular matrix is ever inverted. Cost and step are in units of the measurement sigma.
 
 use super::batch::{eval_batch, LANES};
+use super::diagnose::{diagnose, Diagnosis, Stop};
 use super::frame::{self, BaseMode};
 use super::jacobian::{
     eval_sample, row_group, Accumulator, Group, ModelCache, ResidualKind, Rows, Scratch, Weights,
     MAX_DIM,
 };
-use super::linalg::{
-    cholesky_in_place, cholesky_solve, dot, inverse_from_cholesky, pivoted_cholesky, spd_inverse,
-    symmetric_eigenvalues,
-};
+use super::linalg::{cholesky_in_place, cholesky_solve, dot, pivoted_cholesky};
 use super::params::Layout;
 use super::params::{Estimated, HomeHold};
 use super::report::*;
@@ -206,15 +204,15 @@ fn resolve_weights(
 /// The normal equations of one evaluation, split by row group (position rows, rotation rows)
 /// so that the variance factors need no extra pass.
 pub(crate) struct Normal {
-    pos: Accumulator,
-    rot: Accumulator,
+    pub pos: Accumulator,
+    pub rot: Accumulator,
     /// The prior's rows (none without a prior).
-    prior: Accumulator,
-    n_pos: usize,
-    n_rot: usize,
+    pub prior: Accumulator,
+    pub n_pos: usize,
+    pub n_rot: usize,
     /// Each sample's physical errors at the evaluated model (for the report's statistics and
     /// outliers, so that they need no pass of their own).
-    errors: Vec<(f64, Option<f64>)>,
+    pub errors: Vec<(f64, Option<f64>)>,
 }
 
 impl Normal {
@@ -240,7 +238,7 @@ impl Normal {
         self.pos.g(i) + self.rot.g(i) + self.prior.g(i)
     }
 
-    fn cost(&self) -> f64 {
+    pub fn cost(&self) -> f64 {
         self.pos.cost() + self.rot.cost() + self.prior.cost()
     }
 }
@@ -401,7 +399,7 @@ pub fn error_stats(model: &PoeModel, data: &MeasurementSet) -> ErrorStats {
 }
 
 /// Summary statistics of per-sample `(position, rotation)` errors.
-fn stats_of(errors: impl Iterator<Item = (f64, Option<f64>)>) -> ErrorStats {
+pub(crate) fn stats_of(errors: impl Iterator<Item = (f64, Option<f64>)>) -> ErrorStats {
     let mut st = ErrorStats::default();
     let (mut p2, mut psum, mut r2, mut nr, mut rmax) = (0.0, 0.0, 0.0, 0usize, 0.0f64);
     for (ep, er) in errors {
@@ -443,7 +441,7 @@ pub fn validate(
 /// passes through the only measured point, say) has a column of rounding noise, which scaling
 /// to unit norm would turn into a direction that looks identifiable, and a step along it
 /// divided by its tiny scale would be huge.
-fn column_norm(ajj: f64, cmax: f64) -> f64 {
+pub(crate) fn column_norm(ajj: f64, cmax: f64) -> f64 {
     if ajj <= 1e-20 * cmax {
         0.0
     } else {
@@ -1100,6 +1098,13 @@ pub(crate) fn solve_core(
             &mut scratch,
         );
     }
+    let stop = if diverged {
+        Stop::Diverged
+    } else if stalled {
+        Stop::Stalled
+    } else {
+        criterion.map_or(Stop::Limit, Stop::Converged)
+    };
     let (report, cov) = diagnose(Diagnosis {
         normal: &acc,
         scratch: &mut scratch,
@@ -1112,9 +1117,7 @@ pub(crate) fn solve_core(
         defaulted,
         opts,
         history,
-        criterion,
-        diverged,
-        stalled,
+        stop,
         initial_cost,
         before,
     });
@@ -1199,60 +1202,8 @@ fn trial_point(
     (trial, cost)
 }
 
-struct Diagnosis<'a> {
-    normal: &'a Normal,
-    scratch: &'a mut Scratch,
-    initial: &'a PoeModel,
-    model: &'a PoeModel,
-    layout: &'a Layout,
-    data: &'a MeasurementSet,
-    weights: &'a [Weights],
-    weights_used: WeightsUsed,
-    defaulted: bool,
-    opts: &'a SolveOptions,
-    history: Vec<IterationRecord>,
-    criterion: Option<&'static str>,
-    diverged: bool,
-    stalled: bool,
-    initial_cost: f64,
-    before: ErrorStats,
-}
-
-/// The `n x n` weighted sum `sum_g w_g A_g` of accumulators' `J^T J` blocks (row-major lower
-/// triangles with stride `c`), scaled to `A_ij / (d_i d_j)`, as a full symmetric matrix.
-fn gram_matrix(grams: &[(&[f64], f64)], c: usize, n: usize, d: &[f64]) -> DMatrix<f64> {
-    let inv_d: Vec<f64> = d.iter().map(|x| 1.0 / x).collect();
-    let mut a = DMatrix::zeros(n, n);
-    let s = a.as_mut_slice();
-    for i in 0..n {
-        for j in 0..=i {
-            let v =
-                grams.iter().map(|(g, w)| w * g[i * c + j]).sum::<f64>() * (inv_d[i] * inv_d[j]);
-            s[j * n + i] = v;
-            s[i * n + j] = v;
-        }
-    }
-    a
-}
-
-/// `trace(C A)` for the symmetric `C` and the scaled Gram block `A_ij = g_ij inv_d_i inv_d_j`
-/// (`g` a row-major lower triangle with stride `c`), without forming `A`.
-fn trace_of_product(cm: &DMatrix<f64>, g: &[f64], c: usize, inv_d: &[f64]) -> f64 {
-    let n = cm.nrows();
-    let cs = cm.as_slice();
-    let mut t = 0.0;
-    for i in 0..n {
-        let mut row = 0.0;
-        for j in 0..i {
-            row += cs[j * n + i] * g[i * c + j] * inv_d[j];
-        }
-        t += (2.0 * row + cs[i * n + i] * g[i * c + i] * inv_d[i]) * inv_d[i];
-    }
-    t
-}
-
 /// A symmetric eigen-decomposition with eigenvalues sorted descending (vectors alike).
-fn sorted_eigen(a: DMatrix<f64>) -> SymmetricEigen<f64, nalgebra::Dyn> {
+pub(crate) fn sorted_eigen(a: DMatrix<f64>) -> SymmetricEigen<f64, nalgebra::Dyn> {
     let e = SymmetricEigen::new(a);
     let n = e.eigenvalues.len();
     let mut idx: Vec<usize> = (0..n).collect();
@@ -1263,7 +1214,6 @@ fn sorted_eigen(a: DMatrix<f64>) -> SymmetricEigen<f64, nalgebra::Dyn> {
     }
 }
 
-/// Pseudo-inverse on the `rank` strongest eigen-directions of a sorted decomposition.
 /// The rank of the scaled normal matrix `a_s` (`n x n`, column-major), as the solver and the
 /// report decide it: a diagonally pivoted Cholesky factorisation (into `chol`, `perm`) that
 /// accepts pivots above `rank_threshold^2` times the largest diagonal entry. Pivots are squared
@@ -1284,445 +1234,4 @@ pub(crate) fn scaled_rank(
         chol,
         perm,
     )
-}
-
-fn pinv(e: &SymmetricEigen<f64, nalgebra::Dyn>, rank: usize) -> DMatrix<f64> {
-    let mut vs = e.eigenvectors.clone();
-    for (k, &l) in e.eigenvalues.iter().enumerate() {
-        let f = if k < rank && l > 0.0 { 1.0 / l } else { 0.0 };
-        vs.column_mut(k).scale_mut(f);
-    }
-    vs * e.eigenvectors.transpose()
-}
-
-/// Singular values `sqrt(eig(A))` of `J` from its normal matrix `A = J^T J`, descending.
-fn singular_values(a: &DMatrix<f64>) -> Vec<f64> {
-    let n = a.nrows();
-    let eig = symmetric_eigenvalues(a.as_slice(), n)
-        .unwrap_or_else(|| a.clone().symmetric_eigenvalues().iter().copied().collect());
-    let mut sv: Vec<f64> = eig.iter().map(|l| l.max(0.0).sqrt()).collect();
-    sv.sort_by(|x, y| y.total_cmp(x));
-    sv
-}
-
-fn diagnose(dg: Diagnosis<'_>) -> (SolveReport, DMatrix<f64>) {
-    let Diagnosis {
-        normal,
-        scratch,
-        initial,
-        model,
-        layout,
-        data,
-        weights,
-        weights_used,
-        defaulted,
-        opts,
-        history,
-        criterion,
-        diverged,
-        stalled,
-        initial_cost,
-        before,
-    } = dg;
-    let n = layout.dim;
-    let m = data.samples.len();
-    let kind = opts.residual;
-
-    let cache = ModelCache::new(model);
-    let mut rows: Rows = [[0.0; MAX_DIM + 1]; 6];
-    let (acc_pos, acc_rot, n_pos, n_rot) = (&normal.pos, &normal.rot, normal.n_pos, normal.n_rot);
-    let final_cost = normal.cost();
-    let ld = acc_pos.ld;
-    let (gp, gr, gq) = (&acc_pos.gram[..], &acc_rot.gram[..], &normal.prior.gram[..]);
-    // Column scales: the column norms of the weighted Jacobian, the prior's rows included
-    // (zero columns get 1).
-    let diag = |j: usize| gp[j * ld + j] + gr[j * ld + j] + gq[j * ld + j];
-    let cmax = (0..n).fold(0.0f64, |m, j| m.max(diag(j)));
-    let dsc: Vec<f64> = (0..n)
-        .map(|j| {
-            let c = column_norm(diag(j), cmax);
-            if c > 0.0 {
-                c
-            } else {
-                1.0
-            }
-        })
-        .collect();
-    let a_s = gram_matrix(&[(gp, 1.0), (gr, 1.0), (gq, 1.0)], ld, n, &dsc);
-    let sv = singular_values(&a_s);
-    let smax = sv.first().copied().unwrap_or(0.0);
-    // The rank is decided exactly as the solver decides it (diagonally pivoted Cholesky of the
-    // scaled normal matrix, pivots above rank_threshold^2 of the largest), so that report and
-    // steps agree; the spectrum is reported beside it. With full rank the factor also gives
-    // the inverse below.
-    let mut factor_l = vec![0.0; n * n];
-    let mut perm = vec![0usize; n];
-    let rank = scaled_rank(
-        a_s.as_slice(),
-        n,
-        opts.rank_threshold,
-        &mut factor_l,
-        &mut perm,
-    );
-    let condition_number = if rank > 0 {
-        smax / sv[rank - 1]
-    } else {
-        f64::INFINITY
-    };
-    // Eigenvectors are needed only to name unidentifiable directions; a full-rank problem
-    // inverts its (then well-posed) scaled matrix by Cholesky instead.
-    let eig = (rank < n).then(|| sorted_eigen(a_s.clone()));
-    let inverse = |mat: DMatrix<f64>| -> DMatrix<f64> {
-        if rank == n {
-            if let Some(inv) = spd_inverse(mat.as_slice(), n) {
-                return DMatrix::from_vec(n, n, inv);
-            }
-        }
-        pinv(&sorted_eigen(mat), rank)
-    };
-
-    // Observability O1 of the noise-weighted, unscaled Jacobian. With full rank its singular
-    // values' product is exact without a second spectrum: det A = (prod d_j)^2 det A_s.
-    let log_product = if rank == n {
-        dsc.iter().map(|d| d.ln()).sum::<f64>() + sv.iter().map(|s| s.max(1e-300).ln()).sum::<f64>()
-    } else {
-        let svu = singular_values(&gram_matrix(
-            &[(gp, 1.0), (gr, 1.0), (gq, 1.0)],
-            ld,
-            n,
-            &vec![1.0; n],
-        ));
-        svu[..rank.max(1)]
-            .iter()
-            .map(|s| s.max(1e-300).ln())
-            .sum::<f64>()
-    };
-    let observability_index = (log_product / rank.max(1) as f64).exp() / (m as f64).sqrt();
-
-    // Covariance (scaled), redundancies and variance factors.
-    let c0 = match &eig {
-        Some(e) => pinv(e, rank),
-        None => {
-            // P^T A_s P = L L^T, so A_s^-1 = P (L L^T)^-1 P^T.
-            let y = inverse_from_cholesky(&factor_l, n, n);
-            let mut c = DMatrix::zeros(n, n);
-            for j in 0..n {
-                for i in 0..n {
-                    c[(perm[i], perm[j])] = y[j * n + i];
-                }
-            }
-            c
-        }
-    };
-    let inv_dsc: Vec<f64> = dsc.iter().map(|d| 1.0 / d).collect();
-    let factor = |rows: usize, cost: f64, g: &[f64]| -> Option<f64> {
-        // The group's redundancy rows - trace(C A_g), C and A_g symmetric.
-        let redundancy = rows as f64 - trace_of_product(&c0, g, ld, &inv_dsc);
-        (rows > 0 && redundancy > 0.5).then(|| cost / redundancy)
-    };
-    let f_pos = factor(n_pos, acc_pos.cost(), gp);
-    let f_rot = factor(n_rot, acc_rot.cost(), gr);
-    let c_scaled = if defaulted && (f_pos.is_some() || f_rot.is_some()) {
-        let fp = f_pos.unwrap_or(1.0).max(1e-300);
-        let fr = f_rot.unwrap_or(1.0).max(1e-300);
-        inverse(gram_matrix(
-            &[(gp, 1.0 / fp), (gr, 1.0 / fr), (gq, 1.0)],
-            ld,
-            n,
-            &dsc,
-        ))
-    } else {
-        c0
-    };
-    let mut c_red = c_scaled;
-    for (j, col) in c_red.column_iter_mut().enumerate() {
-        for (x, di) in col.into_iter().zip(&inv_dsc) {
-            *x *= di * inv_dsc[j];
-        }
-    }
-
-    // Unidentifiable directions (in physical coordinates).
-    let names = layout.physical_names(model);
-    // The reduced-to-physical map, needed only to express unidentifiable directions.
-    let t = eig.as_ref().map(|_| layout.reduced_to_physical());
-    let mut null_dirs = Vec::new();
-    if let (Some(eig), Some(t)) = (&eig, &t) {
-        // The n - rank weakest directions (eigenvalues sorted descending).
-        for k in rank..n {
-            let u = eig.eigenvectors.column(k);
-            let red = DMatrix::from_fn(n, 1, |i, _| u[i] / dsc[i]);
-            let phys = t * red;
-            let norm = phys.norm();
-            if norm > 0.0 {
-                null_dirs.push(phys / norm);
-            }
-        }
-    }
-    // Name at most six directions, weakest first; past that the data is simply too thin.
-    const NAMED: usize = 6;
-    let mut unidentifiable: Vec<String> = null_dirs
-        .iter()
-        .rev()
-        .take(NAMED)
-        .map(|dir| {
-            let mut idx: Vec<usize> = (0..dir.len()).collect();
-            idx.sort_by(|&a, &b| dir[b].abs().total_cmp(&dir[a].abs()));
-            let big = dir[idx[0]].abs();
-            idx.iter()
-                .take(4)
-                .filter(|&&i| dir[i].abs() >= 0.3 * big)
-                .map(|&i| format!("{} ({:+.2})", names[i], dir[i]))
-                .collect::<Vec<_>>()
-                .join(", ")
-        })
-        .collect();
-    if null_dirs.len() > NAMED {
-        unidentifiable.push(format!(
-            "... and {} more directions (too few independent samples)",
-            null_dirs.len() - NAMED
-        ));
-    }
-
-    let cov_diag = layout.physical_variances(c_red.as_slice());
-    let correlations = match opts.correlation_threshold {
-        Some(th) => {
-            // P = T C T^T over the physical parameters; pairs of free ones above the threshold.
-            let t = t.clone().unwrap_or_else(|| layout.reduced_to_physical());
-            let p = &t * &c_red * t.transpose();
-            let free = |i: usize| null_dirs.iter().all(|d| d[i].abs() < 1e-6) && p[(i, i)] > 0.0;
-            let mut pairs = Vec::new();
-            for i in 0..layout.physical {
-                for j in i + 1..layout.physical {
-                    if free(i) && free(j) {
-                        let rho = p[(i, j)] / (p[(i, i)] * p[(j, j)]).sqrt();
-                        if rho.abs() >= th {
-                            pairs.push(Correlation {
-                                a: names[i].clone(),
-                                b: names[j].clone(),
-                                rho: rho.clamp(-1.0, 1.0),
-                            });
-                        }
-                    }
-                }
-            }
-            pairs.sort_by(|x, y| y.rho.abs().total_cmp(&x.rho.abs()));
-            pairs.truncate(25);
-            pairs
-        }
-        None => Vec::new(),
-    };
-    let init_vals = layout.physical_values(initial);
-    let vals = layout.physical_values(model);
-    let parameters = names
-        .into_iter()
-        .enumerate()
-        .map(|(i, name)| {
-            let free = null_dirs.iter().all(|d| d[i].abs() < 1e-6);
-            ParameterEstimate {
-                name,
-                initial: init_vals[i],
-                value: vals[i],
-                std: free.then(|| cov_diag[i].max(0.0).sqrt()),
-            }
-        })
-        .collect();
-
-    // Tool position at zero: its rows are those of a position sample at q = 0.
-    let zero = Sample::new(
-        &vec![0.0; model.dof()],
-        Target::Position {
-            position: model.forward(&vec![0.0; model.dof()]).trans,
-            point: nalgebra::Vector3::zeros(),
-        },
-        None,
-    );
-    let nr = eval_sample(
-        &cache,
-        layout,
-        &zero,
-        Weights { rot: 1.0, pos: 1.0 },
-        kind,
-        true,
-        scratch,
-        &mut rows,
-    )
-    .rows;
-    let moves_zero = t.as_ref().is_some_and(|t| {
-        let jp = DMatrix::from_fn(nr, n, |r, c| rows[r][c]);
-        null_dirs.iter().any(|dir| {
-            // The physical null direction back in reduced coordinates (T has orthonormal columns).
-            let red = t.transpose() * dir;
-            (&jp * red).norm() > 1e-9 * jp.norm()
-        })
-    });
-    // diag(J_p C J_p^T), row by row: C is symmetric, so (C j)_i is a contiguous column dot.
-    let tool_position_std = (!moves_zero).then(|| {
-        let cs = c_red.as_slice();
-        [0, 1, 2].map(|k| {
-            let row = &rows[k][..n];
-            let var: f64 = (0..n)
-                .map(|i| row[i] * dot(&cs[i * n..i * n + n], row))
-                .sum();
-            var.max(0.0).sqrt()
-        })
-    });
-
-    // Outliers at the solution, against the effective sigma. With no sigma given, that sigma is
-    // estimated from the residuals themselves, robustly: the variance factor (a mean of squares)
-    // is inflated by the very outliers it should expose (a few gross errors among 40 samples
-    // hide each other below 5 sigma), so the scale is the median standardised error over the
-    // median of its distribution under Gaussian noise, chi with 3 degrees of freedom (1.538),
-    // once there are at least 10 samples to take a median of.
-    let robust = |xs: Vec<f64>, classical: Option<f64>| -> f64 {
-        let classical = classical.unwrap_or(1.0).sqrt();
-        if xs.len() < 10 {
-            return classical;
-        }
-        let mut xs = xs;
-        let mid = xs.len() / 2;
-        // Selection, not a sort: no scratch buffer, linear time.
-        let (_, &mut median, _) = xs.select_nth_unstable_by(mid, f64::total_cmp);
-        let scale = median / 1.538;
-        if scale.is_finite() && scale > 0.0 {
-            scale
-        } else {
-            classical
-        }
-    };
-    let (sp_scale, sr_scale) = if defaulted {
-        let pos: Vec<f64> = normal
-            .errors
-            .iter()
-            .zip(weights)
-            .map(|(&(ep, _), w)| ep * w.pos)
-            .collect();
-        // Sized up front: a filtered collect would grow by doubling, more often the larger m.
-        let mut rot = Vec::with_capacity(normal.errors.len());
-        rot.extend(
-            normal
-                .errors
-                .iter()
-                .zip(weights)
-                .filter_map(|(&(_, er), w)| er.map(|e| e * w.rot)),
-        );
-        (robust(pos, f_pos), robust(rot, f_rot))
-    } else {
-        (1.0, 1.0)
-    };
-    let mut outliers = Vec::new();
-    for (i, (&(ep, er), w)) in normal.errors.iter().zip(weights).enumerate() {
-        let ps = ep * w.pos / sp_scale;
-        let rs = er.map_or(0.0, |e| e * w.rot / sr_scale);
-        if ps > opts.outlier_threshold || rs > opts.outlier_threshold {
-            outliers.push(Outlier {
-                sample: i,
-                position_sigmas: ps,
-                rotation_sigmas: rs,
-            });
-        }
-    }
-
-    let free = layout.physical - layout.constraints;
-    let termination = if diverged {
-        Termination::Diverged
-    } else if stalled {
-        Termination::Stalled
-    } else if rank < n {
-        Termination::RankDeficient
-    } else if criterion.is_some() {
-        Termination::Converged
-    } else {
-        Termination::MaxIterations
-    };
-    let iterations = history.len();
-    let limit_note = if criterion.is_none() && !diverged && !stalled {
-        format!(
-            "; stopped at the iteration limit ({}) and the lowest-cost model seen is returned",
-            opts.max_iterations
-        )
-    } else {
-        String::new()
-    };
-    let message = match termination {
-        Termination::Converged => format!(
-            "converged ({}) after {iterations} iterations; rank {rank} of {} parameters ({} constraints)",
-            criterion.unwrap_or("?"),
-            layout.physical,
-            layout.constraints
-        ),
-        Termination::MaxIterations => format!(
-            "stopped at the iteration limit ({}); the lowest-cost model seen is returned",
-            opts.max_iterations
-        ),
-        Termination::Diverged => {
-            "diverged (the cost grew or stopped improving); the lowest-cost model seen is returned"
-                .to_string()
-        }
-        Termination::Stalled => "stalled: no step reduces the cost although the gradient is not small \
-             (inconsistent data or model?); the lowest-cost model seen is returned"
-            .to_string(),
-        Termination::RankDeficient => format!(
-            "rank deficient: rank {rank} of {free} free directions ({} parameters, {} constraints) from {m} samples; \
-             {} directions cannot be identified at the solution; the last step moved {} of the {n} directions{limit_note}",
-            layout.physical,
-            layout.constraints,
-            n - rank,
-            history.last().map_or(0, |h| h.rank)
-        ),
-    };
-    let pose_samples = data.samples.iter().filter(|s| s.rows() == 6).count();
-    let report = SolveReport {
-        method: opts.method,
-        residual: kind,
-        termination,
-        criterion: criterion.map(str::to_string),
-        message,
-        iterations,
-        initial_cost,
-        final_cost,
-        history,
-        problem: ProblemSize {
-            samples: m,
-            pose_samples,
-            position_samples: m - pose_samples,
-            rows: n_pos + n_rot,
-            parameters: layout.physical,
-            constraints: layout.constraints,
-            free,
-            rank,
-        },
-        weights: weights_used,
-        before,
-        after: stats_of(normal.errors.iter().copied()),
-        identifiability: Identifiability {
-            rank_threshold: opts.rank_threshold,
-            singular_values: sv,
-            condition_number,
-            observability_index,
-        },
-        unidentifiable,
-        parameters,
-        tool_position_std,
-        variance_factors: VarianceFactors {
-            position: f_pos,
-            rotation: f_rot,
-            applied: defaulted,
-        },
-        outlier_threshold: opts.outlier_threshold,
-        outliers,
-        validation: None,
-        correlations,
-        base: None,
-        frame: None,
-        targets: Vec::new(),
-        elapsed_us: 0,
-        held: Vec::new(),
-        level: None,
-        prior: None,
-        robust: None,
-        excluded: Vec::new(),
-        cross_validation: None,
-        verdict: None,
-    };
-    (report, c_red)
 }
