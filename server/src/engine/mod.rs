@@ -49,6 +49,7 @@ mod batch;
 mod cv;
 mod diagnose;
 mod frame;
+mod iterate;
 mod jacobian;
 mod linalg;
 mod params;

@@ -9,13 +9,14 @@
 //! singular matrix is ever inverted. Cost and step are in units of the measurement sigma.
 
 use super::batch::{eval_batch, LANES};
-use super::diagnose::{diagnose, Diagnosis, Stop};
+use super::diagnose::{diagnose, Diagnosis};
 use super::frame::{self, BaseMode};
+use super::iterate::Iteration;
 use super::jacobian::{
     eval_sample, row_group, Accumulator, Group, ModelCache, ResidualKind, Rows, Scratch, Weights,
     MAX_DIM,
 };
-use super::linalg::{cholesky_in_place, cholesky_solve, dot, pivoted_cholesky};
+use super::linalg::pivoted_cholesky;
 use super::params::Layout;
 use super::params::{Estimated, HomeHold};
 use super::report::*;
@@ -216,7 +217,7 @@ pub(crate) struct Normal {
 }
 
 impl Normal {
-    fn new(dim: usize, data: &MeasurementSet) -> Self {
+    pub fn new(dim: usize, data: &MeasurementSet) -> Self {
         let rows: usize = data.samples.iter().map(Sample::rows).sum();
         Normal {
             pos: Accumulator::new(dim, rows),
@@ -246,7 +247,7 @@ impl Normal {
 /// Accumulates the normal equations over every sample; returns the cost and, if a sample's
 /// residual overflows, its index.
 #[allow(clippy::too_many_arguments)]
-fn evaluate(
+pub(crate) fn evaluate(
     model: &PoeModel,
     layout: &Layout,
     data: &MeasurementSet,
@@ -450,7 +451,7 @@ pub(crate) fn column_norm(ajj: f64, cmax: f64) -> f64 {
 }
 
 /// Column scales `d_j = max(d_j, sqrt(A_jj))` (zero columns get 1) and the scaled system.
-fn scale(acc: &Normal, n: usize, d: &mut [f64], a_s: &mut [f64], g_s: &mut [f64]) {
+pub(crate) fn scale(acc: &Normal, n: usize, d: &mut [f64], a_s: &mut [f64], g_s: &mut [f64]) {
     let cmax = (0..n).fold(0.0f64, |m, j| m.max(acc.a(j, j)));
     for j in 0..n {
         let c = column_norm(acc.a(j, j), cmax);
@@ -804,14 +805,12 @@ pub(crate) fn solve_core(
     let prior = extra.prior;
     let mut model = initial.clone();
     model.project();
-    let mut layout = Layout::with(&model, est);
-    let mut trial_layout = layout.clone();
+    let layout = Layout::with(&model, est);
     let n = layout.dim;
 
     let mut acc = Normal::new(n, data);
-    let mut trial_acc = Normal::new(n, data);
     let mut scratch = Scratch::new();
-    let (mut cost, bad) = evaluate(
+    let (cost, bad) = evaluate(
         &model,
         &layout,
         data,
@@ -826,285 +825,26 @@ pub(crate) fn solve_core(
     }
     let initial_cost = cost;
     let before = stats_of(acc.errors.iter().copied());
-    let start_values = layout.physical_values(&model);
 
-    let mut d = vec![0.0; n];
-    let mut a_s = vec![0.0; n * n];
-    let mut g_s = vec![0.0; n];
-    let mut chol = vec![0.0; n * n];
-    let mut sub = vec![0.0; n * n];
-    let mut perm = vec![0usize; n];
-    let mut y = vec![0.0; n];
-    let mut step_s = vec![0.0; n];
-    let mut step = vec![0.0; n];
-
-    let mut rank = n;
-    // Convergence of a rank-deficient solve is followed by a pull (below) and a re-fit, at
-    // most this many times; `pending` holds the criterion that held before the pull.
-    const MAX_PULLS: usize = 5;
-    let mut pulls = 0;
-    let mut pending: Option<&'static str> = None;
-    // Initial damping tau * max diag(A) with tau = 1e-6 (Nielsen's choice for a good start: the
-    // nominal model is close to the truth); the scaled A has max diag <= 1.
-    let mut lambda = 1e-6;
-    let mut nu = 2.0;
-    let mut history = Vec::new();
-    let mut criterion: Option<&'static str> = None;
-    let mut diverged = false;
-    let mut best = (cost, model.clone());
-    let mut since_best = 0;
-    let mut stalled = false;
-    let mut iteration = 0;
-
-    // A convergence criterion held: with directions unidentified, pull first (at most
-    // MAX_PULLS times), then stop.
-    macro_rules! converged {
-        ($c:expr) => {{
-            if rank < n && pulls < MAX_PULLS {
-                pending = Some($c);
-                continue;
-            }
-            criterion = Some($c);
-            break;
-        }};
-    }
-    loop {
-        scale(&acc, n, &mut d, &mut a_s, &mut g_s);
-        if let Some(c) = pending.take() {
-            // The pull: at a fit, take back the displacement from the start along the
-            // directions the data cannot identify (minimum-norm steps never add to it, but
-            // the nonlinear iterates drift there), so that the solve ends at the fit closest
-            // to the start in scaled coordinates; then fit again, in case the pull moved the
-            // cost to second order.
-            pulls += 1;
-            rank = scaled_rank(&a_s, n, opts.rank_threshold, &mut chol, &mut perm);
-            let now = layout.physical_values(&model);
-            let t = layout.reduced_to_physical();
-            let diff = DMatrix::from_fn(now.len(), 1, |i, _| now[i] - start_values[i]);
-            let red = t.transpose() * diff;
-            let delta: Vec<f64> = (0..n).map(|j| red[j] * d[j]).collect();
-            null_pull(&a_s, n, rank, &delta, &mut step_s);
-            let pull_norm = step_s.iter().map(|x| x * x).sum::<f64>().sqrt();
-            if rank == n || pull_norm <= 1e-9 {
-                criterion = Some(c);
-                break;
-            }
-            for j in 0..n {
-                step[j] = step_s[j] / d[j];
-            }
-            let (trial, trial_cost) = trial_point(
-                &model,
-                &layout,
-                &step,
-                &mut trial_layout,
-                (data, &weights, kind, prior),
-                &mut trial_acc,
-                &mut scratch,
-            );
-            if !(trial_cost.is_finite() && trial.is_finite()) {
-                criterion = Some(c);
-                break;
-            }
-            iteration += 1;
-            let record = IterationRecord {
-                iteration,
-                cost: trial_cost,
-                accepted: true,
-                lambda: 0.0,
-                step: pull_norm,
-                rank,
-            };
-            progress(&record);
-            history.push(record);
-            std::mem::swap(&mut acc, &mut trial_acc);
-            std::mem::swap(&mut layout, &mut trial_layout);
-            model = trial;
-            cost = trial_cost;
-            best = (cost, model.clone());
-            since_best = 0;
-            continue;
-        }
-        let rnorm = cost.sqrt();
-        if cost == 0.0 {
-            converged!("exact_fit");
-        }
-        let gmax = g_s.iter().fold(0.0f64, |m, x| m.max(x.abs()));
-        if gmax <= opts.gradient_tolerance * rnorm {
-            converged!("gradient");
-        }
-        if iteration >= opts.max_iterations {
-            break;
-        }
-        let lam = match opts.method {
-            Method::Gn => 0.0,
-            Method::Lm => lambda,
-        };
-        // The identifiable set S (rank and pivot order) comes from the pivoted factorisation of
-        // A at every iteration; Gauss-Newton solves with that factor, LM factors A_SS + lambda I.
-        rank = scaled_rank(&a_s, n, opts.rank_threshold, &mut chol, &mut perm);
-        let mut solved = false;
-        if lam != 0.0 && rank == n {
-            // Every column is identifiable: (A + lambda I) s = -g needs no permutation, and the
-            // matrix is copied whole instead of gathered.
-            sub.copy_from_slice(&a_s);
-            for j in 0..n {
-                sub[j * n + j] += lam;
-            }
-            if cholesky_in_place(&mut sub, n) {
-                for (x, g) in step_s.iter_mut().zip(&g_s) {
-                    *x = -g;
-                }
-                cholesky_solve(&sub, n, n, &mut step_s);
-                solved = true;
-            }
-        }
-        if !solved && rank == n {
-            // Full rank, Gauss-Newton (or a damped factorisation lost to rounding): the pivoted
-            // factor solves the whole system.
-            for k in 0..n {
-                y[k] = -g_s[perm[k]];
-            }
-            cholesky_solve(&chol, n, n, &mut y);
-            for k in 0..n {
-                step_s[perm[k]] = y[k];
-            }
-        } else if !solved {
-            // Rank deficient: the minimum-norm step in scaled coordinates, on the `rank`
-            // strongest eigen-directions of A only. Directions the data cannot identify get no
-            // component, so they stay where the solve started (the nominal) instead of being
-            // moved by whatever the identifiable set's basic solution would push into them.
-            min_norm_step(&a_s, &g_s, n, rank, lam, &mut step_s);
-        }
-        let step_norm = step_s.iter().map(|x| x * x).sum::<f64>().sqrt();
-        // Predicted cost reduction of the linear model: -(2 s.g + s^T A s).
-        let sas: f64 = (0..n)
-            .map(|j| step_s[j] * dot(&a_s[j * n..j * n + n], &step_s))
-            .sum();
-        let sg: f64 = step_s.iter().zip(&g_s).map(|(s, g)| s * g).sum();
-        let predicted = -(2.0 * sg + sas);
-        if lam <= 1e-6 && predicted <= opts.cost_tolerance * cost {
-            // The (nearly undamped) step cannot lower the cost by more than the tolerance even
-            // in the linear model: converged, without spending an evaluation to confirm it.
-            converged!("cost");
-        }
-        for j in 0..n {
-            step[j] = step_s[j] / d[j];
-        }
-        iteration += 1;
-
-        let (trial, trial_cost) = trial_point(
-            &model,
-            &layout,
-            &step,
-            &mut trial_layout,
-            (data, &weights, kind, prior),
-            &mut trial_acc,
-            &mut scratch,
-        );
-        let finite = trial_cost.is_finite() && trial.is_finite();
-        let accepted = finite
-            && match opts.method {
-                Method::Gn => true,
-                Method::Lm => trial_cost < cost,
-            };
-        let record = IterationRecord {
-            iteration,
-            cost: trial_cost,
-            accepted,
-            lambda: lam,
-            step: step_norm,
-            rank,
-        };
-        progress(&record);
-        history.push(record);
-
-        if accepted {
-            let reduction = (cost - trial_cost) / cost;
-            if opts.method == Method::Lm && predicted > 0.0 {
-                let rho = (cost - trial_cost) / predicted;
-                // Nielsen's update, with Marquardt's factor 10 as the largest decrease: the
-                // scaled problem is badly conditioned, so damping must fall fast to reach GN speed.
-                lambda *= (1.0 - (2.0 * rho - 1.0).powi(3)).max(0.1);
-                lambda = lambda.max(1e-12);
-                nu = 2.0;
-            }
-            std::mem::swap(&mut acc, &mut trial_acc);
-            std::mem::swap(&mut layout, &mut trial_layout);
-            model = trial;
-            cost = trial_cost;
-            if cost < best.0 {
-                best = (cost, model.clone());
-                since_best = 0;
-            } else {
-                since_best += 1;
-            }
-            if step_norm <= opts.step_tolerance * (1.0 + cost.sqrt()) {
-                converged!("step");
-            }
-            if (0.0..=opts.cost_tolerance).contains(&reduction) {
-                converged!("cost");
-            }
-            // Undamped Gauss-Newton can wander: it has diverged when the cost grows past ten times
-            // the initial one or has not beaten its best for five iterations.
-            if opts.method == Method::Gn && (cost > 10.0 * initial_cost || since_best >= 5) {
-                diverged = true;
-                break;
-            }
-        } else if finite
-            && (step_norm <= opts.step_tolerance * (1.0 + cost.sqrt())
-                || (trial_cost - cost <= opts.cost_tolerance * cost
-                    && predicted <= opts.cost_tolerance.sqrt() * cost))
-        {
-            // The step is below the tolerance, or the linear model promised little and the cost
-            // moved only within the tolerance: a minimum, not a bad step to damp.
-            converged!(if trial_cost - cost <= opts.cost_tolerance * cost {
-                "cost"
-            } else {
-                "step"
-            });
-        } else if opts.method == Method::Lm {
-            lambda *= nu;
-            nu *= 2.0;
-            if lambda > 1e16 {
-                // No step of any length reduces the cost. With a small gradient that is a minimum
-                // to rounding; otherwise the solve is stuck.
-                let gmax = g_s.iter().fold(0.0f64, |m, x| m.max(x.abs()));
-                if gmax <= 1e-6 * cost.sqrt() {
-                    lambda = 1e-6;
-                    nu = 2.0;
-                    converged!("no_further_reduction");
-                }
-                stalled = true;
-                break;
-            }
-        } else {
-            diverged = true;
-            break;
-        }
-    }
-    // Every stop returns the best model seen: LM's iterates only improve, but Gauss-Newton's
-    // last one need not be its best.
-    if best.0 < cost {
-        model = best.1;
-        layout = Layout::with(&model, est);
-        evaluate(
-            &model,
-            &layout,
-            data,
-            &weights,
-            kind,
-            prior,
-            &mut acc,
-            &mut scratch,
-        );
-    }
-    let stop = if diverged {
-        Stop::Diverged
-    } else if stalled {
-        Stop::Stalled
-    } else {
-        criterion.map_or(Stop::Limit, Stop::Converged)
-    };
+    let mut it = Iteration::new(
+        opts,
+        (data, &weights, kind, prior),
+        est,
+        model,
+        layout,
+        acc,
+        scratch,
+        cost,
+    );
+    let stop = it.run(progress);
+    let Iteration {
+        model,
+        layout,
+        acc,
+        mut scratch,
+        history,
+        ..
+    } = it;
     let (report, cov) = diagnose(Diagnosis {
         normal: &acc,
         scratch: &mut scratch,
@@ -1127,79 +867,6 @@ pub(crate) fn solve_core(
         layout,
         cov,
     })
-}
-
-/// `s = -sum_{k < rank} u_k (u_k . g) / (l_k + lam)` over the eigenpairs `(l_k, u_k)` of the
-/// scaled normal matrix `a` (`n x n`, column-major), strongest first: the minimum-norm solution
-/// of `(A + lam I) s = -g` on A's `rank` identifiable directions.
-fn min_norm_step(a: &[f64], g: &[f64], n: usize, rank: usize, lam: f64, out: &mut [f64]) {
-    let e = sorted_eigen(DMatrix::from_column_slice(n, n, a));
-    out[..n].iter_mut().for_each(|x| *x = 0.0);
-    for k in 0..rank {
-        let l = e.eigenvalues[k];
-        if l + lam <= 0.0 {
-            continue;
-        }
-        let u = e.eigenvectors.column(k);
-        let c = -(0..n).map(|i| u[i] * g[i]).sum::<f64>() / (l + lam);
-        for i in 0..n {
-            out[i] += c * u[i];
-        }
-    }
-}
-
-/// `s = -sum_{k >= rank} u_k (u_k . delta)`: the step that takes back the part of `delta` (the
-/// displacement from the start, scaled coordinates) along the unidentifiable eigen-directions
-/// of `a`. Measured on the Puma at m = 5 (paper noise, 200 seeds), the tool pose at zero ends
-/// further from the truth than the nominal's in 13 of 200 seeds with the pull (at most 1.53x)
-/// and in 24 without it (1.62x); the held-out error is lower than the nominal's in all 200
-/// either way.
-fn null_pull(a: &[f64], n: usize, rank: usize, delta: &[f64], out: &mut [f64]) {
-    let e = sorted_eigen(DMatrix::from_column_slice(n, n, a));
-    out[..n].iter_mut().for_each(|x| *x = 0.0);
-    for k in rank..n {
-        let u = e.eigenvectors.column(k);
-        let c = -(0..n).map(|i| u[i] * delta[i]).sum::<f64>();
-        for i in 0..n {
-            out[i] += c * u[i];
-        }
-    }
-}
-
-/// What every evaluation of one solve shares: the data, their weights, the residual, the prior.
-type Problem<'a> = (
-    &'a MeasurementSet,
-    &'a [Weights],
-    ResidualKind,
-    Option<&'a PriorRows>,
-);
-
-/// The model `step` (reduced coordinates) away from `model`, its layout (in `trial_layout`),
-/// its normal equations (in `acc`) and its cost.
-fn trial_point(
-    model: &PoeModel,
-    layout: &Layout,
-    step: &[f64],
-    trial_layout: &mut Layout,
-    (data, weights, kind, prior): Problem<'_>,
-    acc: &mut Normal,
-    scratch: &mut Scratch,
-) -> (PoeModel, f64) {
-    let mut trial = model.clone();
-    layout.apply(&mut trial, step);
-    trial_layout.clone_from(layout);
-    trial_layout.refresh(&trial);
-    let (cost, _) = evaluate(
-        &trial,
-        trial_layout,
-        data,
-        weights,
-        kind,
-        prior,
-        acc,
-        scratch,
-    );
-    (trial, cost)
 }
 
 /// A symmetric eigen-decomposition with eigenvalues sorted descending (vectors alike).
