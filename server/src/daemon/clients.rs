@@ -175,7 +175,7 @@ impl Daemon {
         } else {
             if self.clients.len() >= wire::MAX_CLIENTS {
                 tracing::warn!(
-                    client = format!("{client:016x}"),
+                    client = %ClientId(client),
                     "client refused: at MAX_CLIENTS"
                 );
                 return;
@@ -184,10 +184,10 @@ impl Daemon {
                 Ok(ports) => {
                     self.clients.insert(client, ports);
                     self.order.push_back(client);
-                    tracing::info!(client = format!("{client:016x}"), pid, "client connected");
+                    tracing::info!(client = %ClientId(client), pid, "client connected");
                 }
                 Err(e) => {
-                    tracing::warn!(client = format!("{client:016x}"), error = %e, "client's services do not open");
+                    tracing::warn!(client = %ClientId(client), error = %e, "client's services do not open");
                     return;
                 }
             }
@@ -277,7 +277,7 @@ impl Daemon {
             .collect();
         for &id in &dead {
             tracing::info!(
-                client = format!("{id:016x}"),
+                client = %ClientId(id),
                 "client process is gone; dropping its ports"
             );
             self.clients.remove(&id);

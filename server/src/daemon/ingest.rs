@@ -43,7 +43,7 @@ impl Daemon {
                     Ok(Some(s)) => s,
                     Ok(None) => break,
                     Err(e) => {
-                        tracing::warn!(client = format!("{id:016x}"), error = ?e, "batch receive failed");
+                        tracing::warn!(client = %ClientId(id), error = ?e, "batch receive failed");
                         break;
                     }
                 };
@@ -58,7 +58,7 @@ impl Daemon {
                     drop(sample);
                     if let Some(more) = self.warn_spoofed_batch.admit(Instant::now()) {
                         tracing::warn!(
-                            client = format!("{id:016x}"),
+                            client = %ClientId(id),
                             suppressed_since_last = more,
                             "a batch for a client from another process dropped"
                         );
@@ -208,7 +208,7 @@ impl Daemon {
         if !authentic {
             if let Some(more) = self.warn_credential.admit(Instant::now()) {
                 tracing::warn!(
-                    client = format!("{client:016x}"),
+                    client = %ClientId(client),
                     robot = %robot,
                     suppressed_since_last = more,
                     "batch refused: wrong credential"

@@ -84,7 +84,7 @@ use clients::*;
 use durability::*;
 use event_loop::waker;
 pub use event_loop::{run, stop};
-use requests::unauthorised_message;
+use requests::{unauthorised_message, unknown_robot, ClientId, Outcome};
 use solver::*;
 
 use store::Seen;

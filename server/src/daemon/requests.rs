@@ -60,7 +60,7 @@ impl Daemon {
                 let _ = c.reply_notifier.notify();
             }
             Err(e) => {
-                tracing::warn!(client = format!("{client:016x}"), error = %e, "reply not sent")
+                tracing::warn!(client = %ClientId(client), error = %e, "reply not sent")
             }
         }
     }
@@ -106,7 +106,7 @@ impl Daemon {
             if env.version == PROTOCOL_VERSION && !matches!(env.body, Request::Hello { .. }) {
                 if let Some(more) = self.warn_undecodable.admit(Instant::now()) {
                     tracing::warn!(
-                        client = format!("{:016x}", env.client),
+                        client = %ClientId(env.client),
                         suppressed_since_last = more,
                         "a request other than Hello on the shared control service dropped"
                     );
@@ -134,7 +134,7 @@ impl Daemon {
                     Ok(Some(s)) => s,
                     Ok(None) => break,
                     Err(e) => {
-                        tracing::warn!(client = format!("{id:016x}"), error = ?e, "request receive failed");
+                        tracing::warn!(client = %ClientId(id), error = ?e, "request receive failed");
                         break;
                     }
                 };
@@ -157,7 +157,7 @@ impl Daemon {
                     Ok(_) if !theirs => {
                         if let Some(more) = self.warn_spoofed.admit(Instant::now()) {
                             tracing::warn!(
-                                client = format!("{id:016x}"),
+                                client = %ClientId(id),
                                 suppressed_since_last = more,
                                 "a request for a client from another process dropped"
                             );
@@ -166,7 +166,7 @@ impl Daemon {
                     }
                     Ok(_) => {
                         tracing::debug!(
-                            client = format!("{id:016x}"),
+                            client = %ClientId(id),
                             "a Hello, or another client's id, on a client's request service dropped"
                         );
                         continue;
@@ -174,7 +174,7 @@ impl Daemon {
                     Err(e) => {
                         if let Some(more) = self.warn_undecodable.admit(Instant::now()) {
                             tracing::warn!(
-                                client = format!("{id:016x}"),
+                                client = %ClientId(id),
                                 error = %e,
                                 suppressed_since_last = more,
                                 "undecodable request dropped"
@@ -189,82 +189,18 @@ impl Daemon {
         any
     }
 
+    /// Handles one request: the gate ([`Self::admit`]), then the request's own handler, whose
+    /// [`Outcome`] is answered here.
     pub(super) fn handle_request(
         &mut self,
         env: Envelope,
         sender: iceoryx2::identifiers::UniquePublisherId,
     ) {
         let (client, request) = (env.client, env.request);
-        if env.version != PROTOCOL_VERSION {
-            self.error(
-                client,
-                request,
-                ErrorCode::UnsupportedVersion,
-                format!(
-                    "protocol version {} is not supported (daemon speaks {PROTOCOL_VERSION})",
-                    env.version
-                ),
-            );
-            return;
-        }
-        if !matches!(env.body, Request::Hello { .. }) && !self.clients.contains_key(&client) {
-            tracing::debug!(
-                client = format!("{client:016x}"),
-                "request from an unknown client dropped"
-            );
-            return;
-        }
-        // Only the port that said Hello acts for its client id: another process that writes the
-        // id into an envelope (ids are in service names) is dropped, unanswered (an answer would
-        // go to the real client).
-        if self
-            .clients
-            .get(&client)
-            .is_some_and(|c| c.sender != sender)
-        {
-            if let Some(more) = self.warn_spoofed.admit(Instant::now()) {
-                tracing::warn!(
-                    client = format!("{client:016x}"),
-                    suppressed_since_last = more,
-                    "a request for a client from another process dropped"
-                );
-            }
-            return;
-        }
-        if !matches!(env.body, Request::Hello { .. }) {
-            if let Some(c) = self.clients.get_mut(&client) {
-                let now = Instant::now();
-                if !c.limiter.take(now) {
-                    if c.limiter.should_warn(now) {
-                        let (dropped, rate, burst) =
-                            (c.limiter.dropped, c.limiter.rate, c.limiter.burst);
-                        tracing::warn!(
-                            client = format!("{client:016x}"),
-                            dropped,
-                            "client over its request rate; dropping"
-                        );
-                        self.error(
-                            client,
-                            request,
-                            ErrorCode::Limit,
-                            format!(
-                                "too many requests: at most {rate} a second per client (bursts of {burst}); \
-                                 {dropped} dropped so far, this one among them"
-                            ),
-                        );
-                    }
-                    return;
-                }
-            }
-        }
-        if self.shutting_down {
-            self.error(
-                client,
-                request,
-                ErrorCode::ShuttingDown,
-                "the daemon is shutting down".into(),
-            );
-            return;
+        match self.admit(&env, sender) {
+            Ok(()) => {}
+            Err(Some(outcome)) => return self.answer(client, request, outcome),
+            Err(None) => return,
         }
         // A change (calibrate, roll back, remove) must carry its tag; checked before anything
         // else about it, so a caller without the credential learns only whether the robot exists.
@@ -276,102 +212,181 @@ impl Daemon {
                 return;
             }
         }
-        match env.body {
-            Request::Hello { pid } => self.hello(client, request, pid, sender),
+        let outcome = match env.body {
+            Request::Hello { pid } => {
+                self.hello(client, request, pid, sender);
+                Outcome::Later
+            }
             Request::Goodbye => {
                 self.clients.remove(&client);
                 self.order.retain(|&c| c != client);
-                tracing::info!(client = format!("{client:016x}"), "client left");
+                tracing::info!(client = %ClientId(client), "client left");
+                Outcome::Later
             }
             Request::Register {
                 robot,
                 model,
                 verifier,
-            } => self.register(client, request, robot, model, verifier),
+            } => self.register(robot, model, verifier),
             Request::Calibrate { robot, options, .. } => {
                 self.calibrate(client, request, robot, options)
             }
-            Request::GetModel { robot, version } => {
-                let Some(r) = self.store.robots.get(&robot) else {
-                    return self.unknown_robot(client, request, &robot);
-                };
-                let v = version.unwrap_or(r.current);
-                match r.version(v) {
-                    Some(sv) => {
-                        let body = Reply::Model {
-                            version: v,
-                            model: sv.model.clone(),
-                        };
-                        self.reply(client, request, body)
-                    }
-                    None => self.error(
-                        client,
-                        request,
-                        ErrorCode::UnknownVersion,
-                        format!("robot {robot:?} has no version {v}"),
-                    ),
-                }
-            }
+            Request::GetModel { robot, version } => self.get_model(&robot, version),
             Request::History { robot } => match self.store.robots.get(&robot) {
-                Some(r) => {
-                    let versions = r.history();
-                    self.reply(client, request, Reply::History { versions })
-                }
-                None => self.unknown_robot(client, request, &robot),
+                Some(r) => Outcome::Answer(Reply::History {
+                    versions: r.history(),
+                }),
+                None => unknown_robot(&robot),
             },
             Request::Rollback { robot, version, .. } => {
-                let Some(r) = self.store.robots.get_mut(&robot) else {
-                    return self.unknown_robot(client, request, &robot);
-                };
-                let incarnation = r.incarnation();
-                let Some(rec) = r.prepare_rollback(version) else {
-                    return self.error(
-                        client,
-                        request,
-                        ErrorCode::UnknownVersion,
-                        format!("robot {robot:?} has no version {version}"),
-                    );
-                };
-                // Takes effect, and is answered, once durable.
-                let change = Change {
-                    robot: robot.clone(),
-                    incarnation,
-                    record: Arc::new(rec),
-                    kind: ChangeKind::Current(version),
-                };
-                self.commit(
-                    Lane::Models,
-                    vec![change],
-                    vec![(client, request, Reply::Done)],
+                self.rollback(client, request, robot, version)
+            }
+            Request::Remove { robot, .. } => self.remove(&robot),
+            Request::Status => Outcome::Answer(Reply::Status(self.status())),
+        };
+        self.answer(client, request, outcome);
+    }
+
+    /// The gate every request passes: the protocol version, a known client, the port that said
+    /// `Hello`, the client's request rate, and not shutting down. `Err(None)`: dropped
+    /// unanswered (an answer would go to the wrong process, or to nobody).
+    fn admit(
+        &mut self,
+        env: &Envelope,
+        sender: iceoryx2::identifiers::UniquePublisherId,
+    ) -> Result<(), Option<Outcome>> {
+        let client = env.client;
+        if env.version != PROTOCOL_VERSION {
+            return Err(Some(Outcome::Fail(
+                ErrorCode::UnsupportedVersion,
+                format!(
+                    "protocol version {} is not supported (daemon speaks {PROTOCOL_VERSION})",
+                    env.version
+                ),
+            )));
+        }
+        let hello = matches!(env.body, Request::Hello { .. });
+        if !hello && !self.clients.contains_key(&client) {
+            tracing::debug!(client = %ClientId(client), "request from an unknown client dropped");
+            return Err(None);
+        }
+        // Only the port that said Hello acts for its client id: another process that writes the
+        // id into an envelope (ids are in service names) is dropped, unanswered (an answer would
+        // go to the real client).
+        if self
+            .clients
+            .get(&client)
+            .is_some_and(|c| c.sender != sender)
+        {
+            if let Some(more) = self.warn_spoofed.admit(Instant::now()) {
+                tracing::warn!(
+                    client = %ClientId(client),
+                    suppressed_since_last = more,
+                    "a request for a client from another process dropped"
                 );
             }
-            Request::Remove { robot, .. } => {
-                if self
-                    .solving
-                    .get(&robot)
-                    .is_some_and(|s| s.running.is_some())
-                {
-                    return self.error(
-                        client,
-                        request,
-                        ErrorCode::InvalidArgument,
-                        format!("robot {robot:?} is being calibrated; remove it afterwards"),
-                    );
-                }
-                match self.store.remove(&robot) {
-                    Ok(true) => {
-                        self.solving.remove(&robot);
-                        self.keys.forget(&robot);
-                        self.reply(client, request, Reply::Done)
+            return Err(None);
+        }
+        if !hello {
+            if let Some(c) = self.clients.get_mut(&client) {
+                let now = Instant::now();
+                if !c.limiter.take(now) {
+                    if !c.limiter.should_warn(now) {
+                        return Err(None);
                     }
-                    Ok(false) => self.unknown_robot(client, request, &robot),
-                    Err(e) => self.error(client, request, ErrorCode::Storage, e.to_string()),
+                    let (dropped, rate, burst) =
+                        (c.limiter.dropped, c.limiter.rate, c.limiter.burst);
+                    tracing::warn!(
+                        client = %ClientId(client),
+                        dropped,
+                        "client over its request rate; dropping"
+                    );
+                    return Err(Some(Outcome::Fail(
+                        ErrorCode::Limit,
+                        format!(
+                            "too many requests: at most {rate} a second per client (bursts of {burst}); \
+                             {dropped} dropped so far, this one among them"
+                        ),
+                    )));
                 }
             }
-            Request::Status => {
-                let status = self.status();
-                self.reply(client, request, Reply::Status(status))
+        }
+        if self.shutting_down {
+            return Err(Some(Outcome::Fail(
+                ErrorCode::ShuttingDown,
+                "the daemon is shutting down".into(),
+            )));
+        }
+        Ok(())
+    }
+
+    /// Answers `outcome` now, unless it comes later.
+    pub(super) fn answer(&mut self, client: u64, request: u64, outcome: Outcome) {
+        match outcome {
+            Outcome::Answer(body) => self.reply(client, request, body),
+            Outcome::Fail(code, message) => self.error(client, request, code, message),
+            Outcome::Later => {}
+        }
+    }
+
+    fn get_model(&self, robot: &str, version: Option<u32>) -> Outcome {
+        let Some(r) = self.store.robots.get(robot) else {
+            return unknown_robot(robot);
+        };
+        let v = version.unwrap_or(r.current);
+        match r.version(v) {
+            Some(sv) => Outcome::Answer(Reply::Model {
+                version: v,
+                model: sv.model.clone(),
+            }),
+            None => Outcome::Fail(
+                ErrorCode::UnknownVersion,
+                format!("robot {robot:?} has no version {v}"),
+            ),
+        }
+    }
+
+    /// Makes `version` current: it takes effect, and is answered, once durable.
+    fn rollback(&mut self, client: u64, request: u64, robot: String, version: u32) -> Outcome {
+        let Some(r) = self.store.robots.get_mut(&robot) else {
+            return unknown_robot(&robot);
+        };
+        let incarnation = r.incarnation();
+        let Some(rec) = r.prepare_rollback(version) else {
+            return Outcome::Fail(
+                ErrorCode::UnknownVersion,
+                format!("robot {robot:?} has no version {version}"),
+            );
+        };
+        let change = Change {
+            robot,
+            incarnation,
+            record: Arc::new(rec),
+            kind: ChangeKind::Current(version),
+        };
+        self.commit(
+            Lane::Models,
+            vec![change],
+            vec![(client, request, Reply::Done)],
+        );
+        Outcome::Later
+    }
+
+    fn remove(&mut self, robot: &str) -> Outcome {
+        if self.solving.get(robot).is_some_and(|s| s.running.is_some()) {
+            return Outcome::Fail(
+                ErrorCode::InvalidArgument,
+                format!("robot {robot:?} is being calibrated; remove it afterwards"),
+            );
+        }
+        match self.store.remove(robot) {
+            Ok(true) => {
+                self.solving.remove(robot);
+                self.keys.forget(robot);
+                Outcome::Answer(Reply::Done)
             }
+            Ok(false) => unknown_robot(robot),
+            Err(e) => Outcome::Fail(ErrorCode::Storage, e.to_string()),
         }
     }
 
@@ -401,7 +416,7 @@ impl Daemon {
         if authentic {
             if request <= c.last_change {
                 tracing::debug!(
-                    client = format!("{client:016x}"),
+                    client = %ClientId(client),
                     robot,
                     request,
                     "a change whose request id is not above the client's last one: dropped"
@@ -413,7 +428,7 @@ impl Daemon {
             return true;
         }
         tracing::warn!(
-            client = format!("{client:016x}"),
+            client = %ClientId(client),
             robot,
             "request refused: wrong credential"
         );
@@ -458,12 +473,7 @@ impl Daemon {
     }
 
     pub(super) fn unknown_robot(&mut self, client: u64, request: u64, robot: &str) {
-        self.error(
-            client,
-            request,
-            ErrorCode::UnknownRobot,
-            format!("no robot named {robot:?} is registered"),
-        );
+        self.answer(client, request, unknown_robot(robot));
     }
 
     pub(super) fn status(&self) -> Status {
@@ -496,20 +506,16 @@ impl Daemon {
 
     pub(super) fn register(
         &mut self,
-        client: u64,
-        request: u64,
         robot: String,
         model: String,
         verifier: wire::PublicKey,
-    ) {
+    ) -> Outcome {
         if let Err(e) = wire::check_robot_name(&robot) {
-            return self.error(client, request, ErrorCode::InvalidArgument, e);
+            return Outcome::Fail(ErrorCode::InvalidArgument, e);
         }
         // A low-order point (all zeros among them) would give a MAC key everyone knows.
         if verifier == Credential::NONE.verifier() || !self.keys.usable(&verifier) {
-            return self.error(
-                client,
-                request,
+            return Outcome::Fail(
                 ErrorCode::InvalidArgument,
                 format!(
                     "register {robot:?}: the verifier is not a usable public key (the credential must not be all zeros)"
@@ -518,15 +524,13 @@ impl Daemon {
         }
         let nominal = match parse_model(&model, &format!("register {robot}: model")) {
             Ok(m) => m,
-            Err(e) => return self.error(client, request, ErrorCode::InvalidModel, e.to_string()),
+            Err(e) => return Outcome::Fail(ErrorCode::InvalidModel, e.to_string()),
         };
         if let Some(r) = self.store.robots.get(&robot) {
             if r.verifier != verifier {
                 // Checked before the model, so a caller without the credential learns nothing
                 // of the robot but that it exists.
-                return self.error(
-                    client,
-                    request,
+                return Outcome::Fail(
                     ErrorCode::Unauthorized,
                     format!(
                         "robot {robot:?} is already registered by another process (its credential differs)"
@@ -534,11 +538,9 @@ impl Daemon {
                 );
             }
             if model_to_json(&r.nominal) == model_to_json(&nominal) {
-                return self.reply(client, request, Reply::Done);
+                return Outcome::Answer(Reply::Done);
             }
-            return self.error(
-                client,
-                request,
+            return Outcome::Fail(
                 ErrorCode::InvalidModel,
                 format!(
                     "robot {robot:?} is registered with another nominal model; remove it first"
@@ -546,9 +548,7 @@ impl Daemon {
             );
         }
         if self.store.robots.len() >= self.cfg.max_robots {
-            return self.error(
-                client,
-                request,
+            return Outcome::Fail(
                 ErrorCode::Limit,
                 format!(
                     "the daemon holds its limit of {} robots",
@@ -559,9 +559,35 @@ impl Daemon {
         match self.store.register(&robot, &nominal, verifier) {
             Ok(()) => {
                 tracing::info!(robot = %robot, joints = nominal.dof(), "robot registered");
-                self.reply(client, request, Reply::Done)
+                Outcome::Answer(Reply::Done)
             }
-            Err(e) => self.error(client, request, ErrorCode::Storage, e.to_string()),
+            Err(e) => Outcome::Fail(ErrorCode::Storage, e.to_string()),
         }
+    }
+}
+
+/// What a request comes to: answered now by [`Daemon::handle_request`]'s one dispatcher, or
+/// later (once a change is durable, when a solve ends), or never (a client leaving).
+pub(super) enum Outcome {
+    Answer(Reply),
+    Fail(ErrorCode, String),
+    Later,
+}
+
+/// The answer to a request for a robot that is not registered.
+pub(super) fn unknown_robot(robot: &str) -> Outcome {
+    Outcome::Fail(
+        ErrorCode::UnknownRobot,
+        format!("no robot named {robot:?} is registered"),
+    )
+}
+
+/// A client id as logs and service names write it (16 hex digits).
+#[derive(Clone, Copy)]
+pub(super) struct ClientId(pub u64);
+
+impl std::fmt::Display for ClientId {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{:016x}", self.0)
     }
 }

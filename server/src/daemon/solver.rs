@@ -188,12 +188,12 @@ impl Daemon {
         request: u64,
         robot: String,
         options: CalibrateOptions,
-    ) {
+    ) -> Outcome {
         if !self.store.robots.contains_key(&robot) {
-            return self.unknown_robot(client, request, &robot);
+            return unknown_robot(&robot);
         }
         if let Err(e) = solve_options(&options, &self.store.robots[&robot].nominal) {
-            return self.error(client, request, ErrorCode::InvalidArgument, e);
+            return Outcome::Fail(ErrorCode::InvalidArgument, e);
         }
         let s = self.solving.entry(robot.clone()).or_default();
         if s.running.is_some() {
@@ -205,9 +205,10 @@ impl Daemon {
                 }
                 None => s.queued = Some((options, vec![(client, request)])),
             }
-            return;
+            return Outcome::Later;
         }
         self.start_solve(&robot, options, vec![(client, request)]);
+        Outcome::Later
     }
 
     pub(super) fn start_solve(&mut self, robot: &str, options: CalibrateOptions, waiters: Waiters) {
