@@ -110,6 +110,10 @@ impl Daemon {
         any
     }
 
+    /// Ingests one batch of `client`: refused whole (and why), a duplicate (acknowledged, now or
+    /// with the write of its first copy), or new: taken into memory and its journal record
+    /// staged in `touched`, to be acknowledged once durable. Returns the reply and, for a batch
+    /// still being written, that write's generation.
     pub(super) fn ingest(
         &mut self,
         client: u64,
@@ -118,76 +122,52 @@ impl Daemon {
         touched: &mut Vec<Change>,
     ) -> (Reply, Option<u64>) {
         let sequence = h.sequence;
-        let reject = |code, message: String| Reply::BatchRejected {
-            sequence,
-            code,
-            message,
-        };
-        let gen = self.next_gen[Lane::Batches as usize];
-        if h.version != PROTOCOL_VERSION {
-            return (
-                reject(
-                    ErrorCode::UnsupportedVersion,
-                    format!(
-                        "batch {sequence}: protocol version {} (daemon speaks {PROTOCOL_VERSION})",
-                        h.version
-                    ),
-                ),
-                None,
-            );
-        }
-        if h.flags & !wire::FLAG_REPEAT != 0 || h.reserved != 0 {
-            return (
-                reject(
-                    ErrorCode::Malformed,
-                    format!(
-                        "batch {sequence}: header flags {:#x} / reserved {:#x} must be 0",
-                        h.flags, h.reserved
-                    ),
-                ),
-                None,
-            );
-        }
-        let robot = match h.robot() {
-            Ok(r) => r.to_string(),
-            Err(e) => {
-                return (
-                    reject(ErrorCode::Malformed, format!("batch {sequence}: {e}")),
-                    None,
-                )
-            }
-        };
-        if h.count as usize != records.len()
-            || records.is_empty()
-            || records.len() > wire::MAX_BATCH_SAMPLES
-        {
-            return (
-                reject(
-                    ErrorCode::Malformed,
-                    format!(
-                        "batch {sequence}: header count {} but {} records (1 to {})",
-                        h.count,
-                        records.len(),
-                        wire::MAX_BATCH_SAMPLES
-                    ),
-                ),
-                None,
-            );
-        }
-        let max = self.cfg.max_samples_per_robot;
-        let Some(r) = self.store.robots.get_mut(&robot) else {
-            return (
-                reject(
+        let admitted = check_header(h, records).and_then(|robot| {
+            if !self.store.robots.contains_key(&robot) {
+                // Not counted: there is no robot to count it under.
+                return Err(Refusal(
                     ErrorCode::UnknownRobot,
                     format!("batch {sequence}: no robot named {robot:?} is registered"),
-                ),
+                ));
+            }
+            let checked = self.check_batch(client, h, records, &robot);
+            if checked.is_err() {
+                *self.rejected.entry(robot.clone()).or_default() += 1;
+            }
+            checked.map(|a| (robot, a))
+        });
+        match admitted {
+            Err(Refusal(code, message)) => (
+                Reply::BatchRejected {
+                    sequence,
+                    code,
+                    message,
+                },
                 None,
-            );
-        };
-        let mut count_reject = |code, message| {
-            *self.rejected.entry(robot.clone()).or_default() += 1;
-            (reject(code, message), None)
-        };
+            ),
+            Ok((_, Admitted::Duplicate(reply, gen))) => (reply, gen),
+            Ok((robot, Admitted::New { record, digest })) => {
+                self.stage_batch(client, h, records, robot, record, digest, touched)
+            }
+        }
+    }
+
+    /// The checks of a batch for a registered robot: its tag, joint count, sequence (a
+    /// retransmission is a duplicate), every record, and the robot's bound.
+    fn check_batch(
+        &mut self,
+        client: u64,
+        h: &BatchHeader,
+        records: &[SampleRecord],
+        robot: &str,
+    ) -> Result<Admitted, Refusal> {
+        let sequence = h.sequence;
+        let max = self.cfg.max_samples_per_robot;
+        let r = self
+            .store
+            .robots
+            .get_mut(robot)
+            .expect("a registered robot (checked in ingest)");
         // The tag, under the robot's key for this client's session, covers the whole header and
         // every record: a batch recorded for another client or session, or changed, fails it.
         // Its content digest is that of the journal record the batch would be stored as, made
@@ -202,7 +182,7 @@ impl Daemon {
         let digest = store::record_digest(&record);
         let authentic = self.clients.get(&client).is_some_and(|c| {
             self.keys
-                .mac(&robot, &r.verifier)
+                .mac(robot, &r.verifier)
                 .is_some_and(|k| k.verify_batch_digest(&c.session, client, h, digest))
         });
         if !authentic {
@@ -214,23 +194,94 @@ impl Daemon {
                     "batch refused: wrong credential"
                 );
             }
-            return count_reject(
+            return Err(Refusal(
                 ErrorCode::Unauthorized,
-                format!("batch {sequence}: {}", unauthorised_message(&robot, &h.tag)),
-            );
+                format!("batch {sequence}: {}", unauthorised_message(robot, &h.tag)),
+            ));
         }
         if h.n_joints as usize != r.nominal.dof() {
-            return count_reject(
+            return Err(Refusal(
                 ErrorCode::JointCount,
                 format!(
                     "batch {sequence}: samples have {} joints but robot {robot:?} has {}",
                     h.n_joints,
                     r.nominal.dof()
                 ),
-            );
+            ));
         }
         // A retransmission: stored already (acknowledged now), or still being written
         // (answered with that write).
+        let duplicate = Reply::BatchAck {
+            sequence,
+            stored: h.count,
+            total: (r.samples.len() + r.pending_samples) as u64,
+            duplicate: true,
+        };
+        match r.seen(client, sequence) {
+            _ if sequence == 0 => {
+                return Err(Refusal(
+                    ErrorCode::InvalidSequence,
+                    "batch 0: sequences start at 1; nothing of the batch was stored".into(),
+                ))
+            }
+            Seen::Stored => return Ok(Admitted::Duplicate(duplicate, None)),
+            Seen::Unknown => {
+                return Err(Refusal(
+                    ErrorCode::InvalidSequence,
+                    format!(
+                        "batch {sequence}: more than {} below the highest sequence this client stored for robot {robot:?}, \
+                         so it cannot be told from a retransmission; nothing of the batch was stored",
+                        store::DEDUP_WINDOW
+                    ),
+                ))
+            }
+            Seen::New => {}
+        }
+        if let Some(g) = r.pending_gen(client, sequence) {
+            return Ok(Admitted::Duplicate(duplicate, Some(g)));
+        }
+        // Every record is checked before any is stored (the decoded samples are not kept: the
+        // store holds the compact records).
+        for (i, rec) in records.iter().enumerate() {
+            if let Err(e) = rec.to_sample(i, r.nominal.dof()) {
+                return Err(Refusal(
+                    ErrorCode::InvalidSample,
+                    format!("batch {sequence}: {e}; nothing of the batch was stored"),
+                ));
+            }
+        }
+        let held = r.samples.len() + r.pending_samples;
+        if held + records.len() > max {
+            return Err(Refusal(
+                ErrorCode::StoreFull,
+                format!(
+                    "batch {sequence}: robot {robot:?} holds {held} samples and its bound is {max}; nothing of the batch was stored",
+                ),
+            ));
+        }
+        Ok(Admitted::New { record, digest })
+    }
+
+    /// Takes a checked new batch into memory (unless the same samples are stored already) and
+    /// stages its journal record in `touched`.
+    #[allow(clippy::too_many_arguments)]
+    fn stage_batch(
+        &mut self,
+        client: u64,
+        h: &BatchHeader,
+        records: &[SampleRecord],
+        robot: String,
+        record: Vec<u8>,
+        digest: u64,
+        touched: &mut Vec<Change>,
+    ) -> (Reply, Option<u64>) {
+        let sequence = h.sequence;
+        let gen = self.next_gen[Lane::Batches as usize];
+        let r = self
+            .store
+            .robots
+            .get_mut(&robot)
+            .expect("checked in check_batch");
         let total = (r.samples.len() + r.pending_samples) as u64;
         let duplicate = Reply::BatchAck {
             sequence,
@@ -238,51 +289,6 @@ impl Daemon {
             total,
             duplicate: true,
         };
-        match r.seen(client, sequence) {
-            _ if sequence == 0 => {
-                return count_reject(
-                    ErrorCode::InvalidSequence,
-                    "batch 0: sequences start at 1; nothing of the batch was stored".into(),
-                )
-            }
-            Seen::Stored => return (duplicate, None),
-            Seen::Unknown => {
-                return count_reject(
-                    ErrorCode::InvalidSequence,
-                    format!(
-                        "batch {sequence}: more than {} below the highest sequence this client stored for robot {robot:?}, \
-                         so it cannot be told from a retransmission; nothing of the batch was stored",
-                        store::DEDUP_WINDOW
-                    ),
-                )
-            }
-            Seen::New => {}
-        }
-        if let Some(g) = r.pending_gen(client, sequence) {
-            return (duplicate, Some(g));
-        }
-        // Every record is checked before any is stored (the decoded samples are not kept: the
-        // store holds the compact records).
-        for (i, rec) in records.iter().enumerate() {
-            match rec.to_sample(i, r.nominal.dof()) {
-                Ok(_) => {}
-                Err(e) => {
-                    return count_reject(
-                        ErrorCode::InvalidSample,
-                        format!("batch {sequence}: {e}; nothing of the batch was stored"),
-                    )
-                }
-            }
-        }
-        let held = r.samples.len() + r.pending_samples;
-        if held + records.len() > max {
-            return count_reject(
-                ErrorCode::StoreFull,
-                format!(
-                    "batch {sequence}: robot {robot:?} holds {held} samples and its bound is {max}; nothing of the batch was stored",
-                ),
-            );
-        }
         let incarnation = r.incarnation();
         let allow_repeat = h.flags & wire::FLAG_REPEAT != 0;
         let record = match r.stage_unique_record(
@@ -321,4 +327,59 @@ impl Daemon {
             None,
         )
     }
+}
+
+/// Why a batch is refused, whole.
+struct Refusal(ErrorCode, String);
+
+/// A batch that passed its checks.
+enum Admitted {
+    /// A retransmission: its reply, and the generation of its first copy's write if that is
+    /// still in flight.
+    Duplicate(Reply, Option<u64>),
+    /// New samples, with the journal record they would be stored as and its digest.
+    New { record: Vec<u8>, digest: u64 },
+}
+
+/// The checks of a batch's header that need no robot: protocol version, flags, the robot's
+/// name and the record count. Returns the robot's name.
+fn check_header(h: &BatchHeader, records: &[SampleRecord]) -> Result<String, Refusal> {
+    let sequence = h.sequence;
+    if h.version != PROTOCOL_VERSION {
+        return Err(Refusal(
+            ErrorCode::UnsupportedVersion,
+            format!(
+                "batch {sequence}: protocol version {} (daemon speaks {PROTOCOL_VERSION})",
+                h.version
+            ),
+        ));
+    }
+    if h.flags & !wire::FLAG_REPEAT != 0 || h.reserved != 0 {
+        return Err(Refusal(
+            ErrorCode::Malformed,
+            format!(
+                "batch {sequence}: header flags {:#x} / reserved {:#x} must be 0",
+                h.flags, h.reserved
+            ),
+        ));
+    }
+    let robot = h
+        .robot()
+        .map_err(|e| Refusal(ErrorCode::Malformed, format!("batch {sequence}: {e}")))?
+        .to_string();
+    if h.count as usize != records.len()
+        || records.is_empty()
+        || records.len() > wire::MAX_BATCH_SAMPLES
+    {
+        return Err(Refusal(
+            ErrorCode::Malformed,
+            format!(
+                "batch {sequence}: header count {} but {} records (1 to {})",
+                h.count,
+                records.len(),
+                wire::MAX_BATCH_SAMPLES
+            ),
+        ));
+    }
+    Ok(robot)
 }
