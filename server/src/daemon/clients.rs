@@ -267,8 +267,9 @@ impl Daemon {
         })
     }
 
-    /// Housekeeping: forget clients whose process is gone, and clean dead iceoryx2 nodes.
-    pub(super) fn sweep(&mut self, full: bool) {
+    /// Housekeeping: forget clients whose process is gone, and clean dead iceoryx2 nodes
+    /// (on a [`Sweep::Full`], or when a client died).
+    pub(super) fn sweep(&mut self, kind: Sweep) {
         let dead: Vec<u64> = self
             .clients
             .iter()
@@ -285,7 +286,7 @@ impl Daemon {
         }
         // Node cleanup reads every node's description in the namespace: do it when a client
         // died, and otherwise only on the slow period.
-        if !full && dead.is_empty() {
+        if kind == Sweep::Quick && dead.is_empty() {
             return;
         }
         let c = self.node.try_cleanup_dead_nodes();
@@ -297,4 +298,13 @@ impl Daemon {
             );
         }
     }
+}
+
+/// How much housekeeping a sweep does.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(super) enum Sweep {
+    /// Dead clients only.
+    Quick,
+    /// Dead clients and the namespace's dead iceoryx2 nodes (reads every node's description).
+    Full,
 }

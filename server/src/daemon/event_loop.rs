@@ -54,10 +54,22 @@ pub(super) fn waker(icfg: &Config, wake_name: &ServiceName) -> impl Fn() {
     }
 }
 
-/// Runs the daemon until `shutdown` is set or the process gets SIGINT/SIGTERM. On the way out
-/// it stops accepting, lets running solves finish, flushes and drops its ports.
-pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonError> {
-    let icfg = cfg.namespace.config().map_err(DaemonError::Ipc)?;
+/// The threads beside the loop: solvers and the two lanes' writers, with the channels to them.
+struct Threads {
+    workers: Vec<std::thread::JoinHandle<()>>,
+    writers: Vec<std::thread::JoinHandle<()>>,
+    jobs: mpsc::Sender<Job>,
+    results: mpsc::Receiver<WorkerMsg>,
+    syncs: [mpsc::Sender<SyncJob>; 2],
+    synced: mpsc::Receiver<SyncDone>,
+}
+
+/// The namespace's runtime directory (this user's alone), its lock, its segments checked, and
+/// the daemon's node.
+fn open_namespace(
+    cfg: &DaemonConfig,
+    icfg: &Config,
+) -> Result<(std::fs::File, Node<ipc::Service>), DaemonError> {
     let root = cfg.namespace.root_path();
     {
         let mut b = std::fs::DirBuilder::new();
@@ -71,14 +83,14 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
     // there could break or impersonate the daemon. (The directory above it may be shared, such
     // as `/tmp` given as $POE_CALIB_RUNTIME_DIR, and is left as it is.)
     store::check_own_dir(&root, "namespace's runtime directory")?;
-    let _namespace_lock = lock_namespace(&cfg)?;
+    let lock = lock_namespace(cfg)?;
     // A damaged or foreign iceoryx2 segment is named, not trusted (nor waited on for ever).
     cfg.namespace
         .check_segments(Duration::from_millis(500))
         .map_err(DaemonError::Ipc)?;
     let node = NodeBuilder::new()
         .name(&NodeName::new("poe-calib-daemon").map_err(ipc("node name"))?)
-        .config(&icfg)
+        .config(icfg)
         .create::<ipc::Service>()
         .map_err(|e| {
             DaemonError::Ipc(format!(
@@ -91,7 +103,15 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
     for f in cfg.namespace.close_segments() {
         tracing::info!(file = %f.display(), "iceoryx2 segment closed to other users (0600)");
     }
-    let cleaned = node.try_cleanup_dead_nodes();
+    Ok((lock, node))
+}
+
+/// The store, recovered (and its registry migrated), the daemon's keys, and what recovery
+/// found, for `status`.
+fn open_store(
+    cfg: &DaemonConfig,
+    dead_nodes_cleaned: u64,
+) -> Result<(Store, auth::Keys, wire::StorageStatus), DaemonError> {
     let opened = std::time::Instant::now();
     if let Some(ledger) = &cfg.fault_power_loss_ledger {
         store::set_power_loss_ledger(ledger.clone());
@@ -113,7 +133,7 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
         cut_bytes = recovery.cut_bytes,
         corrupt_records = recovery.corrupt_records,
         quarantined_bytes = recovery.quarantined_bytes,
-        dead_nodes_cleaned = cleaned.cleanups,
+        dead_nodes_cleaned,
         "store recovered"
     );
     let storage = wire::StorageStatus {
@@ -124,7 +144,68 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
         orphaned_records: recovery.orphaned,
         compacted: recovery.compacted,
     };
+    Ok((store, keys, storage))
+}
 
+impl Threads {
+    /// Solver threads (each owns its own node and notifier: iceoryx2 ports are not Send) and
+    /// one writer per lane.
+    fn spawn(
+        cfg: &DaemonConfig,
+        icfg: &Config,
+        control_name: ServiceName,
+        store: &Store,
+    ) -> Result<Self, DaemonError> {
+        let (job_tx, job_rx) = mpsc::channel::<Job>();
+        let job_rx = Arc::new(Mutex::new(job_rx));
+        let (msg_tx, msg_rx) = mpsc::channel::<WorkerMsg>();
+        let mut workers = Vec::new();
+        for k in 0..cfg.solver_threads.max(1) {
+            let (job_rx, msg_tx, icfg, name) =
+                (job_rx.clone(), msg_tx.clone(), icfg.clone(), control_name);
+            workers.push(
+                std::thread::Builder::new()
+                    .name(format!("solver-{k}"))
+                    .spawn(move || worker(job_rx, msg_tx, icfg, name))
+                    .map_err(|e| DaemonError::Ipc(format!("solver thread: {e}")))?,
+            );
+        }
+        let (synced_tx, synced_rx) = mpsc::channel::<SyncDone>();
+        let mut syncs = Vec::new();
+        let mut writers = Vec::new();
+        for (lane, name, file) in [
+            (Lane::Batches, "writer", store.journal()),
+            (Lane::Models, "model-writer", store.models()),
+        ] {
+            let (tx, rx) = mpsc::channel::<SyncJob>();
+            let (icfg, done) = (icfg.clone(), synced_tx.clone());
+            let fault = cfg.fault_disk_full.clone();
+            syncs.push(tx);
+            writers.push(
+                std::thread::Builder::new()
+                    .name(name.into())
+                    .spawn(move || writer(lane as usize, file, rx, done, icfg, control_name, fault))
+                    .map_err(|e| DaemonError::Ipc(format!("{name} thread: {e}")))?,
+            );
+        }
+        Ok(Threads {
+            workers,
+            writers,
+            jobs: job_tx,
+            results: msg_rx,
+            syncs: syncs.try_into().expect("two lanes"),
+            synced: synced_rx,
+        })
+    }
+}
+
+/// Runs the daemon until `shutdown` is set or the process gets SIGINT/SIGTERM. On the way out
+/// it stops accepting, lets running solves finish, flushes and drops its ports.
+pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonError> {
+    let icfg = cfg.namespace.config().map_err(DaemonError::Ipc)?;
+    let (_namespace_lock, node) = open_namespace(&cfg, &icfg)?;
+    let cleaned = node.try_cleanup_dead_nodes();
+    let (store, keys, storage) = open_store(&cfg, cleaned.cleanups)?;
     let control_name = services::name(wire::CONTROL_SERVICE)?;
     let control = open_control(&node, &control_name)?;
     let control_sub = control
@@ -137,44 +218,14 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
         .listener_builder()
         .create()
         .map_err(ipc("wake listener"))?;
-
-    // Solver threads: each owns its own node and notifier (iceoryx2 ports are not Send).
-    let (job_tx, job_rx) = mpsc::channel::<Job>();
-    let job_rx = Arc::new(Mutex::new(job_rx));
-    let (msg_tx, msg_rx) = mpsc::channel::<WorkerMsg>();
-    let mut workers = Vec::new();
-    for k in 0..cfg.solver_threads.max(1) {
-        let (job_rx, msg_tx, icfg, name) =
-            (job_rx.clone(), msg_tx.clone(), icfg.clone(), control_name);
-        workers.push(
-            std::thread::Builder::new()
-                .name(format!("solver-{k}"))
-                .spawn(move || worker(job_rx, msg_tx, icfg, name))
-                .map_err(|e| DaemonError::Ipc(format!("solver thread: {e}")))?,
-        );
-    }
-    drop(msg_tx);
-    let (synced_tx, synced_rx) = mpsc::channel::<SyncDone>();
-    let mut syncs = Vec::new();
-    let mut sync_threads = Vec::new();
-    for (lane, name, file) in [
-        (Lane::Batches, "writer", store.journal()),
-        (Lane::Models, "model-writer", store.models()),
-    ] {
-        let (tx, rx) = mpsc::channel::<SyncJob>();
-        let (icfg, done) = (icfg.clone(), synced_tx.clone());
-        let fault = cfg.fault_disk_full.clone();
-        syncs.push(tx);
-        sync_threads.push(
-            std::thread::Builder::new()
-                .name(name.into())
-                .spawn(move || writer(lane as usize, file, rx, done, icfg, control_name, fault))
-                .map_err(|e| DaemonError::Ipc(format!("{name} thread: {e}")))?,
-        );
-    }
-    drop(synced_tx);
-    let syncs: [mpsc::Sender<SyncJob>; 2] = syncs.try_into().expect("two lanes");
-
+    let Threads {
+        workers,
+        writers,
+        jobs,
+        results,
+        syncs,
+        synced,
+    } = Threads::spawn(&cfg, &icfg, control_name, &store)?;
     let mut d = Daemon {
         cfg,
         node,
@@ -184,10 +235,10 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
         order: VecDeque::new(),
         solving: HashMap::new(),
         rejected: HashMap::new(),
-        jobs: Some(job_tx),
+        jobs: Some(jobs),
         shutting_down: false,
         syncs,
-        synced: synced_rx,
+        synced,
         next_gen: [1, 1],
         pending_acks: [VecDeque::new(), VecDeque::new()],
         staged: [VecDeque::new(), VecDeque::new()],
@@ -200,62 +251,10 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
         keys,
     };
     tracing::info!(namespace = d.cfg.namespace.name(), "serving");
-    let mut last_sweep = Instant::now();
-    let mut last_full_sweep = Instant::now();
-    loop {
-        if shutdown.load(Ordering::Relaxed) || d.node.wait(Duration::ZERO).is_err() {
-            break;
-        }
-        let _ = listener.try_wait(|_| {});
-        let mut busy = d.drain_control(&control_sub);
-        busy |= d.drain_requests();
-        busy |= d.drain_batches(&control_sub, &msg_rx);
-        busy |= d.drain_workers(&msg_rx);
-        busy |= d.release_acks();
-        if last_sweep.elapsed() >= Duration::from_millis(d.cfg.sweep_interval_ms) {
-            let full =
-                last_full_sweep.elapsed() >= Duration::from_millis(10 * d.cfg.sweep_interval_ms);
-            d.sweep(full);
-            if full {
-                last_full_sweep = Instant::now();
-            }
-            last_sweep = Instant::now();
-        }
-        if !busy {
-            // Idle: sleep until a wake-up, or until housekeeping is due.
-            let _ = listener.timed_wait(|_| {}, Duration::from_millis(d.cfg.sweep_interval_ms));
-        }
-    }
-
-    // Shutdown: stop accepting, finish running solves, flush, drop ports.
-    tracing::info!("shutting down");
-    d.shutting_down = true;
-    d.jobs = None;
-    for (_, s) in d.solving.iter_mut() {
-        s.queued = None;
-    }
-    let deadline = Instant::now() + Duration::from_secs(30);
-    while d.solving.values().any(|s| s.running.is_some()) && Instant::now() < deadline {
-        match msg_rx.recv_timeout(Duration::from_millis(100)) {
-            Ok(m) => d.handle_worker(m),
-            Err(mpsc::RecvTimeoutError::Timeout) => {}
-            Err(mpsc::RecvTimeoutError::Disconnected) => break,
-        }
-    }
-    // Answer what is already written once it is durable, then sync everything once more.
-    let deadline = Instant::now() + Duration::from_secs(10);
-    while (d.pending_acks.iter().any(|q| !q.is_empty()) || !d.late_acks.is_empty())
-        && Instant::now() < deadline
-    {
-        if !d.release_acks() {
-            std::thread::sleep(Duration::from_millis(1));
-        }
-    }
-    if let Err(e) = d.store.sync() {
-        tracing::error!(error = %e, "final sync failed");
-    }
+    d.serve(&shutdown, &control_sub, &listener, &results);
+    d.shut_down(&results);
     drop(d);
-    for t in sync_threads {
+    for t in writers {
         let _ = t.join();
     }
     for w in workers {
@@ -263,6 +262,75 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
     }
     tracing::info!("stopped");
     Ok(())
+}
+
+impl Daemon {
+    /// The loop: every source drained once woken, housekeeping when due, and a sleep on the one
+    /// wake-up listener when a pass found nothing to do, until `shutdown`.
+    fn serve(
+        &mut self,
+        shutdown: &AtomicBool,
+        control_sub: &Subscriber<ipc::Service, [u8], ()>,
+        listener: &iceoryx2::port::listener::Listener<ipc::Service>,
+        results: &mpsc::Receiver<WorkerMsg>,
+    ) {
+        let mut last_sweep = Instant::now();
+        let mut last_full_sweep = Instant::now();
+        loop {
+            if shutdown.load(Ordering::Relaxed) || self.node.wait(Duration::ZERO).is_err() {
+                break;
+            }
+            let _ = listener.try_wait(|_| {});
+            let mut busy = self.drain_control(control_sub);
+            busy |= self.drain_requests();
+            busy |= self.drain_batches(control_sub, results);
+            busy |= self.drain_workers(results);
+            busy |= self.release_acks();
+            let interval = Duration::from_millis(self.cfg.sweep_interval_ms);
+            if last_sweep.elapsed() >= interval {
+                let full = last_full_sweep.elapsed() >= 10 * interval;
+                self.sweep(if full { Sweep::Full } else { Sweep::Quick });
+                if full {
+                    last_full_sweep = Instant::now();
+                }
+                last_sweep = Instant::now();
+            }
+            if !busy {
+                // Idle: sleep until a wake-up, or until housekeeping is due.
+                let _ = listener.timed_wait(|_| {}, interval);
+            }
+        }
+    }
+
+    /// Shutdown: stop accepting, finish running solves, answer what is already written once it
+    /// is durable, then sync everything once more.
+    fn shut_down(&mut self, results: &mpsc::Receiver<WorkerMsg>) {
+        tracing::info!("shutting down");
+        self.shutting_down = true;
+        self.jobs = None;
+        for (_, s) in self.solving.iter_mut() {
+            s.queued = None;
+        }
+        let deadline = Instant::now() + Duration::from_secs(30);
+        while self.solving.values().any(|s| s.running.is_some()) && Instant::now() < deadline {
+            match results.recv_timeout(Duration::from_millis(100)) {
+                Ok(m) => self.handle_worker(m),
+                Err(mpsc::RecvTimeoutError::Timeout) => {}
+                Err(mpsc::RecvTimeoutError::Disconnected) => break,
+            }
+        }
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while (self.pending_acks.iter().any(|q| !q.is_empty()) || !self.late_acks.is_empty())
+            && Instant::now() < deadline
+        {
+            if !self.release_acks() {
+                std::thread::sleep(Duration::from_millis(1));
+            }
+        }
+        if let Err(e) = self.store.sync() {
+            tracing::error!(error = %e, "final sync failed");
+        }
+    }
 }
 
 /// Asks a daemon running in this process (started with `shutdown`) to stop: sets the flag and
