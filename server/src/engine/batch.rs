@@ -593,16 +593,7 @@ mod tests {
         } else {
             let mut rows: Rows = [[0.0; MAX_DIM + 1]; 6];
             for (i, s) in samples.iter().enumerate() {
-                let ev = eval_sample(
-                    &cache,
-                    &layout,
-                    s,
-                    w(i),
-                    kind,
-                    true,
-                    &mut scratch,
-                    &mut rows,
-                );
+                let ev = eval_sample(&cache, &layout, s, w(i), kind, &mut scratch, &mut rows);
                 errors.push(ev.errors);
                 for (k, row) in rows.iter().enumerate().take(6) {
                     if k < 3 {

@@ -439,7 +439,6 @@ fn zero_pose_std(dg: &mut Diagnosis<'_>, null: &NullSpace, cov: &DMatrix<f64>) -
         &zero,
         Weights { rot: 1.0, pos: 1.0 },
         dg.opts.residual,
-        true,
         dg.scratch,
         &mut rows,
     )

@@ -149,8 +149,7 @@ pub(crate) struct Evaluated {
 }
 
 /// Evaluates one sample at the cached model. Writes the weighted residual into column
-/// `layout.dim` of `out` and, with `jacobian`, the reduced Jacobian rows into columns
-/// `0..layout.dim`.
+/// `layout.dim` of `out` and the reduced Jacobian rows into columns `0..layout.dim`.
 ///
 /// The Jacobian is assembled frame by frame: each block's columns are first formed in the frame
 /// of its joint (`x_i J_l(x_i A_i) N_i`, the offset column `A_i`, `J_l(Gamma)` for `M`), moved to
@@ -163,7 +162,6 @@ pub(crate) fn eval_sample(
     sample: &Sample,
     w: Weights,
     kind: ResidualKind,
-    jacobian: bool,
     scratch: &mut Scratch,
     out: &mut Rows,
 ) -> Evaluated {
@@ -173,10 +171,6 @@ pub(crate) fn eval_sample(
     for i in 0..n {
         let x = sample.q[i] + cache.offsets[i];
         let xi = cache.screws[i] * x;
-        if !jacobian {
-            p = p.compose(&lie::se3_exp(&xi));
-            continue;
-        }
         let (e, jl) = lie::se3_exp_with_left_jacobian(&xi);
         scratch.prev[i] = p;
         p = p.compose(&e);
@@ -232,11 +226,11 @@ pub(crate) fn eval_sample(
             let (res, map) = match kind {
                 ResidualKind::Tool => {
                     let res = lie::se3_log(&tinv.compose(tm));
-                    (res, jacobian.then(|| lie::se3_left_jacobian_inv(&res)))
+                    (res, Some(lie::se3_left_jacobian_inv(&res)))
                 }
                 ResidualKind::Spatial => {
                     let res = lie::se3_log(&tm.compose(&tinv));
-                    (res, jacobian.then(|| lie::se3_right_jacobian_inv(&res)))
+                    (res, Some(lie::se3_right_jacobian_inv(&res)))
                 }
             };
             for k in 0..3 {
@@ -273,9 +267,6 @@ pub(crate) fn eval_sample(
         out[k][dim] = r[k];
     }
     let done = Evaluated { rows, errors };
-    if !jacobian {
-        return done;
-    }
 
     // Home block in the frame after all joints.
     scratch.prev[n] = p;
@@ -495,7 +486,7 @@ mod tests {
         let cache = ModelCache::new(model);
         let mut rows = [[0.0; MAX_DIM + 1]; 6];
         let mut scratch = Scratch::new();
-        let nr = eval_sample(&cache, layout, s, w, kind, true, &mut scratch, &mut rows).rows;
+        let nr = eval_sample(&cache, layout, s, w, kind, &mut scratch, &mut rows).rows;
         let j = DMatrix::from_fn(nr, layout.dim, |r, c| rows[r][c]);
         ((0..nr).map(|r| rows[r][layout.dim]).collect(), j)
     }
@@ -667,7 +658,6 @@ mod tests {
                     pos: 1.0,
                 },
                 ResidualKind::Tool,
-                true,
                 &mut scratch,
                 &mut rows,
             )

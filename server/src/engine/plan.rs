@@ -104,7 +104,6 @@ pub fn plan(model: &PoeModel, candidates: &[Vec<f64>], opts: &PlanOptions) -> Re
                     &s,
                     w,
                     ResidualKind::Tool,
-                    true,
                     &mut scratch,
                     &mut rows,
                 )

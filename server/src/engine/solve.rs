@@ -301,7 +301,7 @@ pub(crate) fn evaluate(
             continue;
         }
         let (s, w) = (&samples[i], weights[i]);
-        let ev = eval_sample(&cache, layout, s, w, kind, true, scratch, &mut rows);
+        let ev = eval_sample(&cache, layout, s, w, kind, scratch, &mut rows);
         let nr = ev.rows;
         normal.errors[i] = ev.errors;
         let sq: f64 = rows
