@@ -44,7 +44,7 @@ impl ReplyTap {
             .create::<ipc::Service>()
             .unwrap();
         let name = services::name(&wire::reply_service(client)).unwrap();
-        let service = services::open_reply_service(&node, &name, false).unwrap();
+        let service = services::open_reply_service(&node, &name, services::Opener::Daemon).unwrap();
         let sub = service
             .subscriber_builder()
             .buffer_size(wire::REPLY_BUFFER)

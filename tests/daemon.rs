@@ -990,15 +990,15 @@ fn stuck_client(ns: &TestNs) -> impl Drop {
     let reply = services::name(&wire::reply_service(id)).unwrap();
     let batch = services::name(&wire::batch_service(id)).unwrap();
     let control = services::name(wire::CONTROL_SERVICE).unwrap();
-    let r = services::open_reply_service(&node, &reply, true).unwrap();
+    let r = services::open_reply_service(&node, &reply, services::Opener::Client).unwrap();
     let sub = r
         .subscriber_builder()
         .buffer_size(wire::REPLY_BUFFER)
         .create()
         .unwrap();
-    let e = services::open_reply_event(&node, &reply, true).unwrap();
+    let e = services::open_reply_event(&node, &reply, services::Opener::Client).unwrap();
     let listener = e.listener_builder().create().unwrap();
-    let b = services::open_batch_service(&node, &batch, true).unwrap();
+    let b = services::open_batch_service(&node, &batch, services::Opener::Client).unwrap();
     let c = services::open_control(&node, &control).unwrap();
     let publ = c
         .publisher_builder()
@@ -1013,7 +1013,7 @@ fn stuck_client(ns: &TestNs) -> impl Drop {
     let rq = services::open_request_service(
         &node,
         &services::name(&wire::request_service(id)).unwrap(),
-        true,
+        services::Opener::Client,
     )
     .unwrap();
     let rq_publ = rq

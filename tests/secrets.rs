@@ -148,12 +148,24 @@ impl Victim {
     fn open(node: &Node<ipc::Service>, id: u64) -> Victim {
         let name = |s: String| services::name(&s).unwrap();
         Victim {
-            request: services::open_request_service(node, &name(wire::request_service(id)), false)
-                .unwrap(),
-            batch: services::open_batch_service(node, &name(wire::batch_service(id)), false)
-                .unwrap(),
-            reply: services::open_reply_service(node, &name(wire::reply_service(id)), false)
-                .unwrap(),
+            request: services::open_request_service(
+                node,
+                &name(wire::request_service(id)),
+                services::Opener::Daemon,
+            )
+            .unwrap(),
+            batch: services::open_batch_service(
+                node,
+                &name(wire::batch_service(id)),
+                services::Opener::Daemon,
+            )
+            .unwrap(),
+            reply: services::open_reply_service(
+                node,
+                &name(wire::reply_service(id)),
+                services::Opener::Daemon,
+            )
+            .unwrap(),
         }
     }
 }

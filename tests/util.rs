@@ -330,13 +330,23 @@ impl RawClient {
         let name = |s: &str| services::name(s).unwrap();
         let control_svc = services::open_control(node, &name(wire::CONTROL_SERVICE)).unwrap();
         let wake_svc = services::open_wake(node, &name(wire::CONTROL_SERVICE)).unwrap();
-        let batch_svc =
-            services::open_batch_service(node, &name(&wire::batch_service(id)), true).unwrap();
+        let batch_svc = services::open_batch_service(
+            node,
+            &name(&wire::batch_service(id)),
+            services::Opener::Client,
+        )
+        .unwrap();
         let reply_name = name(&wire::reply_service(id));
-        let reply_svc = services::open_reply_service(node, &reply_name, true).unwrap();
-        let reply_ev = services::open_reply_event(node, &reply_name, true).unwrap();
-        let request_svc =
-            services::open_request_service(node, &name(&wire::request_service(id)), true).unwrap();
+        let reply_svc =
+            services::open_reply_service(node, &reply_name, services::Opener::Client).unwrap();
+        let reply_ev =
+            services::open_reply_event(node, &reply_name, services::Opener::Client).unwrap();
+        let request_svc = services::open_request_service(
+            node,
+            &name(&wire::request_service(id)),
+            services::Opener::Client,
+        )
+        .unwrap();
         let bytes_publisher = |svc: &services::BytesService| {
             svc.publisher_builder()
                 .initial_max_slice_len(1 << 16)

@@ -260,13 +260,14 @@ impl Client {
         let reply_name = name(&wire::reply_service(id))?;
         let request_name = name(&wire::request_service(id))?;
         let request_svc =
-            services::open_request_service(&node, &request_name, true).map_err(ClientError::Ipc)?;
-        let batch_svc =
-            services::open_batch_service(&node, &batch_name, true).map_err(ClientError::Ipc)?;
-        let reply_svc =
-            services::open_reply_service(&node, &reply_name, true).map_err(ClientError::Ipc)?;
-        let reply_ev =
-            services::open_reply_event(&node, &reply_name, true).map_err(ClientError::Ipc)?;
+            services::open_request_service(&node, &request_name, services::Opener::Client)
+                .map_err(ClientError::Ipc)?;
+        let batch_svc = services::open_batch_service(&node, &batch_name, services::Opener::Client)
+            .map_err(ClientError::Ipc)?;
+        let reply_svc = services::open_reply_service(&node, &reply_name, services::Opener::Client)
+            .map_err(ClientError::Ipc)?;
+        let reply_ev = services::open_reply_event(&node, &reply_name, services::Opener::Client)
+            .map_err(ClientError::Ipc)?;
         let listener = reply_ev
             .listener_builder()
             .create()

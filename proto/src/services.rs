@@ -38,6 +38,16 @@ pub fn open_control(node: &Node<ipc::Service>, name: &ServiceName) -> Result<Byt
         .map_err(err("control service"))
 }
 
+/// Who opens a client's own service: the client, which creates it if missing, or the daemon
+/// (or a link), which only opens what the client made.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Opener {
+    /// The client: open or create.
+    Client,
+    /// The daemon or a link: open only.
+    Daemon,
+}
+
 /// Opens or creates the daemon's wake-up event (named like the control service).
 pub fn open_wake(node: &Node<ipc::Service>, name: &ServiceName) -> Result<EventService, String> {
     node.service_builder(name)
@@ -49,11 +59,11 @@ pub fn open_wake(node: &Node<ipc::Service>, name: &ServiceName) -> Result<EventS
         .map_err(err("wake event"))
 }
 
-/// Opens a client's batch service; with `create` (the client) creates it if missing.
+/// Opens a client's batch service; the client creates it if missing ([`Opener`]).
 pub fn open_batch_service(
     node: &Node<ipc::Service>,
     name: &ServiceName,
-    create: bool,
+    by: Opener,
 ) -> Result<BatchService, String> {
     let b = node
         .service_builder(name)
@@ -64,7 +74,7 @@ pub fn open_batch_service(
         .max_nodes(2 * PER_CLIENT_PORTS)
         .subscriber_max_buffer_size(wire::BATCH_BUFFER)
         .enable_safe_overflow(false);
-    if create {
+    if by == Opener::Client {
         b.open_or_create().map_err(err("batch service"))
     } else {
         b.open().map_err(err("batch service"))
@@ -86,28 +96,28 @@ fn per_client_bytes(
         .subscriber_max_buffer_size(buffer)
 }
 
-/// Opens a client's request service; with `create` (the client) creates it if missing.
+/// Opens a client's request service; the client creates it if missing ([`Opener`]).
 pub fn open_request_service(
     node: &Node<ipc::Service>,
     name: &ServiceName,
-    create: bool,
+    by: Opener,
 ) -> Result<BytesService, String> {
     let b = per_client_bytes(node, name, wire::REQUEST_BUFFER).enable_safe_overflow(false);
-    if create {
+    if by == Opener::Client {
         b.open_or_create().map_err(err("request service"))
     } else {
         b.open().map_err(err("request service"))
     }
 }
 
-/// Opens a client's reply service; with `create` (the client) creates it if missing.
+/// Opens a client's reply service; the client creates it if missing ([`Opener`]).
 pub fn open_reply_service(
     node: &Node<ipc::Service>,
     name: &ServiceName,
-    create: bool,
+    by: Opener,
 ) -> Result<BytesService, String> {
     let b = per_client_bytes(node, name, wire::REPLY_BUFFER);
-    if create {
+    if by == Opener::Client {
         // The client's replies overwrite the oldest when it does not read: a stalled client
         // never holds the daemon up.
         b.enable_safe_overflow(true)
@@ -121,11 +131,11 @@ pub fn open_reply_service(
     }
 }
 
-/// Opens a client's reply event; with `create` (the client) creates it if missing.
+/// Opens a client's reply event; the client creates it if missing ([`Opener`]).
 pub fn open_reply_event(
     node: &Node<ipc::Service>,
     name: &ServiceName,
-    create: bool,
+    by: Opener,
 ) -> Result<EventService, String> {
     let b = node
         .service_builder(name)
@@ -133,7 +143,7 @@ pub fn open_reply_event(
         .max_notifiers(PER_CLIENT_PORTS)
         .max_listeners(PER_CLIENT_PORTS)
         .max_nodes(2 * PER_CLIENT_PORTS);
-    if create {
+    if by == Opener::Client {
         b.open_or_create().map_err(err("reply event"))
     } else {
         b.open().map_err(err("reply event"))

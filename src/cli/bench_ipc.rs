@@ -99,14 +99,18 @@ pub fn flood(a: FloodArgs) -> Result<()> {
         name(&wire::batch_service(id))?,
         name(&wire::reply_service(id))?,
     );
-    let batch_svc =
-        services::open_batch_service(&n, &batch_name, true).map_err(anyhow::Error::msg)?;
-    let reply_svc =
-        services::open_reply_service(&n, &reply_name, true).map_err(anyhow::Error::msg)?;
-    let _reply_ev =
-        services::open_reply_event(&n, &reply_name, true).map_err(anyhow::Error::msg)?;
-    let request_svc = services::open_request_service(&n, &name(&wire::request_service(id))?, true)
+    let batch_svc = services::open_batch_service(&n, &batch_name, services::Opener::Client)
         .map_err(anyhow::Error::msg)?;
+    let reply_svc = services::open_reply_service(&n, &reply_name, services::Opener::Client)
+        .map_err(anyhow::Error::msg)?;
+    let _reply_ev = services::open_reply_event(&n, &reply_name, services::Opener::Client)
+        .map_err(anyhow::Error::msg)?;
+    let request_svc = services::open_request_service(
+        &n,
+        &name(&wire::request_service(id))?,
+        services::Opener::Client,
+    )
+    .map_err(anyhow::Error::msg)?;
     // Hello on the shared service, the flood on its own.
     let requests = request_svc
         .publisher_builder()

@@ -219,7 +219,8 @@ impl Daemon {
         let batch_name = services::name(&wire::batch_service(client))?;
         let reply_name = services::name(&wire::reply_service(client))?;
         let request_name = services::name(&wire::request_service(client))?;
-        let request_svc = open_request_service(&self.node, &request_name, false)?;
+        let request_svc =
+            open_request_service(&self.node, &request_name, services::Opener::Daemon)?;
         let requests = request_svc
             .subscriber_builder()
             .buffer_size(wire::REQUEST_BUFFER)
@@ -227,13 +228,13 @@ impl Daemon {
             .map_err(ipc("request subscriber"))?;
         // The node of the port that said Hello, from the control service's publishers.
         let node = node_in(|f| self.control.dynamic_config().list_publishers(f), sender);
-        let batch_svc = open_batch_service(&self.node, &batch_name, false)?;
+        let batch_svc = open_batch_service(&self.node, &batch_name, services::Opener::Daemon)?;
         let batch = batch_svc
             .subscriber_builder()
             .buffer_size(wire::BATCH_BUFFER)
             .create()
             .map_err(ipc("batch subscriber"))?;
-        let reply_svc = open_reply_service(&self.node, &reply_name, false)?;
+        let reply_svc = open_reply_service(&self.node, &reply_name, services::Opener::Daemon)?;
         let reply = reply_svc
             .publisher_builder()
             .initial_max_slice_len(4096)
@@ -242,7 +243,7 @@ impl Daemon {
             .backpressure_strategy(iceoryx2::prelude::BackpressureStrategy::DiscardData)
             .create()
             .map_err(ipc("reply publisher"))?;
-        let reply_ev = open_reply_event(&self.node, &reply_name, false)?;
+        let reply_ev = open_reply_event(&self.node, &reply_name, services::Opener::Daemon)?;
         let reply_notifier = reply_ev
             .notifier_builder()
             .create()
