@@ -789,7 +789,9 @@ impl Inner {
             .write_from_slice(&bytes)
             .send()
             .map_err(ipc_err("control send"))?;
-        let _ = self.wake.notify();
+        let _ = self
+            .wake
+            .notify_with_custom_event_id(EventId::new(wire::WAKE_REQUEST));
         Ok(n)
     }
 

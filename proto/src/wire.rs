@@ -70,6 +70,12 @@ pub const CONTROL_BUFFER: usize = 64;
 /// Queue depth of the per-client request service.
 pub const REQUEST_BUFFER: usize = 64;
 
+/// The event id a client notifies the daemon's wake-up event with after publishing a request
+/// (on `control` or its own `request` service). Any other id (the default, 0) means a batch.
+/// The daemon looks for requests between clients' batches when it sees this id, so that a
+/// request never waits behind a whole pass of bulk ingest.
+pub const WAKE_REQUEST: usize = 1;
+
 /// The namespace every service, shm file and node lives in.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Namespace {

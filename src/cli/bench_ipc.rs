@@ -510,7 +510,11 @@ pub struct RoundTrips {
     flooder_batches_per_s: f64,
     calibrate_m20_us: Percentiles,
     calibrate_m20_under_load_us: Percentiles,
+    /// Status round trips in the same loaded run, between the calibrations.
+    daemon_status_under_load_us: Percentiles,
     load_during_calibrations_per_s: f64,
+    /// Samples sent but never acknowledged in that run (0: nothing lost).
+    load_during_calibrations_lost: u64,
 }
 
 /// Ingest against the raw transport for the same payload.
@@ -672,10 +676,10 @@ pub fn round_trips(n: usize, load_robots: usize, load_secs: f64) -> Result<Round
     let idle_cal = calib(n.min(200))?;
     // The same calibrations while robot processes stream batches as fast as they can.
     let args = load_args(load_robots, load_secs, 500, "bench-bg");
-    let (loaded_cal, load) = std::thread::scope(|s| {
+    let (loaded_cal, loaded_status, load) = std::thread::scope(|s| {
         let h = s.spawn(|| measure(&args, &d.ns, false));
         std::thread::sleep(Duration::from_millis(800));
-        let mut lat = Vec::new();
+        let (mut lat, mut st) = (Vec::new(), Vec::new());
         let end = Instant::now() + Duration::from_secs_f64((load_secs - 1.5).max(0.5));
         while Instant::now() < end {
             let t = Instant::now();
@@ -685,9 +689,18 @@ pub fn round_trips(n: usize, load_robots: usize, load_secs: f64) -> Result<Round
             {
                 lat.push(t.elapsed().as_micros() as u32);
             }
-            std::thread::sleep(Duration::from_millis(20));
+            std::thread::sleep(Duration::from_millis(10));
+            let t = Instant::now();
+            if client.status().is_ok() {
+                st.push(t.elapsed().as_micros() as u32);
+            }
+            std::thread::sleep(Duration::from_millis(10));
         }
-        (Percentiles::of(&mut lat), h.join().expect("load thread"))
+        (
+            Percentiles::of(&mut lat),
+            Percentiles::of(&mut st),
+            h.join().expect("load thread"),
+        )
     });
     let load = load?;
     Ok(RoundTrips {
@@ -700,7 +713,9 @@ pub fn round_trips(n: usize, load_robots: usize, load_secs: f64) -> Result<Round
         flooder_batches_per_s: flood_counts.get(1).copied().unwrap_or(0.0) / flood_secs,
         calibrate_m20_us: idle_cal,
         calibrate_m20_under_load_us: loaded_cal,
+        daemon_status_under_load_us: loaded_status,
         load_during_calibrations_per_s: load.ingest_per_s(),
+        load_during_calibrations_lost: load.lost(),
     })
 }
 

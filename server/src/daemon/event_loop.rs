@@ -249,9 +249,11 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
         warn_spoofed: Throttle::default(),
         warn_spoofed_batch: Throttle::default(),
         keys,
+        wake: listener,
+        woken: false,
     };
     tracing::info!(namespace = d.cfg.namespace.name(), "serving");
-    d.serve(&shutdown, &control_sub, &listener, &results);
+    d.serve(&shutdown, &control_sub, &results);
     d.shut_down(&results);
     drop(d);
     for t in writers {
@@ -271,21 +273,25 @@ impl Daemon {
         &mut self,
         shutdown: &AtomicBool,
         control_sub: &Subscriber<ipc::Service, [u8], ()>,
-        listener: &iceoryx2::port::listener::Listener<ipc::Service>,
         results: &mpsc::Receiver<WorkerMsg>,
     ) {
+        // The loop answers every request: at the robots' own priority it would wait for a core
+        // behind the processes streaming batches to it, and its replies with it.
+        raise_priority("loop");
         let mut last_sweep = Instant::now();
         let mut last_full_sweep = Instant::now();
         loop {
             if shutdown.load(Ordering::Relaxed) || self.node.wait(Duration::ZERO).is_err() {
                 break;
             }
-            let _ = listener.try_wait(|_| {});
+            let _ = self.wake.try_wait(|_| {});
+            self.woken = false;
             let mut busy = self.drain_control(control_sub);
             busy |= self.drain_requests();
             busy |= self.drain_batches(control_sub, results);
             busy |= self.drain_workers(results);
             busy |= self.release_acks();
+            busy |= self.woken;
             let interval = Duration::from_millis(self.cfg.sweep_interval_ms);
             if last_sweep.elapsed() >= interval {
                 let full = last_full_sweep.elapsed() >= 10 * interval;
@@ -297,7 +303,7 @@ impl Daemon {
             }
             if !busy {
                 // Idle: sleep until a wake-up, or until housekeeping is due.
-                let _ = listener.timed_wait(|_| {}, interval);
+                let _ = self.wake.timed_wait(|_| {}, interval);
             }
         }
     }

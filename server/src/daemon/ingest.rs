@@ -26,16 +26,25 @@ impl Daemon {
             // pass over every client's batches.
             if k > 0 {
                 self.drain_control(control);
-                // Every client's request queue is looked at once per eight batch clients, not
-                // after each (that made a pass over n clients n^2 empty receives: a tenth of
-                // ingest at 32 robots).
-                if k % 8 == 0 {
+                // Every client's request queue is looked at when a client signalled a request,
+                // and otherwise once per eight batch clients, not after each (that made a pass
+                // over n clients n^2 empty receives: a tenth of ingest at 32 robots).
+                if self.request_signalled() || k % 8 == 0 {
                     self.drain_requests();
                 }
                 self.drain_workers(workers);
                 self.release_acks();
             }
-            for _ in 0..self.cfg.batch_budget {
+            // Admission control: while a calibration is queued, running or waiting to be
+            // durable, each client gets one batch per turn, so the loop comes back to the
+            // solve's progress and reply (and its version's commit) sooner; acknowledgements
+            // slow down before the calibration does.
+            let budget = if self.calibration_pending() {
+                1
+            } else {
+                self.cfg.batch_budget
+            };
+            for _ in 0..budget {
                 let Some(c) = self.clients.get_mut(&id) else {
                     break;
                 };
@@ -382,4 +391,32 @@ fn check_header(h: &BatchHeader, records: &[SampleRecord]) -> Result<String, Ref
         ));
     }
     Ok(robot)
+}
+
+impl Daemon {
+    /// Whether a client signalled a request since the last look ([`wire::WAKE_REQUEST`]). Takes
+    /// every pending wake-up; one of another kind sets [`Daemon::woken`], so the loop does not
+    /// sleep on a notification it consumed here.
+    pub(super) fn request_signalled(&mut self) -> bool {
+        let (mut request, mut other) = (false, false);
+        let _ = self.wake.try_wait(|a| {
+            if a.id.as_value() == wire::WAKE_REQUEST {
+                request = true;
+            } else {
+                other = true;
+            }
+        });
+        self.woken |= other;
+        request
+    }
+
+    /// Whether a calibration is queued, running, or waiting for its version to be durable.
+    pub(super) fn calibration_pending(&self) -> bool {
+        self.solving
+            .values()
+            .any(|s| s.running.is_some() || s.queued.is_some())
+            || self.pending_acks[Lane::Models as usize]
+                .iter()
+                .any(|a| matches!(a.3, Reply::Calibrated { .. }))
+    }
 }

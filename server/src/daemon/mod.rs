@@ -94,6 +94,7 @@ use crate::engine::{
     calibrate_with_progress, cross_validate, verdict, BaseMode, Commands, Level, Loss, Method,
     Prior, ResidualKind, SolveOptions, Steering,
 };
+use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
@@ -224,6 +225,11 @@ struct Daemon {
     warn_spoofed_batch: Throttle,
     /// The daemon's key pair and the robots' MAC keys.
     keys: auth::Keys,
+    /// The one wake-up listener (clients, solver and writer threads notify it).
+    wake: Listener<ipc::Service>,
+    /// A wake-up other than a request's was taken from the listener during a pass (so the
+    /// loop makes another pass before it sleeps).
+    woken: bool,
 }
 
 /// Raises the calling thread's scheduling priority (nice -10) so that a calibration's solve and
