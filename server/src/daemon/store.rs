@@ -286,10 +286,19 @@ pub fn append<'a>(
 #[allow(clippy::len_without_is_empty)]
 pub struct Samples {
     mapped: Vec<(Arc<MappedLog>, usize, usize)>,
-    bytes: Vec<u8>,
+    /// Full chunks of samples stored since the log was read, shared with solve jobs (a job's
+    /// copy of a robot's samples is a few reference counts, not a copy of its bytes).
+    sealed: Vec<Arc<Vec<u8>>>,
+    /// The chunk being filled, allocated once at [`SAMPLE_CHUNK`]: a growing robot's bytes are
+    /// never reallocated and copied on the loop (a doubling `Vec` of a busy robot copied tens
+    /// of megabytes at a time, stalling every request behind it).
+    open: Vec<u8>,
     len: usize,
     n_joints: usize,
 }
+
+/// Bytes of one chunk of [`Samples`] (whole batches; a batch is at most 64 KiB compact).
+const SAMPLE_CHUNK: usize = 1 << 20;
 
 impl Samples {
     /// Number of samples.
@@ -298,7 +307,13 @@ impl Samples {
     }
 
     fn extend(&mut self, compact: &[u8], count: usize) {
-        self.bytes.extend_from_slice(compact);
+        if self.open.len() + compact.len() > self.open.capacity() {
+            if !self.open.is_empty() {
+                self.sealed.push(Arc::new(std::mem::take(&mut self.open)));
+            }
+            self.open = Vec::with_capacity(SAMPLE_CHUNK.max(compact.len()));
+        }
+        self.open.extend_from_slice(compact);
         self.len += count;
     }
 
@@ -322,7 +337,8 @@ impl Samples {
         self.mapped
             .iter()
             .map(|(m, a, b)| &m.bytes()[*a..*b])
-            .chain(std::iter::once(&self.bytes[..]))
+            .chain(self.sealed.iter().map(|c| &c[..]))
+            .chain(std::iter::once(&self.open[..]))
             .filter(|c| !c.is_empty())
     }
 
@@ -1408,7 +1424,8 @@ impl Store {
                         .into_iter()
                         .map(|(a, b)| (map.clone(), a, b))
                         .collect();
-                    r.samples.bytes = Vec::new();
+                    r.samples.sealed = Vec::new();
+                    r.samples.open = Vec::new();
                 }
             }
         }
