@@ -90,19 +90,15 @@ fn tool_points(data: &MeasurementSet) -> usize {
     points.len() + named.len()
 }
 
-/// The verdict on `report`, a solve of `data`.
-pub fn verdict(report: &SolveReport, data: &MeasurementSet, cmd: &Commands) -> Verdict {
-    let mut usable = true;
-    let mut reasons = Vec::new();
-    let mut next = Vec::new();
+/// The solve's own end: converged, or why not (rank deficiency with what to measure next).
+fn termination(v: &mut Verdict, report: &SolveReport, data: &MeasurementSet, cmd: &Commands) {
     let p = &report.problem;
-    let unit = cmd.unit.as_str();
     match report.termination {
         Termination::Converged => {}
         Termination::RankDeficient => {
-            usable = false;
+            v.usable = false;
             let missing = p.free.saturating_sub(p.rank);
-            reasons.push(format!(
+            v.reasons.push(format!(
                 "{missing} of {} free directions cannot be identified from {} samples; \
                  they were left at their initial values",
                 p.free, p.samples
@@ -113,12 +109,12 @@ pub fn verdict(report: &SolveReport, data: &MeasurementSet, cmd: &Commands) -> V
                 .iter()
                 .any(|d| d.contains("home.w") || d.contains("home.v"));
             if one_point && orientation {
-                reasons.push(
+                v.reasons.push(
                     "one point on the tool cannot show the tool's orientation (home.w) nor \
                      where along the last axis the tool is"
                         .into(),
                 );
-                next.push(format!(
+                v.next_steps.push(format!(
                     "measure three or more points on the tool at each configuration (tool \
                      points or named targets), or full poses; plan them with `{} --tool-points \
                      \"x,y,z;x,y,z;x,y,z\"`",
@@ -131,38 +127,43 @@ pub fn verdict(report: &SolveReport, data: &MeasurementSet, cmd: &Commands) -> V
                 6.0
             };
             let more = ((missing as f64 / rows).ceil() as usize * 2).max(5);
-            next.push(format!(
+            v.next_steps.push(format!(
                 "measure {more} more configurations chosen to fill what is missing: `{} --count {more}`",
                 cmd.plan
             ));
-            next.push(format!(
+            v.next_steps.push(format!(
                 "or fit fewer parameters: `{} --level offsets` (joint offsets and the base and \
                  tool frames), or pull toward the nominal with `{} --prior`",
                 cmd.rerun, cmd.rerun
             ));
         }
         Termination::MaxIterations => {
-            usable = false;
-            reasons.push(format!(
+            v.usable = false;
+            v.reasons.push(format!(
                 "the solve stopped at its iteration limit after {} iterations without converging",
                 report.iterations
             ));
-            next.push(
+            v.next_steps.push(
                 "check that the data and the model share a length unit and a frame (see the \
                  frame check), then solve again"
                     .into(),
             );
         }
         Termination::Diverged | Termination::Stalled => {
-            usable = false;
-            reasons.push(format!("the solve {}", report.message));
-            next.push(format!(
+            v.usable = false;
+            v.reasons.push(format!("the solve {}", report.message));
+            v.next_steps.push(format!(
                 "check the data's unit and frame; if the data are in an instrument's frame, \
                  `{} --base estimate`",
                 cmd.rerun
             ));
         }
     }
+}
+
+/// A stated sigma the residuals contradict; returns whether one does.
+fn sigma(v: &mut Verdict, report: &SolveReport, cmd: &Commands) -> bool {
+    let (p, unit) = (&report.problem, cmd.unit.as_str());
     let mut sigma_off = false;
     // A stated sigma the residuals contradict. A few gross errors inflate the variance factors
     // as much as a wrong sigma does; they are told apart by how many samples stand out (a
@@ -179,7 +180,7 @@ pub fn verdict(report: &SolveReport, data: &MeasurementSet, cmd: &Commands) -> V
             ("rotation", rr, angle(w.sigma_rotation)),
         ] {
             if let (true, Some(r)) = (off(r), r) {
-                reasons.push(format!(
+                v.reasons.push(format!(
                     "the {what} residuals are {r:.2}x the stated sigma ({shown}): the intervals \
                      are {r:.2}x too {}",
                     if r > 1.0 { "narrow" } else { "wide" }
@@ -190,7 +191,7 @@ pub fn verdict(report: &SolveReport, data: &MeasurementSet, cmd: &Commands) -> V
         if sigma_off {
             let sp = w.sigma_position * rp.filter(|_| off(rp)).unwrap_or(1.0);
             let sr = w.sigma_rotation * rr.filter(|_| off(rr)).unwrap_or(1.0);
-            next.push(format!(
+            v.next_steps.push(format!(
                 "state the sigmas the residuals show (position {}, rotation {}): `{} --sigma-pos \
                  {sp:.4} --sigma-rot {sr:.6}`, or leave them out to have them estimated",
                 length(sp, unit),
@@ -199,22 +200,28 @@ pub fn verdict(report: &SolveReport, data: &MeasurementSet, cmd: &Commands) -> V
             ));
         }
     }
+    sigma_off
+}
+
+/// Outliers left in a least-squares fit, and samples excluded as outliers.
+fn outliers(v: &mut Verdict, report: &SolveReport, cmd: &Commands, sigma_off: bool) {
+    let p = &report.problem;
     if !report.outliers.is_empty() && report.robust.is_none() && sigma_off {
-        reasons.push(format!(
+        v.reasons.push(format!(
             "{} samples lie beyond {} sigmas, but of a sigma the residuals contradict: state \
              the right sigma before judging them",
             report.outliers.len(),
             report.outlier_threshold
         ));
     } else if !report.outliers.is_empty() && report.robust.is_none() {
-        usable = false;
+        v.usable = false;
         let list: Vec<String> = report
             .outliers
             .iter()
             .take(8)
             .map(|o| o.sample.to_string())
             .collect();
-        reasons.push(format!(
+        v.reasons.push(format!(
             "{} samples lie beyond {} sigmas (samples {}{}) and pull the least-squares fit",
             report.outliers.len(),
             report.outlier_threshold,
@@ -225,29 +232,34 @@ pub fn verdict(report: &SolveReport, data: &MeasurementSet, cmd: &Commands) -> V
                 ""
             }
         ));
-        next.push(format!(
+        v.next_steps.push(format!(
             "solve again without them: `{} --exclude-outliers`, or down-weight them with `{} --loss huber`",
             cmd.rerun, cmd.rerun
         ));
     }
     if !report.excluded.is_empty() {
-        reasons.push(format!(
+        v.reasons.push(format!(
             "{} samples were excluded as outliers; every figure is of the other {}",
             report.excluded.len(),
             p.samples
         ));
     }
-    if let Some(v) = &report.validation {
-        let (c, i) = (v.calibrated.position_rms, v.initial.position_rms);
+}
+
+/// Held-out samples, when validated.
+fn validation(v: &mut Verdict, report: &SolveReport, cmd: &Commands) {
+    let unit = cmd.unit.as_str();
+    if let Some(val) = &report.validation {
+        let (c, i) = (val.calibrated.position_rms, val.initial.position_rms);
         if c > i {
-            usable = false;
-            reasons.push(format!(
+            v.usable = false;
+            v.reasons.push(format!(
                 "held-out samples are predicted worse than by the initial model ({} against {})",
                 length(c, unit),
                 length(i, unit)
             ));
         } else if c > 2.0 * report.after.position_rms.max(f64::MIN_POSITIVE) && c > 0.0 {
-            reasons.push(format!(
+            v.reasons.push(format!(
                 "the held-out error ({}) is {:.1}x the fit's ({}): the model fits its own samples \
                  better than it predicts others",
                 length(c, unit),
@@ -256,12 +268,17 @@ pub fn verdict(report: &SolveReport, data: &MeasurementSet, cmd: &Commands) -> V
             ));
         }
     }
+}
+
+/// Cross-validation against the nominal, and what predicted best.
+fn cross_validation(v: &mut Verdict, report: &SolveReport, cmd: &Commands) {
+    let unit = cmd.unit.as_str();
     if let Some(cv) = &report.cross_validation {
         let find = |n: &str| cv.candidates.iter().find(|c| c.name == n);
         if let (Some(chosen), Some(nominal)) = (find("chosen"), find("nominal")) {
             if chosen.position_rms > nominal.position_rms {
-                usable = false;
-                reasons.push(format!(
+                v.usable = false;
+                v.reasons.push(format!(
                     "in {}-fold cross-validation this model predicts held-out samples worse than \
                      the nominal does ({} against {} RMS)",
                     cv.folds,
@@ -271,14 +288,14 @@ pub fn verdict(report: &SolveReport, data: &MeasurementSet, cmd: &Commands) -> V
             }
             if let Some(best) = find(&cv.best) {
                 if best.name == "nominal" {
-                    next.push(
+                    v.next_steps.push(
                         "keep the nominal model (registered into the measurement frame): no \
                          calibration tried predicts better from these samples; measure more \
                          configurations"
                             .into(),
                     );
                 } else if best.name != "chosen" && best.position_rms < 0.95 * chosen.position_rms {
-                    next.push(format!(
+                    v.next_steps.push(format!(
                         "{} predicts best ({} held-out RMS against {}): `{} {}`",
                         best.name,
                         length(best.position_rms, unit),
@@ -290,8 +307,23 @@ pub fn verdict(report: &SolveReport, data: &MeasurementSet, cmd: &Commands) -> V
             }
         }
     }
-    if usable {
-        reasons.insert(
+}
+
+/// The verdict on `report`, a solve of `data`.
+pub fn verdict(report: &SolveReport, data: &MeasurementSet, cmd: &Commands) -> Verdict {
+    let mut v = Verdict {
+        usable: true,
+        reasons: Vec::new(),
+        next_steps: Vec::new(),
+    };
+    termination(&mut v, report, data, cmd);
+    let sigma_off = sigma(&mut v, report, cmd);
+    outliers(&mut v, report, cmd, sigma_off);
+    validation(&mut v, report, cmd);
+    cross_validation(&mut v, report, cmd);
+    let unit = cmd.unit.as_str();
+    if v.usable {
+        v.reasons.insert(
             0,
             format!(
                 "converged with every free direction identified; fit {} RMS{}",
@@ -303,15 +335,11 @@ pub fn verdict(report: &SolveReport, data: &MeasurementSet, cmd: &Commands) -> V
             ),
         );
         if report.validation.is_none() && report.cross_validation.is_none() {
-            next.push(format!(
+            v.next_steps.push(format!(
                 "confirm on samples it was not fitted to: `{} --cv 5`",
                 cmd.rerun
             ));
         }
     }
-    Verdict {
-        usable,
-        reasons,
-        next_steps: next,
-    }
+    v
 }
