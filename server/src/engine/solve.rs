@@ -727,7 +727,32 @@ fn calibrate_once(
     report.level = opts.level;
     report.prior = opts.prior.map(|p| p.to_string());
     report.frame = guess.ok().map(|g| g.check(&work, opts.base));
-    report.targets = model
+    report.targets = target_estimates(&report, &model, &start);
+    // The calibrated model keeps the initial model's other targets.
+    let estimated = std::mem::take(&mut model.targets);
+    model.targets = initial.targets.clone();
+    for t in estimated {
+        match model.targets.iter_mut().find(|o| o.name == t.name) {
+            Some(o) => o.offset = t.offset,
+            None => model.targets.push(t),
+        }
+    }
+    model.validate()?;
+    Ok(Calibration {
+        model,
+        report,
+        initial: start,
+    })
+}
+
+/// The named targets' estimates (the data's, in `model`), with their seeds in `start` and their
+/// standard deviations from the report's parameters.
+fn target_estimates(
+    report: &SolveReport,
+    model: &PoeModel,
+    start: &PoeModel,
+) -> Vec<TargetEstimate> {
+    model
         .targets
         .iter()
         .enumerate()
@@ -749,22 +774,7 @@ fn calibrate_once(
                 },
             }
         })
-        .collect();
-    // The calibrated model keeps the initial model's other targets.
-    let estimated = std::mem::take(&mut model.targets);
-    model.targets = initial.targets.clone();
-    for t in estimated {
-        match model.targets.iter_mut().find(|o| o.name == t.name) {
-            Some(o) => o.offset = t.offset,
-            None => model.targets.push(t),
-        }
-    }
-    model.validate()?;
-    Ok(Calibration {
-        model,
-        report,
-        initial: start,
-    })
+        .collect()
 }
 
 /// What a solve adds to the plain weighted least squares: per-sample multipliers of the
