@@ -15,7 +15,9 @@
 //! rows at the model, each weighted by its own sigma or the plan's), so the picks complement
 //! them: a data set bunched in one corner of the workspace is topped up where it is blind.
 
-use super::jacobian::{eval_sample, ModelCache, ResidualKind, Rows, Scratch, Weights, MAX_DIM};
+use super::jacobian::{
+    eval_sample, ModelCache, ResidualKind, Rows as JacobianRows, Scratch, Weights, MAX_DIM,
+};
 use super::params::Layout;
 use super::solve::SolveOptions;
 use nalgebra::{DMatrix, Vector3};
@@ -72,47 +74,8 @@ pub fn plan(model: &PoeModel, candidates: &[Vec<f64>], opts: &PlanOptions) -> Re
         ));
     }
     opts.sigma.check()?;
-    let mut m = model.clone();
-    m.project();
-    let layout = Layout::with(&m, super::steer::estimated(&opts.estimate, true, 0));
-    let n = layout.dim;
-    let cache = ModelCache::new(&m);
-    let mut scratch = Scratch::new();
-    let mut rows: Rows = [[0.0; MAX_DIM + 1]; 6];
-    let weights = |sigma: Sigma| Weights {
-        pos: 1.0 / sigma.position,
-        rot: 1.0 / sigma.rotation,
-    };
-    // The weighted rows of exact measurements of `targets` (in the tool frame, `None` for the
-    // full pose) at `q`, stacked.
-    let mut rows_at = |q: &[f64], targets: &[Option<Vector3<f64>>], w: Weights| {
-        let pose = m.forward(q);
-        let blocks: Vec<Vec<f64>> = targets
-            .iter()
-            .flat_map(|t| {
-                let t = match t {
-                    None => Target::Pose(pose),
-                    Some(p) => Target::Position {
-                        position: pose.transform_point(p),
-                        point: *p,
-                    },
-                };
-                let s = Sample::new(q, t, None);
-                let nr = eval_sample(
-                    &cache,
-                    &layout,
-                    &s,
-                    w,
-                    ResidualKind::Tool,
-                    &mut scratch,
-                    &mut rows,
-                )
-                .rows;
-                (0..nr).map(|r| rows[r][..n].to_vec()).collect::<Vec<_>>()
-            })
-            .collect();
-        DMatrix::from_fn(blocks.len(), n, |r, c| blocks[r][c])
-    };
+    let mut rows = Rows::new(model, opts);
+    let n = rows.layout.dim;
     // Each candidate's weighted rows (every target of a position-only candidate stacked).
     let targets: Vec<Option<Vector3<f64>>> = if opts.tool_points.is_empty() {
         vec![None]
@@ -120,52 +83,46 @@ pub fn plan(model: &PoeModel, candidates: &[Vec<f64>], opts: &PlanOptions) -> Re
         opts.tool_points.iter().copied().map(Some).collect()
     };
     let w = weights(opts.sigma);
-    let jac: Vec<DMatrix<f64>> = candidates.iter().map(|q| rows_at(q, &targets, w)).collect();
-    // The existing samples' information, at the model.
-    let mut existing = DMatrix::<f64>::zeros(n, n);
-    for (i, s) in opts.existing.iter().enumerate() {
-        let q = &s.q[..model.dof()];
-        if let Some(k) = q.iter().position(|x| !x.is_finite()) {
-            return Err(format!("existing sample {i}: joint {k} is not finite"));
-        }
-        let target = match s.target {
-            Target::Pose(_) => None,
-            Target::Position { point, .. } => Some(point),
-            Target::Named { target, .. } => {
-                Some(*opts.existing_targets.get(target).ok_or_else(|| {
-                    format!(
-                        "existing sample {i}: named target {target} has no place on the tool \
-                         ({} given)",
-                        opts.existing_targets.len()
-                    )
-                })?)
-            }
-        };
-        if target.is_some_and(|p| !p.iter().all(|x| x.is_finite())) {
-            return Err(format!(
-                "existing sample {i}: its target point is not finite"
-            ));
-        }
-        let sigma = s.sigma.unwrap_or(opts.sigma);
-        sigma
-            .check()
-            .map_err(|e| format!("existing sample {i}: {e}"))?;
-        let j = rows_at(q, &[target], weights(sigma));
-        existing += j.transpose() * &j;
-    }
-    let count = opts.count.min(candidates.len());
+    let jac: Vec<DMatrix<f64>> = candidates.iter().map(|q| rows.at(q, &targets, w)).collect();
+    let existing = rows.existing_information(opts)?;
     // The regularisation: a millionth of the average information per parameter and candidate.
     let scale = jac.iter().map(|j| j.norm_squared()).sum::<f64>() / (jac.len().max(1) * n) as f64;
     let eps = 1e-6 * scale.max(f64::MIN_POSITIVE);
-    let mut f = DMatrix::<f64>::identity(n, n) * eps + existing;
-    let log_det_of = |f: &DMatrix<f64>| {
-        f.clone().cholesky().map_or(f64::NEG_INFINITY, |c| {
-            2.0 * c.l().diagonal().iter().map(|x| x.ln()).sum::<f64>()
-        })
-    };
+    let f = DMatrix::<f64>::identity(n, n) * eps + existing;
     let initial_log_det = log_det_of(&f);
+    let (chosen, log_det) = greedy(&jac, f, opts.count.min(candidates.len()))?;
+    Ok(Plan {
+        chosen,
+        log_det,
+        initial_log_det,
+    })
+}
+
+/// Row weights of a sigma.
+fn weights(sigma: Sigma) -> Weights {
+    Weights {
+        pos: 1.0 / sigma.position,
+        rot: 1.0 / sigma.rotation,
+    }
+}
+
+/// `log det F`, or minus infinity when `F` is not positive definite.
+fn log_det_of(f: &DMatrix<f64>) -> f64 {
+    f.clone().cholesky().map_or(f64::NEG_INFINITY, |c| {
+        2.0 * c.l().diagonal().iter().map(|x| x.ln()).sum::<f64>()
+    })
+}
+
+/// The greedy D-optimal choice of `count` candidates from the information `f`: each pick adds
+/// the candidate with the largest `log det(I + J_i F^-1 J_i^T)`. Returns the picks and
+/// `log det F` after each.
+fn greedy(
+    jac: &[DMatrix<f64>],
+    mut f: DMatrix<f64>,
+    count: usize,
+) -> Result<(Vec<usize>, Vec<f64>), String> {
     let mut chosen = Vec::with_capacity(count);
-    let mut taken = vec![false; candidates.len()];
+    let mut taken = vec![false; jac.len()];
     let mut log_det = Vec::with_capacity(count);
     for _ in 0..count {
         let chol = f
@@ -193,11 +150,101 @@ pub fn plan(model: &PoeModel, candidates: &[Vec<f64>], opts: &PlanOptions) -> Re
         f += jac[i].transpose() * &jac[i];
         log_det.push(log_det_of(&f));
     }
-    Ok(Plan {
-        chosen,
-        log_det,
-        initial_log_det,
-    })
+    Ok((chosen, log_det))
+}
+
+/// The identification Jacobian's weighted rows at the model, in the solver's reduced
+/// coordinates for what the calibration will estimate.
+struct Rows {
+    model: PoeModel,
+    layout: Layout,
+    cache: ModelCache,
+    scratch: Box<Scratch>,
+    buf: JacobianRows,
+}
+
+impl Rows {
+    fn new(model: &PoeModel, opts: &PlanOptions) -> Self {
+        let mut m = model.clone();
+        m.project();
+        let layout = Layout::with(&m, super::steer::estimated(&opts.estimate, true, 0));
+        Rows {
+            cache: ModelCache::new(&m),
+            model: m,
+            layout,
+            scratch: Scratch::new(),
+            buf: [[0.0; MAX_DIM + 1]; 6],
+        }
+    }
+
+    /// The weighted rows of exact measurements of `targets` (in the tool frame, `None` for the
+    /// full pose) at `q`, stacked.
+    fn at(&mut self, q: &[f64], targets: &[Option<Vector3<f64>>], w: Weights) -> DMatrix<f64> {
+        let n = self.layout.dim;
+        let pose = self.model.forward(q);
+        let mut blocks: Vec<Vec<f64>> = Vec::new();
+        for t in targets {
+            let t = match t {
+                None => Target::Pose(pose),
+                Some(p) => Target::Position {
+                    position: pose.transform_point(p),
+                    point: *p,
+                },
+            };
+            let s = Sample::new(q, t, None);
+            let nr = eval_sample(
+                &self.cache,
+                &self.layout,
+                &s,
+                w,
+                ResidualKind::Tool,
+                &mut self.scratch,
+                &mut self.buf,
+            )
+            .rows;
+            blocks.extend((0..nr).map(|r| self.buf[r][..n].to_vec()));
+        }
+        DMatrix::from_fn(blocks.len(), n, |r, c| blocks[r][c])
+    }
+
+    /// The information of the samples already measured (their rows at the model, each weighted
+    /// by its own sigma or the plan's).
+    fn existing_information(&mut self, opts: &PlanOptions) -> Result<DMatrix<f64>, String> {
+        let n = self.layout.dim;
+        let dof = self.model.dof();
+        let mut existing = DMatrix::<f64>::zeros(n, n);
+        for (i, s) in opts.existing.iter().enumerate() {
+            let q = &s.q[..dof];
+            if let Some(k) = q.iter().position(|x| !x.is_finite()) {
+                return Err(format!("existing sample {i}: joint {k} is not finite"));
+            }
+            let target = match s.target {
+                Target::Pose(_) => None,
+                Target::Position { point, .. } => Some(point),
+                Target::Named { target, .. } => {
+                    Some(*opts.existing_targets.get(target).ok_or_else(|| {
+                        format!(
+                            "existing sample {i}: named target {target} has no place on the tool \
+                             ({} given)",
+                            opts.existing_targets.len()
+                        )
+                    })?)
+                }
+            };
+            if target.is_some_and(|p| !p.iter().all(|x| x.is_finite())) {
+                return Err(format!(
+                    "existing sample {i}: its target point is not finite"
+                ));
+            }
+            let sigma = s.sigma.unwrap_or(opts.sigma);
+            sigma
+                .check()
+                .map_err(|e| format!("existing sample {i}: {e}"))?;
+            let j = self.at(q, &[target], weights(sigma));
+            existing += j.transpose() * &j;
+        }
+        Ok(existing)
+    }
 }
 
 #[cfg(test)]
