@@ -17,8 +17,7 @@ impl Daemon {
         control: &Subscriber<ipc::Service, [u8], ()>,
         workers: &mpsc::Receiver<WorkerMsg>,
     ) -> bool {
-        let mut answers: Vec<(u64, Reply)> = Vec::new();
-        let mut touched: Vec<Change> = Vec::new();
+        let mut pass = Pass::default();
         let mut any = false;
         let ids: Vec<u64> = self.order.iter().copied().collect();
         for (k, id) in ids.into_iter().enumerate() {
@@ -44,79 +43,89 @@ impl Daemon {
             } else {
                 self.cfg.batch_budget
             };
-            for _ in 0..budget {
-                let Some(c) = self.clients.get_mut(&id) else {
-                    break;
-                };
-                let sample = match c.batch.receive() {
-                    Ok(Some(s)) => s,
-                    Ok(None) => break,
-                    Err(e) => {
-                        tracing::warn!(client = %ClientId(id), error = ?e, "batch receive failed");
-                        break;
-                    }
-                };
-                any = true;
-                // Only the node that said Hello publishes the client's batches: another process
-                // that opens the service (its name holds the client id) and replays a batch it
-                // recorded is dropped, unanswered (its tag would hold: it is the client's).
-                let from = sample.header().publisher_id();
-                if !of_hello_node(&mut c.batch_port, c.node, from, |f| {
-                    c.batch_svc.dynamic_config().list_publishers(f)
-                }) {
-                    drop(sample);
-                    if let Some(more) = self.warn_spoofed_batch.admit(Instant::now()) {
-                        tracing::warn!(
-                            client = %ClientId(id),
-                            suppressed_since_last = more,
-                            "a batch for a client from another process dropped"
-                        );
-                    }
-                    continue;
-                }
-                let header = *sample.user_header();
-                let (reply, pending) = self.ingest(id, &header, sample.payload(), &mut touched);
-                drop(sample);
-                match &reply {
-                    Reply::BatchRejected {
-                        code: ErrorCode::Unauthorized,
-                        ..
-                    } => self.rewelcome(id),
-                    Reply::BatchAck { .. } => {
-                        if let Some(c) = self.clients.get_mut(&id) {
-                            c.authentic = true;
-                        }
-                    }
-                    _ => {}
-                }
-                match pending {
-                    // A retransmission of a batch still being written: answered with that
-                    // write (acknowledged if it succeeds, rejected if it fails).
-                    Some(gen) => self.late_acks.push((gen, id, 0, reply)),
-                    None => answers.push((id, reply)),
-                }
-            }
+            any |= self.client_turn(id, budget, &mut pass);
         }
-        // Durable before acknowledged: the pass's logs go to the syncer as one generation, and
-        // its acknowledgements wait for it (rejections need no durability and go now).
-        if !answers.is_empty() {
-            let mut waiting = Vec::new();
-            for (id, reply) in answers {
-                if matches!(reply, Reply::BatchAck { .. }) {
-                    waiting.push((id, 0, reply));
-                } else {
-                    self.reply(id, 0, reply);
-                }
-            }
-            if !waiting.is_empty() {
-                self.commit(Lane::Batches, touched, waiting);
-            }
-        }
+        self.commit_pass(pass);
         // Rotate so that the next pass starts with another client.
         if let Some(first) = self.order.pop_front() {
             self.order.push_back(first);
         }
         any
+    }
+
+    /// One client's turn: up to `budget` of its batches, ingested into `pass`. Whether it had
+    /// any.
+    fn client_turn(&mut self, id: u64, budget: usize, pass: &mut Pass) -> bool {
+        let mut any = false;
+        for _ in 0..budget {
+            let Some(c) = self.clients.get_mut(&id) else {
+                break;
+            };
+            let sample = match c.batch.receive() {
+                Ok(Some(s)) => s,
+                Ok(None) => break,
+                Err(e) => {
+                    tracing::warn!(client = %ClientId(id), error = ?e, "batch receive failed");
+                    break;
+                }
+            };
+            any = true;
+            // Only the node that said Hello publishes the client's batches: another process that
+            // opens the service (its name holds the client id) and replays a batch it recorded
+            // is dropped, unanswered (its tag would hold: it is the client's).
+            let from = sample.header().publisher_id();
+            if !of_hello_node(&mut c.batch_port, c.node, from, |f| {
+                c.batch_svc.dynamic_config().list_publishers(f)
+            }) {
+                drop(sample);
+                if let Some(more) = self.warn_spoofed_batch.admit(Instant::now()) {
+                    tracing::warn!(
+                        client = %ClientId(id),
+                        suppressed_since_last = more,
+                        "a batch for a client from another process dropped"
+                    );
+                }
+                continue;
+            }
+            let header = *sample.user_header();
+            let (reply, pending) = self.ingest(id, &header, sample.payload(), &mut pass.touched);
+            drop(sample);
+            match &reply {
+                Reply::BatchRejected {
+                    code: ErrorCode::Unauthorized,
+                    ..
+                } => self.rewelcome(id),
+                Reply::BatchAck { .. } => {
+                    if let Some(c) = self.clients.get_mut(&id) {
+                        c.authentic = true;
+                    }
+                }
+                _ => {}
+            }
+            match pending {
+                // A retransmission of a batch still being written: answered with that write
+                // (acknowledged if it succeeds, rejected if it fails).
+                Some(gen) => self.late_acks.push((gen, id, 0, reply)),
+                None => pass.answers.push((id, reply)),
+            }
+        }
+        any
+    }
+
+    /// Durable before acknowledged: the pass's logs go to the writer as one generation, and its
+    /// acknowledgements wait for it (rejections need no durability and go now).
+    fn commit_pass(&mut self, pass: Pass) {
+        let mut waiting = Vec::new();
+        for (id, reply) in pass.answers {
+            if matches!(reply, Reply::BatchAck { .. }) {
+                waiting.push((id, 0, reply));
+            } else {
+                self.reply(id, 0, reply);
+            }
+        }
+        if !waiting.is_empty() {
+            self.commit(Lane::Batches, pass.touched, waiting);
+        }
     }
 
     /// Ingests one batch of `client`: refused whole (and why), a duplicate (acknowledged, now or
@@ -336,6 +345,13 @@ impl Daemon {
             None,
         )
     }
+}
+
+/// What one pass over the clients' batches took: the answers, and the changes to commit.
+#[derive(Default)]
+struct Pass {
+    answers: Vec<(u64, Reply)>,
+    touched: Vec<Change>,
 }
 
 /// Why a batch is refused, whole.
