@@ -227,36 +227,8 @@ impl Daemon {
                 ),
             ));
         }
-        // A retransmission: stored already (acknowledged now), or still being written
-        // (answered with that write).
-        let duplicate = Reply::BatchAck {
-            sequence,
-            stored: h.count,
-            total: (r.samples.len() + r.pending_samples) as u64,
-            duplicate: true,
-        };
-        match r.seen(client, sequence) {
-            _ if sequence == 0 => {
-                return Err(Refusal(
-                    ErrorCode::InvalidSequence,
-                    "batch 0: sequences start at 1; nothing of the batch was stored".into(),
-                ))
-            }
-            Seen::Stored => return Ok(Admitted::Duplicate(duplicate, None)),
-            Seen::Unknown => {
-                return Err(Refusal(
-                    ErrorCode::InvalidSequence,
-                    format!(
-                        "batch {sequence}: more than {} below the highest sequence this client stored for robot {robot:?}, \
-                         so it cannot be told from a retransmission; nothing of the batch was stored",
-                        store::DEDUP_WINDOW
-                    ),
-                ))
-            }
-            Seen::New => {}
-        }
-        if let Some(g) = r.pending_gen(client, sequence) {
-            return Ok(Admitted::Duplicate(duplicate, Some(g)));
+        if let Some(dup) = retransmission(r, client, h, robot)? {
+            return Ok(dup);
         }
         // Every record is checked before any is stored (the decoded samples are not kept: the
         // store holds the compact records).
@@ -364,6 +336,46 @@ enum Admitted {
     Duplicate(Reply, Option<u64>),
     /// New samples, with the journal record they would be stored as and its digest.
     New { record: Vec<u8>, digest: u64 },
+}
+
+/// A retransmission: stored already (acknowledged now), or still being written (answered with
+/// that write); `None` for a new sequence. Sequence 0 and sequences too far below the highest
+/// stored cannot be told from retransmissions and are refused.
+fn retransmission(
+    r: &mut store::RobotStore,
+    client: u64,
+    h: &BatchHeader,
+    robot: &str,
+) -> Result<Option<Admitted>, Refusal> {
+    let sequence = h.sequence;
+    let duplicate = Reply::BatchAck {
+        sequence,
+        stored: h.count,
+        total: (r.samples.len() + r.pending_samples) as u64,
+        duplicate: true,
+    };
+    match r.seen(client, sequence) {
+        _ if sequence == 0 => {
+            return Err(Refusal(
+                ErrorCode::InvalidSequence,
+                "batch 0: sequences start at 1; nothing of the batch was stored".into(),
+            ))
+        }
+        Seen::Stored => return Ok(Some(Admitted::Duplicate(duplicate, None))),
+        Seen::Unknown => {
+            return Err(Refusal(
+                ErrorCode::InvalidSequence,
+                format!(
+                    "batch {sequence}: more than {} below the highest sequence this client stored for robot {robot:?}, \
+                     so it cannot be told from a retransmission; nothing of the batch was stored",
+                    store::DEDUP_WINDOW
+                ),
+            ))
+        }
+        Seen::New => {}
+    }
+    Ok(r.pending_gen(client, sequence)
+        .map(|g| Admitted::Duplicate(duplicate, Some(g))))
 }
 
 /// The checks of a batch's header that need no robot: protocol version, flags, the robot's
