@@ -490,6 +490,8 @@ fn one_point_on_the_tool_asks_for_tool_points() {
     assert!(!v.usable);
     assert!(says(&v.reasons, "tool's orientation"), "{v:?}");
     assert!(says(&v.next_steps, "--tool-points"), "{v:?}");
+    // Only the orientation is missing: more configurations of the one point would not help.
+    assert!(!says(&v.next_steps, "more configurations"), "{v:?}");
 }
 
 #[test]

@@ -109,17 +109,23 @@ fn termination(v: &mut Verdict, report: &SolveReport, data: &MeasurementSet, cmd
                 .iter()
                 .any(|d| d.contains("home.w") || d.contains("home.v"));
             if one_point && orientation {
-                v.reasons.push(
-                    "one point on the tool cannot show the tool's orientation (home.w) nor \
-                     where along the last axis the tool is"
-                        .into(),
-                );
+                v.reasons.push(format!(
+                    "one point on the tool cannot show the tool's orientation: the measured \
+                     point's positions are predicted (fit {} RMS), the orientation of the tool \
+                     frame is not",
+                    length(report.after.position_rms, &cmd.unit)
+                ));
                 v.next_steps.push(format!(
                     "measure three or more points on the tool at each configuration (tool \
                      points or named targets), or full poses; plan them with `{} --tool-points \
                      \"x,y,z;x,y,z;x,y,z\"`",
                     cmd.plan
                 ));
+                // Only the orientation is missing: more configurations of the same point, or
+                // fewer parameters, cannot show it.
+                if missing <= 3 {
+                    return;
+                }
             }
             let rows = if p.samples > 0 {
                 (p.rows as f64 / p.samples as f64).max(1.0)
