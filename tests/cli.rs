@@ -162,6 +162,13 @@ fn solve_steers_the_estimate_and_gives_a_verdict() {
     assert_eq!(r["robust"]["loss"], "cauchy:4");
     assert!(r["prior"].as_str().unwrap().contains("axis=0.5mrad"));
     assert_eq!(r["level"], "geometric");
+    // The rerun commands keep the user's options but not the steering ones (nor --json).
+    let steps = r["verdict"]["next_steps"].to_string();
+    assert!(steps.contains(&format!("--data {d} --out")), "{steps}");
+    assert!(
+        !steps.contains("--loss") && !steps.contains("--prior x0.5") && !steps.contains("--json"),
+        "{steps}"
+    );
     // One point on the tool: not usable, and the summary says what to measure, with the
     // command; rotation figures of position-only data are absent, not zero.
     let p = env.simulate(
@@ -194,9 +201,8 @@ fn solve_steers_the_estimate_and_gives_a_verdict() {
         assert!(s.contains(needle), "missing {needle:?} in\n{s}");
     }
     assert!(!s.contains("rotation rms"), "{s}");
-    // The rerun commands keep the user's options but not the steering ones they replace.
-    assert!(s.contains(&format!("--data {p} --out")), "{s}");
-    assert!(!s.contains("--loss huber --level"), "{s}");
+    // Only the orientation is missing: no "measure more of the same".
+    assert!(!s.contains("more configurations"), "{s}");
     let err = env.fails(&[
         "solve",
         "--model",
