@@ -49,8 +49,8 @@ pub struct SteerArgs {
     /// reweighted on standardised errors; K = 3 by default).
     #[arg(long, value_name = "LOSS", default_value = "l2")]
     pub loss: Loss,
-    /// Drop the samples flagged as outliers and solve again (at most a quarter of them),
-    /// listing them.
+    /// Drop the samples flagged as outliers and solve again (at most a quarter of them, in at
+    /// most ten rounds), listing them.
     #[arg(long)]
     pub exclude_outliers: bool,
     /// K-fold cross-validation: the held-out error of these options beside the nominal's and

@@ -68,7 +68,7 @@ pub struct SolveOptions {
     /// The loss: least squares (the default) or a robust one, iteratively reweighted.
     pub loss: Loss,
     /// Drop the samples flagged as outliers and solve again (until none is flagged, at most a
-    /// quarter of the samples), listing them in the report.
+    /// quarter of the samples, in at most ten rounds), listing them in the report.
     pub exclude_outliers: bool,
 }
 
@@ -503,6 +503,9 @@ pub fn calibrate_with_progress(
     Ok(cal)
 }
 
+/// Most rounds of outlier exclusion (each a full solve).
+const MAX_ROUNDS: usize = 10;
+
 /// [`calibrate_with_progress`] without its clock: the outlier exclusion rounds, each a
 /// [`calibrate_robust`].
 fn calibrate_timed(
@@ -517,16 +520,18 @@ fn calibrate_timed(
     let m = data.samples.len();
     let mut keep: Vec<usize> = (0..m).collect();
     let mut excluded: Vec<Outlier> = Vec::new();
+    let mut round = 0;
     loop {
+        round += 1;
         let subset = MeasurementSet {
             samples: keep.iter().map(|&i| data.samples[i]).collect(),
             ..data.without_samples()
         };
         let mut cal = calibrate_robust(initial, &subset, opts, progress)?;
         let flagged = std::mem::take(&mut cal.report.outliers);
-        // At most a quarter of the samples go: past that the data or the model is wrong, and
-        // dropping more would hide it.
-        if flagged.is_empty() || excluded.len() + flagged.len() > m / 4 {
+        // At most a quarter of the samples go, in at most ten rounds: past that the data or the
+        // model is wrong, and dropping more would hide it.
+        if flagged.is_empty() || excluded.len() + flagged.len() > m / 4 || round == MAX_ROUNDS {
             cal.report.outliers = flagged
                 .into_iter()
                 .map(|o| Outlier {
