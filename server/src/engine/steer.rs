@@ -208,15 +208,9 @@ impl std::fmt::Display for Prior {
     }
 }
 
-/// Millimetres per unit of `unit` (`mm` when unknown).
+/// Millimetres per unit of `unit` (`mm` when unknown), from the formats' own unit table.
 pub(crate) fn mm_per_unit(unit: &str) -> f64 {
-    match unit {
-        "m" => 1000.0,
-        "cm" => 10.0,
-        "um" | "µm" => 1e-3,
-        "in" => 25.4,
-        _ => 1.0,
-    }
+    poe_calib_proto::formats::unit_metres(unit).map_or(1.0, |m| m * 1e3)
 }
 
 impl Prior {

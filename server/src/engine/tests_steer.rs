@@ -173,6 +173,11 @@ fn an_under_determined_solve_never_moves_the_model_where_the_data_say_nothing() 
         );
         assert!(e <= e0, "seed {seed}: held-out rms {e} > nominal's {e0}");
     }
+    println!(
+        "m = 5: zero-pose distance worse than the nominal's in {} of 100 seeds, at most {:.2}x",
+        worse.len(),
+        worse.iter().fold(0.0f64, |a, &b| a.max(b))
+    );
     assert!(
         worse.len() <= 8 && worse.iter().all(|&r| r < 1.6),
         "zero-pose distance worse than the nominal's in {worse:?}"
