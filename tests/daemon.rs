@@ -3,7 +3,8 @@
 
 use crate::util::{Daemon, TestEnv, TestNs};
 use poe_calib_client::{
-    paper_dataset, perturb, simulate, Client, ClientError, ClientOptions, Noise, SimConfig,
+    paper_dataset, perturb, simulate, Client, ClientError, ClientOptions, Credential, Noise,
+    SimConfig, SolveProgress,
 };
 use poe_calib_proto::formats::{load_model, model_to_json};
 use poe_calib_proto::wire::{CalibrateOptions, ErrorCode};
@@ -108,6 +109,147 @@ fn round_trip_matches_an_offline_solve() {
             ..
         })
     ));
+}
+
+/// What a calibrating thread heard: its robot, and a progress report (`None`: it ended).
+type Heard = (String, Option<SolveProgress>);
+
+/// Calibrates `robot` from a client of its own on another thread, sending everything it hears
+/// (then `None` for the end) to `heard`.
+fn calibrate_on_a_thread(
+    ns: &TestNs,
+    robot: &str,
+    credential: Credential,
+    options: CalibrateOptions,
+    heard: std::sync::mpsc::Sender<Heard>,
+) -> std::thread::JoinHandle<Result<u32, ClientError>> {
+    let (ns, robot) = (ns.ns.clone(), robot.to_string());
+    std::thread::spawn(move || {
+        let got = (|| {
+            let client = Client::connect_with(
+                &ns,
+                ClientOptions {
+                    timeout: Duration::from_secs(300),
+                    retransmit_after: Duration::from_millis(300),
+                },
+            )?;
+            let r = client.robot(&robot)?.with_credential(credential);
+            r.calibrate_watching(&options, Duration::from_secs(300), |p| {
+                let _ = heard.send((robot.clone(), Some(p)));
+            })
+        })();
+        let _ = heard.send((robot.clone(), None));
+        got.map(|c| c.version)
+    })
+}
+
+#[test]
+fn large_solves_queue_in_order_and_say_so_while_a_small_one_goes_ahead() {
+    // One thread for large solves: the second and third large calibrations must wait, in order.
+    let srv = Served::start("pool", &["--solver-threads", "1"]);
+    let client = srv.client();
+    let nominal = builtin::puma560_nominal();
+    let mut credentials = Vec::new();
+    for k in 1..=3 {
+        let r = client
+            .register_robot(&format!("big-{k}"), &nominal)
+            .unwrap();
+        // Over 4096 samples: a large solve.
+        r.push(&paper_dataset(6000, k).samples).unwrap();
+        credentials.push(r.credential());
+    }
+    let small = client.register_robot("small", &nominal).unwrap();
+    small.push(&paper_dataset(20, 9).samples).unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    let mut heard: Vec<Heard> = Vec::new();
+    let mut wait_for = |what: &dyn Fn(&Heard) -> bool| loop {
+        let m = rx
+            .recv_timeout(Duration::from_secs(120))
+            .unwrap_or_else(|_| panic!("no progress after {heard:?}"));
+        let hit = what(&m);
+        heard.push(m);
+        if hit {
+            break;
+        }
+    };
+    // The first one cross-validates as well (90 more solves): the others queue behind it.
+    let slow = CalibrateOptions {
+        cv: Some(10),
+        ..Default::default()
+    };
+    let plain = CalibrateOptions::default;
+    let big1 = calibrate_on_a_thread(&srv.ns, "big-1", credentials[0], slow, tx.clone());
+    wait_for(&|(r, p)| r == "big-1" && matches!(p, Some(SolveProgress::Iteration { .. })));
+    let big2 = calibrate_on_a_thread(&srv.ns, "big-2", credentials[1], plain(), tx.clone());
+    wait_for(&|(r, p)| r == "big-2" && matches!(p, Some(SolveProgress::Queued { ahead: 0 })));
+    let big3 = calibrate_on_a_thread(&srv.ns, "big-3", credentials[2], plain(), tx.clone());
+    wait_for(&|(r, p)| r == "big-3" && matches!(p, Some(SolveProgress::Queued { ahead: 1 })));
+    // A small solve has its own thread: it is answered while the large ones still wait.
+    let v = small
+        .calibrate(&CalibrateOptions::default(), |_, _| {})
+        .unwrap()
+        .version;
+    assert_eq!(v, 1);
+    while let Ok(m) = rx.try_recv() {
+        heard.push(m);
+    }
+    assert!(
+        !heard.iter().any(|(r, p)| r == "big-3" && p.is_none()),
+        "the small solve waited behind the large ones: {heard:?}"
+    );
+    drop(tx);
+    while let Ok(m) = rx.recv_timeout(Duration::from_secs(300)) {
+        heard.push(m);
+    }
+    let ended = |robot: &str| {
+        heard
+            .iter()
+            .position(|(r, p)| r == robot && p.is_none())
+            .unwrap_or_else(|| panic!("{robot} never ended: {heard:?}"))
+    };
+    for h in [big1, big2, big3] {
+        assert_eq!(
+            h.join().unwrap().unwrap(),
+            1,
+            "each large robot gets its first version"
+        );
+    }
+    // In order: big-1, then big-2, then big-3.
+    assert!(
+        ended("big-1") < ended("big-2") && ended("big-2") < ended("big-3"),
+        "{heard:?}"
+    );
+    // big-3 was told its place as it moved up, and only then iterated.
+    let of = |robot: &str| -> Vec<SolveProgress> {
+        heard
+            .iter()
+            .filter(|(r, _)| r == robot)
+            .filter_map(|(_, p)| *p)
+            .collect()
+    };
+    let big3_heard = of("big-3");
+    let first_iteration = big3_heard
+        .iter()
+        .position(|p| matches!(p, SolveProgress::Iteration { .. }))
+        .expect("big-3 iterated");
+    let places: Vec<u32> = big3_heard[..first_iteration]
+        .iter()
+        .filter_map(|p| match p {
+            SolveProgress::Queued { ahead } => Some(*ahead),
+            _ => None,
+        })
+        .collect();
+    assert!(places.contains(&1) && places.contains(&0), "{places:?}");
+    assert!(
+        places.windows(2).all(|w| w[1] <= w[0]),
+        "its place only moved up: {places:?}"
+    );
+    assert!(
+        of("big-1")
+            .iter()
+            .all(|p| !matches!(p, SolveProgress::Queued { .. })),
+        "the first large solve started at once"
+    );
 }
 
 #[test]

@@ -94,6 +94,23 @@ pub struct BatchAck {
     pub duplicate: bool,
 }
 
+/// What a waiting calibration hears before its result.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum SolveProgress {
+    /// Waiting for a solver thread: `ahead` calibrations start before it.
+    Queued {
+        /// Calibrations that start before this one (0: it is next).
+        ahead: u32,
+    },
+    /// The solver finished an iteration.
+    Iteration {
+        /// Iteration (1-based).
+        iteration: u32,
+        /// Cost after it.
+        cost: f64,
+    },
+}
+
 /// A calibration's result.
 #[derive(Clone, Debug)]
 pub struct Calibrated {
@@ -338,7 +355,7 @@ impl Client {
                 pid: std::process::id(),
             },
             "the daemon's welcome",
-            |_, _| {},
+            |_| {},
         )? {
             Reply::Welcome { .. } => Ok(client),
             other => Err(ClientError::Protocol(format!(
@@ -420,7 +437,7 @@ impl Client {
 
     /// The daemon's status.
     pub fn status(&self) -> Result<Status, ClientError> {
-        match self.call(Request::Status, "status", |_, _| {})? {
+        match self.call(Request::Status, "status", |_| {})? {
             Reply::Status(s) => Ok(s),
             other => Err(ClientError::Protocol(format!(
                 "expected Status, got {other:?}"
@@ -491,7 +508,7 @@ impl Client {
     /// [`Client::expect_done`] for a change request, tagged with a key of `credential`.
     fn expect_done_signed(&self, req: Request, credential: Credential) -> Result<(), ClientError> {
         let timeout = self.inner.borrow().opts.timeout;
-        match self.call_signed(req, credential, "the daemon's answer", timeout, |_, _| {})? {
+        match self.call_signed(req, credential, "the daemon's answer", timeout, |_| {})? {
             Reply::Done => Ok(()),
             other => Err(ClientError::Protocol(format!(
                 "expected Done, got {other:?}"
@@ -504,7 +521,7 @@ impl Client {
         &self,
         body: Request,
         what: &'static str,
-        progress: impl FnMut(u32, f64),
+        progress: impl FnMut(SolveProgress),
     ) -> Result<Reply, ClientError> {
         let timeout = self.inner.borrow().opts.timeout;
         self.call_within(body, what, timeout, progress)
@@ -516,7 +533,7 @@ impl Client {
         body: Request,
         what: &'static str,
         timeout: Duration,
-        progress: impl FnMut(u32, f64),
+        progress: impl FnMut(SolveProgress),
     ) -> Result<Reply, ClientError> {
         self.call_signed(body, Credential::NONE, what, timeout, progress)
     }
@@ -529,8 +546,11 @@ impl Client {
         credential: Credential,
         what: &'static str,
         timeout: Duration,
-        mut progress: impl FnMut(u32, f64),
+        mut progress: impl FnMut(SolveProgress),
     ) -> Result<Reply, ClientError> {
+        // While it waits for the answer, the thread asks for a short slice: its wake-up then
+        // preempts bulk work on a busy machine (see `poe_calib_proto::sched`).
+        let _slice = poe_calib_proto::sched::ShortSlice::new();
         let request = {
             let mut inner = self.inner.borrow_mut();
             let r = inner.next_request;
@@ -553,7 +573,7 @@ impl Client {
         credential: Credential,
         what: &'static str,
         timeout: Duration,
-        progress: &mut impl FnMut(u32, f64),
+        progress: &mut impl FnMut(SolveProgress),
     ) -> Result<Reply, ClientError> {
         // The envelope as sent now: a change is tagged for the session of this moment, which
         // it remembers in `signed`.
@@ -599,7 +619,12 @@ impl Client {
             match answer {
                 Some(Reply::Progress { iteration, cost }) => {
                     last_heard = Instant::now();
-                    progress(iteration, cost);
+                    progress(SolveProgress::Iteration { iteration, cost });
+                    continue;
+                }
+                Some(Reply::Queued { ahead }) => {
+                    last_heard = Instant::now();
+                    progress(SolveProgress::Queued { ahead });
                     continue;
                 }
                 Some(Reply::Error { code, message }) => {
@@ -969,7 +994,22 @@ impl Robot<'_> {
         &self,
         options: &CalibrateOptions,
         timeout: Duration,
-        progress: impl FnMut(u32, f64),
+        mut progress: impl FnMut(u32, f64),
+    ) -> Result<Calibrated, ClientError> {
+        self.calibrate_watching(options, timeout, |p| {
+            if let SolveProgress::Iteration { iteration, cost } = p {
+                progress(iteration, cost)
+            }
+        })
+    }
+
+    /// [`Robot::calibrate_within`], telling `progress` also when the calibration waits for a
+    /// solver thread and how many start before it ([`SolveProgress::Queued`]).
+    pub fn calibrate_watching(
+        &self,
+        options: &CalibrateOptions,
+        timeout: Duration,
+        progress: impl FnMut(SolveProgress),
     ) -> Result<Calibrated, ClientError> {
         let req = Request::Calibrate {
             robot: self.name.clone(),
@@ -1003,7 +1043,7 @@ impl Robot<'_> {
             robot: self.name.clone(),
             version,
         };
-        match self.client.call(req, "the model", |_, _| {})? {
+        match self.client.call(req, "the model", |_| {})? {
             Reply::Model { version, model } => Ok((
                 version,
                 parse_model(&model, "daemon reply")
@@ -1020,7 +1060,7 @@ impl Robot<'_> {
         let req = Request::History {
             robot: self.name.clone(),
         };
-        match self.client.call(req, "the history", |_, _| {})? {
+        match self.client.call(req, "the history", |_| {})? {
             Reply::History { versions } => Ok(versions),
             other => Err(ClientError::Protocol(format!(
                 "expected History, got {other:?}"

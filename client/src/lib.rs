@@ -6,6 +6,6 @@ mod client;
 pub mod load;
 pub mod sim;
 
-pub use client::{BatchAck, Calibrated, Client, ClientError, ClientOptions, Robot};
+pub use client::{BatchAck, Calibrated, Client, ClientError, ClientOptions, Robot, SolveProgress};
 pub use poe_calib_proto::wire::Credential;
 pub use sim::{paper_dataset, perturb, simulate, Noise, SimConfig, Simulator};

@@ -1,10 +1,17 @@
 //! The load generator's robot: registers, streams batches (paced or as fast as the daemon
 //! acknowledges), asks for a calibration every K batches, and at the end checks the daemon's own
 //! count of its samples, so that loss is measured rather than assumed.
+//!
+//! Calibrations are asked for by a second thread with its own connection, as a robot process
+//! whose control software calibrates while its logger streams would: the streaming thread never
+//! waits for a solve, so the ingest rate measured beside the solves is the daemon's, not the
+//! robots' own pauses. A calibration asked for while the previous one is still running is
+//! skipped (and counted in `calibrations_skipped`).
 
 use crate::client::{Client, ClientError, ClientOptions};
 use crate::sim::{perturb, simulate, Noise, SimConfig};
 use poe_calib_proto::builtin;
+use poe_calib_proto::wire::Credential;
 use poe_calib_proto::wire::{CalibrateOptions, Namespace};
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
@@ -44,6 +51,9 @@ pub struct RobotStats {
     pub rejected: u64,
     /// Calibrations completed.
     pub calibrations: u64,
+    /// Calibrations not asked for because the previous one was still running.
+    #[serde(default)]
+    pub calibrations_skipped: u64,
     /// Calls that failed (the last reason is in `last_error`).
     pub errors: u64,
     /// The last error, if any.
@@ -107,6 +117,8 @@ pub fn run_robot(
     let end = start + Duration::from_secs_f64(cfg.duration_s.max(0.0));
     let mut last_progress = start;
     let mut since_calibration = 0u64;
+    let calibrator =
+        (cfg.calibrate_every > 0).then(|| Calibrator::start(ns, &cfg.robot, robot.credential()));
     let settle = |st: &mut RobotStats,
                   sent_at: &mut HashMap<u64, (Instant, usize)>|
      -> Result<(), ClientError> {
@@ -145,16 +157,9 @@ pub fn run_robot(
             since_calibration += 1;
             if cfg.calibrate_every > 0 && since_calibration >= cfg.calibrate_every {
                 since_calibration = 0;
-                let t = Instant::now();
-                match robot.calibrate(&CalibrateOptions::default(), |_, _| {}) {
-                    Ok(_) => {
-                        st.calibrations += 1;
-                        st.calibrate_latency_us
-                            .push(t.elapsed().as_micros().min(u32::MAX as u128) as u32);
-                    }
-                    Err(e) => {
-                        st.errors += 1;
-                        st.last_error = Some(e.to_string());
+                if let Some(c) = &calibrator {
+                    if c.ask.try_send(()).is_err() {
+                        st.calibrations_skipped += 1;
                     }
                 }
             }
@@ -174,6 +179,15 @@ pub fn run_robot(
         settle(&mut st, &mut sent_at)?;
         client.wait(Duration::from_millis(10));
     }
+    if let Some(c) = calibrator {
+        let (done, latency, errors, last_error) = c.finish();
+        st.calibrations += done;
+        st.calibrate_latency_us.extend(latency);
+        st.errors += errors;
+        if last_error.is_some() {
+            st.last_error = last_error;
+        }
+    }
     let end_count = robot.status()?.samples;
     st.daemon_samples = (start_count, end_count);
     let unacked: u64 = sent_at.values().map(|&(_, n)| n as u64).sum();
@@ -181,6 +195,60 @@ pub fn run_robot(
     st.lost = unacked + st.samples_acked.saturating_sub(counted);
     progress(&st);
     Ok(st)
+}
+
+/// A robot's calibrating thread: its own connection, asked through a one-slot channel.
+struct Calibrator {
+    ask: std::sync::mpsc::SyncSender<()>,
+    thread: std::thread::JoinHandle<(u64, Vec<u32>, u64, Option<String>)>,
+}
+
+impl Calibrator {
+    fn start(ns: &Namespace, robot: &str, credential: Credential) -> Calibrator {
+        let (ask, asked) = std::sync::mpsc::sync_channel::<()>(0);
+        let (ns, robot) = (ns.clone(), robot.to_string());
+        let thread = std::thread::spawn(move || {
+            let (mut done, mut latency, mut errors, mut last) = (0, Vec::new(), 0, None);
+            let client = match Client::connect_with(
+                &ns,
+                ClientOptions {
+                    timeout: Duration::from_secs(120),
+                    retransmit_after: Duration::from_millis(1000),
+                },
+            ) {
+                Ok(c) => c,
+                Err(e) => return (0, latency, 1, Some(e.to_string())),
+            };
+            let robot = match client.robot(&robot) {
+                Ok(r) => r.with_credential(credential),
+                Err(e) => return (0, latency, 1, Some(e.to_string())),
+            };
+            while asked.recv().is_ok() {
+                let t = Instant::now();
+                match robot.calibrate(&CalibrateOptions::default(), |_, _| {}) {
+                    Ok(_) => {
+                        done += 1;
+                        latency.push(t.elapsed().as_micros().min(u32::MAX as u128) as u32);
+                    }
+                    Err(e) => {
+                        errors += 1;
+                        last = Some(e.to_string());
+                    }
+                }
+            }
+            (done, latency, errors, last)
+        });
+        Calibrator { ask, thread }
+    }
+
+    /// Waits for the calibration running, if any: completed, their latencies, errors, the last
+    /// error.
+    fn finish(self) -> (u64, Vec<u32>, u64, Option<String>) {
+        drop(self.ask);
+        self.thread
+            .join()
+            .unwrap_or((0, Vec::new(), 1, Some("calibrating thread panicked".into())))
+    }
 }
 
 /// Percentiles of latencies, microseconds.

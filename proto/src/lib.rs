@@ -11,6 +11,7 @@ pub mod formats;
 pub mod lie;
 pub mod measurement;
 pub mod model;
+pub mod sched;
 pub mod services;
 pub mod urdf;
 pub mod wire;

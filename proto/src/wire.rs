@@ -1330,6 +1330,14 @@ pub enum Reply {
     },
     /// The daemon's status.
     Status(Status),
+    /// A calibration waits for a solver thread: `ahead` calibrations start before it (0: it
+    /// starts when a thread is free, or when the robot's running solve ends). Sent when it is
+    /// queued, whenever its place changes, and once a second while it waits. Added to protocol 5
+    /// after its first release: a client that does not know it drops it and keeps waiting.
+    Queued {
+        /// Calibrations that start before this one.
+        ahead: u32,
+    },
 }
 
 /// A reply as sent: version and the request id it answers (0 for batch replies).

@@ -177,6 +177,8 @@ pub struct Summary {
     batches: u64,
     rejected: u64,
     calibrations: u64,
+    /// Calibrations not asked for because the robot's previous one was still running.
+    calibrations_skipped: u64,
     errors: u64,
     ack_latency_us: Percentiles,
     calibrate_latency_us: Percentiles,
@@ -366,6 +368,7 @@ fn account(a: &Args, ns: &Namespace, show: bool) -> Result<(Summary, Vec<anyhow:
         batches: sum(|s| s.batches),
         rejected: sum(|s| s.rejected),
         calibrations: sum(|s| s.calibrations),
+        calibrations_skipped: sum(|s| s.calibrations_skipped),
         errors: sum(|s| s.errors),
         ack_latency_us: Percentiles::of(&mut acks),
         calibrate_latency_us: Percentiles::of(&mut cals),
@@ -406,8 +409,9 @@ pub fn run(a: Args) -> Result<()> {
             s.samples_sent, s.samples_acked, s.lost, s.rejected, s.errors
         );
         println!(
-            "  ingest {:.0} samples/s ({:.1} MB/s), {} batches, {} calibrations",
-            s.ingest_per_s, s.ingest_mb_per_s, s.batches, s.calibrations
+            "  ingest {:.0} samples/s ({:.1} MB/s), {} batches, {} calibrations ({} skipped: \
+             the robot's previous one still ran)",
+            s.ingest_per_s, s.ingest_mb_per_s, s.batches, s.calibrations, s.calibrations_skipped
         );
         let p =
             |x: &Percentiles| format!("p50 {} p90 {} p99 {} max {}", x.p50, x.p90, x.p99, x.max);

@@ -3,7 +3,7 @@
 
 use super::serve::namespace;
 use anyhow::{bail, Context, Result};
-use poe_calib_client::{Client, Credential};
+use poe_calib_client::{Client, Credential, SolveProgress};
 use poe_calib_proto::formats::model_to_json;
 use poe_calib_proto::wire::CalibrateOptions;
 use poe_calib_proto::Sigma;
@@ -252,11 +252,20 @@ pub fn calibrate(a: CalibrateArgs) -> Result<()> {
         cv: a.steer.cv.map(|k| k as u32),
     };
     let bar = super::spinner(&format!("calibrating {}", a.robot));
-    let result = robot.calibrate(&options, |it, cost| {
-        bar.set_message(format!(
-            "calibrating {}: iteration {it}, cost {cost:.4e}",
-            a.robot
-        ));
+    let timeout = std::time::Duration::from_secs_f64(a.ns.timeout);
+    let result = robot.calibrate_watching(&options, timeout, |p| {
+        bar.set_message(match p {
+            SolveProgress::Queued { ahead: 0 } => {
+                format!("calibrating {}: queued, next in line", a.robot)
+            }
+            SolveProgress::Queued { ahead } => {
+                format!("calibrating {}: queued, {ahead} ahead", a.robot)
+            }
+            SolveProgress::Iteration { iteration, cost } => format!(
+                "calibrating {}: iteration {iteration}, cost {cost:.4e}",
+                a.robot
+            ),
+        });
     });
     bar.finish_and_clear();
     let result = result?;

@@ -140,60 +140,77 @@ impl Daemon {
         }
     }
 
-    /// Sends the replies whose generation a writer reported durable.
+    /// Settles what the writers reported durable and sends the replies it releases, one
+    /// bounded slice per call ([`SETTLE_SLICE`] changes, [`REPLY_SLICE`] replies): a writer's
+    /// report can cover hundreds of batches, and applying them all at once kept a request
+    /// waiting for up to 10 ms. Whether it did anything or left work for the next call (the loop
+    /// does not sleep on work left).
     pub(super) fn release_acks(&mut self) -> bool {
         let mut any = false;
         while let Ok(done) = self.synced.try_recv() {
+            self.settling[done.lane].push_back(done);
             any = true;
-            // The changes first, so that every reply released below sees them.
-            while self.staged[done.lane]
-                .front()
-                .is_some_and(|(g, _)| *g <= done.gen)
-            {
-                let (_, change) = self.staged[done.lane].pop_front().expect("front exists");
-                self.settle(change, done.error.is_none());
-            }
-            let mut ready = Vec::new();
-            while self.pending_acks[done.lane]
-                .front()
-                .is_some_and(|(g, ..)| *g <= done.gen)
-            {
-                ready.push(
-                    self.pending_acks[done.lane]
-                        .pop_front()
-                        .expect("front exists"),
-                );
-            }
-            // Retransmissions answered with an earlier write are queued out of order.
-            if done.lane == Lane::Batches as usize && !self.late_acks.is_empty() {
-                let (now, later) = std::mem::take(&mut self.late_acks)
-                    .into_iter()
-                    .partition(|(g, ..)| *g <= done.gen);
-                self.late_acks = later;
-                ready.extend(now);
-            }
-            for (_, id, request, reply) in ready {
-                let reply = match (&done.error, reply) {
-                    (Some(e), Reply::BatchAck { sequence, .. }) => Reply::BatchRejected {
-                        sequence,
-                        code: ErrorCode::Storage,
-                        message: format!(
-                            "batch {sequence}: not stored, the journal write failed ({e}); \
-                             nothing of the batch was stored: send it again later"
-                        ),
-                    },
-                    (Some(e), Reply::Done | Reply::Calibrated { .. }) => Reply::Error {
-                        code: ErrorCode::Storage,
-                        message: format!(
-                            "not stored, the model journal write failed ({e}); nothing was changed"
-                        ),
-                    },
-                    (_, r) => r,
-                };
-                self.reply(id, request, reply);
+        }
+        let (mut changes, mut replies) = (SETTLE_SLICE, REPLY_SLICE);
+        let mut notify = Vec::new();
+        // A version's lane first: its few changes answer calibrations, which must not queue
+        // behind hundreds of batches.
+        for l in [Lane::Models as usize, Lane::Batches as usize] {
+            while let Some(done) = self.settling[l].front() {
+                let (lane, gen, error) = (done.lane, done.gen, done.error.clone());
+                let ok = error.is_none();
+                // The changes first, so that every reply released below sees them.
+                while changes > 0 && self.staged[lane].front().is_some_and(|(g, _)| *g <= gen) {
+                    let (_, change) = self.staged[lane].pop_front().expect("front exists");
+                    self.settle(change, ok);
+                    changes -= 1;
+                    any = true;
+                }
+                if self.staged[lane].front().is_some_and(|(g, _)| *g <= gen) {
+                    break;
+                }
+                // Retransmissions answered with an earlier write are queued out of order.
+                if lane == Lane::Batches as usize && !self.late_acks.is_empty() {
+                    let (now, later) = std::mem::take(&mut self.late_acks)
+                        .into_iter()
+                        .partition::<Vec<_>, _>(|(g, ..)| *g <= gen);
+                    self.late_acks = later;
+                    for (_, id, request, reply) in now {
+                        if self.send_reply(id, request, durable_reply(error.as_deref(), reply)) {
+                            notify.push(id);
+                        }
+                    }
+                }
+                while replies > 0
+                    && self.pending_acks[lane]
+                        .front()
+                        .is_some_and(|(g, ..)| *g <= gen)
+                {
+                    let (_, id, request, reply) =
+                        self.pending_acks[lane].pop_front().expect("front exists");
+                    let reply = durable_reply(error.as_deref(), reply);
+                    if self.send_reply(id, request, reply) {
+                        notify.push(id);
+                    }
+                    replies -= 1;
+                    any = true;
+                }
+                if self.pending_acks[lane]
+                    .front()
+                    .is_some_and(|(g, ..)| *g <= gen)
+                {
+                    break;
+                }
+                self.settling[l].pop_front();
             }
         }
-        any
+        // One wake-up per client for all of its replies in this slice.
+        notify.sort_unstable();
+        notify.dedup();
+        for id in notify {
+            self.notify_client(id);
+        }
+        any || self.settling.iter().any(|q| !q.is_empty())
     }
 
     /// Applies a change whose record is durable (`ok`), or drops it.
@@ -225,5 +242,34 @@ impl Daemon {
             ChangeKind::Current(v) if ok => r.commit_current(v),
             ChangeKind::Current(_) => {}
         }
+    }
+}
+
+/// Most staged changes one [`Daemon::release_acks`] applies (about 35 us each for a batch of
+/// 500 samples).
+const SETTLE_SLICE: usize = 16;
+
+/// Most replies one [`Daemon::release_acks`] sends.
+const REPLY_SLICE: usize = 64;
+
+/// A reply held for durability, as it goes out once the write is known: a failed write turns
+/// an acknowledgement into a rejection and a change's answer into an error.
+fn durable_reply(error: Option<&str>, reply: Reply) -> Reply {
+    match (error, reply) {
+        (Some(e), Reply::BatchAck { sequence, .. }) => Reply::BatchRejected {
+            sequence,
+            code: ErrorCode::Storage,
+            message: format!(
+                "batch {sequence}: not stored, the journal write failed ({e}); \
+                 nothing of the batch was stored: send it again later"
+            ),
+        },
+        (Some(e), Reply::Done | Reply::Calibrated { .. }) => Reply::Error {
+            code: ErrorCode::Storage,
+            message: format!(
+                "not stored, the model journal write failed ({e}); nothing was changed"
+            ),
+        },
+        (_, r) => r,
     }
 }

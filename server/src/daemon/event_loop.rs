@@ -58,7 +58,8 @@ pub(super) fn waker(icfg: &Config, wake_name: &ServiceName) -> impl Fn() {
 struct Threads {
     workers: Vec<std::thread::JoinHandle<()>>,
     writers: Vec<std::thread::JoinHandle<()>>,
-    jobs: mpsc::Sender<Job>,
+    small_jobs: mpsc::Sender<Job>,
+    large_jobs: mpsc::Sender<Job>,
     results: mpsc::Receiver<WorkerMsg>,
     syncs: [mpsc::Sender<SyncJob>; 2],
     synced: mpsc::Receiver<SyncDone>,
@@ -156,17 +157,24 @@ impl Threads {
         control_name: ServiceName,
         store: &Store,
     ) -> Result<Self, DaemonError> {
-        let (job_tx, job_rx) = mpsc::channel::<Job>();
-        let job_rx = Arc::new(Mutex::new(job_rx));
+        let (small_tx, small_rx) = mpsc::channel::<Job>();
+        let (large_tx, large_rx) = mpsc::channel::<Job>();
+        let (small_rx, large_rx) = (
+            Arc::new(Mutex::new(small_rx)),
+            Arc::new(Mutex::new(large_rx)),
+        );
         let (msg_tx, msg_rx) = mpsc::channel::<WorkerMsg>();
         let mut workers = Vec::new();
-        for k in 0..cfg.solver_threads.max(1) {
-            let (job_rx, msg_tx, icfg, name) =
-                (job_rx.clone(), msg_tx.clone(), icfg.clone(), control_name);
+        let threads = std::iter::once((Class::Small, "solver-small".to_string(), small_rx)).chain(
+            (0..cfg.solver_threads.max(1))
+                .map(|k| (Class::Large, format!("solver-{k}"), large_rx.clone())),
+        );
+        for (class, name, rx) in threads {
+            let (msg_tx, icfg, wake) = (msg_tx.clone(), icfg.clone(), control_name);
             workers.push(
                 std::thread::Builder::new()
-                    .name(format!("solver-{k}"))
-                    .spawn(move || worker(job_rx, msg_tx, icfg, name))
+                    .name(name)
+                    .spawn(move || worker(class, rx, msg_tx, icfg, wake))
                     .map_err(|e| DaemonError::Ipc(format!("solver thread: {e}")))?,
             );
         }
@@ -191,7 +199,8 @@ impl Threads {
         Ok(Threads {
             workers,
             writers,
-            jobs: job_tx,
+            small_jobs: small_tx,
+            large_jobs: large_tx,
             results: msg_rx,
             syncs: syncs.try_into().expect("two lanes"),
             synced: synced_rx,
@@ -218,10 +227,12 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
         .listener_builder()
         .create()
         .map_err(ipc("wake listener"))?;
+    let cfg_solver_threads = cfg.solver_threads.max(1);
     let Threads {
         workers,
         writers,
-        jobs,
+        small_jobs,
+        large_jobs,
         results,
         syncs,
         synced,
@@ -235,7 +246,7 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
         order: VecDeque::new(),
         solving: HashMap::new(),
         rejected: HashMap::new(),
-        jobs: Some(jobs),
+        pool: Pool::new(small_jobs, large_jobs, cfg_solver_threads),
         shutting_down: false,
         syncs,
         synced,
@@ -243,6 +254,7 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
         pending_acks: [VecDeque::new(), VecDeque::new()],
         staged: [VecDeque::new(), VecDeque::new()],
         late_acks: Vec::new(),
+        settling: [VecDeque::new(), VecDeque::new()],
         storage,
         warn_undecodable: Throttle::default(),
         warn_credential: Throttle::default(),
@@ -296,6 +308,8 @@ impl Daemon {
             if last_sweep.elapsed() >= interval {
                 let full = last_full_sweep.elapsed() >= 10 * interval;
                 self.sweep(if full { Sweep::Full } else { Sweep::Quick });
+                // Calibrations waiting for a thread are told their place once a second.
+                self.tell_places(None);
                 if full {
                     last_full_sweep = Instant::now();
                 }
@@ -313,10 +327,7 @@ impl Daemon {
     fn shut_down(&mut self, results: &mpsc::Receiver<WorkerMsg>) {
         tracing::info!("shutting down");
         self.shutting_down = true;
-        self.jobs = None;
-        for (_, s) in self.solving.iter_mut() {
-            s.queued = None;
-        }
+        self.close_pool();
         let deadline = Instant::now() + Duration::from_secs(30);
         while self.solving.values().any(|s| s.running.is_some()) && Instant::now() < deadline {
             match results.recv_timeout(Duration::from_millis(100)) {
@@ -326,7 +337,9 @@ impl Daemon {
             }
         }
         let deadline = Instant::now() + Duration::from_secs(10);
-        while (self.pending_acks.iter().any(|q| !q.is_empty()) || !self.late_acks.is_empty())
+        while (self.pending_acks.iter().any(|q| !q.is_empty())
+            || !self.late_acks.is_empty()
+            || self.settling.iter().any(|q| !q.is_empty()))
             && Instant::now() < deadline
         {
             if !self.release_acks() {

@@ -442,7 +442,7 @@ impl Daemon {
     pub(super) fn calibration_pending(&self) -> bool {
         self.solving
             .values()
-            .any(|s| s.running.is_some() || s.queued.is_some())
+            .any(|s| s.waiting.is_some() || s.running.is_some() || s.queued.is_some())
             || self.pending_acks[Lane::Models as usize]
                 .iter()
                 .any(|a| matches!(a.3, Reply::Calibrated { .. }))

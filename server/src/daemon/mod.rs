@@ -28,6 +28,8 @@
 //!   meanwhile and the kernel's copy into the page cache runs on the other core.
 //! - **Coalesced calibrations.** While a robot's solve runs, further requests for it are queued
 //!   in one slot and all answered by the next solve, which uses every sample stored by then.
+//!   Small solves and large ones run on separate threads (`pool.rs`): a large solve never
+//!   delays a small one, and takes only the CPU that ingest leaves.
 //!   Calibrations start from the robot's nominal model, so a result is reproducible offline
 //!   with `poe-calib solve --model <nominal>` on the same samples.
 //!
@@ -40,7 +42,8 @@
 //! | `ingest.rs` | the pass over every client's batches and the validation of one batch | the loop |
 //! | `clients.rs` | a client's ports, its rate limit, the sender check, the sweep of dead clients | the loop |
 //! | `durability.rs` | generations of changes, the writer threads (append + `fdatasync`), acknowledgements once durable | the loop and two writer threads |
-//! | `solver.rs` | calibration options, jobs, the solver threads, coalescing, a finished solve stored as a version | the loop and the solver threads |
+//! | `pool.rs` | the solver pool's two classes of threads, their queues, coalescing, `Queued` places | the loop |
+//! | `solver.rs` | calibration options, jobs, the solver threads, a finished solve stored as a version | the loop and the solver threads |
 //! | `store.rs` | the robots in memory, the journal and model logs, recovery, compaction | called from the above |
 //! | `auth.rs` | the daemon's key and the robots' MAC keys | called from the above |
 //!
@@ -76,6 +79,7 @@ mod clients;
 mod durability;
 mod event_loop;
 mod ingest;
+mod pool;
 mod requests;
 mod solver;
 mod store;
@@ -84,6 +88,7 @@ use clients::*;
 use durability::*;
 use event_loop::waker;
 pub use event_loop::{run, stop};
+use pool::*;
 use requests::{unauthorised_message, unknown_robot, ClientId, Outcome};
 use solver::*;
 
@@ -130,7 +135,9 @@ pub struct DaemonConfig {
     pub max_versions: usize,
     /// Most registered robots.
     pub max_robots: usize,
-    /// Solver threads (calibrations of different robots run concurrently up to this).
+    /// Threads for large solves (more than 4096 samples, or cross-validated; calibrations of
+    /// different robots run concurrently up to this), at nice +10 so that they take what CPU
+    /// ingest leaves. Small solves have a thread of their own besides these.
     pub solver_threads: usize,
     /// Batches taken from one client per pass of the loop, before the next client's turn.
     pub batch_budget: usize,
@@ -201,7 +208,7 @@ struct Daemon {
     order: VecDeque<u64>,
     solving: HashMap<String, Solving>,
     rejected: HashMap<String, u64>,
-    jobs: Option<mpsc::Sender<Job>>,
+    pool: Pool,
     shutting_down: bool,
     /// The writers' queues: [`Lane::Batches`] and [`Lane::Models`].
     syncs: [mpsc::Sender<SyncJob>; 2],
@@ -216,6 +223,9 @@ struct Daemon {
     staged: [VecDeque<(u64, Change)>; 2],
     /// Replies to retransmissions of batches still being written, with that write's generation.
     late_acks: Vec<(u64, u64, u64, Reply)>,
+    /// Durable generations reported by the writers whose changes or replies are not all
+    /// released yet ([`Daemon::release_acks`] works through them in slices).
+    settling: [VecDeque<durability::SyncDone>; 2],
     /// What recovery found at start, for `status`.
     storage: wire::StorageStatus,
     /// Log throttles for undecodable control messages and batches with a wrong credential.
@@ -232,11 +242,13 @@ struct Daemon {
     woken: bool,
 }
 
-/// Raises the calling thread's scheduling priority (nice -10) so that a calibration's solve and
-/// its version's fsync are not queued behind the robot processes that stream batches on the
-/// same cores. Needs `CAP_SYS_NICE` (or root); without it the thread keeps its priority and the
-/// daemon says so once per thread at debug level.
+/// Raises the calling thread's scheduling priority (nice -10) and asks for a short slice
+/// ([`poe_calib_proto::sched`]) so that a calibration's solve and its version's fsync are not
+/// queued behind the robot processes that stream batches on the same cores. The nice value needs
+/// `CAP_SYS_NICE` (or root); without it the thread keeps its priority and the daemon says so once
+/// per thread at debug level. The slice needs no privilege.
 fn raise_priority(what: &str) {
+    let _ = poe_calib_proto::sched::short_slice_for_this_thread();
     #[cfg(target_os = "linux")]
     {
         unsafe extern "C" {
@@ -255,6 +267,22 @@ fn raise_priority(what: &str) {
     }
     #[cfg(not(target_os = "linux"))]
     let _ = what;
+}
+
+/// Lowers the calling thread's priority to nice +10 (any thread may): a large solve's thread
+/// takes what CPU the loop and the robots leave, so ingest keeps its rate while it runs.
+fn lower_priority() {
+    #[cfg(target_os = "linux")]
+    {
+        unsafe extern "C" {
+            fn setpriority(which: i32, who: u32, prio: i32) -> i32;
+            fn gettid() -> i32;
+        }
+        // SAFETY: both calls only read their integer arguments; `who` is this thread's id.
+        if unsafe { setpriority(0, gettid() as u32, 10) } != 0 {
+            tracing::debug!("could not lower a large-solve thread's priority");
+        }
+    }
 }
 
 impl From<String> for DaemonError {

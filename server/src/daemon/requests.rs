@@ -21,9 +21,25 @@ pub(super) fn unauthorised_message(robot: &str, given: &wire::Tag) -> String {
 }
 
 impl Daemon {
+    /// Sends `body` to `client` and wakes it.
     pub(super) fn reply(&mut self, client: u64, request: u64, body: Reply) {
+        if self.send_reply(client, request, body) {
+            self.notify_client(client);
+        }
+    }
+
+    /// Wakes `client` for the replies sent to it.
+    pub(super) fn notify_client(&self, client: u64) {
+        if let Some(c) = self.clients.get(&client) {
+            let _ = c.reply_notifier.notify();
+        }
+    }
+
+    /// Publishes `body` to `client` without waking it ([`Daemon::notify_client`] does); whether
+    /// it was sent.
+    pub(super) fn send_reply(&mut self, client: u64, request: u64, body: Reply) -> bool {
         let Some(c) = self.clients.get(&client) else {
-            return;
+            return false;
         };
         let msg = ReplyEnvelope {
             version: PROTOCOL_VERSION,
@@ -45,7 +61,7 @@ impl Daemon {
                 };
                 match codec::encode(&fallback) {
                     Ok(b) => b,
-                    Err(_) => return,
+                    Err(_) => return false,
                 }
             }
         };
@@ -56,11 +72,10 @@ impl Daemon {
             .map_err(|e| format!("{e:?}"))
             .and_then(|s| s.send().map_err(|e| format!("{e:?}")));
         match sent {
-            Ok(_) => {
-                let _ = c.reply_notifier.notify();
-            }
+            Ok(_) => true,
             Err(e) => {
-                tracing::warn!(client = %ClientId(client), error = %e, "reply not sent")
+                tracing::warn!(client = %ClientId(client), error = %e, "reply not sent");
+                false
             }
         }
     }
@@ -381,7 +396,11 @@ impl Daemon {
         }
         match self.store.remove(robot) {
             Ok(true) => {
-                self.solving.remove(robot);
+                self.drop_waiting(
+                    robot,
+                    ErrorCode::UnknownRobot,
+                    &format!("robot {robot:?} was removed"),
+                );
                 self.keys.forget(robot);
                 Outcome::Answer(Reply::Done)
             }

@@ -18,6 +18,7 @@ pub(super) enum WorkerMsg {
     },
     Done {
         robot: String,
+        class: Class,
         samples: u64,
         result: Box<Result<crate::engine::Calibration, String>>,
     },
@@ -25,6 +26,8 @@ pub(super) enum WorkerMsg {
 
 pub(super) struct Job {
     pub(super) robot: String,
+    /// The threads it runs on.
+    pub(super) class: Class,
     pub(super) nominal: PoeModel,
     /// A copy of the robot's compact samples: decoded on the solver thread, not the loop's.
     pub(super) samples: store::Samples,
@@ -36,20 +39,20 @@ pub(super) struct Job {
 /// Who waits for a calibration: (client, request).
 pub(super) type Waiters = Vec<(u64, u64)>;
 
-#[derive(Default)]
-pub(super) struct Solving {
-    pub(super) running: Option<Waiters>,
-    pub(super) queued: Option<(CalibrateOptions, Waiters)>,
-}
-
+/// A solver thread of `class` (see [`super::pool`]): small solves at raised priority with a
+/// short slice, large ones at nice +10.
 pub(super) fn worker(
+    class: Class,
     jobs: Arc<Mutex<mpsc::Receiver<Job>>>,
     out: mpsc::Sender<WorkerMsg>,
     icfg: Config,
     wake_name: ServiceName,
 ) {
     let wake = waker(&icfg, &wake_name);
-    raise_priority("solver");
+    match class {
+        Class::Small => raise_priority("small-solve thread"),
+        Class::Large => lower_priority(),
+    }
     loop {
         let job = match jobs.lock().map(|rx| rx.recv()) {
             Ok(Ok(job)) => job,
@@ -97,6 +100,7 @@ pub(super) fn worker(
         });
         let _ = out.send(WorkerMsg::Done {
             robot: job.robot,
+            class: job.class,
             samples,
             result: Box::new(result),
         });
@@ -182,61 +186,6 @@ pub(super) fn solve_options(
 }
 
 impl Daemon {
-    pub(super) fn calibrate(
-        &mut self,
-        client: u64,
-        request: u64,
-        robot: String,
-        options: CalibrateOptions,
-    ) -> Outcome {
-        if !self.store.robots.contains_key(&robot) {
-            return unknown_robot(&robot);
-        }
-        if let Err(e) = solve_options(&options, &self.store.robots[&robot].nominal) {
-            return Outcome::Fail(ErrorCode::InvalidArgument, e);
-        }
-        let s = self.solving.entry(robot.clone()).or_default();
-        if s.running.is_some() {
-            // Coalesce: one queued slot per robot; later requests join it (and its options win).
-            match &mut s.queued {
-                Some((opts, waiters)) => {
-                    *opts = options;
-                    waiters.push((client, request));
-                }
-                None => s.queued = Some((options, vec![(client, request)])),
-            }
-            return Outcome::Later;
-        }
-        self.start_solve(&robot, options, vec![(client, request)]);
-        Outcome::Later
-    }
-
-    pub(super) fn start_solve(&mut self, robot: &str, options: CalibrateOptions, waiters: Waiters) {
-        let r = &self.store.robots[robot];
-        let (options, cv) = solve_options(&options, &r.nominal).expect("checked on arrival");
-        let job = Job {
-            robot: robot.to_string(),
-            nominal: r.nominal.clone(),
-            samples: r.samples.clone(),
-            options,
-            cv,
-        };
-        let sent = self.jobs.as_ref().is_some_and(|tx| tx.send(job).is_ok());
-        if !sent {
-            for (c, q) in waiters {
-                self.error(
-                    c,
-                    q,
-                    ErrorCode::ShuttingDown,
-                    "the daemon is shutting down".into(),
-                );
-            }
-            return;
-        }
-        tracing::info!(robot, samples = r.samples.len(), "calibration started");
-        self.solving.entry(robot.to_string()).or_default().running = Some(waiters);
-    }
-
     pub(super) fn drain_workers(&mut self, rx: &mpsc::Receiver<WorkerMsg>) -> bool {
         let mut any = false;
         while let Ok(m) = rx.try_recv() {
@@ -264,61 +213,78 @@ impl Daemon {
             }
             WorkerMsg::Done {
                 robot,
+                class,
                 samples,
                 result,
             } => {
-                let (waiters, queued) = match self.solving.get_mut(&robot) {
-                    Some(s) => (s.running.take().unwrap_or_default(), s.queued.take()),
-                    None => (Vec::new(), None),
-                };
-                match (*result, self.store.robots.get_mut(&robot)) {
-                    (Ok(mut cal), Some(r)) => {
-                        // Named as `poe-calib solve` names its output.
-                        if !cal.model.name.ends_with("-calibrated") {
-                            cal.model.name = format!("{}-calibrated", r.nominal.name);
-                        }
-                        let report = serde_json::to_string(&cal.report).expect("report serialises");
-                        let rms = Some(cal.report.after.position_rms);
-                        let (stored, rec) = r.prepare_version(&cal.model, &report, samples, rms);
-                        let version = stored.version;
-                        let change = Change {
-                            robot: robot.clone(),
-                            incarnation: r.incarnation(),
-                            record: Arc::new(rec),
-                            kind: ChangeKind::Version(stored),
-                        };
-                        tracing::info!(robot = %robot, version, samples, "calibration done; storing it");
-                        let body = Reply::Calibrated {
-                            version,
-                            model: model_to_json(&cal.model),
-                            report,
-                        };
-                        // In the history, and answered, once durable (one group commit).
-                        let replies = waiters
-                            .into_iter()
-                            .map(|(c, q)| (c, q, body.clone()))
-                            .collect();
-                        self.commit(Lane::Models, vec![change], replies);
+                let waiters = self
+                    .solving
+                    .get_mut(&robot)
+                    .and_then(|s| s.running.take())
+                    .unwrap_or_default();
+                match *result {
+                    Ok(cal) if self.store.robots.contains_key(&robot) => {
+                        self.store_version(&robot, cal, samples, waiters)
                     }
-                    (result, _) => {
-                        let (code, msg) = match result {
-                            Err(e) => (ErrorCode::CalibrationFailed, e),
-                            Ok(_) => (
+                    Ok(_) => {
+                        for (c, q) in waiters {
+                            self.error(
+                                c,
+                                q,
                                 ErrorCode::UnknownRobot,
                                 format!("robot {robot:?} was removed"),
-                            ),
-                        };
+                            );
+                        }
+                    }
+                    Err(e) => {
                         for (c, q) in waiters {
-                            self.error(c, q, code, msg.clone());
+                            self.error(c, q, ErrorCode::CalibrationFailed, e.clone());
                         }
                     }
                 }
-                if let Some((opts, w)) = queued {
-                    if self.store.robots.contains_key(&robot) && !self.shutting_down {
-                        self.start_solve(&robot, opts, w);
-                    }
-                }
+                self.solve_ended(&robot, class);
             }
         }
+    }
+
+    /// A finished solve becomes the robot's next version: in its history, and answered to
+    /// `waiters`, once its record is durable (one group commit on the models' lane).
+    fn store_version(
+        &mut self,
+        robot: &str,
+        mut cal: crate::engine::Calibration,
+        samples: u64,
+        waiters: Waiters,
+    ) {
+        let r = self
+            .store
+            .robots
+            .get_mut(robot)
+            .expect("checked by the caller");
+        // Named as `poe-calib solve` names its output.
+        if !cal.model.name.ends_with("-calibrated") {
+            cal.model.name = format!("{}-calibrated", r.nominal.name);
+        }
+        let report = serde_json::to_string(&cal.report).expect("report serialises");
+        let rms = Some(cal.report.after.position_rms);
+        let (stored, rec) = r.prepare_version(&cal.model, &report, samples, rms);
+        let version = stored.version;
+        let change = Change {
+            robot: robot.to_string(),
+            incarnation: r.incarnation(),
+            record: Arc::new(rec),
+            kind: ChangeKind::Version(stored),
+        };
+        tracing::info!(robot, version, samples, "calibration done; storing it");
+        let body = Reply::Calibrated {
+            version,
+            model: model_to_json(&cal.model),
+            report,
+        };
+        let replies = waiters
+            .into_iter()
+            .map(|(c, q)| (c, q, body.clone()))
+            .collect();
+        self.commit(Lane::Models, vec![change], replies);
     }
 }
