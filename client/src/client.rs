@@ -358,9 +358,7 @@ impl Client {
             |_| {},
         )? {
             Reply::Welcome { .. } => Ok(client),
-            other => Err(ClientError::Protocol(format!(
-                "expected Welcome, got {other:?}"
-            ))),
+            other => Err(unexpected("Welcome", other)),
         }
     }
 
@@ -439,9 +437,7 @@ impl Client {
     pub fn status(&self) -> Result<Status, ClientError> {
         match self.call(Request::Status, "status", |_| {})? {
             Reply::Status(s) => Ok(s),
-            other => Err(ClientError::Protocol(format!(
-                "expected Status, got {other:?}"
-            ))),
+            other => Err(unexpected("Status", other)),
         }
     }
 
@@ -510,9 +506,7 @@ impl Client {
         let timeout = self.inner.borrow().opts.timeout;
         match self.call_signed(req, credential, "the daemon's answer", timeout, |_| {})? {
             Reply::Done => Ok(()),
-            other => Err(ClientError::Protocol(format!(
-                "expected Done, got {other:?}"
-            ))),
+            other => Err(unexpected("Done", other)),
         }
     }
 
@@ -1031,9 +1025,7 @@ impl Robot<'_> {
                 report: serde_json::from_str(&report)
                     .map_err(|e| ClientError::Protocol(format!("report: {e}")))?,
             }),
-            other => Err(ClientError::Protocol(format!(
-                "expected Calibrated, got {other:?}"
-            ))),
+            other => Err(unexpected("Calibrated", other)),
         }
     }
 
@@ -1049,9 +1041,7 @@ impl Robot<'_> {
                 parse_model(&model, "daemon reply")
                     .map_err(|e| ClientError::Protocol(e.to_string()))?,
             )),
-            other => Err(ClientError::Protocol(format!(
-                "expected Model, got {other:?}"
-            ))),
+            other => Err(unexpected("Model", other)),
         }
     }
 
@@ -1062,9 +1052,7 @@ impl Robot<'_> {
         };
         match self.client.call(req, "the history", |_| {})? {
             Reply::History { versions } => Ok(versions),
-            other => Err(ClientError::Protocol(format!(
-                "expected History, got {other:?}"
-            ))),
+            other => Err(unexpected("History", other)),
         }
     }
 
@@ -1103,4 +1091,9 @@ impl Robot<'_> {
             self.credential,
         )
     }
+}
+
+/// The error for a reply of the wrong kind: a daemon speaking another protocol.
+fn unexpected(expected: &str, got: Reply) -> ClientError {
+    ClientError::Protocol(format!("expected {expected}, got {got:?}"))
 }

@@ -87,6 +87,8 @@ impl AddAssign for F4 {
 type M3 = [[F4; 3]; 3];
 /// A 3-vector of lanes.
 type V3 = [F4; 3];
+/// The weighted derivative maps `[[a, 0], [b, d]]` of a batch's residuals.
+type Maps = [[[F4; 3]; 3]; 3];
 
 /// Four poses.
 #[derive(Clone, Copy)]
@@ -318,7 +320,7 @@ impl BatchScratch {
 /// Moves one column `y = (y_w, y_v)` by `Ad(s)` and maps it by the residual's weighted
 /// derivative `[[a, 0], [b, d]]`: returns the six output entries.
 #[inline(always)]
-fn column(s: &Pose4, map: &[[[F4; 3]; 3]; 3], y: [F4; 6]) -> [F4; 6] {
+fn column(s: &Pose4, map: &Maps, y: [F4; 6]) -> [F4; 6] {
     let r = &s.rot;
     let zw: V3 = [
         r[0][0] * y[0] + r[0][1] * y[1] + r[0][2] * y[2],
@@ -375,10 +377,49 @@ fn eval_batch_body(
         prev,
     } = scratch;
     let n = bm.n;
-    let dim = bm.dim;
     // Joints: exponentials, the running product, and each joint's column coefficients.
-    let mut p = Pose4::identity();
+    let p = joint_chain(bm, &samples, coeffs, prev);
+    prev[n] = p;
+    let t = p.compose(&bm.home);
+    let tinv = t.inverse();
+    let (res, map, out) = residuals(&samples, &w, kind, &t, &tinv);
+
+    // Rows: lane l's rotation rows are rot rows 3l..3l + 3 of this batch, its position rows pos
+    // rows 3l..3l + 3.
+    let mut sink = Sink {
+        rot_ld: rot_acc.ld,
+        pos_ld: pos_acc.ld,
+        rot: rot_acc.rows_mut(3 * LANES),
+        pos: pos_acc.rows_mut(3 * LANES),
+    };
+    sink.put(bm.dim, res);
+    let frame = |s: &Pose4| match kind {
+        ResidualKind::Tool => tinv.compose(s),
+        ResidualKind::Spatial => *s,
+    };
     for i in 0..n {
+        joint_columns(&bm.joints[i], &frame(&prev[i]), &map, &coeffs[i], &mut sink);
+    }
+    if let Some(hc) = bm.home_col {
+        home_columns(bm, hc, &frame(&prev[n]), &map, &mut sink);
+    }
+    for c in bm.target_cols.clone() {
+        sink.put(c, [F4::default(); 6]);
+    }
+    out
+}
+
+/// The joint chain of a batch: each joint's exponential, the running product (into `prev`)
+/// and each joint's column coefficients (into `coeffs`). Returns the product of all joints.
+#[inline(always)]
+fn joint_chain(
+    bm: &BatchModel,
+    samples: &[&Sample; LANES],
+    coeffs: &mut [Coeffs; MAX_JOINTS],
+    prev: &mut [Pose4; MAX_JOINTS + 1],
+) -> Pose4 {
+    let mut p = Pose4::identity();
+    for i in 0..bm.n {
         let jc = &bm.joints[i];
         let x = F4([
             samples[0].q[i] + jc.offset,
@@ -386,52 +427,68 @@ fn eval_batch_body(
             samples[2].q[i] + jc.offset,
             samples[3].q[i] + jc.offset,
         ]);
-        let mut cf = [F4::default(); 5];
-        for l in 0..LANES {
-            let c = lie::se3_coefficients(x.0[l].abs() * jc.wnorm);
-            for k in 0..5 {
-                cf[k].0[l] = c[k];
-            }
-        }
-        let [a, b, c, c2, c3] = cf;
-        let x2 = x * x;
-        let x3 = x2 * x;
-        let t2 = x2 * (jc.wnorm * jc.wnorm);
-        let (ra, rb) = (a * x, b * x2);
-        let (f1, f2) = (b * x2, c * x3);
-        let mut e = Pose4 {
-            rot: [[F4::default(); 3]; 3],
-            trans: [F4::default(); 3],
-        };
-        for r in 0..3 {
-            for cc in 0..3 {
-                let id = if r == cc { 1.0 } else { 0.0 };
-                e.rot[r][cc] = ra * jc.k[r][cc] + rb * jc.k2[r][cc] + id;
-            }
-            e.trans[r] = x * jc.v[r] + f1 * jc.kv[r] + f2 * jc.k2v[r];
-        }
+        let (e, cf) = joint_exponential(jc, x);
         prev[i] = p;
         p = p.compose(&e);
-        // x Q N_w coefficients (module doc), each times x.
-        let x4 = x2 * x2;
-        let s = jc.s;
-        coeffs[i] = Coeffs {
-            f: [x, f1, f2],
-            g: [
-                x2 * (F4::splat(0.5) - c2 * t2 * 2.0),
-                x3 * c,
-                x4 * (c2 * 3.0 - c) * s,
-                x4 * c2,
-                x4 * x * c3 * (-2.0 * s),
-                x3 * (c3 * t2 * 2.0 - c * 2.0) * s,
-            ],
-        };
+        coeffs[i] = cf;
     }
-    prev[n] = p;
-    let t = p.compose(&bm.home);
-    let tinv = t.inverse();
+    p
+}
 
-    // Residuals (scalar per sample) and the weighted derivative maps.
+/// One joint's exponential at the lanes' values `x`, and its column coefficients.
+#[inline(always)]
+fn joint_exponential(jc: &JointConsts, x: F4) -> (Pose4, Coeffs) {
+    let mut cf = [F4::default(); 5];
+    for l in 0..LANES {
+        let c = lie::se3_coefficients(x.0[l].abs() * jc.wnorm);
+        for k in 0..5 {
+            cf[k].0[l] = c[k];
+        }
+    }
+    let [a, b, c, c2, c3] = cf;
+    let x2 = x * x;
+    let x3 = x2 * x;
+    let t2 = x2 * (jc.wnorm * jc.wnorm);
+    let (ra, rb) = (a * x, b * x2);
+    let (f1, f2) = (b * x2, c * x3);
+    let mut e = Pose4 {
+        rot: [[F4::default(); 3]; 3],
+        trans: [F4::default(); 3],
+    };
+    for r in 0..3 {
+        for cc in 0..3 {
+            let id = if r == cc { 1.0 } else { 0.0 };
+            e.rot[r][cc] = ra * jc.k[r][cc] + rb * jc.k2[r][cc] + id;
+        }
+        e.trans[r] = x * jc.v[r] + f1 * jc.kv[r] + f2 * jc.k2v[r];
+    }
+    // x Q N_w coefficients (module doc), each times x.
+    let x4 = x2 * x2;
+    let s = jc.s;
+    let coeffs = Coeffs {
+        f: [x, f1, f2],
+        g: [
+            x2 * (F4::splat(0.5) - c2 * t2 * 2.0),
+            x3 * c,
+            x4 * (c2 * 3.0 - c) * s,
+            x4 * c2,
+            x4 * x * c3 * (-2.0 * s),
+            x3 * (c3 * t2 * 2.0 - c * 2.0) * s,
+        ],
+    };
+    (e, coeffs)
+}
+
+/// The residuals of a batch (scalar per sample) at the model poses `t` (`tinv` their inverses):
+/// the weighted residuals, the weighted derivative maps, and what each sample reports.
+#[inline(always)]
+fn residuals(
+    samples: &[&Sample; LANES],
+    w: &[Weights; LANES],
+    kind: ResidualKind,
+    t: &Pose4,
+    tinv: &Pose4,
+) -> ([F4; 6], Maps, [(Evaluated, bool); LANES]) {
     let mut res = [F4::default(); 6];
     let mut map = [[[F4::default(); 3]; 3]; 3];
     let mut out = [(
@@ -445,95 +502,121 @@ fn eval_batch_body(
         let Target::Pose(tm) = &samples[l].target else {
             unreachable!("batches hold full-pose samples only")
         };
-        let tl = t.lane(l);
-        let tinv_l = tinv.lane(l);
-        let (r, m) = match kind {
-            ResidualKind::Tool => {
-                let r = lie::se3_log(&tinv_l.compose(tm));
-                (r, lie::se3_left_jacobian_inv(&r))
-            }
-            ResidualKind::Spatial => {
-                let r = lie::se3_log(&tm.compose(&tinv_l));
-                (r, lie::se3_right_jacobian_inv(&r))
-            }
-        };
-        let wl = w[l];
-        let mut sq = 0.0;
-        for k in 0..3 {
-            res[k].0[l] = r[k] * wl.rot;
-            res[3 + k].0[l] = r[3 + k] * wl.pos;
-            for j in 0..3 {
-                map[0][k][j].0[l] = -wl.rot * m[(k, j)];
-                map[1][k][j].0[l] = -wl.pos * m[(3 + k, j)];
-                map[2][k][j].0[l] = -wl.pos * m[(3 + k, 3 + j)];
-            }
-        }
-        for k in 0..6 {
-            sq += res[k].0[l] * res[k].0[l];
-        }
-        let angle = (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]).sqrt();
-        out[l] = (
-            Evaluated {
-                rows: 6,
-                errors: ((tm.trans - tl.trans).norm(), Some(angle)),
-            },
-            sq.is_finite(),
+        out[l] = lane_residual(
+            tm,
+            &t.lane(l),
+            &tinv.lane(l),
+            w[l],
+            kind,
+            l,
+            &mut res,
+            &mut map,
         );
     }
+    (res, map, out)
+}
 
-    // Rows: lane l's rotation rows are rot rows 3l..3l + 3 of this batch, its position rows pos
-    // rows 3l..3l + 3.
-    let (rot_ld, pos_ld) = (rot_acc.ld, pos_acc.ld);
-    let rot_rows = rot_acc.rows_mut(3 * LANES);
-    let pos_rows = pos_acc.rows_mut(3 * LANES);
-    let mut put = |col: usize, o: [F4; 6]| {
+/// The residual of lane `l`'s target `tm` at the model pose `tl` (`tinv_l` its inverse), into
+/// lane `l` of `res` and `map`; returns what the sample reports and whether it is finite.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn lane_residual(
+    tm: &Se3,
+    tl: &Se3,
+    tinv_l: &Se3,
+    wl: Weights,
+    kind: ResidualKind,
+    l: usize,
+    res: &mut [F4; 6],
+    map: &mut Maps,
+) -> (Evaluated, bool) {
+    let (r, m) = match kind {
+        ResidualKind::Tool => {
+            let r = lie::se3_log(&tinv_l.compose(tm));
+            (r, lie::se3_left_jacobian_inv(&r))
+        }
+        ResidualKind::Spatial => {
+            let r = lie::se3_log(&tm.compose(tinv_l));
+            (r, lie::se3_right_jacobian_inv(&r))
+        }
+    };
+    let mut sq = 0.0;
+    for k in 0..3 {
+        res[k].0[l] = r[k] * wl.rot;
+        res[3 + k].0[l] = r[3 + k] * wl.pos;
+        for j in 0..3 {
+            map[0][k][j].0[l] = -wl.rot * m[(k, j)];
+            map[1][k][j].0[l] = -wl.pos * m[(3 + k, j)];
+            map[2][k][j].0[l] = -wl.pos * m[(3 + k, 3 + j)];
+        }
+    }
+    for k in 0..6 {
+        sq += res[k].0[l] * res[k].0[l];
+    }
+    let angle = (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]).sqrt();
+    (
+        Evaluated {
+            rows: 6,
+            errors: ((tm.trans - tl.trans).norm(), Some(angle)),
+        },
+        sq.is_finite(),
+    )
+}
+
+/// A batch's rows in the accumulators' chunks: lane `l`'s rotation rows are `rot` rows
+/// `3l..3l + 3`, its position rows `pos` rows `3l..3l + 3` (strides `rot_ld`, `pos_ld`).
+struct Sink<'a> {
+    rot: &'a mut [f64],
+    pos: &'a mut [f64],
+    rot_ld: usize,
+    pos_ld: usize,
+}
+
+impl Sink<'_> {
+    /// Writes one column's six outputs of every lane.
+    #[inline(always)]
+    fn put(&mut self, col: usize, o: [F4; 6]) {
         for l in 0..LANES {
             for k in 0..3 {
-                rot_rows[(3 * l + k) * rot_ld + col] = o[k].0[l];
-                pos_rows[(3 * l + k) * pos_ld + col] = o[3 + k].0[l];
+                self.rot[(3 * l + k) * self.rot_ld + col] = o[k].0[l];
+                self.pos[(3 * l + k) * self.pos_ld + col] = o[3 + k].0[l];
             }
         }
-    };
-    put(dim, res);
-    let frame = |s: &Pose4| match kind {
-        ResidualKind::Tool => tinv.compose(s),
-        ResidualKind::Spatial => *s,
-    };
-    for i in 0..n {
-        let jc = &bm.joints[i];
-        let s = frame(&prev[i]);
-        let Coeffs { f, g } = coeffs[i];
-        for cc in 0..jc.bd {
-            let mut y = [F4::default(); 6];
-            for r in 0..3 {
-                y[r] = f[0] * jc.nw[r][cc] + f[1] * jc.knw[r][cc] + f[2] * jc.k2nw[r][cc];
-                y[3 + r] = f[0] * jc.nv[r][cc]
-                    + f[1] * jc.knv[r][cc]
-                    + f[2] * jc.k2nv[r][cc]
-                    + (g[0] * jc.hv_nw[r][cc] + g[1] * jc.svw_nw[r][cc])
-                    + (g[2] * jc.knw[r][cc] + g[3] * jc.hu_nw[r][cc])
-                    + (g[4] * jc.ww_nw[r][cc] + g[5] * jc.nw[r][cc]);
-            }
-            put(jc.c0 + cc, column(&s, &map, y));
-        }
-        if let Some(oc) = jc.off {
-            // d/dx of e^[A]x is A itself.
-            let y = jc.screw.map(F4::splat);
-            put(oc, column(&s, &map, y));
-        }
     }
-    if let Some(hc) = bm.home_col {
-        let s = frame(&prev[n]);
-        for cc in 0..bm.home_dim {
-            let h = &bm.home_jl;
-            let y = [0, 1, 2, 3, 4, 5].map(|r| F4::splat(h[r][cc]));
-            put(hc + cc, column(&s, &map, y));
+}
+
+/// The joint columns of one joint (and its offset column), moved by `s` and mapped.
+#[inline(always)]
+fn joint_columns(jc: &JointConsts, s: &Pose4, map: &Maps, cf: &Coeffs, sink: &mut Sink<'_>) {
+    let Coeffs { f, g } = *cf;
+    for cc in 0..jc.bd {
+        let mut y = [F4::default(); 6];
+        for r in 0..3 {
+            y[r] = f[0] * jc.nw[r][cc] + f[1] * jc.knw[r][cc] + f[2] * jc.k2nw[r][cc];
+            y[3 + r] = f[0] * jc.nv[r][cc]
+                + f[1] * jc.knv[r][cc]
+                + f[2] * jc.k2nv[r][cc]
+                + (g[0] * jc.hv_nw[r][cc] + g[1] * jc.svw_nw[r][cc])
+                + (g[2] * jc.knw[r][cc] + g[3] * jc.hu_nw[r][cc])
+                + (g[4] * jc.ww_nw[r][cc] + g[5] * jc.nw[r][cc]);
         }
+        sink.put(jc.c0 + cc, column(s, map, y));
     }
-    for c in bm.target_cols.clone() {
-        put(c, [F4::default(); 6]);
+    if let Some(oc) = jc.off {
+        // d/dx of e^[A]x is A itself.
+        let y = jc.screw.map(F4::splat);
+        sink.put(oc, column(s, map, y));
     }
-    out
+}
+
+/// The home columns (from column `hc`), moved by `s` and mapped.
+#[inline(always)]
+fn home_columns(bm: &BatchModel, hc: usize, s: &Pose4, map: &Maps, sink: &mut Sink<'_>) {
+    for cc in 0..bm.home_dim {
+        let h = &bm.home_jl;
+        let y = [0, 1, 2, 3, 4, 5].map(|r| F4::splat(h[r][cc]));
+        sink.put(hc + cc, column(s, map, y));
+    }
 }
 
 #[cfg(test)]

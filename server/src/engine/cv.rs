@@ -150,6 +150,92 @@ fn alternatives(opts: &SolveOptions, model: &PoeModel) -> Vec<(String, String, S
     out
 }
 
+/// A candidate of the cross-validation: its name, its flags, and its options (`None`: the
+/// nominal).
+type Candidate = (String, String, Option<SolveOptions>);
+
+/// The candidates: the chosen options first, the nominal second, then the alternatives.
+fn candidates(initial: &PoeModel, opts: &SolveOptions) -> Vec<Candidate> {
+    let inner = SolveOptions {
+        exclude_outliers: opts.exclude_outliers,
+        ..opts.clone()
+    };
+    let mut cands: Vec<Candidate> = vec![("chosen".into(), String::new(), Some(inner.clone()))];
+    cands.push(("nominal".into(), String::new(), None));
+    cands.extend(
+        alternatives(&inner, initial)
+            .into_iter()
+            .map(|(n, f, o)| (n, f, Some(o))),
+    );
+    cands
+}
+
+/// One fold: every candidate fitted to the other folds' samples and tallied on the fold's.
+fn run_fold(
+    initial: &PoeModel,
+    data: &MeasurementSet,
+    opts: &SolveOptions,
+    fold: &[usize],
+    cands: &[Candidate],
+    tallies: &mut [Tally],
+) {
+    let mut held = vec![false; data.samples.len()];
+    for &i in fold {
+        held[i] = true;
+    }
+    let train_idx: Vec<usize> = (0..data.samples.len()).filter(|&i| !held[i]).collect();
+    let fold_sorted: Vec<usize> = (0..data.samples.len()).filter(|&i| held[i]).collect();
+    let train = subset(data, &train_idx);
+    let test = subset(data, &fold_sorted);
+    for ((_, _, o), tally) in cands.iter().zip(tallies.iter_mut()) {
+        let fitted = match o {
+            None => registered_nominal(initial, &train, opts),
+            Some(o) => calibrate(initial, &train, o).ok().map(|cal| cal.model),
+        };
+        match fitted {
+            Some(model) => tally.add(&model, &test),
+            None => tally.failed += 1,
+        }
+    }
+}
+
+/// The nominal registered the same way as the calibrations on `train` (its base registered
+/// with `--base estimate`); `None` if the registration fails.
+fn registered_nominal(
+    initial: &PoeModel,
+    train: &MeasurementSet,
+    opts: &SolveOptions,
+) -> Option<PoeModel> {
+    let mut nominal = initial.clone();
+    if opts.base == BaseMode::Estimate {
+        let mut work = initial.clone();
+        work.base = poe_calib_proto::lie::Se3::IDENTITY;
+        nominal.base = frame::register(&work, train).ok()?.base;
+    }
+    Some(nominal)
+}
+
+/// The recommendation: the lowest held-out error among the chosen options, the nominal and
+/// the alternatives that beat the nominal by more than the standard error of the paired
+/// difference. With few samples the folds are noisy, and of nine candidates one will look
+/// better than the nominal by chance; a recommendation has to be clear of that noise.
+fn recommended(tallies: &[Tally]) -> usize {
+    let eligible: Vec<bool> = (0..tallies.len())
+        .map(|i| i <= 1 || tallies[i].clearly_better_than(&tallies[1]))
+        .collect();
+    let mse = |t: &Tally| {
+        if t.failed > 0 || t.n == 0 {
+            f64::INFINITY
+        } else {
+            t.p2 / t.n as f64
+        }
+    };
+    (0..tallies.len())
+        .filter(|&i| eligible[i])
+        .min_by(|&a, &b| mse(&tallies[a]).total_cmp(&mse(&tallies[b])))
+        .unwrap_or(0)
+}
+
 /// K-fold cross-validation of `opts` on `data` from `initial` (K >= 2, at most the number of
 /// configurations).
 pub fn cross_validate(
@@ -160,71 +246,12 @@ pub fn cross_validate(
 ) -> Result<CrossValidation, SolveError> {
     let folds = folds(data, k.max(2));
     let folds: Vec<Vec<usize>> = folds.into_iter().filter(|f| !f.is_empty()).collect();
-    let inner = SolveOptions {
-        exclude_outliers: opts.exclude_outliers,
-        ..opts.clone()
-    };
-    let mut cands: Vec<(String, String, Option<SolveOptions>)> =
-        vec![("chosen".into(), String::new(), Some(inner.clone()))];
-    cands.push(("nominal".into(), String::new(), None));
-    cands.extend(
-        alternatives(&inner, initial)
-            .into_iter()
-            .map(|(n, f, o)| (n, f, Some(o))),
-    );
+    let cands = candidates(initial, opts);
     let mut tallies: Vec<Tally> = cands.iter().map(|_| Tally::default()).collect();
     for fold in &folds {
-        let mut held = vec![false; data.samples.len()];
-        for &i in fold {
-            held[i] = true;
-        }
-        let train_idx: Vec<usize> = (0..data.samples.len()).filter(|&i| !held[i]).collect();
-        let fold_sorted: Vec<usize> = (0..data.samples.len()).filter(|&i| held[i]).collect();
-        let train = subset(data, &train_idx);
-        let test = subset(data, &fold_sorted);
-        for ((_, _, o), tally) in cands.iter().zip(&mut tallies) {
-            match o {
-                None => {
-                    let mut nominal = initial.clone();
-                    if opts.base == BaseMode::Estimate {
-                        let mut work = initial.clone();
-                        work.base = poe_calib_proto::lie::Se3::IDENTITY;
-                        match frame::register(&work, &train) {
-                            Ok(r) => nominal.base = r.base,
-                            Err(_) => {
-                                tally.failed += 1;
-                                continue;
-                            }
-                        }
-                    }
-                    tally.add(&nominal, &test);
-                }
-                Some(o) => match calibrate(initial, &train, o) {
-                    Ok(cal) => tally.add(&cal.model, &test),
-                    Err(_) => tally.failed += 1,
-                },
-            }
-        }
+        run_fold(initial, data, opts, fold, &cands, &mut tallies);
     }
-    // The recommendation: the lowest held-out error among the chosen options, the nominal and
-    // the alternatives that beat the nominal by more than the standard error of the paired
-    // difference. With few samples the folds are noisy, and of nine candidates one will look
-    // better than the nominal by chance; a recommendation has to be clear of that noise.
-    let eligible: Vec<bool> = (0..cands.len())
-        .map(|i| i <= 1 || tallies[i].clearly_better_than(&tallies[1]))
-        .collect();
-    let mse = |t: &Tally| {
-        if t.failed > 0 || t.n == 0 {
-            f64::INFINITY
-        } else {
-            t.p2 / t.n as f64
-        }
-    };
-    let best_i = (0..cands.len())
-        .filter(|&i| eligible[i])
-        .min_by(|&a, &b| mse(&tallies[a]).total_cmp(&mse(&tallies[b])))
-        .unwrap_or(0);
-    let best = cands[best_i].0.clone();
+    let best = cands[recommended(&tallies)].0.clone();
     let candidates: Vec<CvCandidate> = cands
         .into_iter()
         .zip(tallies)

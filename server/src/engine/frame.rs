@@ -291,53 +291,18 @@ pub(crate) fn split_base(
     let mut robot = rebase(&core.model, &d.inverse());
     robot.base = Se3::IDENTITY;
     let base = b0.compose(&d);
-    // The report at the split, in the robot's frame: its fit is the core's.
-    let mut robot_data = data.clone();
-    robot_data.transform(&base.inverse());
-    let at = solve_core(
-        &robot,
-        &robot_data,
-        &SolveOptions {
-            max_iterations: 0,
-            ..opts.clone()
-        },
-        est,
-        extra,
-        &mut |_| {},
-    )?;
+    let at = report_at_split(&robot, data, &base, opts, est, extra)?;
     let layout = Layout::with(&robot, est);
     let nominal_values = layout.physical_values(nominal);
 
     // Propagation through the split: central differences along each reduced coordinate.
-    let dim = core.layout.dim;
     let free = core.report.unidentifiable.is_empty();
-    let mut jp = DMatrix::zeros(layout.physical, dim);
-    let mut jb = DMatrix::zeros(6, dim);
-    if free {
-        let eval = |c: usize, h: f64| {
-            let mut step = vec![0.0; dim];
-            step[c] = h;
-            let mut m = core.model.clone();
-            core.layout.apply(&mut m, &step);
-            let dd = gauge(nominal, &m);
-            let r = rebase(&m, &dd.inverse());
-            (layout.physical_values(&r), b0.compose(&dd))
-        };
-        for c in 0..dim {
-            let h = 1e-6 * (1.0 + core.cov[(c, c)].max(0.0).sqrt() * 1e3).min(1e3);
-            let (pp, bp) = eval(c, h);
-            let (pm, bm) = eval(c, -h);
-            for r in 0..layout.physical {
-                jp[(r, c)] = (pp[r] - pm[r]) / (2.0 * h);
-            }
-            let dt = (bp.trans - bm.trans) / (2.0 * h);
-            let dr = lie::so3_log(&(bp.rot * bm.rot.transpose())) / (2.0 * h);
-            for k in 0..3 {
-                jb[(k, c)] = dt[k];
-                jb[(3 + k, c)] = dr[k];
-            }
-        }
-    }
+    let (jp, jb) = if free {
+        split_jacobians(nominal, b0, &core, &layout)
+    } else {
+        let dim = core.layout.dim;
+        (DMatrix::zeros(layout.physical, dim), DMatrix::zeros(6, dim))
+    };
     let var_p = (&jp * &core.cov * jp.transpose()).diagonal();
     let var_b = (&jb * &core.cov * jb.transpose()).diagonal();
 
@@ -365,6 +330,69 @@ pub(crate) fn split_base(
          arm's reach); the base pose takes the rest",
     ));
     Ok((robot, report))
+}
+
+/// The report at the split, in the robot's frame (`base` the split's base pose): a solve of no
+/// iterations from `robot`, whose fit is the core's.
+fn report_at_split(
+    robot: &PoeModel,
+    data: &MeasurementSet,
+    base: &Se3,
+    opts: &SolveOptions,
+    est: Estimated,
+    extra: &Extra<'_>,
+) -> Result<Core, SolveError> {
+    let mut robot_data = data.clone();
+    robot_data.transform(&base.inverse());
+    solve_core(
+        robot,
+        &robot_data,
+        &SolveOptions {
+            max_iterations: 0,
+            ..opts.clone()
+        },
+        est,
+        extra,
+        &mut |_| {},
+    )
+}
+
+/// The split's Jacobians by central differences along each reduced coordinate of `core`: of
+/// the robot's physical parameters (in `layout`) and of the base pose (translation, then
+/// rotation).
+fn split_jacobians(
+    nominal: &PoeModel,
+    b0: Se3,
+    core: &Core,
+    layout: &Layout,
+) -> (DMatrix<f64>, DMatrix<f64>) {
+    let dim = core.layout.dim;
+    let mut jp = DMatrix::zeros(layout.physical, dim);
+    let mut jb = DMatrix::zeros(6, dim);
+    let eval = |c: usize, h: f64| {
+        let mut step = vec![0.0; dim];
+        step[c] = h;
+        let mut m = core.model.clone();
+        core.layout.apply(&mut m, &step);
+        let dd = gauge(nominal, &m);
+        let r = rebase(&m, &dd.inverse());
+        (layout.physical_values(&r), b0.compose(&dd))
+    };
+    for c in 0..dim {
+        let h = 1e-6 * (1.0 + core.cov[(c, c)].max(0.0).sqrt() * 1e3).min(1e3);
+        let (pp, bp) = eval(c, h);
+        let (pm, bm) = eval(c, -h);
+        for r in 0..layout.physical {
+            jp[(r, c)] = (pp[r] - pm[r]) / (2.0 * h);
+        }
+        let dt = (bp.trans - bm.trans) / (2.0 * h);
+        let dr = lie::so3_log(&(bp.rot * bm.rot.transpose())) / (2.0 * h);
+        for k in 0..3 {
+            jb[(k, c)] = dt[k];
+            jb[(3 + k, c)] = dr[k];
+        }
+    }
+    (jp, jb)
 }
 
 /// The report's base estimate: `base` with its variances (translation, then rotation), the first

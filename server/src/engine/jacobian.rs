@@ -167,28 +167,56 @@ pub(crate) fn eval_sample(
 ) -> Evaluated {
     let n = cache.n;
     let dim = layout.dim;
+    let p = joint_chain(cache, layout, &sample.q, scratch);
+    let t = p.compose(&cache.home);
+    let tinv = t.inverse();
+    // With a base block the measurement frame is `E` (`model.base`) from the robot's.
+    let moved;
+    let target = if layout.base_col.is_some() {
+        moved = in_robot_frame(&cache.base_inv, &sample.target);
+        &moved
+    } else {
+        &sample.target
+    };
+    let res = residual(cache, target, &t, &tinv, w, kind);
+    for k in 0..res.rows {
+        out[k][dim] = res.r[k];
+    }
+
+    // Home block in the frame after all joints.
+    scratch.prev[n] = p;
+    home_columns(cache, layout, &mut scratch.y);
+    base_columns(layout, &mut scratch.y);
+    to_residual_frame(cache, layout, &sample.target, kind, &tinv, scratch);
+
+    // The residual's derivative, weighted: dr = -W map d.
+    match &res.map {
+        Some(m) => pose_rows(m, w, &scratch.z, dim, out),
+        None => position_rows(&res.point, w, &scratch.z, dim, out),
+    }
+    target_columns(layout, &sample.target, &t, w, out);
+    Evaluated {
+        rows: res.rows,
+        errors: res.errors,
+    }
+}
+
+/// The joint chain: each joint's exponential, the running product `P_i` (into `scratch.prev`)
+/// and the joints' columns in their own frames (into `scratch.y`). Returns `P_n`.
+#[inline]
+fn joint_chain(cache: &ModelCache, layout: &Layout, q: &[f64], scratch: &mut Scratch) -> Se3 {
     let mut p = Se3::IDENTITY;
-    for i in 0..n {
-        let x = sample.q[i] + cache.offsets[i];
+    for i in 0..cache.n {
+        let x = q[i] + cache.offsets[i];
         let xi = cache.screws[i] * x;
         let (e, jl) = lie::se3_exp_with_left_jacobian(&xi);
         scratch.prev[i] = p;
         p = p.compose(&e);
-        // Columns in the joint's frame: x [[J Bw], [Q Bw + J Bv]] for the basis [Bw; Bv].
         let Block::Screw { dim: bd, basis, .. } = &layout.blocks[i] else {
             unreachable!("blocks 0..n are the joints' screw blocks")
         };
         let (c0, off) = layout.joint_cols[i];
-        for c in 0..*bd {
-            let b = basis.column(c);
-            for k in 0..3 {
-                let (j0, j1, j2) = (jl[(k, 0)], jl[(k, 1)], jl[(k, 2)]);
-                let (q0, q1, q2) = (jl[(3 + k, 0)], jl[(3 + k, 1)], jl[(3 + k, 2)]);
-                scratch.y[k][c0 + c] = x * (j0 * b[0] + j1 * b[1] + j2 * b[2]);
-                scratch.y[3 + k][c0 + c] =
-                    x * (q0 * b[0] + q1 * b[1] + q2 * b[2] + j0 * b[3] + j1 * b[4] + j2 * b[5]);
-            }
-        }
+        joint_columns(&jl, basis, *bd, x, c0, &mut scratch.y);
         if let Some(oc) = off {
             // d/dx of e^[A]x is A itself (J_l(xA) A = A).
             for k in 0..6 {
@@ -196,108 +224,179 @@ pub(crate) fn eval_sample(
             }
         }
     }
-    let t = p.compose(&cache.home);
+    p
+}
 
-    // Residual r (weighted) and the residual's own derivative map, applied below.
-    let mut r = Vector6::zeros();
-    let tinv = t.inverse();
-    // The measured point in the base frame (position samples only).
-    let mut pw = t.trans;
-    // With a base block the measurement frame is `E` (`model.base`) from the robot's.
-    let moved;
-    let target = if layout.base_col.is_some() {
-        moved = match &sample.target {
-            Target::Pose(tm) => Target::Pose(cache.base_inv.compose(tm)),
-            Target::Position { position, point } => Target::Position {
-                position: cache.base_inv.transform_point(position),
-                point: *point,
-            },
-            Target::Named { position, target } => Target::Named {
-                position: cache.base_inv.transform_point(position),
-                target: *target,
-            },
-        };
-        &moved
-    } else {
-        &sample.target
-    };
-    let (rows, map, errors) = match target {
-        Target::Pose(tm) => {
-            let (res, map) = match kind {
-                ResidualKind::Tool => {
-                    let res = lie::se3_log(&tinv.compose(tm));
-                    (res, Some(lie::se3_left_jacobian_inv(&res)))
-                }
-                ResidualKind::Spatial => {
-                    let res = lie::se3_log(&tm.compose(&tinv));
-                    (res, Some(lie::se3_right_jacobian_inv(&res)))
-                }
-            };
-            for k in 0..3 {
-                r[k] = res[k] * w.rot;
-                r[3 + k] = res[3 + k] * w.pos;
-            }
-            let angle = (res[0] * res[0] + res[1] * res[1] + res[2] * res[2]).sqrt();
-            (6, map, ((tm.trans - t.trans).norm(), Some(angle)))
+/// The joint columns in the joint's frame: `x [[J Bw], [Q Bw + J Bv]]` for the basis
+/// `[Bw; Bv]`, into columns `c0..c0 + bd` of `y`.
+#[inline]
+fn joint_columns(
+    jl: &Matrix6<f64>,
+    basis: &Matrix6<f64>,
+    bd: usize,
+    x: f64,
+    c0: usize,
+    y: &mut Rows,
+) {
+    for c in 0..bd {
+        let b = basis.column(c);
+        for k in 0..3 {
+            let (j0, j1, j2) = (jl[(k, 0)], jl[(k, 1)], jl[(k, 2)]);
+            let (q0, q1, q2) = (jl[(3 + k, 0)], jl[(3 + k, 1)], jl[(3 + k, 2)]);
+            y[k][c0 + c] = x * (j0 * b[0] + j1 * b[1] + j2 * b[2]);
+            y[3 + k][c0 + c] =
+                x * (q0 * b[0] + q1 * b[1] + q2 * b[2] + j0 * b[3] + j1 * b[4] + j2 * b[5]);
         }
+    }
+}
+
+/// The measurement moved from the measurement frame into the robot's by `base_inv`.
+#[inline]
+fn in_robot_frame(base_inv: &Se3, target: &Target) -> Target {
+    match target {
+        Target::Pose(tm) => Target::Pose(base_inv.compose(tm)),
+        Target::Position { position, point } => Target::Position {
+            position: base_inv.transform_point(position),
+            point: *point,
+        },
+        Target::Named { position, target } => Target::Named {
+            position: base_inv.transform_point(position),
+            target: *target,
+        },
+    }
+}
+
+/// The residual of one target, weighted, with what its rows need.
+struct Residual {
+    /// Rows: 6 for a pose, 3 for a position.
+    rows: usize,
+    /// The weighted residual (the first `rows` entries).
+    r: Vector6<f64>,
+    /// The residual's own derivative map (full poses only).
+    map: Option<Matrix6<f64>>,
+    /// The measured point in the base frame (position samples only; the tool origin otherwise).
+    point: Vector3<f64>,
+    /// The physical errors, as in [`Evaluated::errors`].
+    errors: (f64, Option<f64>),
+}
+
+/// The residual of one target at the model pose `t` (`tinv` its inverse).
+#[inline]
+fn residual(
+    cache: &ModelCache,
+    target: &Target,
+    t: &Se3,
+    tinv: &Se3,
+    w: Weights,
+    kind: ResidualKind,
+) -> Residual {
+    match target {
+        Target::Pose(tm) => pose_residual(tm, t, tinv, w, kind),
         Target::Position {
             position: pm,
             point,
-        } => {
-            pw = t.transform_point(point);
-            let d = pm - pw;
-            for k in 0..3 {
-                r[k] = d[k] * w.pos;
-            }
-            (3, None, (d.norm(), None))
-        }
+        } => point_residual(pm, t.transform_point(point), w),
         Target::Named {
             position: pm,
             target,
-        } => {
-            pw = t.transform_point(&cache.targets[*target]);
-            let d = pm - pw;
-            for k in 0..3 {
-                r[k] = d[k] * w.pos;
-            }
-            (3, None, (d.norm(), None))
+        } => point_residual(pm, t.transform_point(&cache.targets[*target]), w),
+    }
+}
+
+/// The residual of a full-pose target `tm`, in the frame `kind` says.
+#[inline]
+fn pose_residual(tm: &Se3, t: &Se3, tinv: &Se3, w: Weights, kind: ResidualKind) -> Residual {
+    let (res, map) = match kind {
+        ResidualKind::Tool => {
+            let res = lie::se3_log(&tinv.compose(tm));
+            (res, Some(lie::se3_left_jacobian_inv(&res)))
+        }
+        ResidualKind::Spatial => {
+            let res = lie::se3_log(&tm.compose(tinv));
+            (res, Some(lie::se3_right_jacobian_inv(&res)))
         }
     };
-    for k in 0..rows {
-        out[k][dim] = r[k];
+    let mut r = Vector6::zeros();
+    for k in 0..3 {
+        r[k] = res[k] * w.rot;
+        r[3 + k] = res[3 + k] * w.pos;
     }
-    let done = Evaluated { rows, errors };
+    let angle = (res[0] * res[0] + res[1] * res[1] + res[2] * res[2]).sqrt();
+    Residual {
+        rows: 6,
+        r,
+        map,
+        point: t.trans,
+        errors: ((tm.trans - t.trans).norm(), Some(angle)),
+    }
+}
 
-    // Home block in the frame after all joints.
-    scratch.prev[n] = p;
-    if let Some(hc) = layout.home_col {
-        match &layout.home_basis {
-            None => {
-                for k in 0..6 {
-                    for c in 0..6 {
-                        scratch.y[k][hc + c] = cache.home_jl[(k, c)];
-                    }
+/// The residual of a measured position `pm` of the point the model puts at `pw`.
+#[inline]
+fn point_residual(pm: &Vector3<f64>, pw: Vector3<f64>, w: Weights) -> Residual {
+    let d = pm - pw;
+    let mut r = Vector6::zeros();
+    for k in 0..3 {
+        r[k] = d[k] * w.pos;
+    }
+    Residual {
+        rows: 3,
+        r,
+        map: None,
+        point: pw,
+        errors: (d.norm(), None),
+    }
+}
+
+/// The home columns in the frame after all joints: `J_l(Gamma)`, times the home basis if any.
+#[inline]
+fn home_columns(cache: &ModelCache, layout: &Layout, y: &mut Rows) {
+    let Some(hc) = layout.home_col else {
+        return;
+    };
+    match &layout.home_basis {
+        None => {
+            for k in 0..6 {
+                for c in 0..6 {
+                    y[k][hc + c] = cache.home_jl[(k, c)];
                 }
             }
-            Some((hd, b)) => {
-                let cols = cache.home_jl * b;
-                for k in 0..6 {
-                    for c in 0..*hd {
-                        scratch.y[k][hc + c] = cols[(k, c)];
-                    }
+        }
+        Some((hd, b)) => {
+            let cols = cache.home_jl * b;
+            for k in 0..6 {
+                for c in 0..*hd {
+                    y[k][hc + c] = cols[(k, c)];
                 }
             }
         }
     }
+}
+
+/// The base columns in the measurement frame: the identity.
+#[inline]
+fn base_columns(layout: &Layout, y: &mut Rows) {
     if let Some(bc) = layout.base_col {
         for k in 0..6 {
             for c in 0..6 {
-                scratch.y[k][bc + c] = if k == c { 1.0 } else { 0.0 };
+                y[k][bc + c] = if k == c { 1.0 } else { 0.0 };
             }
         }
     }
-    // Move every block to the residual's frame.
-    let frame = |s: &Se3| match (&sample.target, kind) {
+}
+
+/// Every block's columns moved to the residual's frame: `scratch.z = Ad(.) scratch.y`.
+#[inline]
+fn to_residual_frame(
+    cache: &ModelCache,
+    layout: &Layout,
+    target: &Target,
+    kind: ResidualKind,
+    tinv: &Se3,
+    scratch: &mut Scratch,
+) {
+    let n = cache.n;
+    let frame = |s: &Se3| match (target, kind) {
         (Target::Pose(_), ResidualKind::Tool) => tinv.compose(s),
         _ => *s,
     };
@@ -320,49 +419,52 @@ pub(crate) fn eval_sample(
         let s = frame(&cache.base_inv);
         adjoint_columns(&s, &scratch.y, &mut scratch.z, bc, bc + 6);
     }
+}
 
-    // The residual's derivative, weighted: dr = -W map d.
-    let z = &scratch.z;
-    match map {
-        Some(m) => {
-            // m = [[A, 0], [B, A]]
-            for k in 0..3 {
-                let (a0, a1, a2) = (-w.rot * m[(k, 0)], -w.rot * m[(k, 1)], -w.rot * m[(k, 2)]);
-                let (b0, b1, b2) = (
-                    -w.pos * m[(3 + k, 0)],
-                    -w.pos * m[(3 + k, 1)],
-                    -w.pos * m[(3 + k, 2)],
-                );
-                let (d0, d1, d2) = (
-                    -w.pos * m[(3 + k, 3)],
-                    -w.pos * m[(3 + k, 4)],
-                    -w.pos * m[(3 + k, 5)],
-                );
-                for c in 0..dim {
-                    out[k][c] = a0 * z[0][c] + a1 * z[1][c] + a2 * z[2][c];
-                    out[3 + k][c] = b0 * z[0][c]
-                        + b1 * z[1][c]
-                        + b2 * z[2][c]
-                        + d0 * z[3][c]
-                        + d1 * z[4][c]
-                        + d2 * z[5][c];
-                }
-            }
-        }
-        None => {
-            // dp = z_v + z_w x p (p the measured point in the base frame); dr = -w dp.
-            let pt = pw;
-            let wp = -w.pos;
-            for c in 0..dim {
-                out[0][c] = wp * (z[3][c] + z[1][c] * pt.z - z[2][c] * pt.y);
-                out[1][c] = wp * (z[4][c] + z[2][c] * pt.x - z[0][c] * pt.z);
-                out[2][c] = wp * (z[5][c] + z[0][c] * pt.y - z[1][c] * pt.x);
-            }
+/// The pose rows: `out = -W m z` over columns `0..dim`, with `m = [[A, 0], [B, A]]`.
+#[inline]
+fn pose_rows(m: &Matrix6<f64>, w: Weights, z: &Rows, dim: usize, out: &mut Rows) {
+    for k in 0..3 {
+        let (a0, a1, a2) = (-w.rot * m[(k, 0)], -w.rot * m[(k, 1)], -w.rot * m[(k, 2)]);
+        let (b0, b1, b2) = (
+            -w.pos * m[(3 + k, 0)],
+            -w.pos * m[(3 + k, 1)],
+            -w.pos * m[(3 + k, 2)],
+        );
+        let (d0, d1, d2) = (
+            -w.pos * m[(3 + k, 3)],
+            -w.pos * m[(3 + k, 4)],
+            -w.pos * m[(3 + k, 5)],
+        );
+        for c in 0..dim {
+            out[k][c] = a0 * z[0][c] + a1 * z[1][c] + a2 * z[2][c];
+            out[3 + k][c] = b0 * z[0][c]
+                + b1 * z[1][c]
+                + b2 * z[2][c]
+                + d0 * z[3][c]
+                + d1 * z[4][c]
+                + d2 * z[5][c];
         }
     }
-    // Target columns: `z` is zero there (no block writes them), so only the sample's own target
-    // is non-zero: the point moves with the tool, `dp = R d(offset)`, so `dr = -w R`.
-    if let Target::Named { target, .. } = &sample.target {
+}
+
+/// The position rows: `dp = z_v + z_w x p` (`pt` the measured point in the base frame),
+/// `dr = -w dp`, over columns `0..dim`.
+#[inline]
+fn position_rows(pt: &Vector3<f64>, w: Weights, z: &Rows, dim: usize, out: &mut Rows) {
+    let wp = -w.pos;
+    for c in 0..dim {
+        out[0][c] = wp * (z[3][c] + z[1][c] * pt.z - z[2][c] * pt.y);
+        out[1][c] = wp * (z[4][c] + z[2][c] * pt.x - z[0][c] * pt.z);
+        out[2][c] = wp * (z[5][c] + z[0][c] * pt.y - z[1][c] * pt.x);
+    }
+}
+
+/// The target columns: `z` is zero there (no block writes them), so only the sample's own
+/// target is non-zero: the point moves with the tool, `dp = R d(offset)`, so `dr = -w R`.
+#[inline]
+fn target_columns(layout: &Layout, target: &Target, t: &Se3, w: Weights, out: &mut Rows) {
+    if let Target::Named { target, .. } = target {
         if let Some(&tc) = layout.target_cols.get(*target) {
             for k in 0..3 {
                 for c in 0..3 {
@@ -371,7 +473,6 @@ pub(crate) fn eval_sample(
             }
         }
     }
-    done
 }
 
 /// Rows per accumulation chunk: small enough to stay in L1 with the Gram matrix.

@@ -346,26 +346,13 @@ fn tridiagonal_eigenvalues(d: &mut [f64], e: &mut [f64]) -> bool {
 /// [`tridiagonal_eigenvalues`] on entries scaled near 1.
 fn tridiagonal_eigenvalues_scaled(d: &mut [f64], e: &mut [f64]) -> bool {
     let n = d.len();
-    // e2[i] = e_i^2 couples d[i] and d[i + 1].
-    for i in 1..n {
-        e[i - 1] = e[i] * e[i];
-    }
-    if n > 0 {
-        e[n - 1] = 0.0;
-    }
+    square_off_diagonal(e, n);
     let e2 = e;
     let eps2 = f64::EPSILON * f64::EPSILON;
     for l in 0..n {
         let mut iter = 0;
         loop {
-            let mut m = l;
-            while m + 1 < n {
-                let dd = d[m].abs() + d[m + 1].abs();
-                if e2[m] <= eps2 * dd * dd {
-                    break;
-                }
-                m += 1;
-            }
+            let m = block_end(d, e2, l, eps2);
             if m == l {
                 break;
             }
@@ -380,55 +367,100 @@ fn tridiagonal_eigenvalues_scaled(d: &mut [f64], e: &mut [f64]) -> bool {
             if iter > 60 {
                 return false;
             }
-            let rte = e2[l].sqrt();
-            let sigma = (d[l + 1] - d[l]) / (2.0 * rte);
-            let r = sigma.hypot(1.0);
-            let sigma = d[l] - rte / (sigma + r.copysign(sigma));
-            let (mut c, mut s) = (1.0, 0.0);
-            let mut gamma = d[m] - sigma;
-            let mut p = gamma * gamma;
-            for i in (l..m).rev() {
-                let bb = e2[i];
-                let r = p + bb;
-                if i + 1 != m {
-                    e2[i + 1] = s * r;
-                }
-                let oldc = c;
-                let oldgam = gamma;
-                let alpha = d[i];
-                // dsterf's step is c = p / r, s = bb / r, gamma = c (alpha - sigma) - s oldgam
-                // and p' = gamma^2 / c: two divisions in a row on the chain from p to p'. With
-                // u = p (alpha - sigma) - bb oldgam it is gamma = u / r and p' = u^2 / (r p),
-                // and one reciprocal of r p gives every quotient, so the chain holds a single
-                // division (the loop is latency-bound). Where r p is not a normal number (p = 0,
-                // or an under/overflow) the step is taken as dsterf writes it.
-                let rp = r * p;
-                if rp.is_normal() {
-                    let inv_rp = 1.0 / rp;
-                    let u = p * (alpha - sigma) - bb * oldgam;
-                    let inv_r = p * inv_rp;
-                    c = p * inv_r;
-                    s = bb * inv_r;
-                    gamma = u * inv_r;
-                    p = u * u * inv_rp;
-                } else {
-                    let inv_r = 1.0 / r;
-                    c = p * inv_r;
-                    s = bb * inv_r;
-                    gamma = c * (alpha - sigma) - s * oldgam;
-                    p = if c != 0.0 {
-                        gamma * gamma / c
-                    } else {
-                        oldc * bb
-                    };
-                }
-                d[i + 1] = oldgam + (alpha - gamma);
-            }
-            e2[l] = s * p;
-            d[l] = sigma + gamma;
+            ql_sweep(d, e2, l, m);
         }
     }
     true
+}
+
+/// The squared off-diagonal of an `n x n` matrix, in place: `e2[i] = e_i^2` couples `d[i]` and
+/// `d[i + 1]` (entry `n - 1` zero).
+fn square_off_diagonal(e: &mut [f64], n: usize) {
+    for i in 1..n {
+        e[i - 1] = e[i] * e[i];
+    }
+    if n > 0 {
+        e[n - 1] = 0.0;
+    }
+}
+
+/// The end of the unreduced block from `l`: the first `m >= l` whose coupling `e2[m]` to the
+/// next is negligible (`n - 1` if none is).
+#[inline]
+fn block_end(d: &[f64], e2: &[f64], l: usize, eps2: f64) -> usize {
+    let n = d.len();
+    let mut m = l;
+    while m + 1 < n {
+        let dd = d[m].abs() + d[m + 1].abs();
+        if e2[m] <= eps2 * dd * dd {
+            break;
+        }
+        m += 1;
+    }
+    m
+}
+
+/// One implicit QL sweep over the block `l..=m` (at least 3 x 3), with the shift from the
+/// leading 2 x 2.
+#[inline]
+fn ql_sweep(d: &mut [f64], e2: &mut [f64], l: usize, m: usize) {
+    let rte = e2[l].sqrt();
+    let sigma = (d[l + 1] - d[l]) / (2.0 * rte);
+    let r = sigma.hypot(1.0);
+    let sigma = d[l] - rte / (sigma + r.copysign(sigma));
+    let (mut c, mut s) = (1.0, 0.0);
+    let mut gamma = d[m] - sigma;
+    let mut p = gamma * gamma;
+    for i in (l..m).rev() {
+        let bb = e2[i];
+        let r = p + bb;
+        if i + 1 != m {
+            e2[i + 1] = s * r;
+        }
+        let oldgam = gamma;
+        let alpha = d[i];
+        (c, s, gamma, p) = ql_rotation(p, bb, r, alpha - sigma, oldgam, c);
+        d[i + 1] = oldgam + (alpha - gamma);
+    }
+    e2[l] = s * p;
+    d[l] = sigma + gamma;
+}
+
+/// One rotation of the sweep: from `p`, the coupling `bb`, `r = p + bb`, the shifted diagonal
+/// entry `shifted = alpha - sigma`, the last `gamma` and `c`, the new `(c, s, gamma, p)`.
+#[inline(always)]
+fn ql_rotation(
+    p: f64,
+    bb: f64,
+    r: f64,
+    shifted: f64,
+    oldgam: f64,
+    oldc: f64,
+) -> (f64, f64, f64, f64) {
+    // dsterf's step is c = p / r, s = bb / r, gamma = c (alpha - sigma) - s oldgam
+    // and p' = gamma^2 / c: two divisions in a row on the chain from p to p'. With
+    // u = p (alpha - sigma) - bb oldgam it is gamma = u / r and p' = u^2 / (r p),
+    // and one reciprocal of r p gives every quotient, so the chain holds a single
+    // division (the loop is latency-bound). Where r p is not a normal number (p = 0,
+    // or an under/overflow) the step is taken as dsterf writes it.
+    let rp = r * p;
+    if rp.is_normal() {
+        let inv_rp = 1.0 / rp;
+        let u = p * shifted - bb * oldgam;
+        let inv_r = p * inv_rp;
+        (p * inv_r, bb * inv_r, u * inv_r, u * u * inv_rp)
+    } else {
+        let inv_r = 1.0 / r;
+        let c = p * inv_r;
+        let s = bb * inv_r;
+        let gamma = c * shifted - s * oldgam;
+        let p = if c != 0.0 {
+            gamma * gamma / c
+        } else {
+            oldc * bb
+        };
+        (c, s, gamma, p)
+    }
 }
 
 /// Eigenvalues of `[[a, b], [b, c]]` (LAPACK `dlae2`): the larger in magnitude first, the other

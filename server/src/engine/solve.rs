@@ -242,6 +242,17 @@ impl Normal {
     pub fn cost(&self) -> f64 {
         self.pos.cost() + self.rot.cost() + self.prior.cost()
     }
+    /// Empties the accumulators for a new evaluation at `model`, with the prior's rows if any.
+    fn reset(&mut self, model: &PoeModel, layout: &Layout, prior: Option<&PriorRows>) {
+        self.pos.reset();
+        self.rot.reset();
+        self.prior.reset();
+        if let Some(p) = prior {
+            p.push(model, layout, &mut self.prior);
+        }
+        self.n_pos = 0;
+        self.n_rot = 0;
+    }
 }
 
 /// Accumulates the normal equations over every sample; returns the cost and, if a sample's
@@ -257,14 +268,7 @@ pub(crate) fn evaluate(
     normal: &mut Normal,
     scratch: &mut Scratch,
 ) -> (f64, Option<usize>) {
-    normal.pos.reset();
-    normal.rot.reset();
-    normal.prior.reset();
-    if let Some(p) = prior {
-        p.push(model, layout, &mut normal.prior);
-    }
-    normal.n_pos = 0;
-    normal.n_rot = 0;
+    normal.reset(model, layout, prior);
     let cache = ModelCache::new(model);
     scratch.batch.load(&cache, layout);
     let mut rows: Rows = [[0.0; MAX_DIM + 1]; 6];
@@ -279,50 +283,18 @@ pub(crate) fn evaluate(
             && i + LANES <= samples.len()
             && samples[i..i + LANES].iter().all(is_pose)
         {
-            let batch: [&Sample; LANES] = std::array::from_fn(|l| &samples[i + l]);
-            let w: [Weights; LANES] = std::array::from_fn(|l| weights[i + l]);
-            let evs = eval_batch(
-                batch,
-                w,
-                kind,
-                &mut scratch.batch,
-                &mut normal.rot,
-                &mut normal.pos,
-            );
-            for (l, (ev, finite)) in evs.into_iter().enumerate() {
-                normal.errors[i + l] = ev.errors;
-                if bad.is_none() && !finite {
-                    bad = Some(i + l);
-                }
+            let first_bad = push_batch(samples, weights, i, kind, scratch, normal);
+            if bad.is_none() {
+                bad = first_bad;
             }
-            normal.n_rot += 3 * LANES;
-            normal.n_pos += 3 * LANES;
             i += LANES;
             continue;
         }
-        let (s, w) = (&samples[i], weights[i]);
-        let ev = eval_sample(&cache, layout, s, w, kind, scratch, &mut rows);
-        let nr = ev.rows;
-        normal.errors[i] = ev.errors;
-        let sq: f64 = rows
-            .iter()
-            .take(nr)
-            .map(|row| row[layout.dim] * row[layout.dim])
-            .sum();
-        if bad.is_none() && !sq.is_finite() {
+        let finite = push_sample(
+            &cache, layout, samples, weights, i, kind, scratch, &mut rows, normal,
+        );
+        if bad.is_none() && !finite {
             bad = Some(i);
-        }
-        for (k, row) in rows.iter().enumerate().take(nr) {
-            match row_group(nr, k) {
-                Group::Position => {
-                    normal.n_pos += 1;
-                    normal.pos.push(row)
-                }
-                Group::Rotation => {
-                    normal.n_rot += 1;
-                    normal.rot.push(row)
-                }
-            }
         }
         i += 1;
     }
@@ -330,6 +302,78 @@ pub(crate) fn evaluate(
     normal.rot.flush();
     normal.prior.flush();
     (normal.cost(), bad)
+}
+
+/// The batched step of [`evaluate`]: the four full-pose samples from `i` into `normal`;
+/// returns the first of them whose residual is not finite.
+#[inline]
+fn push_batch(
+    samples: &[Sample],
+    weights: &[Weights],
+    i: usize,
+    kind: ResidualKind,
+    scratch: &mut Scratch,
+    normal: &mut Normal,
+) -> Option<usize> {
+    let batch: [&Sample; LANES] = std::array::from_fn(|l| &samples[i + l]);
+    let w: [Weights; LANES] = std::array::from_fn(|l| weights[i + l]);
+    let evs = eval_batch(
+        batch,
+        w,
+        kind,
+        &mut scratch.batch,
+        &mut normal.rot,
+        &mut normal.pos,
+    );
+    let mut bad = None;
+    for (l, (ev, finite)) in evs.into_iter().enumerate() {
+        normal.errors[i + l] = ev.errors;
+        if bad.is_none() && !finite {
+            bad = Some(i + l);
+        }
+    }
+    normal.n_rot += 3 * LANES;
+    normal.n_pos += 3 * LANES;
+    bad
+}
+
+/// The one-by-one step of [`evaluate`]: sample `i` into `normal` (through `rows`); returns
+/// whether its residual is finite.
+#[allow(clippy::too_many_arguments)]
+#[inline]
+fn push_sample(
+    cache: &ModelCache,
+    layout: &Layout,
+    samples: &[Sample],
+    weights: &[Weights],
+    i: usize,
+    kind: ResidualKind,
+    scratch: &mut Scratch,
+    rows: &mut Rows,
+    normal: &mut Normal,
+) -> bool {
+    let (s, w) = (&samples[i], weights[i]);
+    let ev = eval_sample(cache, layout, s, w, kind, scratch, rows);
+    let nr = ev.rows;
+    normal.errors[i] = ev.errors;
+    let sq: f64 = rows
+        .iter()
+        .take(nr)
+        .map(|row| row[layout.dim] * row[layout.dim])
+        .sum();
+    for (k, row) in rows.iter().enumerate().take(nr) {
+        match row_group(nr, k) {
+            Group::Position => {
+                normal.n_pos += 1;
+                normal.pos.push(row)
+            }
+            Group::Rotation => {
+                normal.n_rot += 1;
+                normal.rot.push(row)
+            }
+        }
+    }
+    sq.is_finite()
 }
 
 /// A prior pulling the physical parameters toward an anchor: `sum ((p_i - p0_i) / s_i)^2` over
@@ -663,35 +707,8 @@ fn calibrate_once(
     factors: Option<&[(f64, f64)]>,
     progress: &mut dyn FnMut(&IterationRecord),
 ) -> Result<Calibration, SolveError> {
-    initial.validate()?;
-    if data.samples.is_empty() {
-        return Err(SolveError::NoSamples);
-    }
-    if data.n_joints != initial.dof() {
-        return Err(SolveError::JointCount {
-            model: initial.dof(),
-            data: data.n_joints,
-        });
-    }
-    if let Some(&j) = opts.fixed.joints.iter().find(|&&j| j >= initial.dof()) {
-        return Err(SolveError::Steering(format!(
-            "joint {} is held but the model has {} joints",
-            j + 1,
-            initial.dof()
-        )));
-    }
-    // The working model: the robot in its own frame, with the data's targets, seeded.
-    let mut work = initial.clone();
-    work.base = lie::Se3::IDENTITY;
-    work.targets = data
-        .targets
-        .iter()
-        .zip(data.target_points(initial))
-        .map(|(t, offset)| ToolTarget {
-            name: t.name.clone(),
-            offset,
-        })
-        .collect();
+    check_inputs(initial, data, opts)?;
+    let work = working_model(initial, data);
     let unobservable = frame::tool_frame_unobservable(data);
     let mut est = steer::estimated(opts, !unobservable, work.targets.len());
     let guess = frame::register(&work, data);
@@ -733,7 +750,61 @@ fn calibrate_once(
     report.prior = opts.prior.map(|p| p.to_string());
     report.frame = guess.ok().map(|g| g.check(&work, opts.base));
     report.targets = target_estimates(&report, &model, &start);
-    // The calibrated model keeps the initial model's other targets.
+    keep_other_targets(&mut model, initial);
+    model.validate()?;
+    Ok(Calibration {
+        model,
+        report,
+        initial: start,
+    })
+}
+
+/// The input checks of a solve: a valid model, samples, matching joint counts, held joints
+/// that exist.
+fn check_inputs(
+    initial: &PoeModel,
+    data: &MeasurementSet,
+    opts: &SolveOptions,
+) -> Result<(), SolveError> {
+    initial.validate()?;
+    if data.samples.is_empty() {
+        return Err(SolveError::NoSamples);
+    }
+    if data.n_joints != initial.dof() {
+        return Err(SolveError::JointCount {
+            model: initial.dof(),
+            data: data.n_joints,
+        });
+    }
+    if let Some(&j) = opts.fixed.joints.iter().find(|&&j| j >= initial.dof()) {
+        return Err(SolveError::Steering(format!(
+            "joint {} is held but the model has {} joints",
+            j + 1,
+            initial.dof()
+        )));
+    }
+    Ok(())
+}
+
+/// The working model: the robot in its own frame, with the data's targets, seeded.
+fn working_model(initial: &PoeModel, data: &MeasurementSet) -> PoeModel {
+    let mut work = initial.clone();
+    work.base = lie::Se3::IDENTITY;
+    work.targets = data
+        .targets
+        .iter()
+        .zip(data.target_points(initial))
+        .map(|(t, offset)| ToolTarget {
+            name: t.name.clone(),
+            offset,
+        })
+        .collect();
+    work
+}
+
+/// The calibrated model's targets: the initial model's, with the estimated ones updated or
+/// added.
+fn keep_other_targets(model: &mut PoeModel, initial: &PoeModel) {
     let estimated = std::mem::take(&mut model.targets);
     model.targets = initial.targets.clone();
     for t in estimated {
@@ -742,12 +813,6 @@ fn calibrate_once(
             None => model.targets.push(t),
         }
     }
-    model.validate()?;
-    Ok(Calibration {
-        model,
-        report,
-        initial: start,
-    })
 }
 
 /// The named targets' estimates (the data's, in `model`), with their seeds in `start` and their
@@ -810,34 +875,12 @@ pub(crate) fn solve_core(
     progress: &mut dyn FnMut(&IterationRecord),
 ) -> Result<Core, SolveError> {
     let kind = opts.residual;
-    let (mut weights, weights_used, defaulted) = resolve_weights(data, opts);
-    if let Some(f) = extra.factors {
-        for (w, &(fp, fr)) in weights.iter_mut().zip(f) {
-            w.pos *= fp;
-            w.rot *= fr;
-        }
-    }
+    let (weights, weights_used, defaulted) = solve_weights(data, opts, extra.factors);
     let prior = extra.prior;
     let mut model = initial.clone();
     model.project();
     let layout = Layout::with(&model, est);
-    let n = layout.dim;
-
-    let mut acc = Normal::new(n, data);
-    let mut scratch = Scratch::new();
-    let (cost, bad) = evaluate(
-        &model,
-        &layout,
-        data,
-        &weights,
-        kind,
-        prior,
-        &mut acc,
-        &mut scratch,
-    );
-    if let Some(sample) = bad {
-        return Err(SolveError::NonFinite { sample });
-    }
+    let (acc, scratch, cost) = first_evaluation(&model, &layout, data, &weights, kind, prior)?;
     let initial_cost = cost;
     let before = stats_of(acc.errors.iter().copied());
 
@@ -882,6 +925,51 @@ pub(crate) fn solve_core(
         layout,
         cov,
     })
+}
+
+/// The samples' weights of a solve, each multiplied by its `factors` (the robust loss's) if
+/// any, with what [`resolve_weights`] tells besides.
+fn solve_weights(
+    data: &MeasurementSet,
+    opts: &SolveOptions,
+    factors: Option<&[(f64, f64)]>,
+) -> (Vec<Weights>, WeightsUsed, bool) {
+    let (mut weights, weights_used, defaulted) = resolve_weights(data, opts);
+    if let Some(f) = factors {
+        for (w, &(fp, fr)) in weights.iter_mut().zip(f) {
+            w.pos *= fp;
+            w.rot *= fr;
+        }
+    }
+    (weights, weights_used, defaulted)
+}
+
+/// The first evaluation of a solve, at the starting model: the normal equations, the scratch
+/// the iteration goes on with, and the cost; an error if a sample's residual is not finite.
+fn first_evaluation(
+    model: &PoeModel,
+    layout: &Layout,
+    data: &MeasurementSet,
+    weights: &[Weights],
+    kind: ResidualKind,
+    prior: Option<&PriorRows>,
+) -> Result<(Normal, Box<Scratch>, f64), SolveError> {
+    let mut acc = Normal::new(layout.dim, data);
+    let mut scratch = Scratch::new();
+    let (cost, bad) = evaluate(
+        model,
+        layout,
+        data,
+        weights,
+        kind,
+        prior,
+        &mut acc,
+        &mut scratch,
+    );
+    if let Some(sample) = bad {
+        return Err(SolveError::NonFinite { sample });
+    }
+    Ok((acc, scratch, cost))
 }
 
 /// A symmetric eigen-decomposition with eigenvalues sorted descending (vectors alike).
