@@ -53,8 +53,10 @@ pub(super) struct SyncDone {
     pub(super) error: Option<String>,
 }
 
-/// The writer: takes every job queued (group commit across passes), appends their records to
-/// the journal in order, syncs it once, and reports the highest generation covered. The event
+/// The writer: takes every job queued (group commit across passes), writes their records to
+/// its log in order (appended to the batch journal; in place into preallocated space in the
+/// models' log, see `store::LogFile`), syncs it once, and reports the highest generation
+/// covered. The event
 /// loop keeps draining while a write and sync are in flight, so the kernel's copy into the page
 /// cache runs on another core and one fsync is shared by every batch, of every robot, that
 /// arrived meanwhile instead of stalling ingest.
@@ -69,53 +71,72 @@ pub(super) fn writer(
 ) {
     let (file, path) = journal;
     let wake = waker(&icfg, &wake_name);
-    if lane == Lane::Models as usize {
+    // The models' log is written in place, so that a version's sync never waits for the batch
+    // journal's data (see `store::LogFile`); the journal is appended to.
+    let mut log = if lane == Lane::Models as usize {
         raise_priority("model writer");
-    }
+        match store::LogFile::in_place(&path) {
+            Ok(l) => l,
+            Err(e) => {
+                tracing::warn!(file = %path.display(), error = %e, "the models' log is appended to instead of written in place");
+                store::LogFile::Append { file, path }
+            }
+        }
+    } else {
+        store::LogFile::Append { file, path }
+    };
     while let Ok(first) = jobs.recv() {
-        let mut gen = first.gen;
-        let mut error = None;
-        // Where this group starts: a group that fails is cut off whole, so that the journal
-        // never holds a record that was answered as not stored.
-        let start = file.metadata().map(|m| m.len());
-        let mut job = Some(first);
-        while let Some(j) = job.take().or_else(|| jobs.try_recv().ok()) {
-            gen = gen.max(j.gen);
-            if error.is_none() && fault_disk_full.as_ref().is_some_and(|f| f.exists()) {
-                // The injected fault: part of a record reaches the file, then the disk is full.
-                let part = j.records.first().map_or(&[][..], |r| &r[..r.len() / 2]);
-                let _ = store::append(&file, &path, [part]);
-                let e = std::io::Error::from_raw_os_error(28);
-                tracing::error!(error = %e, "journal write failed (injected fault)");
-                error = Some(format!("{}: {e}", path.display()));
-            }
-            if error.is_none() {
-                if let Err(e) = store::append(&file, &path, j.records.iter().map(|r| r.as_slice()))
-                {
-                    tracing::error!(error = %e, "journal write failed");
-                    error = Some(e.to_string());
-                }
-            }
-        }
-        if error.is_none() {
-            if let Err(e) = store::sync_durable(&file, &path) {
-                tracing::error!(file = %path.display(), error = %e, "journal sync failed");
-                error = Some(format!("{}: {e}", path.display()));
-            }
-        }
-        if error.is_some() {
-            let cut = start
-                .and_then(|len| file.set_len(len))
-                .and_then(|()| store::sync_durable(&file, &path));
-            if let Err(e) = cut {
-                tracing::error!(file = %path.display(), error = %e, "could not cut a failed group off the journal");
-            }
-        }
+        let (gen, error) = write_group(&mut log, first, &jobs, fault_disk_full.as_deref());
         if out.send(SyncDone { lane, gen, error }).is_err() {
             return;
         }
         wake();
     }
+}
+
+/// One group commit: every job queued, written in order and synced once; the highest
+/// generation covered, and the error if any (then the whole group is cut off again, so that
+/// the log never holds a record that was answered as not stored).
+fn write_group(
+    log: &mut store::LogFile,
+    first: SyncJob,
+    jobs: &mpsc::Receiver<SyncJob>,
+    fault_disk_full: Option<&std::path::Path>,
+) -> (u64, Option<String>) {
+    let mut gen = first.gen;
+    let mut error = None;
+    let path = log.path().to_path_buf();
+    let start = log.end();
+    let mut job = Some(first);
+    while let Some(j) = job.take().or_else(|| jobs.try_recv().ok()) {
+        gen = gen.max(j.gen);
+        if error.is_none() && fault_disk_full.is_some_and(|f| f.exists()) {
+            // The injected fault: part of a record reaches the file, then the disk is full.
+            let part = j.records.first().map_or(&[][..], |r| &r[..r.len() / 2]);
+            let _ = log.write([part]);
+            let e = std::io::Error::from_raw_os_error(28);
+            tracing::error!(error = %e, "journal write failed (injected fault)");
+            error = Some(format!("{}: {e}", path.display()));
+        }
+        if error.is_none() {
+            if let Err(e) = log.write(j.records.iter().map(|r| r.as_slice())) {
+                tracing::error!(error = %e, "journal write failed");
+                error = Some(e.to_string());
+            }
+        }
+    }
+    if error.is_none() {
+        if let Err(e) = log.sync() {
+            tracing::error!(file = %path.display(), error = %e, "journal sync failed");
+            error = Some(format!("{}: {e}", path.display()));
+        }
+    }
+    if error.is_some() {
+        if let Err(e) = start.and_then(|len| log.cut_to(len)) {
+            tracing::error!(file = %path.display(), error = %e, "could not cut a failed group off the journal");
+        }
+    }
+    (gen, error)
 }
 
 impl Daemon {

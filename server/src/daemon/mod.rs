@@ -71,8 +71,10 @@
 //!    authenticated and checked (`solver.rs`'s options), and a job with a copy of the robot's
 //!    samples goes to a solver thread, which runs the engine and sends progress back.
 //! 6. The finished solve (`solver.rs`'s `handle_worker`) becomes a model version in the store,
-//!    committed on the models' own writer lane (never behind the journal's writes), and the
-//!    `Calibrated` reply is sent once that version is durable.
+//!    committed on the models' own writer lane (never behind the journal's writes; written in
+//!    place into zeroed space, so that its `fdatasync` needs no file-system journal commit and
+//!    does not wait for the batches' data), and the `Calibrated` reply is sent once that version
+//!    is durable.
 
 mod auth;
 mod clients;

@@ -61,6 +61,16 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 const MAGIC: u32 = 0x314a_4350; // "PCJ1"
+/// A record's frame: magic, body length and the body's CRC-32, 4 bytes each.
+const FRAME: usize = 12;
+/// A record's body starts with its kind (1 byte) and its robot's incarnation (8): the kind's
+/// own fields follow at `FRAME + PREFIX`.
+const PREFIX: usize = 9;
+/// A batch record's fields before its samples: client, sequence (8 bytes each), joint count and
+/// record count (4 each).
+const BATCH_FIELDS: usize = 24;
+/// A samples record's fields before its samples: joint count and record count.
+const SAMPLES_FIELDS: usize = 8;
 const REGISTRY_FORMAT: &str = "poe-calib-registry/5";
 /// The format whose entries held the robots' credentials instead of their verifiers: still read
 /// (each credential turned into its verifier), rewritten as the current one when the daemon
@@ -241,9 +251,17 @@ pub fn set_power_loss_ledger(ledger: PathBuf) {
 /// Makes a log's writes durable (`fdatasync`). Every sync of `journal.log` and `models.log`
 /// goes through here, so that the power-loss ledger knows what a power loss would keep.
 pub fn sync_durable(file: &File, path: &Path) -> std::io::Result<()> {
+    sync_durable_to(file, path, None)
+}
+
+/// [`sync_durable`] of a log whose records end at `end` (`None`: at the file's end).
+fn sync_durable_to(file: &File, path: &Path, end: Option<u64>) -> std::io::Result<()> {
     file.sync_data()?;
     if let Some(ledger) = POWER_LOSS_LEDGER.get() {
-        let len = file.metadata()?.len();
+        let len = match end {
+            Some(e) => e,
+            None => file.metadata()?.len(),
+        };
         let name = path.file_name().map_or_else(
             || path.display().to_string(),
             |n| n.to_string_lossy().into_owned(),
@@ -254,6 +272,153 @@ pub fn sync_durable(file: &File, path: &Path) -> std::io::Result<()> {
         l.sync_data()?;
     }
     Ok(())
+}
+
+/// Bytes of zeroed space a [`LogFile::InPlace`] log is extended by at a time.
+const PREALLOCATE: u64 = 4 << 20;
+
+/// A log as its writer thread writes it.
+///
+/// - `Append`: at the file's end (the batch journal). Each `fdatasync` after an append changes
+///   the file's size, so on ext4 it commits the file system's journal.
+/// - `InPlace`: into space that was zeroed and synced ahead, [`PREALLOCATE`] bytes at a time
+///   (`models.log`). Its `fdatasync` then changes no metadata and needs no journal commit, so
+///   a version's sync does not wait for the batch journal: in ext4's default ordered mode every
+///   commit first writes out the data of every file appended to since the last one, and that is
+///   what made a version's sync take up to 9 ms while batches streamed. Zeros after the last
+///   record are free space, not a torn tail ([`zero_tail`]); a restart cuts them off.
+pub enum LogFile {
+    /// Written at the file's end.
+    Append {
+        /// The log.
+        file: Arc<File>,
+        /// Its path, for errors.
+        path: PathBuf,
+    },
+    /// Written in place into preallocated zeros.
+    InPlace {
+        /// The log, opened without `O_APPEND`.
+        file: File,
+        /// Its path, for errors.
+        path: PathBuf,
+        /// Where the records end.
+        end: u64,
+        /// Bytes zeroed and synced (the file's length).
+        allocated: u64,
+    },
+}
+
+impl LogFile {
+    /// `path`, written in place from its current end on.
+    pub fn in_place(path: &Path) -> std::io::Result<LogFile> {
+        let file = OpenOptions::new().read(true).write(true).open(path)?;
+        let len = file.metadata()?.len();
+        Ok(LogFile::InPlace {
+            file,
+            path: path.to_path_buf(),
+            end: len,
+            allocated: len,
+        })
+    }
+
+    /// The log's path.
+    pub fn path(&self) -> &Path {
+        match self {
+            LogFile::Append { path, .. } | LogFile::InPlace { path, .. } => path,
+        }
+    }
+
+    /// Where the records end (where the next write goes).
+    pub fn end(&self) -> std::io::Result<u64> {
+        match self {
+            LogFile::Append { file, .. } => Ok(file.metadata()?.len()),
+            LogFile::InPlace { end, .. } => Ok(*end),
+        }
+    }
+
+    /// Writes `records` after the last; a failed write leaves nothing of them behind.
+    pub fn write<'a>(
+        &mut self,
+        records: impl IntoIterator<Item = &'a [u8]> + Clone,
+    ) -> Result<(), StoreError> {
+        let (file, path, end, allocated) = match self {
+            LogFile::Append { file, path } => return append(file, path, records),
+            LogFile::InPlace {
+                file,
+                path,
+                end,
+                allocated,
+            } => (file, path, end, allocated),
+        };
+        use std::os::unix::fs::FileExt;
+        let n: u64 = records.clone().into_iter().map(|r| r.len() as u64).sum();
+        if *end + n > *allocated {
+            // Zeros written (not `fallocate`d: writing into an unwritten extent is a metadata
+            // change again) and synced once, with the size change.
+            let to = (*end + n).div_ceil(PREALLOCATE) * PREALLOCATE;
+            let zeros = vec![0u8; 64 << 10];
+            let mut at = *allocated;
+            while at < to {
+                let k = (to - at).min(zeros.len() as u64) as usize;
+                file.write_all_at(&zeros[..k], at).map_err(io(path))?;
+                at += k as u64;
+            }
+            sync_durable_to(file, path, Some(*end)).map_err(io(path))?;
+            *allocated = to;
+        }
+        let mut at = *end;
+        for r in records {
+            if let Err(e) = file.write_all_at(r, at) {
+                let _ = zero_range(file, *end, at + r.len() as u64);
+                return Err(io(path)(e));
+            }
+            at += r.len() as u64;
+        }
+        *end = at;
+        Ok(())
+    }
+
+    /// Makes what was written durable.
+    pub fn sync(&self) -> std::io::Result<()> {
+        match self {
+            LogFile::Append { file, path } => sync_durable(file, path),
+            LogFile::InPlace {
+                file, path, end, ..
+            } => sync_durable_to(file, path, Some(*end)),
+        }
+    }
+
+    /// Cuts the log back to `len` (a failed group of records), durably.
+    pub fn cut_to(&mut self, len: u64) -> std::io::Result<()> {
+        match self {
+            LogFile::Append { file, path } => {
+                file.set_len(len)?;
+                sync_durable(file, path)
+            }
+            LogFile::InPlace {
+                file, path, end, ..
+            } => {
+                zero_range(file, len, *end)?;
+                *end = len.min(*end);
+                sync_durable_to(file, path, Some(*end))
+            }
+        }
+    }
+}
+
+/// Overwrites `[from, to)` of `file` with zeros.
+fn zero_range(file: &File, from: u64, to: u64) -> std::io::Result<()> {
+    use std::os::unix::fs::FileExt;
+    if to > from {
+        file.write_all_at(&vec![0u8; (to - from) as usize], from)?;
+    }
+    Ok(())
+}
+
+/// Whether everything after the last good record is zeros: an [`LogFile::InPlace`] log's free
+/// space, not a torn tail. (A record starts with its magic, so a torn one is never all zeros.)
+fn zero_tail(data: &[u8], good: usize) -> bool {
+    data[good..].iter().all(|&b| b == 0)
 }
 
 /// Appends encoded records to the journal; a failed write is cut back so that no partial
@@ -509,7 +674,7 @@ pub fn batch_record(
 ) -> Vec<u8> {
     let n = n_joints.min(poe_calib_proto::MAX_JOINTS);
     let body: usize = records.iter().map(|r| compact_len(r, n)).sum();
-    frame(KIND_BATCH, incarnation, 24 + body, |b| {
+    frame(KIND_BATCH, incarnation, BATCH_FIELDS + body, |b| {
         b.extend_from_slice(&client.to_le_bytes());
         b.extend_from_slice(&sequence.to_le_bytes());
         b.extend_from_slice(&(n_joints as u32).to_le_bytes());
@@ -524,8 +689,15 @@ pub fn batch_record(
 /// `client | sequence | n_joints | count` and the compact records): the digest a batch's tag
 /// covers too (`wire::batch_digest`).
 pub fn record_digest(rec: &[u8]) -> u64 {
-    let n_joints = u32::from_le_bytes(rec[12 + 9 + 16..12 + 9 + 20].try_into().expect("4 bytes"));
-    batch_digest(n_joints as usize, &rec[12 + 9 + 24..])
+    let (n_joints, compact) = batch_samples(rec);
+    batch_digest(n_joints, compact)
+}
+
+/// A batch record's joint count and compact samples.
+fn batch_samples(rec: &[u8]) -> (usize, &[u8]) {
+    let at = FRAME + PREFIX + 16;
+    let n_joints = u32::from_le_bytes(rec[at..at + 4].try_into().expect("4 bytes"));
+    (n_joints as usize, &rec[FRAME + PREFIX + BATCH_FIELDS..])
 }
 
 /// What [`RobotStore::stage_unique`] did.
@@ -611,17 +783,19 @@ impl Sequences {
     }
 }
 
+/// A record: the frame, then kind and incarnation, then what `body` writes (`body_len` bytes);
+/// the only encoder of the frame, as [`framed`] is its only reader.
 fn frame(kind: u8, incarnation: u64, body_len: usize, body: impl FnOnce(&mut Vec<u8>)) -> Vec<u8> {
-    let len = 9 + body_len;
-    let mut rec = Vec::with_capacity(12 + len);
+    let len = PREFIX + body_len;
+    let mut rec = Vec::with_capacity(FRAME + len);
     rec.extend_from_slice(&MAGIC.to_le_bytes());
     rec.extend_from_slice(&(len as u32).to_le_bytes());
     rec.extend_from_slice(&[0; 4]); // the checksum, below
     rec.push(kind);
     rec.extend_from_slice(&incarnation.to_le_bytes());
     body(&mut rec);
-    debug_assert_eq!(rec.len(), 12 + len);
-    let crc = crc32fast::hash(&rec[12..]);
+    debug_assert_eq!(rec.len(), FRAME + len);
+    let crc = crc32fast::hash(&rec[FRAME..]);
     rec[8..12].copy_from_slice(&crc.to_le_bytes());
     rec
 }
@@ -951,9 +1125,8 @@ impl RobotStore {
         }
         self.pending_digests.remove(&d);
         if !self.is_duplicate(client, sequence) {
-            // The compact records follow the frame (12), kind and incarnation (9) and the
-            // batch header (24).
-            self.apply_batch_digest(client, sequence, &rec[12 + 9 + 24..], count, None, d);
+            let (_, compact) = batch_samples(rec);
+            self.apply_batch_digest(client, sequence, compact, count, None, d);
         }
     }
 
@@ -1197,7 +1370,10 @@ impl Store {
         Self::open_with(dir, max_versions, Compaction::default())
     }
 
-    /// [`Store::open`], compacting by `compaction`.
+    /// [`Store::open`], compacting by `compaction`: the registry (or a copy standing in), the
+    /// robots it names, both logs replayed (models first: a batch never depends on them, and
+    /// versions replay in order), the journal compacted when due, and what was read back made
+    /// durable before anything is answered from it.
     pub fn open_with(
         dir: &Path,
         max_versions: usize,
@@ -1205,162 +1381,12 @@ impl Store {
     ) -> Result<(Store, Recovery), StoreError> {
         let lock = lock_data_dir(dir)?;
         let reg_path = dir.join("registry.json");
-        let corrupt = |file: &Path, reason: String| StoreError::Corrupt {
-            file: file.display().to_string(),
-            reason,
-        };
-        let mut registry_fallback = None;
-        let reg = match std::fs::read(&reg_path) {
-            Ok(b) => {
-                if let Ok(f) = File::open(&reg_path) {
-                    restrict(&f, &reg_path)?;
-                }
-                match RegistryFile::decode(&b) {
-                    Ok(r) => r,
-                    Err(why) => {
-                        // The backup copy (the same generation) stands in, or else the previous
-                        // generation an older version kept; the damaged file is kept aside.
-                        let mut tried = Vec::new();
-                        let mut found = None;
-                        for name in [REGISTRY_BACKUP, REGISTRY_PREVIOUS] {
-                            match std::fs::read(dir.join(name))
-                                .map_err(|e| e.to_string())
-                                .and_then(|p| RegistryFile::decode(&p).map(|r| (r, p)))
-                            {
-                                Ok(ok) => {
-                                    found = Some((name, ok));
-                                    break;
-                                }
-                                Err(e) => tried.push(format!("{name}: {e}")),
-                            }
-                        }
-                        let Some((used, (prev, prev_bytes))) = found else {
-                            return Err(corrupt(
-                                &reg_path,
-                                format!(
-                                    "{why}; and no copy can stand in for it ({})",
-                                    tried.join("; ")
-                                ),
-                            ));
-                        };
-                        let qdir = dir.join("quarantine");
-                        std::fs::create_dir_all(&qdir).map_err(io(&qdir))?;
-                        let q = quarantine_path(&qdir, &format!("registry.json.{}", now_unix()));
-                        write_atomic(&q, &b)?;
-                        tracing::error!(
-                            file = %reg_path.display(),
-                            error = %why,
-                            used,
-                            quarantine = %q.display(),
-                            "registry.json is damaged: using its copy{}",
-                            if used == REGISTRY_PREVIOUS {
-                                " of the previous generation: a registration or removal made just before may be lost"
-                            } else {
-                                " (the same generation: nothing lost)"
-                            }
-                        );
-                        registry_fallback = Some(format!("{why}; {used} used"));
-                        // Sound again from here on; the damaged bytes are in quarantine.
-                        write_atomic(&reg_path, &prev_bytes)?;
-                        prev
-                    }
-                }
-            }
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => RegistryFile {
-                format: REGISTRY_FORMAT.into(),
-                next_incarnation: 1,
-                robots: Vec::new(),
-                crc32: 0,
-            },
-            Err(e) => return Err(io(&reg_path)(e)),
-        };
-        // Heal the backup copy when it is missing (an older data directory, a crash between the
-        // two writes), damaged or stale.
-        if let Ok(current) = std::fs::read(&reg_path) {
-            let backup = dir.join(REGISTRY_BACKUP);
-            if std::fs::read(&backup).ok().as_deref() != Some(&current[..]) {
-                write_atomic(&backup, &current)?;
-            }
-        }
-        let mut robots = HashMap::new();
-        for e in &reg.robots {
-            let nominal = parse_model(
-                &e.nominal,
-                &format!("{} (robot {})", reg_path.display(), e.name),
-            )
-            .map_err(|err| corrupt(&reg_path, err.to_string()))?;
-            let verifier = e
-                .verifier()
-                .map_err(|err| corrupt(&reg_path, format!("robot {}: {err}", e.name)))?;
-            robots.insert(
-                e.name.clone(),
-                RobotStore::new(e, verifier, nominal, max_versions),
-            );
-        }
+        let (reg, registry_fallback) = read_registry(dir, &reg_path)?;
+        heal_registry_backup(dir, &reg_path)?;
+        let mut robots = robots_of(&reg, &reg_path, max_versions)?;
         let mut rec = Recovery::default();
-        let mut open_log = |name: &str| -> Result<(File, PathBuf), StoreError> {
-            let path = dir.join(name);
-            let mut f = private(OpenOptions::new().read(true).append(true).create(true))
-                .open(&path)
-                .map_err(io(&path))?;
-            restrict(&f, &path)?;
-            let mapped = Arc::new(MappedLog::map(&f).map_err(io(&path))?);
-            let data = mapped.bytes();
-            let scan = {
-                let mut by_incarnation: HashMap<u64, &mut RobotStore> =
-                    robots.values_mut().map(|r| (r.incarnation, r)).collect();
-                replay(data, Some(&mapped), &mut by_incarnation, &mut rec)
-            };
-            if !scan.corrupt.is_empty() {
-                let qdir = dir.join("quarantine");
-                std::fs::create_dir_all(&qdir).map_err(io(&qdir))?;
-                for &(a, b) in &scan.corrupt {
-                    let q = quarantine_path(&qdir, &format!("{name}.{a}"));
-                    write_atomic(&q, &data[a..b])?;
-                    tracing::error!(
-                        file = %path.display(),
-                        offset = a,
-                        bytes = b - a,
-                        quarantine = %q.display(),
-                        "a damaged record in the middle of the log: quarantined, the records after it kept"
-                    );
-                    rec.corrupt_records += 1;
-                    rec.quarantined_bytes += (b - a) as u64;
-                    rec.quarantine_files.push(q);
-                }
-                // The log without the damaged records (and without a torn tail).
-                let mut kept = Vec::with_capacity(scan.good);
-                let mut at = 0;
-                for &(a, b) in &scan.corrupt {
-                    kept.extend_from_slice(&data[at..a]);
-                    at = b;
-                }
-                kept.extend_from_slice(&data[at..scan.good]);
-                write_atomic(&path, &kept)?;
-                f = private(OpenOptions::new().read(true).append(true))
-                    .open(&path)
-                    .map_err(io(&path))?;
-                rec.cut_bytes += (data.len() - scan.good) as u64;
-                return Ok((f, path));
-            }
-            let good = scan.good;
-            let cut = data.len() as u64 - good as u64;
-            if cut > 0 {
-                tracing::warn!(
-                    file = %path.display(),
-                    offset = good,
-                    bytes = cut,
-                    "cutting a torn tail"
-                );
-                f.set_len(good as u64).map_err(io(&path))?;
-                sync_durable(&f, &path).map_err(io(&path))?;
-            }
-            rec.cut_bytes += cut;
-            Ok((f, path))
-        };
-        // Model changes first: a batch never depends on them, and versions replay in order.
-        let (models, models_path) = open_log("models.log")?;
-        let (mut journal, journal_path) = open_log("journal.log")?;
+        let (models, models_path) = open_log(dir, "models.log", &mut robots, &mut rec)?;
+        let (journal, journal_path) = open_log(dir, "journal.log", &mut robots, &mut rec)?;
         rec.orphaned = rec.skipped > 0 && rec.max_skipped_incarnation >= reg.next_incarnation;
         if rec.orphaned {
             tracing::error!(
@@ -1370,65 +1396,14 @@ impl Store {
                  is not compacted"
             );
         }
-        let journal_len = journal.metadata().map_err(io(&journal_path))?.len();
-        let dead =
-            rec.skipped_bytes >= compaction.dead_bytes && rec.skipped_bytes * 4 >= journal_len;
-        if !rec.orphaned
-            && registry_fallback.is_none()
-            && (dead || rec.batch_records >= compaction.records)
-        {
-            drop(journal);
-            // Compaction only saves space and time: when it fails (a full disk, say), the
-            // daemon starts on the journal as it is, and says so.
-            let compacted = compact_journal(&journal_path, &robots);
-            if let Err(e) = &compacted {
-                let _ = std::fs::remove_file(journal_path.with_extension("log.compacting"));
-                tracing::error!(
-                    file = %journal_path.display(),
-                    error = %e,
-                    "journal compaction failed; starting on the journal as it is"
-                );
-            }
-            journal = private(OpenOptions::new().read(true).append(true))
-                .open(&journal_path)
-                .map_err(io(&journal_path))?;
-            if let Ok((after, mut placed)) = compacted {
-                tracing::info!(
-                    file = %journal_path.display(),
-                    before = journal_len,
-                    after,
-                    "journal compacted"
-                );
-                rec.compacted = Some([journal_len, after]);
-                // The samples are read from the new file from now on, so that the old one (its
-                // removed robots' bytes among them) is freed now, not at the next start.
-                let map = Arc::new(MappedLog::map(&journal).map_err(io(&journal_path))?);
-                for (name, r) in robots.iter_mut() {
-                    let ranges = placed.remove(name).unwrap_or_default();
-                    let n: usize = ranges
-                        .iter()
-                        .map(|&(a, b)| {
-                            compact_walk(&map.bytes()[a..b], r.samples.n_joints).unwrap_or(0)
-                        })
-                        .sum();
-                    if n != r.samples.len() {
-                        return Err(corrupt(
-                            &journal_path,
-                            format!(
-                                "the compacted journal holds {n} samples of robot {name}, not {}",
-                                r.samples.len()
-                            ),
-                        ));
-                    }
-                    r.samples.mapped = ranges
-                        .into_iter()
-                        .map(|(a, b)| (map.clone(), a, b))
-                        .collect();
-                    r.samples.sealed = Vec::new();
-                    r.samples.open = Vec::new();
-                }
-            }
-        }
+        let journal = compact_if_due(
+            journal,
+            &journal_path,
+            &mut robots,
+            &mut rec,
+            &compaction,
+            registry_fallback.is_none(),
+        )?;
         // What was read back may have reached only the page cache (a killed daemon's last
         // writes): made durable before anything is answered from it, so that a retransmission
         // answered "duplicate" from it never rests on bytes a power loss would take.
@@ -1727,11 +1702,16 @@ fn compact_journal(
                     end += compact_len_of(kind, flags, n);
                     count += 1;
                 }
-                let rec = frame(KIND_SAMPLES, r.incarnation, 8 + end - at, |b| {
-                    b.extend_from_slice(&(n as u32).to_le_bytes());
-                    b.extend_from_slice(&count.to_le_bytes());
-                    b.extend_from_slice(&bytes[at..end]);
-                });
+                let rec = frame(
+                    KIND_SAMPLES,
+                    r.incarnation,
+                    SAMPLES_FIELDS + end - at,
+                    |b| {
+                        b.extend_from_slice(&(n as u32).to_le_bytes());
+                        b.extend_from_slice(&count.to_le_bytes());
+                        b.extend_from_slice(&bytes[at..end]);
+                    },
+                );
                 w.write_all(&rec).map_err(io(&tmp))?;
                 // After the frame's 12 bytes, kind and incarnation (9), joints and count (8).
                 placed
@@ -1901,7 +1881,12 @@ pub fn verify(dir: &Path) -> Result<Verification, StoreError> {
                 },
             }
         }
-        l.torn_tail = (data.len() - good) as u64;
+        // Zeros after the last record are an in-place writer's free space.
+        l.torn_tail = if zero_tail(&data, good) {
+            0
+        } else {
+            (data.len() - good) as u64
+        };
         v.logs.push(l);
     }
     Ok(v)
@@ -1918,12 +1903,12 @@ struct Scan {
 /// The end of the record at `at` when it is framed right and its checksum holds.
 fn framed(data: &[u8], at: usize) -> Option<usize> {
     let u32_at = |at: usize| u32::from_le_bytes(data[at..at + 4].try_into().expect("4 bytes"));
-    if at + 12 > data.len() || u32_at(at) != MAGIC {
+    if at + FRAME > data.len() || u32_at(at) != MAGIC {
         return None;
     }
     let len = u32_at(at + 4) as usize;
-    let body = at + 12;
-    (len >= 9
+    let body = at + FRAME;
+    (len >= PREFIX
         && body + len <= data.len()
         && crc32fast::hash(&data[body..body + len]) == u32_at(at + 8))
     .then_some(body + len)
@@ -1935,6 +1920,266 @@ fn resync(data: &[u8], from: usize) -> Option<usize> {
     (from + 1..data.len().saturating_sub(11))
         .filter(|&p| data[p..p + 4] == magic)
         .find(|&p| framed(data, p).is_some())
+}
+
+/// A damaged file's error.
+fn corrupt(file: &Path, reason: String) -> StoreError {
+    StoreError::Corrupt {
+        file: file.display().to_string(),
+        reason,
+    }
+}
+
+/// The registry, or its backup copy (or the previous generation's) when it is damaged, which
+/// is then quarantined; with what stood in, for `status`.
+fn read_registry(
+    dir: &Path,
+    reg_path: &Path,
+) -> Result<(RegistryFile, Option<String>), StoreError> {
+    let mut registry_fallback = None;
+    let reg = match std::fs::read(reg_path) {
+        Ok(b) => {
+            if let Ok(f) = File::open(reg_path) {
+                restrict(&f, reg_path)?;
+            }
+            match RegistryFile::decode(&b) {
+                Ok(r) => r,
+                Err(why) => {
+                    // The backup copy (the same generation) stands in, or else the previous
+                    // generation an older version kept; the damaged file is kept aside.
+                    let mut tried = Vec::new();
+                    let mut found = None;
+                    for name in [REGISTRY_BACKUP, REGISTRY_PREVIOUS] {
+                        match std::fs::read(dir.join(name))
+                            .map_err(|e| e.to_string())
+                            .and_then(|p| RegistryFile::decode(&p).map(|r| (r, p)))
+                        {
+                            Ok(ok) => {
+                                found = Some((name, ok));
+                                break;
+                            }
+                            Err(e) => tried.push(format!("{name}: {e}")),
+                        }
+                    }
+                    let Some((used, (prev, prev_bytes))) = found else {
+                        return Err(corrupt(
+                            reg_path,
+                            format!(
+                                "{why}; and no copy can stand in for it ({})",
+                                tried.join("; ")
+                            ),
+                        ));
+                    };
+                    let qdir = dir.join("quarantine");
+                    std::fs::create_dir_all(&qdir).map_err(io(&qdir))?;
+                    let q = quarantine_path(&qdir, &format!("registry.json.{}", now_unix()));
+                    write_atomic(&q, &b)?;
+                    tracing::error!(
+                        file = %reg_path.display(),
+                        error = %why,
+                        used,
+                        quarantine = %q.display(),
+                        "registry.json is damaged: using its copy{}",
+                        if used == REGISTRY_PREVIOUS {
+                            " of the previous generation: a registration or removal made just before may be lost"
+                        } else {
+                            " (the same generation: nothing lost)"
+                        }
+                    );
+                    registry_fallback = Some(format!("{why}; {used} used"));
+                    // Sound again from here on; the damaged bytes are in quarantine.
+                    write_atomic(reg_path, &prev_bytes)?;
+                    prev
+                }
+            }
+        }
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => RegistryFile {
+            format: REGISTRY_FORMAT.into(),
+            next_incarnation: 1,
+            robots: Vec::new(),
+            crc32: 0,
+        },
+        Err(e) => return Err(io(reg_path)(e)),
+    };
+    Ok((reg, registry_fallback))
+}
+
+/// Heals the registry's backup copy when it is missing (an older data directory, a crash
+/// between the two writes), damaged or stale.
+fn heal_registry_backup(dir: &Path, reg_path: &Path) -> Result<(), StoreError> {
+    if let Ok(current) = std::fs::read(reg_path) {
+        let backup = dir.join(REGISTRY_BACKUP);
+        if std::fs::read(&backup).ok().as_deref() != Some(&current[..]) {
+            write_atomic(&backup, &current)?;
+        }
+    }
+    Ok(())
+}
+
+/// The registered robots, each with its nominal model and verifier, before any log is read.
+fn robots_of(
+    reg: &RegistryFile,
+    reg_path: &Path,
+    max_versions: usize,
+) -> Result<HashMap<String, RobotStore>, StoreError> {
+    let mut robots = HashMap::new();
+    for e in &reg.robots {
+        let nominal = parse_model(
+            &e.nominal,
+            &format!("{} (robot {})", reg_path.display(), e.name),
+        )
+        .map_err(|err| corrupt(reg_path, err.to_string()))?;
+        let verifier = e
+            .verifier()
+            .map_err(|err| corrupt(reg_path, format!("robot {}: {err}", e.name)))?;
+        robots.insert(
+            e.name.clone(),
+            RobotStore::new(e, verifier, nominal, max_versions),
+        );
+    }
+    Ok(robots)
+}
+
+/// Opens log `name`, replays it into `robots`, quarantines damaged records in its middle and
+/// cuts a torn tail.
+fn open_log(
+    dir: &Path,
+    name: &str,
+    robots: &mut HashMap<String, RobotStore>,
+    rec: &mut Recovery,
+) -> Result<(File, PathBuf), StoreError> {
+    let path = dir.join(name);
+    let mut f = private(OpenOptions::new().read(true).append(true).create(true))
+        .open(&path)
+        .map_err(io(&path))?;
+    restrict(&f, &path)?;
+    let mapped = Arc::new(MappedLog::map(&f).map_err(io(&path))?);
+    let data = mapped.bytes();
+    let scan = {
+        let mut by_incarnation: HashMap<u64, &mut RobotStore> =
+            robots.values_mut().map(|r| (r.incarnation, r)).collect();
+        replay(data, Some(&mapped), &mut by_incarnation, rec)
+    };
+    if !scan.corrupt.is_empty() {
+        let qdir = dir.join("quarantine");
+        std::fs::create_dir_all(&qdir).map_err(io(&qdir))?;
+        for &(a, b) in &scan.corrupt {
+            let q = quarantine_path(&qdir, &format!("{name}.{a}"));
+            write_atomic(&q, &data[a..b])?;
+            tracing::error!(
+                file = %path.display(),
+                offset = a,
+                bytes = b - a,
+                quarantine = %q.display(),
+                "a damaged record in the middle of the log: quarantined, the records after it kept"
+            );
+            rec.corrupt_records += 1;
+            rec.quarantined_bytes += (b - a) as u64;
+            rec.quarantine_files.push(q);
+        }
+        // The log without the damaged records (and without a torn tail).
+        let mut kept = Vec::with_capacity(scan.good);
+        let mut at = 0;
+        for &(a, b) in &scan.corrupt {
+            kept.extend_from_slice(&data[at..a]);
+            at = b;
+        }
+        kept.extend_from_slice(&data[at..scan.good]);
+        write_atomic(&path, &kept)?;
+        f = private(OpenOptions::new().read(true).append(true))
+            .open(&path)
+            .map_err(io(&path))?;
+        rec.cut_bytes += (data.len() - scan.good) as u64;
+        return Ok((f, path));
+    }
+    let good = scan.good;
+    let mut cut = data.len() as u64 - good as u64;
+    if cut > 0 {
+        if zero_tail(data, good) {
+            // Free space an in-place writer zeroed ahead: cut off, and nothing was lost.
+            tracing::debug!(file = %path.display(), bytes = cut, "preallocated space released");
+            cut = 0;
+        } else {
+            tracing::warn!(
+                file = %path.display(),
+                offset = good,
+                bytes = cut,
+                "cutting a torn tail"
+            );
+        }
+        f.set_len(good as u64).map_err(io(&path))?;
+        sync_durable(&f, &path).map_err(io(&path))?;
+    }
+    rec.cut_bytes += cut;
+    Ok((f, path))
+}
+
+/// Compacts the journal when it holds many batch records or much dead space and its registry
+/// is sound; the journal to go on with.
+fn compact_if_due(
+    mut journal: File,
+    journal_path: &Path,
+    robots: &mut HashMap<String, RobotStore>,
+    rec: &mut Recovery,
+    compaction: &Compaction,
+    registry_sound: bool,
+) -> Result<File, StoreError> {
+    let journal_len = journal.metadata().map_err(io(journal_path))?.len();
+    let dead = rec.skipped_bytes >= compaction.dead_bytes && rec.skipped_bytes * 4 >= journal_len;
+    if !rec.orphaned && registry_sound && (dead || rec.batch_records >= compaction.records) {
+        drop(journal);
+        // Compaction only saves space and time: when it fails (a full disk, say), the
+        // daemon starts on the journal as it is, and says so.
+        let compacted = compact_journal(journal_path, robots);
+        if let Err(e) = &compacted {
+            let _ = std::fs::remove_file(journal_path.with_extension("log.compacting"));
+            tracing::error!(
+                file = %journal_path.display(),
+                error = %e,
+                "journal compaction failed; starting on the journal as it is"
+            );
+        }
+        journal = private(OpenOptions::new().read(true).append(true))
+            .open(journal_path)
+            .map_err(io(journal_path))?;
+        if let Ok((after, mut placed)) = compacted {
+            tracing::info!(
+                file = %journal_path.display(),
+                before = journal_len,
+                after,
+                "journal compacted"
+            );
+            rec.compacted = Some([journal_len, after]);
+            // The samples are read from the new file from now on, so that the old one (its
+            // removed robots' bytes among them) is freed now, not at the next start.
+            let map = Arc::new(MappedLog::map(&journal).map_err(io(journal_path))?);
+            for (name, r) in robots.iter_mut() {
+                let ranges = placed.remove(name).unwrap_or_default();
+                let n: usize = ranges
+                    .iter()
+                    .map(|&(a, b)| {
+                        compact_walk(&map.bytes()[a..b], r.samples.n_joints).unwrap_or(0)
+                    })
+                    .sum();
+                if n != r.samples.len() {
+                    return Err(corrupt(
+                        journal_path,
+                        format!(
+                            "the compacted journal holds {n} samples of robot {name}, not {}",
+                            r.samples.len()
+                        ),
+                    ));
+                }
+                r.samples.mapped = ranges
+                    .into_iter()
+                    .map(|(a, b)| (map.clone(), a, b))
+                    .collect();
+                r.samples.sealed = Vec::new();
+                r.samples.open = Vec::new();
+            }
+        }
+    }
+    Ok(journal)
 }
 
 /// Replays log records into the robots, stepping over damaged ones (module doc).
@@ -1974,15 +2219,19 @@ fn replay(
 /// the damage is elsewhere) keeps its version number from being handed out again: a version a
 /// client was answered must never name another model.
 fn reserve_version(data: &[u8], at: usize, robots: &mut HashMap<u64, &mut RobotStore>) {
-    let body = at + 12;
-    if data.len() < body + 13
+    let body = at + FRAME;
+    if data.len() < body + PREFIX + 4
         || data[at..at + 4] != MAGIC.to_le_bytes()
         || data[body] != KIND_VERSION
     {
         return;
     }
     let incarnation = u64::from_le_bytes(data[body + 1..body + 9].try_into().expect("8 bytes"));
-    let version = u32::from_le_bytes(data[body + 9..body + 13].try_into().expect("4 bytes"));
+    let version = u32::from_le_bytes(
+        data[body + PREFIX..body + PREFIX + 4]
+            .try_into()
+            .expect("4 bytes"),
+    );
     if let Some(r) = robots.get_mut(&incarnation) {
         r.next_version = r.next_version.max(version.saturating_add(1));
     }
@@ -2001,9 +2250,9 @@ fn replay_one(
     let u64_at = |at: usize| u64::from_le_bytes(data[at..at + 8].try_into().expect("8 bytes"));
     {
         let end = framed(data, at)?;
-        let body = at + 12;
+        let body = at + FRAME;
         let (kind, incarnation) = (data[body], u64_at(body + 1));
-        let p = body + 9;
+        let p = body + PREFIX;
         let Some(robot) = robots.get_mut(&incarnation) else {
             rec.skipped += 1;
             rec.skipped_bytes += (end - at) as u64;
@@ -2011,28 +2260,30 @@ fn replay_one(
             return Some(end);
         };
         let ok = match kind {
-            KIND_BATCH if end - p >= 24 => {
+            KIND_BATCH if end - p >= BATCH_FIELDS => {
                 let (client, sequence) = (u64_at(p), u64_at(p + 8));
                 let (n_joints, count) = (u32_at(p + 16) as usize, u32_at(p + 20) as usize);
                 // The checksum vouches for the bytes and every record was validated before it
                 // was written, so replay only walks the records' framing (a full decode and
                 // validation of every sample made a restart cost seconds per million).
                 let ok = n_joints == robot.nominal.dof()
-                    && compact_walk(&data[p + 24..end], n_joints) == Some(count);
+                    && compact_walk(&data[p + BATCH_FIELDS..end], n_joints) == Some(count);
                 if ok {
                     rec.batch_records += 1;
                     if !robot.is_duplicate(client, sequence) {
-                        robot.apply_batch(client, sequence, &data[p + 24..end], count, map);
+                        let compact = &data[p + BATCH_FIELDS..end];
+                        robot.apply_batch(client, sequence, compact, count, map);
                     }
                 }
                 ok
             }
-            KIND_SAMPLES if end - p >= 8 => {
+            KIND_SAMPLES if end - p >= SAMPLES_FIELDS => {
                 let (n_joints, count) = (u32_at(p) as usize, u32_at(p + 4) as usize);
                 let ok = n_joints == robot.nominal.dof()
-                    && compact_walk(&data[p + 8..end], n_joints) == Some(count);
+                    && compact_walk(&data[p + SAMPLES_FIELDS..end], n_joints) == Some(count);
                 if ok {
-                    robot.samples.extend_from(map, &data[p + 8..end], count);
+                    let compact = &data[p + SAMPLES_FIELDS..end];
+                    robot.samples.extend_from(map, compact, count);
                 }
                 ok
             }
@@ -2183,6 +2434,59 @@ mod tests {
             }
             None => false,
         }
+    }
+
+    #[test]
+    fn versions_written_in_place_change_no_file_size_and_read_back_without_a_torn_tail() {
+        let dir = tempfile::tempdir().unwrap();
+        let nominal = builtin::puma560_nominal();
+        let models = dir.path().join("models.log");
+        let mut versions = Vec::new();
+        {
+            let (mut st, _) = Store::open(dir.path(), 100).unwrap();
+            st.register("r1", &nominal, Credential::random()).unwrap();
+            let mut log = LogFile::in_place(&models).unwrap();
+            let size = || std::fs::metadata(&models).unwrap().len();
+            let mut sizes = Vec::new();
+            for k in 0..5u64 {
+                let r = st.robots.get_mut("r1").unwrap();
+                let (v, rec) = r.prepare_version(&nominal, "{}", k, None);
+                versions.push(v.version);
+                r.commit_version(v);
+                log.write([&rec[..]]).unwrap();
+                log.sync().unwrap();
+                sizes.push(size());
+            }
+            // The first write zeroed space ahead; the others wrote into it.
+            assert_eq!(sizes[0], PREALLOCATE, "{sizes:?}");
+            assert!(sizes.iter().all(|&s| s == sizes[0]), "{sizes:?}");
+            // A group that failed is zeroed again: the log ends where it did.
+            let end = log.end().unwrap();
+            log.write([&b"half a record"[..]]).unwrap();
+            log.cut_to(end).unwrap();
+            assert_eq!(log.end().unwrap(), end);
+        }
+        let v = verify(dir.path()).unwrap();
+        let m = v.logs.iter().find(|l| l.file == "models.log").unwrap();
+        assert_eq!(
+            (m.records, m.torn_tail),
+            (5, 0),
+            "zeros are free space, not damage"
+        );
+        let (st, rec) = Store::open(dir.path(), 100).unwrap();
+        assert_eq!(rec.cut_bytes, 0, "nothing was torn");
+        let kept: Vec<u32> = st.robots["r1"]
+            .history()
+            .iter()
+            .map(|h| h.version)
+            .collect();
+        for v in &versions {
+            assert!(kept.contains(v), "version {v} read back: {kept:?}");
+        }
+        assert!(
+            std::fs::metadata(&models).unwrap().len() < PREALLOCATE,
+            "a restart releases the free space"
+        );
     }
 
     #[test]
@@ -2368,7 +2672,7 @@ mod tests {
         // A flipped byte inside the samples of hurt's first batch (its header stays readable).
         let journal = dir.path().join("journal.log");
         let mut bytes = std::fs::read(&journal).unwrap();
-        bytes[12 + 9 + 24 + 40] ^= 0x10;
+        bytes[FRAME + PREFIX + BATCH_FIELDS + 40] ^= 0x10;
         std::fs::write(&journal, &bytes).unwrap();
         for start in 0..2 {
             let (st, rec) = Store::open(dir.path(), 10).unwrap();
