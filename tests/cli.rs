@@ -37,6 +37,28 @@ fn every_verb_has_help() {
 }
 
 #[test]
+fn calibrate_options_are_checked_before_anything_is_sent() {
+    // No daemon runs on this namespace: the refusal comes from the command line itself.
+    let env = TestEnv::new("cal-opts");
+    for (flag, valid) in [("--method", "lm, gn"), ("--residual", "tool, spatial")] {
+        let err = env.fails(&[
+            "calibrate",
+            "--robot",
+            "r1",
+            flag,
+            "bogus",
+            "--namespace",
+            "poe-calib-test-nobody-serves-this",
+        ]);
+        assert!(err.contains(&format!("possible values: {valid}")), "{err}");
+        assert!(
+            !err.contains("daemon"),
+            "refused before any daemon is asked: {err}"
+        );
+    }
+}
+
+#[test]
 fn builtin_lists_and_writes_models() {
     let env = TestEnv::new("builtin");
     let list = env.ok(&["builtin"]);

@@ -204,12 +204,12 @@ pub struct CalibrateArgs {
     /// Print the full report as JSON (with the new version).
     #[arg(long)]
     json: bool,
-    /// Solver: lm or gn.
-    #[arg(long)]
-    method: Option<String>,
-    /// Residual: tool or spatial.
-    #[arg(long)]
-    residual: Option<String>,
+    /// Solver (checked here, before anything is sent).
+    #[arg(long, value_enum)]
+    method: Option<super::solve::MethodArg>,
+    /// Residual (checked here, before anything is sent).
+    #[arg(long, value_enum)]
+    residual: Option<super::solve::ResidualArg>,
     /// Position sigma for samples without one.
     #[arg(long, requires = "sigma_rot")]
     sigma_pos: Option<f64>,
@@ -234,8 +234,8 @@ pub fn calibrate(a: CalibrateArgs) -> Result<()> {
     let c = connect(&a.ns)?;
     let robot = c.robot(&a.robot)?.with_credential(a.cred.credential);
     let options = CalibrateOptions {
-        method: a.method,
-        residual: a.residual,
+        method: a.method.map(|m| m.wire().to_string()),
+        residual: a.residual.map(|r| r.wire().to_string()),
         sigma: a
             .sigma_pos
             .zip(a.sigma_rot)

@@ -66,7 +66,7 @@ pub fn load_data(path: &Path, model: &PoeModel, force: bool) -> Result<(Measurem
 
 /// Solver choice on the command line.
 #[derive(clap::ValueEnum, Clone, Copy, Debug)]
-enum MethodArg {
+pub enum MethodArg {
     /// Levenberg-Marquardt (default).
     Lm,
     /// Gauss-Newton, the paper's iteration.
@@ -75,11 +75,31 @@ enum MethodArg {
 
 /// Residual choice on the command line.
 #[derive(clap::ValueEnum, Clone, Copy, Debug)]
-enum ResidualArg {
+pub enum ResidualArg {
     /// log(T_model^-1 T_meas), noise-weighted (default).
     Tool,
     /// log(T_meas T_model^-1), the paper's base-frame residual.
     Spatial,
+}
+
+impl MethodArg {
+    /// The name the protocol's `CalibrateOptions.method` carries.
+    pub fn wire(self) -> &'static str {
+        match self {
+            MethodArg::Lm => "lm",
+            MethodArg::Gn => "gn",
+        }
+    }
+}
+
+impl ResidualArg {
+    /// The name the protocol's `CalibrateOptions.residual` carries.
+    pub fn wire(self) -> &'static str {
+        match self {
+            ResidualArg::Tool => "tool",
+            ResidualArg::Spatial => "spatial",
+        }
+    }
 }
 
 /// Arguments of `solve`.
