@@ -34,7 +34,7 @@ impl Daemon {
                 self.drain_workers(workers);
                 self.release_acks();
             }
-            // Admission control: while a calibration is queued, running or waiting to be
+            // Admission control: while a small calibration is queued, running or waiting to be
             // durable, each client gets one batch per turn, so the loop comes back to the
             // solve's progress and reply (and its version's commit) sooner; acknowledgements
             // slow down before the calibration does.
@@ -438,11 +438,14 @@ impl Daemon {
         request
     }
 
-    /// Whether a calibration is queued, running, or waiting for its version to be durable.
+    /// Whether a small calibration (the kind a robot's control software waits on, see
+    /// [`super::pool`]) is queued, running, or waiting for its version to be durable. A large
+    /// solve does not slow ingest down: it takes seconds whatever ingest does, and its threads
+    /// already yield the CPU (nice +10).
     pub(super) fn calibration_pending(&self) -> bool {
-        self.solving
-            .values()
-            .any(|s| s.waiting.is_some() || s.running.is_some() || s.queued.is_some())
+        let small = &self.pool.lanes[Class::Small as usize];
+        !small.waiting.is_empty()
+            || small.idle == 0
             || self.pending_acks[Lane::Models as usize]
                 .iter()
                 .any(|a| matches!(a.3, Reply::Calibrated { .. }))
