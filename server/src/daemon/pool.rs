@@ -194,7 +194,6 @@ impl Daemon {
         };
         let job = Job {
             robot: robot.to_string(),
-            class,
             nominal: r.nominal.clone(),
             samples: r.samples.clone(),
             options: prepared.options,

@@ -26,8 +26,6 @@ pub(super) enum WorkerMsg {
 
 pub(super) struct Job {
     pub(super) robot: String,
-    /// The threads it runs on.
-    pub(super) class: Class,
     pub(super) nominal: PoeModel,
     /// A copy of the robot's compact samples: decoded on the solver thread, not the loop's.
     pub(super) samples: store::Samples,
@@ -100,7 +98,7 @@ pub(super) fn worker(
         });
         let _ = out.send(WorkerMsg::Done {
             robot: job.robot,
-            class: job.class,
+            class,
             samples,
             result: Box::new(result),
         });
