@@ -188,6 +188,8 @@ pub fn flood(a: FloodArgs) -> Result<()> {
 /// byte; an empty bulk message ends it, and it prints `messages bytes checksum`.
 pub fn peer(a: PeerArgs) -> Result<()> {
     let ns = Namespace::new(&a.namespace).map_err(anyhow::Error::msg)?;
+    // The daemon's loop answers with a short slice; the floor it is compared with does too.
+    poe_calib_proto::sched::short_slice_for_this_thread();
     let n = node(&ns)?;
     let (ping, pong, bulk) = (
         bytes_service(&n, PING)?,
@@ -308,6 +310,8 @@ impl RawPinger {
     /// One round trip, microseconds.
     fn ping(&self) -> Result<u32> {
         let payload = [7u8; 64];
+        // As the client library does while a call waits.
+        let _slice = poe_calib_proto::sched::ShortSlice::new();
         let t = Instant::now();
         let mut delivered = 0;
         while delivered == 0 {
@@ -512,6 +516,8 @@ pub struct RoundTrips {
     calibrate_m20_under_load_us: Percentiles,
     /// Status round trips in the same loaded run, between the calibrations.
     daemon_status_under_load_us: Percentiles,
+    /// Raw iceoryx2 round trips in the same loaded run: the transport's floor under that load.
+    raw_iceoryx2_under_load_us: Percentiles,
     load_during_calibrations_per_s: f64,
     /// Samples sent but never acknowledged in that run (0: nothing lost).
     load_during_calibrations_lost: u64,
@@ -619,7 +625,7 @@ pub fn round_trips(n: usize, load_robots: usize, load_secs: f64) -> Result<Round
     let d = ServeChild::start("bench-rt")?;
     let client = Client::connect(&d.ns)?;
     // Raw and daemon round trips alternate, so that both see the same machine.
-    let (raw, status) = {
+    let (raw, status, pinger) = {
         let pinger = RawPinger::new(&raw_ns)?;
         let (mut raw, mut status) = (Vec::with_capacity(n), Vec::with_capacity(n));
         for k in 0..n + n / 10 {
@@ -632,9 +638,12 @@ pub fn round_trips(n: usize, load_robots: usize, load_secs: f64) -> Result<Round
                 status.push(s);
             }
         }
-        (Percentiles::of(&mut raw), Percentiles::of(&mut status))
+        (
+            Percentiles::of(&mut raw),
+            Percentiles::of(&mut status),
+            pinger,
+        )
     };
-    raw_ns.remove_leftovers();
     let robot = client.register_robot("bench-m20", &builtin::puma560_nominal())?;
     robot.push(&paper_dataset(20, 1).samples)?;
     // The same status round trips beside a client that floods requests and rejected batches
@@ -676,10 +685,12 @@ pub fn round_trips(n: usize, load_robots: usize, load_secs: f64) -> Result<Round
     let idle_cal = calib(n.min(200))?;
     // The same calibrations while robot processes stream batches as fast as they can.
     let args = load_args(load_robots, load_secs, 500, "bench-bg");
-    let (loaded_cal, loaded_status, load) = std::thread::scope(|s| {
+    // The raw round trip joins them, so that the daemon's figures under load stand beside the
+    // transport's own on the same loaded machine.
+    let (loaded_cal, loaded_status, loaded_raw, load) = std::thread::scope(|s| {
         let h = s.spawn(|| measure(&args, &d.ns, false));
         std::thread::sleep(Duration::from_millis(800));
-        let (mut lat, mut st) = (Vec::new(), Vec::new());
+        let (mut lat, mut st, mut rw) = (Vec::new(), Vec::new(), Vec::new());
         let end = Instant::now() + Duration::from_secs_f64((load_secs - 1.5).max(0.5));
         while Instant::now() < end {
             let t = Instant::now();
@@ -695,13 +706,20 @@ pub fn round_trips(n: usize, load_robots: usize, load_secs: f64) -> Result<Round
                 st.push(t.elapsed().as_micros() as u32);
             }
             std::thread::sleep(Duration::from_millis(10));
+            if let Ok(r) = pinger.ping() {
+                rw.push(r);
+            }
+            std::thread::sleep(Duration::from_millis(10));
         }
         (
             Percentiles::of(&mut lat),
             Percentiles::of(&mut st),
+            Percentiles::of(&mut rw),
             h.join().expect("load thread"),
         )
     });
+    drop(pinger);
+    raw_ns.remove_leftovers();
     let load = load?;
     Ok(RoundTrips {
         daemon_overhead_p50: status.p50 as f64 / raw.p50.max(1) as f64,
@@ -714,6 +732,7 @@ pub fn round_trips(n: usize, load_robots: usize, load_secs: f64) -> Result<Round
         calibrate_m20_us: idle_cal,
         calibrate_m20_under_load_us: loaded_cal,
         daemon_status_under_load_us: loaded_status,
+        raw_iceoryx2_under_load_us: loaded_raw,
         load_during_calibrations_per_s: load.ingest_per_s(),
         load_during_calibrations_lost: load.lost(),
     })
