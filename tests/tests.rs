@@ -3,6 +3,7 @@
 mod audit;
 mod cli;
 mod daemon;
+mod drift;
 mod hardening;
 mod import_data;
 mod instrument;

@@ -131,6 +131,8 @@ struct PendingBatch {
     signed: Option<SessionId>,
     /// Sent with `FLAG_REPEAT`: stored even if the same samples are.
     repeat: bool,
+    /// Sent with `FLAG_CHECK`: check measurements.
+    check: bool,
     n_joints: usize,
     samples: Vec<Sample>,
     sent_at: Option<Instant>,
@@ -212,6 +214,8 @@ pub struct Robot<'a> {
     n_joints: usize,
     credential: Credential,
     repeat: bool,
+    /// Pushes check measurements ([`wire::FLAG_CHECK`]).
+    check: bool,
 }
 
 fn ipc_err<E: std::fmt::Debug>(what: &'static str) -> impl FnOnce(E) -> ClientError {
@@ -403,6 +407,7 @@ impl Client {
             n_joints: nominal.dof(),
             credential,
             repeat: false,
+            check: false,
         })
     }
 
@@ -415,6 +420,7 @@ impl Client {
             n_joints: 0,
             credential: Credential::NONE,
             repeat: false,
+            check: false,
         };
         let (_, nominal) = r.model(Some(0))?;
         r.n_joints = nominal.dof();
@@ -430,6 +436,7 @@ impl Client {
             n_joints,
             credential: Credential::NONE,
             repeat: false,
+            check: false,
         }
     }
 
@@ -840,6 +847,9 @@ impl Inner {
         if p.repeat {
             header.flags |= poe_calib_proto::wire::FLAG_REPEAT;
         }
+        if p.check {
+            header.flags |= poe_calib_proto::wire::FLAG_CHECK;
+        }
         let mut records = loan.write_from_fn(|i| SampleRecord::from_sample(&p.samples[i]));
         // The tag covers the records as they are in shared memory, so they are written first.
         if let Some(key) = key {
@@ -891,6 +901,56 @@ impl Robot<'_> {
     pub fn with_repeats(mut self, repeat: bool) -> Self {
         self.repeat = repeat;
         self
+    }
+
+    /// Pushes check measurements: scored against the robot's current model, added to its
+    /// accuracy record and health, never fitted. Returns once every batch is acknowledged
+    /// durable, as [`Robot::push`] does; the robot's `status` then shows the check's score.
+    pub fn push_checks(&self, samples: &[Sample]) -> Result<Vec<BatchAck>, ClientError> {
+        let checks = Robot {
+            client: self.client,
+            name: self.name.clone(),
+            n_joints: self.n_joints,
+            credential: self.credential,
+            repeat: self.repeat,
+            check: true,
+        };
+        checks.push(samples)
+    }
+
+    /// Changes the robot's drift-watch policy: the `Some` fields of `policy`.
+    pub fn set_policy(&self, policy: &wire::Policy) -> Result<(), ClientError> {
+        self.client.expect_done_signed(
+            Request::SetPolicy {
+                robot: self.name.clone(),
+                policy: policy.clone(),
+                tag: [0; 16],
+            },
+            self.credential,
+        )
+    }
+
+    /// Forgets the robot's fitting samples (durably); its versions, checks and accuracy record
+    /// stay.
+    pub fn clear_samples(&self) -> Result<(), ClientError> {
+        self.client.expect_done_signed(
+            Request::ClearSamples {
+                robot: self.name.clone(),
+                tag: [0; 16],
+            },
+            self.credential,
+        )
+    }
+
+    /// The robot's accuracy record: every check batch's score, oldest first.
+    pub fn accuracy(&self) -> Result<Vec<wire::AccuracyPoint>, ClientError> {
+        let req = Request::Accuracy {
+            robot: self.name.clone(),
+        };
+        match self.client.call(req, "the accuracy record", |_| {})? {
+            Reply::Accuracy { points } => Ok(points),
+            other => Err(unexpected("Accuracy", other)),
+        }
     }
 
     /// The robot's joint count (of its nominal model).
@@ -958,6 +1018,7 @@ impl Robot<'_> {
                     credential: self.credential,
                     signed: None,
                     repeat: self.repeat,
+                    check: self.check,
                     n_joints: self.n_joints,
                     samples: chunk.to_vec(),
                     sent_at: None,

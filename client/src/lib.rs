@@ -5,7 +5,9 @@
 mod client;
 pub mod load;
 pub mod sim;
+mod watch;
 
 pub use client::{BatchAck, Calibrated, Client, ClientError, ClientOptions, Robot, SolveProgress};
 pub use poe_calib_proto::wire::Credential;
+pub use watch::Watcher;
 pub use sim::{paper_dataset, perturb, simulate, Noise, SimConfig, Simulator};

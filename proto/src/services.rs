@@ -149,3 +149,28 @@ pub fn open_reply_event(
         b.open().map_err(err("reply event"))
     }
 }
+
+/// Opens or creates the daemon's event service ([`wire::EVENTS_SERVICE`]): one publisher, the
+/// daemon; up to [`wire::MAX_WATCHERS`] watchers, each with its own queue that overflows safely.
+pub fn open_events(node: &Node<ipc::Service>) -> Result<BytesService, String> {
+    node.service_builder(&name(wire::EVENTS_SERVICE)?)
+        .publish_subscribe::<[u8]>()
+        .max_publishers(2)
+        .max_subscribers(wire::MAX_WATCHERS)
+        .max_nodes(wire::MAX_WATCHERS + 4)
+        .subscriber_max_buffer_size(wire::EVENTS_BUFFER)
+        .enable_safe_overflow(true)
+        .open_or_create()
+        .map_err(err("events service"))
+}
+
+/// Opens or creates the event service paired with [`open_events`], notified after each event.
+pub fn open_events_event(node: &Node<ipc::Service>) -> Result<EventService, String> {
+    node.service_builder(&name(wire::EVENTS_SERVICE)?)
+        .event()
+        .max_notifiers(2)
+        .max_listeners(wire::MAX_WATCHERS)
+        .max_nodes(wire::MAX_WATCHERS + 4)
+        .open_or_create()
+        .map_err(err("events event"))
+}

@@ -27,7 +27,7 @@ use sha2::{Digest, Sha256};
 
 /// Protocol version, in every batch header and control envelope. Bumped on any layout change
 /// (4: registration carries a verifier, changes and batches a tag, instead of the credential).
-pub const PROTOCOL_VERSION: u32 = 5;
+pub const PROTOCOL_VERSION: u32 = 6;
 
 /// Most samples in one batch (the batch service's largest slice).
 pub const MAX_BATCH_SAMPLES: usize = 4096;
@@ -42,6 +42,16 @@ pub const MAX_CLIENTS: usize = 512;
 /// event service, which every client notifies after publishing on any daemon-bound service. It
 /// carries only `Hello`: every other request goes on the client's own [`request_service`].
 pub const CONTROL_SERVICE: &str = "poe-calib/v1/control";
+
+/// The daemon's event service (daemon -> any process, `[u8]`, encoded [`Event`]s), and the
+/// name of its paired event service, notified after each event. Anyone in the namespace may
+/// subscribe; events carry no secret. It overflows safely: a watcher that stops reading loses
+/// its oldest events, never holds the daemon up.
+pub const EVENTS_SERVICE: &str = "poe-calib/v1/events";
+/// Queue depth of each watcher's subscription to [`EVENTS_SERVICE`].
+pub const EVENTS_BUFFER: usize = 256;
+/// Most processes watching [`EVENTS_SERVICE`] at once.
+pub const MAX_WATCHERS: usize = 64;
 
 /// The per-client request service (client -> daemon, `[u8]`, encoded [`Envelope`]s): every
 /// request but `Hello`, so that a client that floods the daemon fills only its own queue.
@@ -791,6 +801,11 @@ impl BatchHeader {
 /// sends it, so that a retried push stores nothing twice.
 pub const FLAG_REPEAT: u32 = 1;
 
+/// `BatchHeader::flags` bit: the batch holds check measurements. They are scored against the
+/// robot's current model, kept as checks (never used for fitting) and added to the robot's
+/// accuracy record, and they feed its health state.
+pub const FLAG_CHECK: u32 = 2;
+
 /// `SampleRecord::kind` of a full-pose measurement.
 pub const KIND_POSE: u32 = 1;
 /// `SampleRecord::kind` of a position measurement.
@@ -1002,6 +1017,26 @@ pub struct CalibrateOptions {
     pub exclude_outliers: bool,
     /// K-fold cross-validation against the nominal and the levels (2..=20), in the report.
     pub cv: Option<u32>,
+    /// Fit only the robot's last `window` stored samples (all when `None`).
+    pub window: Option<u64>,
+}
+
+/// A robot's drift-watch policy. In a [`Request::SetPolicy`] each `Some` field replaces the
+/// robot's setting and `None` keeps it.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Policy {
+    /// Position RMS of a check batch (model's unit) beyond which the robot is drifting; `0`
+    /// goes back to the default (twice the calibrated fit's RMS).
+    pub threshold: Option<f64>,
+    /// Keep only the robot's last `keep` fitting samples; older ones are dropped durably. `0`
+    /// keeps everything.
+    pub keep: Option<u64>,
+    /// Recalibrate when the robot turns `drifting`, on its recent window.
+    pub auto_recalibrate: Option<bool>,
+    /// Samples an automatic recalibration fits (the last `window`).
+    pub window: Option<u64>,
+    /// Fewest samples in that window for an automatic recalibration to run.
+    pub min_samples: Option<u64>,
 }
 
 /// A control request (client -> daemon).
@@ -1066,6 +1101,28 @@ pub enum Request {
     },
     /// Asks for the daemon's status.
     Status,
+    /// Changes the robot's drift-watch policy (the `Some` fields of `policy`).
+    SetPolicy {
+        /// Robot name.
+        robot: String,
+        /// The fields to change.
+        policy: Policy,
+        /// The request's tag ([`Envelope::sign`]).
+        tag: Tag,
+    },
+    /// Forgets the robot's fitting samples (durably); its model history, checks and accuracy
+    /// record stay.
+    ClearSamples {
+        /// Robot name.
+        robot: String,
+        /// The request's tag ([`Envelope::sign`]).
+        tag: Tag,
+    },
+    /// Asks for the robot's accuracy record (every check point kept, oldest first).
+    Accuracy {
+        /// Robot name.
+        robot: String,
+    },
 }
 
 impl Request {
@@ -1074,7 +1131,9 @@ impl Request {
         match self {
             Request::Calibrate { tag, .. }
             | Request::Rollback { tag, .. }
-            | Request::Remove { tag, .. } => Some(tag),
+            | Request::Remove { tag, .. }
+            | Request::SetPolicy { tag, .. }
+            | Request::ClearSamples { tag, .. } => Some(tag),
             _ => None,
         }
     }
@@ -1084,7 +1143,9 @@ impl Request {
         match self {
             Request::Calibrate { tag, .. }
             | Request::Rollback { tag, .. }
-            | Request::Remove { tag, .. } => Some(tag),
+            | Request::Remove { tag, .. }
+            | Request::SetPolicy { tag, .. }
+            | Request::ClearSamples { tag, .. } => Some(tag),
             _ => None,
         }
     }
@@ -1204,6 +1265,95 @@ pub struct VersionInfo {
     pub rms_position: Option<f64>,
     /// Whether this is the current version.
     pub current: bool,
+    /// Why it was made: `nominal`, `requested` (a calibrate request) or `drift` (an automatic
+    /// recalibration after the robot turned drifting).
+    pub reason: String,
+    /// Position RMS of the latest check batch scored against this version, if any.
+    pub check_rms: Option<f64>,
+}
+
+/// A robot's health: how its latest checks compare with its current model.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Health {
+    /// `uncalibrated` (the current model is the nominal), `ok` or `drifting`.
+    pub state: String,
+    /// Position RMS of the latest check batch against the current model (model's unit).
+    pub check_rms: Option<f64>,
+    /// Largest position error of that batch.
+    pub check_max: Option<f64>,
+    /// The drift threshold in force (position RMS).
+    pub threshold: Option<f64>,
+    /// The version the latest check was scored against.
+    pub checked_version: Option<u32>,
+    /// When the latest check arrived, UTC, ISO 8601 (`2026-12-18T14:02:11Z`).
+    pub last_check: Option<String>,
+    /// Check batches scored against the current version.
+    pub checks: u64,
+}
+
+/// One point of a robot's accuracy record: a check batch scored against the model then current.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct AccuracyPoint {
+    /// Unix time, seconds.
+    pub unix: u64,
+    /// The version scored against.
+    pub version: u32,
+    /// Samples in the batch.
+    pub count: u32,
+    /// Position RMS (model's unit).
+    pub rms: f64,
+    /// Largest position error.
+    pub max: f64,
+    /// Mean position error (ISO 9283's distance accuracy with each pose attained once).
+    pub mean: f64,
+    /// RMS rotation error (rad), where the batch measured rotation.
+    pub rotation_rms: Option<f64>,
+    /// The health state after this batch.
+    pub state: String,
+}
+
+/// Something that happened to a robot, published on [`EVENTS_SERVICE`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Event {
+    /// Robot name.
+    pub robot: String,
+    /// Unix time, seconds.
+    pub unix: u64,
+    /// What happened.
+    pub kind: EventKind,
+}
+
+/// The kinds of [`Event`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum EventKind {
+    /// The robot's health state changed (`from` and `to` as in [`Health::state`]).
+    Health {
+        /// The state before.
+        from: String,
+        /// The state now.
+        to: String,
+        /// Position RMS of the check batch that decided it.
+        check_rms: f64,
+        /// The threshold in force.
+        threshold: f64,
+    },
+    /// A new version is current (`reason` as in [`VersionInfo::reason`]).
+    Version {
+        /// The version.
+        version: u32,
+        /// Why it was made.
+        reason: String,
+    },
+    /// An earlier version was made current.
+    Rollback {
+        /// The version now current.
+        version: u32,
+    },
+    /// An automatic recalibration ran and its result was not made current.
+    RecalibrationKept {
+        /// Why the current version was kept.
+        reason: String,
+    },
 }
 
 /// One robot in [`Reply::Status`].
@@ -1226,6 +1376,10 @@ pub struct RobotStatus {
     /// Damaged records of this robot kept in the data directory's `quarantine/`: when not 0,
     /// some of its samples or versions could not be recovered (the robot is marked damaged).
     pub damaged_records: u64,
+    /// Its health (drift watch).
+    pub health: Health,
+    /// Its drift-watch policy, every field set (defaults filled in).
+    pub policy: Policy,
 }
 
 /// The daemon's status.
@@ -1338,6 +1492,32 @@ pub enum Reply {
         /// Calibrations that start before this one.
         ahead: u32,
     },
+    /// A robot's accuracy record, oldest first.
+    Accuracy {
+        /// The points kept.
+        points: Vec<AccuracyPoint>,
+    },
+}
+
+/// A Unix time (seconds) as UTC ISO 8601, `2026-12-18T14:02:11Z` (the proleptic Gregorian
+/// calendar, Howard Hinnant's `civil_from_days`).
+pub fn iso_utc(unix: u64) -> String {
+    let (days, secs) = ((unix / 86_400) as i64, unix % 86_400);
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let day = doy - (153 * mp + 2) / 5 + 1;
+    let month = if mp < 10 { mp + 3 } else { mp - 9 };
+    let year = yoe + era * 400 + i64::from(month <= 2);
+    format!(
+        "{year:04}-{month:02}-{day:02}T{:02}:{:02}:{:02}Z",
+        secs / 3600,
+        secs / 60 % 60,
+        secs % 60
+    )
 }
 
 /// A reply as sent: version and the request id it answers (0 for batch replies).
@@ -1411,6 +1591,15 @@ pub mod codec {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn unix_times_format_as_utc_iso_dates() {
+        assert_eq!(iso_utc(0), "1970-01-01T00:00:00Z");
+        // `date -u -d @951782400`: the leap day of a year divisible by 400.
+        assert_eq!(iso_utc(951_782_400), "2000-02-29T00:00:00Z");
+        assert_eq!(iso_utc(1_797_602_531), "2026-12-18T14:02:11Z");
+        assert_eq!(iso_utc(4_107_542_399), "2100-02-28T23:59:59Z");
+    }
 
     #[test]
     fn records_round_trip_and_reject_bad_fields() {

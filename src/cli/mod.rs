@@ -65,8 +65,15 @@ enum Command {
     Rollback(remote::RollbackArgs),
     /// Remove a robot with its models and samples.
     Remove(remote::RemoveArgs),
-    /// Show the daemon's robots and clients.
+    /// Show the daemon's robots (with their health) and clients.
     Status(remote::StatusArgs),
+    /// Show or change a robot's drift-watch policy (threshold, retention, automatic
+    /// recalibration).
+    Policy(remote::PolicyArgs),
+    /// Forget a robot's fitting samples; its model versions, checks and accuracy record stay.
+    ClearSamples(remote::ClearSamplesArgs),
+    /// Print the daemon's events as they come: health changes, new versions, rollbacks.
+    Watch(remote::WatchArgs),
     /// Import a robot description (URDF chain or DH table) as a poe-model/1 file.
     Import(urdf::ImportArgs),
     /// Convert a tracker's or CMM's CSV/TSV export into a poe-measurements/1 file.
@@ -112,6 +119,7 @@ impl Cli {
                 | Command::Bench(_)
                 | Command::BenchPeer(_)
                 | Command::BenchFlood(_)
+                | Command::Watch(_)
         )
     }
 }
@@ -134,6 +142,9 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Rollback(a) => remote::rollback(a),
         Command::Remove(a) => remote::remove(a),
         Command::Status(a) => remote::status(a),
+        Command::Policy(a) => remote::policy(a),
+        Command::ClearSamples(a) => remote::clear_samples(a),
+        Command::Watch(a) => remote::watch(a),
         Command::Import(a) => urdf::import(a),
         Command::ImportData(a) => import_data::run(a),
         Command::Export(a) => urdf::export(a),

@@ -1,5 +1,6 @@
 //! The client verbs (`register`, `push`, `calibrate`, `model`, `history`, `rollback`, `remove`,
-//! `status`): each is one client-library call against a running daemon.
+//! `status`, `policy`, `clear-samples`, `watch`): each is one client-library call against a
+//! running daemon (`watch` subscribes to its events).
 
 use super::serve::namespace;
 use anyhow::{bail, Context, Result};
@@ -126,6 +127,10 @@ pub struct PushArgs {
     /// again, so that a retried or repeated push stores nothing twice.
     #[arg(long)]
     allow_repeat: bool,
+    /// Push check measurements: scored against the robot's current model and kept in its
+    /// accuracy record (see `status` and `report`), never used for fitting.
+    #[arg(long)]
+    check: bool,
     /// Print the acknowledgement as JSON.
     #[arg(long)]
     json: bool,
@@ -158,7 +163,14 @@ pub fn push(a: PushArgs) -> Result<()> {
             s.sigma = Some(sg);
         }
     }
-    let acks = robot.push(&samples)?;
+    let acks = if a.check {
+        robot.push_checks(&samples)?
+    } else {
+        robot.push(&samples)?
+    };
+    if a.check {
+        return print_check(&robot, &a, samples.len(), acks.len());
+    }
     let total = acks.last().map_or(0, |a| a.total);
     let held: u64 = acks
         .iter()
@@ -185,6 +197,33 @@ pub fn push(a: PushArgs) -> Result<()> {
             );
         }
     }
+    Ok(())
+}
+
+/// `push --check`: what the check came to, from the robot's status once it is acknowledged.
+fn print_check(
+    robot: &poe_calib_client::Robot<'_>,
+    a: &PushArgs,
+    pushed: usize,
+    batches: usize,
+) -> Result<()> {
+    let h = robot.status()?.health;
+    if a.json {
+        println!(
+            "{}",
+            serde_json::json!({"format": "poe-check/1", "robot": a.robot, "checked": pushed, "batches": batches, "health": h})
+        );
+        return Ok(());
+    }
+    let f = |x: Option<f64>| x.map_or("-".into(), |x| format!("{x:.4}"));
+    println!(
+        "{}: {pushed} check samples acknowledged in {batches} batch(es); health {} (latest check RMS {}, max {}, threshold {})",
+        a.robot,
+        h.state,
+        f(h.check_rms),
+        f(h.check_max),
+        f(h.threshold)
+    );
     Ok(())
 }
 
@@ -224,6 +263,10 @@ pub struct CalibrateArgs {
     /// with the new version).
     #[arg(long, value_enum, default_value = "given")]
     base: super::solve::BaseArg,
+    /// Fit only the robot's last N stored samples (default: all of them, within its
+    /// retention).
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
+    window: Option<u64>,
     /// What is estimated, and how (as for `solve`).
     #[command(flatten)]
     steer: super::steer::SteerArgs,
@@ -250,6 +293,7 @@ pub fn calibrate(a: CalibrateArgs) -> Result<()> {
         loss: Some(a.steer.loss.to_string()),
         exclude_outliers: a.steer.exclude_outliers,
         cv: a.steer.cv.map(|k| k as u32),
+        window: a.window,
     };
     let bar = super::spinner(&format!("calibrating {}", a.robot));
     let timeout = std::time::Duration::from_secs_f64(a.ns.timeout);
@@ -386,17 +430,20 @@ pub fn history(a: HistoryArgs) -> Result<()> {
         return Ok(());
     }
     println!(
-        "{:>7}  {:>8}  {:>12}  {:>10}  created (unix)",
-        "version", "current", "samples", "rms_pos"
+        "{:>7}  {:>7}  {:>9}  {:>10}  {:>10}  {:<9}  created (UTC)",
+        "version", "current", "samples", "fit_rms", "check_rms", "reason"
     );
+    let f = |x: Option<f64>| x.map_or("-".into(), |x| format!("{x:.4}"));
     for v in h {
         println!(
-            "{:>7}  {:>8}  {:>12}  {:>10}  {}",
+            "{:>7}  {:>7}  {:>9}  {:>10}  {:>10}  {:<9}  {}",
             v.version,
             if v.current { "*" } else { "" },
             v.samples,
-            v.rms_position.map_or("-".into(), |x| format!("{x:.4}")),
-            v.created_unix
+            f(v.rms_position),
+            f(v.check_rms),
+            v.reason,
+            poe_calib_proto::wire::iso_utc(v.created_unix)
         );
     }
     Ok(())
@@ -507,6 +554,219 @@ pub fn status(a: StatusArgs) -> Result<()> {
                 String::new()
             }
         );
+        let h = &r.health;
+        if let (Some(rms), Some(t)) = (h.check_rms, h.threshold) {
+            println!(
+                "  {:<24} health {}: latest check RMS {rms:.4} (threshold {t:.4}), {} check batch(es) on this version, last {}",
+                "",
+                h.state,
+                h.checks,
+                h.last_check.as_deref().unwrap_or("-")
+            );
+        } else {
+            println!("  {:<24} health {}", "", h.state);
+        }
     }
     Ok(())
+}
+
+/// Arguments of `policy`.
+#[derive(clap::Args, Debug)]
+pub struct PolicyArgs {
+    #[command(flatten)]
+    ns: Ns,
+    /// Robot name.
+    #[arg(long)]
+    robot: String,
+    #[command(flatten)]
+    cred: Cred,
+    /// Drift threshold: the position RMS of a check batch (model's unit) beyond which the robot
+    /// is drifting; 0 goes back to the default (twice the calibrated fit's RMS).
+    #[arg(long)]
+    threshold: Option<f64>,
+    /// Keep only the robot's last N fitting samples (older ones are dropped durably); 0 keeps
+    /// all.
+    #[arg(long)]
+    keep: Option<u64>,
+    /// Recalibrate automatically when the robot turns drifting (on its last --window samples;
+    /// the result becomes current only if it beats the current version on the recent checks).
+    #[arg(long, conflicts_with = "no_auto_recalibrate")]
+    auto_recalibrate: bool,
+    /// Stop recalibrating automatically.
+    #[arg(long)]
+    no_auto_recalibrate: bool,
+    /// Samples an automatic recalibration fits (the last N; default 1000).
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
+    window: Option<u64>,
+    /// Fewest samples in that window for an automatic recalibration to run (default 20).
+    #[arg(long)]
+    min_samples: Option<u64>,
+    /// Print the policy now in force as JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Runs `policy`: changes what is given, then prints the policy in force.
+pub fn policy(a: PolicyArgs) -> Result<()> {
+    let c = connect(&a.ns)?;
+    let robot = c.robot(&a.robot)?.with_credential(a.cred.credential);
+    let change = poe_calib_proto::wire::Policy {
+        threshold: a.threshold,
+        keep: a.keep,
+        auto_recalibrate: if a.auto_recalibrate {
+            Some(true)
+        } else if a.no_auto_recalibrate {
+            Some(false)
+        } else {
+            None
+        },
+        window: a.window,
+        min_samples: a.min_samples,
+    };
+    if change != poe_calib_proto::wire::Policy::default() {
+        robot.set_policy(&change)?;
+    }
+    let st = robot.status()?;
+    let p = &st.policy;
+    if a.json {
+        println!(
+            "{}",
+            serde_json::json!({"format": "poe-policy/1", "robot": a.robot, "policy": p, "threshold_in_force": st.health.threshold})
+        );
+        return Ok(());
+    }
+    println!(
+        "{}: threshold {}, keep {}, auto-recalibrate {} (window {}, at least {} samples)",
+        a.robot,
+        match (p.threshold, st.health.threshold) {
+            (Some(t), _) => format!("{t:.4}"),
+            (None, Some(t)) => format!("default ({t:.4})"),
+            (None, None) => "default (twice the fit's RMS, once calibrated)".into(),
+        },
+        p.keep
+            .map_or("all samples".into(), |k| format!("the last {k} samples")),
+        if p.auto_recalibrate == Some(true) {
+            "on"
+        } else {
+            "off"
+        },
+        p.window.unwrap_or(0),
+        p.min_samples.unwrap_or(0)
+    );
+    Ok(())
+}
+
+/// Arguments of `clear-samples`.
+#[derive(clap::Args, Debug)]
+pub struct ClearSamplesArgs {
+    #[command(flatten)]
+    ns: Ns,
+    /// Robot name.
+    #[arg(long)]
+    robot: String,
+    #[command(flatten)]
+    cred: Cred,
+}
+
+/// Runs `clear-samples`.
+pub fn clear_samples(a: ClearSamplesArgs) -> Result<()> {
+    let c = connect(&a.ns)?;
+    let robot = c.robot(&a.robot)?.with_credential(a.cred.credential);
+    let before = robot.status()?.samples;
+    robot.clear_samples()?;
+    println!(
+        "{}: {before} fitting samples forgotten; its model versions, checks and accuracy record are kept",
+        a.robot
+    );
+    Ok(())
+}
+
+/// Arguments of `watch`.
+#[derive(clap::Args, Debug)]
+pub struct WatchArgs {
+    /// Namespace of the daemon; default $POE_CALIB_NAMESPACE, else "default".
+    #[arg(long)]
+    namespace: Option<String>,
+    /// Only this robot's events.
+    #[arg(long)]
+    robot: Option<String>,
+    /// One JSON object per line: {"robot", "time", "unix", "event", ...}.
+    #[arg(long)]
+    json: bool,
+    /// Stop after this many seconds (default: until interrupted).
+    #[arg(long)]
+    seconds: Option<f64>,
+    /// Stop after this many events.
+    #[arg(long)]
+    count: Option<usize>,
+}
+
+/// Runs `watch`: prints the daemon's events as they come.
+pub fn watch(a: WatchArgs) -> Result<()> {
+    use poe_calib_proto::wire::EventKind;
+    let name = namespace(&a.namespace)?;
+    let w = poe_calib_client::Watcher::open(&name)
+        .with_context(|| format!("watching namespace {:?}", name.name()))?;
+    let end = a
+        .seconds
+        .map(|s| std::time::Instant::now() + std::time::Duration::from_secs_f64(s.max(0.0)));
+    let mut seen = 0;
+    if !a.json {
+        eprintln!("watching namespace {:?} (Ctrl-C stops)", name.name());
+    }
+    loop {
+        let left = end.map(|e| e.saturating_duration_since(std::time::Instant::now()));
+        if left.is_some_and(|l| l.is_zero()) || a.count.is_some_and(|c| seen >= c) {
+            return Ok(());
+        }
+        let wait = left
+            .unwrap_or(std::time::Duration::from_secs(1))
+            .min(std::time::Duration::from_secs(1));
+        for e in w.next_events(wait)? {
+            if a.robot.as_ref().is_some_and(|r| *r != e.robot) {
+                continue;
+            }
+            let time = poe_calib_proto::wire::iso_utc(e.unix);
+            let (kind, text, mut json) = match &e.kind {
+                EventKind::Health {
+                    from,
+                    to,
+                    check_rms,
+                    threshold,
+                } => (
+                    "health",
+                    format!("{from} -> {to} (check RMS {check_rms:.4}, threshold {threshold:.4})"),
+                    serde_json::json!({"from": from, "to": to, "check_rms": check_rms, "threshold": threshold}),
+                ),
+                EventKind::Version { version, reason } => (
+                    "version",
+                    format!("version {version} is current ({reason})"),
+                    serde_json::json!({"version": version, "reason": reason}),
+                ),
+                EventKind::Rollback { version } => (
+                    "rollback",
+                    format!("rolled back to version {version}"),
+                    serde_json::json!({"version": version}),
+                ),
+                EventKind::RecalibrationKept { reason } => (
+                    "recalibration-kept",
+                    reason.clone(),
+                    serde_json::json!({"reason": reason}),
+                ),
+            };
+            if a.json {
+                json["robot"] = e.robot.clone().into();
+                json["time"] = time.into();
+                json["unix"] = e.unix.into();
+                json["event"] = kind.into();
+                println!("{json}");
+            } else {
+                println!("{time}  {:<20} {kind:<19} {text}", e.robot);
+            }
+            seen += 1;
+            if a.count.is_some_and(|c| seen >= c) {
+                return Ok(());
+            }
+        }
+    }
 }

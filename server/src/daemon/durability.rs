@@ -29,6 +29,12 @@ pub(super) enum ChangeKind {
     Version(StoredVersion),
     /// A rollback to a version.
     Current(u32),
+    /// An accuracy point (applied when scored; nothing to do once durable).
+    Point,
+    /// A robot's new drift-watch policy.
+    Policy(store::RobotPolicy),
+    /// A trim of the robot's oldest samples.
+    Trim(u64),
 }
 
 /// Which journal (and writer thread) a commit goes to.
@@ -244,6 +250,7 @@ impl Daemon {
         else {
             return; // removed meanwhile
         };
+        let robot = change.robot;
         match change.kind {
             ChangeKind::Batch {
                 client,
@@ -252,16 +259,38 @@ impl Daemon {
                 digest,
             } => {
                 if ok {
-                    r.commit_batch_digest(client, sequence, &change.record, count, digest);
+                    let checks =
+                        r.commit_batch_digest(client, sequence, &change.record, count, digest);
+                    if let Some(samples) = checks {
+                        self.checked(&robot, &samples);
+                    }
                 } else {
                     r.abandon_batch(client, sequence, count);
                     r.abandon_digest(digest);
                 }
             }
-            ChangeKind::Version(v) if ok => r.commit_version(v),
+            ChangeKind::Version(v) if ok => {
+                let (version, reason) = (v.version, v.reason.name().to_string());
+                r.commit_version(v);
+                self.publish(&robot, EventKind::Version { version, reason });
+            }
             ChangeKind::Version(v) => r.abandon_version(&v),
-            ChangeKind::Current(v) if ok => r.commit_current(v),
+            ChangeKind::Current(v) if ok => {
+                r.commit_current(v);
+                self.publish(&robot, EventKind::Rollback { version: v });
+            }
             ChangeKind::Current(_) => {}
+            ChangeKind::Point if !ok => {
+                tracing::error!(
+                    robot,
+                    "an accuracy point could not be written; it is lost at the next restart"
+                );
+            }
+            ChangeKind::Point => {}
+            ChangeKind::Policy(p) if ok => r.policy = p,
+            ChangeKind::Policy(_) => {}
+            ChangeKind::Trim(k) if ok => r.apply_trim(k),
+            ChangeKind::Trim(_) => {}
         }
     }
 }

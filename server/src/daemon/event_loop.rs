@@ -263,7 +263,9 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
         keys,
         wake: listener,
         woken: false,
+        events: None,
     };
+    d.events = Events::open(&d.node);
     tracing::info!(namespace = d.cfg.namespace.name(), "serving");
     d.serve(&shutdown, &control_sub, &results);
     d.shut_down(&results);
@@ -308,6 +310,7 @@ impl Daemon {
             if last_sweep.elapsed() >= interval {
                 let full = last_full_sweep.elapsed() >= 10 * interval;
                 self.sweep(if full { Sweep::Full } else { Sweep::Quick });
+                self.retain();
                 // Calibrations waiting for a thread are told their place once a second.
                 self.tell_places(None);
                 if full {

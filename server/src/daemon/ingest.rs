@@ -190,7 +190,13 @@ impl Daemon {
         // every record: a batch recorded for another client or session, or changed, fails it.
         // Its content digest is that of the journal record the batch would be stored as, made
         // here once and used again for deduplication and the commit.
-        let record = store::batch_record(
+        let check = h.flags & wire::FLAG_CHECK != 0;
+        let make = if check {
+            store::check_record
+        } else {
+            store::batch_record
+        };
+        let record = make(
             r.incarnation(),
             client,
             sequence,
@@ -241,7 +247,8 @@ impl Daemon {
             }
         }
         let held = r.samples.len() + r.pending_samples;
-        if held + records.len() > max {
+        // Checks are not fitting samples: a robot keeps its recent ones only.
+        if !check && held + records.len() > max {
             return Err(Refusal(
                 ErrorCode::StoreFull,
                 format!(
@@ -266,6 +273,7 @@ impl Daemon {
         touched: &mut Vec<Change>,
     ) -> (Reply, Option<u64>) {
         let sequence = h.sequence;
+        let digest = store::dedup_digest(&record, digest);
         let gen = self.next_gen[Lane::Batches as usize];
         let r = self
             .store
@@ -391,7 +399,7 @@ fn check_header(h: &BatchHeader, records: &[SampleRecord]) -> Result<String, Ref
             ),
         ));
     }
-    if h.flags & !wire::FLAG_REPEAT != 0 || h.reserved != 0 {
+    if h.flags & !(wire::FLAG_REPEAT | wire::FLAG_CHECK) != 0 || h.reserved != 0 {
         return Err(Refusal(
             ErrorCode::Malformed,
             format!(

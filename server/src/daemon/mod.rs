@@ -44,6 +44,7 @@
 //! | `durability.rs` | generations of changes, the writer threads (append + `fdatasync`), acknowledgements once durable | the loop and two writer threads |
 //! | `pool.rs` | the solver pool's two classes of threads, their queues, coalescing, `Queued` places | the loop |
 //! | `solver.rs` | calibration options, jobs, the solver threads, a finished solve stored as a version | the loop and the solver threads |
+//! | `watch.rs` | drift watch: check batches scored, health, events, policy, retention, `clear-samples` | the loop |
 //! | `store.rs` | the robots in memory, the journal and model logs, recovery, compaction | called from the above |
 //! | `auth.rs` | the daemon's key and the robots' MAC keys | called from the above |
 //!
@@ -85,6 +86,7 @@ mod pool;
 mod requests;
 mod solver;
 mod store;
+mod watch;
 
 use clients::*;
 use durability::*;
@@ -93,6 +95,7 @@ pub use event_loop::{run, stop};
 use pool::*;
 use requests::{unauthorised_message, unknown_robot, ClientId, Outcome};
 use solver::*;
+use watch::Events;
 
 use store::Seen;
 pub use store::{verify, LogVerification, StoreError, Verification};
@@ -114,7 +117,7 @@ use poe_calib_proto::services::{
 };
 use poe_calib_proto::wire::{
     self, codec, BatchHeader, CalibrateOptions, Credential, Envelope, ErrorCode, Namespace, Reply,
-    ReplyEnvelope, Request, RobotStatus, SampleRecord, Status, PROTOCOL_VERSION,
+    EventKind, ReplyEnvelope, Request, RobotStatus, SampleRecord, Status, PROTOCOL_VERSION,
 };
 use poe_calib_proto::{MeasurementSet, PoeModel};
 use std::collections::{HashMap, VecDeque};
@@ -242,6 +245,8 @@ struct Daemon {
     /// A wake-up other than a request's was taken from the listener during a pass (so the
     /// loop makes another pass before it sleeps).
     woken: bool,
+    /// The event publisher (drift watch), if iceoryx2 gave it.
+    events: Option<Events>,
 }
 
 /// Raises the calling thread's scheduling priority (nice -10) and asks for a short slice

@@ -43,6 +43,10 @@ pub(super) struct Prepared {
     pub(super) options: SolveOptions,
     /// K-fold cross-validation requested with it.
     pub(super) cv: Option<usize>,
+    /// Fit only the last this many samples.
+    pub(super) window: Option<usize>,
+    /// Why it runs (a request, or drift).
+    pub(super) reason: store::Reason,
 }
 
 /// One robot's calibrations: at most one waiting for a thread, one running, and one that
@@ -125,8 +129,22 @@ impl Daemon {
         let Some(r) = self.store.robots.get(&robot) else {
             return unknown_robot(&robot);
         };
+        let window = match options.window {
+            Some(0) => {
+                return Outcome::Fail(
+                    ErrorCode::InvalidArgument,
+                    "options.window: 0 samples; give at least 1".into(),
+                )
+            }
+            w => w.map(|w| w.min(usize::MAX as u64) as usize),
+        };
         let prepared = match solve_options(&options, &r.nominal) {
-            Ok((options, cv)) => Prepared { options, cv },
+            Ok((options, cv)) => Prepared {
+                options,
+                cv,
+                window,
+                reason: store::Reason::Requested,
+            },
             Err(e) => return Outcome::Fail(ErrorCode::InvalidArgument, e),
         };
         let s = self.solving.entry(robot.clone()).or_default();
@@ -142,8 +160,10 @@ impl Daemon {
     }
 
     /// Puts a robot's calibration in its class's queue (or joins the one waiting there).
-    fn enqueue(&mut self, robot: &str, prepared: Prepared, waiters: Waiters) {
-        let samples = self.store.robots.get(robot).map_or(0, |r| r.samples.len());
+    pub(super) fn enqueue(&mut self, robot: &str, prepared: Prepared, waiters: Waiters) {
+        let samples = self.store.robots.get(robot).map_or(0, |r| {
+            r.samples.len().min(prepared.window.unwrap_or(usize::MAX))
+        });
         let class = if prepared.cv.is_none() && samples <= SMALL_JOB_SAMPLES {
             Class::Small
         } else {
@@ -151,6 +171,10 @@ impl Daemon {
         };
         let s = self.solving.entry(robot.to_string()).or_default();
         let fresh = s.waiting.is_none();
+        if fresh && waiters.is_empty() {
+            // Nobody waits for it (an automatic recalibration).
+            s.waiting = Some((prepared.clone(), Vec::new()));
+        }
         for w in waiters {
             join(&mut s.waiting, prepared.clone(), w);
         }
@@ -198,6 +222,9 @@ impl Daemon {
             samples: r.samples.clone(),
             options: prepared.options,
             cv: prepared.cv,
+            window: prepared.window,
+            policy: r.policy.clone(),
+            reason: prepared.reason,
         };
         let samples = r.samples.len();
         let sent = self.pool.lanes[class as usize]

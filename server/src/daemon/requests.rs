@@ -221,7 +221,9 @@ impl Daemon {
         // else about it, so a caller without the credential learns only whether the robot exists.
         if let Request::Calibrate { robot, .. }
         | Request::Rollback { robot, .. }
-        | Request::Remove { robot, .. } = &env.body
+        | Request::Remove { robot, .. }
+        | Request::SetPolicy { robot, .. }
+        | Request::ClearSamples { robot, .. } = &env.body
         {
             if !self.authorised(client, request, robot, &env.body) {
                 return;
@@ -258,6 +260,11 @@ impl Daemon {
             }
             Request::Remove { robot, .. } => self.remove(&robot),
             Request::Status => Outcome::Answer(Reply::Status(self.status())),
+            Request::SetPolicy { robot, policy, .. } => {
+                self.set_policy(client, request, &robot, &policy)
+            }
+            Request::ClearSamples { robot, .. } => self.clear_samples(client, request, &robot),
+            Request::Accuracy { robot } => self.accuracy(&robot),
         };
         self.answer(client, request, outcome);
     }
@@ -512,6 +519,8 @@ impl Daemon {
                 batches: r.batches,
                 rejected: self.rejected.get(&r.name).copied().unwrap_or(0),
                 damaged_records: r.damaged_records,
+                health: watch::health(r),
+                policy: r.policy.to_wire(),
             })
             .collect();
         robots.sort_by(|a, b| a.name.cmp(&b.name));

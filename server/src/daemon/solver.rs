@@ -20,6 +20,7 @@ pub(super) enum WorkerMsg {
         robot: String,
         class: Class,
         samples: u64,
+        reason: store::Reason,
         result: Box<Result<crate::engine::Calibration, String>>,
     },
 }
@@ -32,6 +33,12 @@ pub(super) struct Job {
     pub(super) options: SolveOptions,
     /// K-fold cross-validation requested with it.
     pub(super) cv: Option<usize>,
+    /// Fit only the last this many samples.
+    pub(super) window: Option<usize>,
+    /// The robot's policy (its retention bounds the window too).
+    pub(super) policy: store::RobotPolicy,
+    /// Why it runs.
+    pub(super) reason: store::Reason,
 }
 
 /// Who waits for a calibration: (client, request).
@@ -60,7 +67,7 @@ pub(super) fn worker(
             robot: job.robot.clone(),
             n_joints: job.nominal.dof(),
             sigma: None,
-            samples: job.samples.decode(),
+            samples: watch::fit_window(job.samples.decode(), job.window, &job.policy),
             ..Default::default()
         };
         let samples = data.samples.len() as u64;
@@ -100,6 +107,7 @@ pub(super) fn worker(
             robot: job.robot,
             class,
             samples,
+            reason: job.reason,
             result: Box::new(result),
         });
         wake();
@@ -213,6 +221,7 @@ impl Daemon {
                 robot,
                 class,
                 samples,
+                reason,
                 result,
             } => {
                 let waiters = self
@@ -221,8 +230,17 @@ impl Daemon {
                     .and_then(|s| s.running.take())
                     .unwrap_or_default();
                 match *result {
+                    Ok(cal) if reason == store::Reason::Drift => {
+                        match self.adopt_drift_version(&robot, &cal.model) {
+                            Ok(()) => self.store_version(&robot, cal, samples, reason, waiters),
+                            Err(why) => {
+                                tracing::info!(robot, %why, "automatic recalibration not adopted");
+                                self.publish(&robot, EventKind::RecalibrationKept { reason: why });
+                            }
+                        }
+                    }
                     Ok(cal) if self.store.robots.contains_key(&robot) => {
-                        self.store_version(&robot, cal, samples, waiters)
+                        self.store_version(&robot, cal, samples, reason, waiters)
                     }
                     Ok(_) => {
                         for (c, q) in waiters {
@@ -235,6 +253,14 @@ impl Daemon {
                         }
                     }
                     Err(e) => {
+                        if reason == store::Reason::Drift {
+                            self.publish(
+                                &robot,
+                                EventKind::RecalibrationKept {
+                                    reason: format!("the recalibration failed: {e}"),
+                                },
+                            );
+                        }
                         for (c, q) in waiters {
                             self.error(c, q, ErrorCode::CalibrationFailed, e.clone());
                         }
@@ -252,6 +278,7 @@ impl Daemon {
         robot: &str,
         mut cal: crate::engine::Calibration,
         samples: u64,
+        reason: store::Reason,
         waiters: Waiters,
     ) {
         let r = self
@@ -265,7 +292,7 @@ impl Daemon {
         }
         let report = serde_json::to_string(&cal.report).expect("report serialises");
         let rms = Some(cal.report.after.position_rms);
-        let (stored, rec) = r.prepare_version(&cal.model, &report, samples, rms);
+        let (stored, rec) = r.prepare_version(&cal.model, &report, samples, rms, reason);
         let version = stored.version;
         let change = Change {
             robot: robot.to_string(),

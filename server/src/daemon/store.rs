@@ -20,6 +20,18 @@
 //!   `batches u64 | clients u32 | per client: client u64, exact u64, settled u64, touched u64,
 //!   above u32, above × u64 | digest algorithm u32 | digests u32 | digests × u64`, oldest first.
 //!
+//! - kind 6, a check batch: laid out as a batch (kind 1); its samples are the robot's checks,
+//!   never fitted;
+//! - kind 7, an accuracy point (in `models.log`): `unix u64 | version u32 | count u32 | rms f64 |
+//!   max f64 | mean f64 | rotation rms f64 (NaN: none) | state u8 | up f64 | down f64` (the
+//!   drift test's state after the point);
+//! - kind 8, a robot's drift-watch policy (in `models.log`): its `Policy` as JSON;
+//! - kind 9, a trim: `count u64`, the robot's oldest `count` fitting samples are dropped
+//!   (retention, `clear-samples`).
+//!
+//! A version record may end with one more byte, why it was made (0 requested, 1 drift); older
+//! records without it read as requested.
+//!
 //! **Reading back.** Both logs are mapped read-only and replayed in place; the samples a robot
 //! holds stay in the journal's mapping ([`Samples`]), so a restart costs about one pass over the
 //! file's bytes (checksums and framing), not a copy of them: 0.25 s for 10 M samples (1.5 GB)
@@ -50,8 +62,9 @@
 //!   nothing acknowledged, unless the disk itself damaged the last record, which a log cannot
 //!   tell from a tear.
 
+use crate::engine::drift::{Detector, HealthState};
 use poe_calib_proto::formats::{model_to_json, parse_model};
-use poe_calib_proto::wire::{Credential, PublicKey, SampleRecord, VersionInfo};
+use poe_calib_proto::wire::{AccuracyPoint, Credential, PublicKey, SampleRecord, VersionInfo};
 use poe_calib_proto::{PoeModel, Sample};
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
@@ -93,6 +106,22 @@ const KIND_SAMPLES: u8 = 4;
 /// Written by compaction after a robot's samples: its deduplication state (the sequences per
 /// client and the recent batch digests) as it was.
 const KIND_DEDUP: u8 = 5;
+/// A check batch: a batch's layout, its samples kept as checks.
+const KIND_CHECK: u8 = 6;
+/// An accuracy point, in the models' log.
+const KIND_POINT: u8 = 7;
+/// A drift-watch policy, in the models' log.
+const KIND_POLICY: u8 = 8;
+/// A trim of a robot's oldest fitting samples, in the journal.
+const KIND_TRIM: u8 = 9;
+/// Check batches a robot keeps in memory (the recent checks an automatic recalibration is
+/// judged on); older ones stay in the journal until compaction.
+pub const MAX_CHECK_BATCHES: usize = 64;
+/// Points of a robot's accuracy record kept (the oldest are dropped).
+pub const MAX_POINTS: usize = 4096;
+/// A check batch's digest differs from the same samples' as a fitting batch, so that pushing a
+/// file as checks after pushing it for fitting is not taken for a repeat.
+const CHECK_DIGEST_SALT: u64 = 0x6368_6563_6b5f_7631;
 /// The algorithm of the digests in a [`KIND_DEDUP`] record: [`batch_digest`]. A snapshot made with
 /// another algorithm restores the sequences and forgets the digests.
 const DIGEST_XXH3_SEEDED: u32 = 1;
@@ -507,6 +536,41 @@ impl Samples {
             .filter(|c| !c.is_empty())
     }
 
+    /// Drops the oldest `k` samples (all, when there are fewer). The bytes of chunks made
+    /// here are freed now; stretches of the journal's mapping are released at the next
+    /// compaction.
+    fn drop_front(&mut self, k: usize) {
+        let mut k = k.min(self.len);
+        self.len -= k;
+        let n = self.n_joints;
+        while k > 0 {
+            if let Some((m, a, b)) = self.mapped.first_mut() {
+                let (used, count) = walk_front(&m.bytes()[*a..*b], n, k);
+                k -= count;
+                if *a + used == *b {
+                    self.mapped.remove(0);
+                } else {
+                    *a += used;
+                }
+            } else if let Some(c) = self.sealed.first() {
+                let (used, count) = walk_front(c, n, k);
+                k -= count;
+                if used == c.len() {
+                    self.sealed.remove(0);
+                } else {
+                    self.sealed[0] = Arc::new(c[used..].to_vec());
+                }
+            } else {
+                let (used, count) = walk_front(&self.open, n, k);
+                k -= count;
+                self.open.drain(..used);
+                if count == 0 {
+                    break;
+                }
+            }
+        }
+    }
+
     /// Every sample, decoded (they were validated on the way in).
     pub fn decode(&self) -> Vec<Sample> {
         let mut out = Vec::with_capacity(self.len);
@@ -526,6 +590,60 @@ impl Samples {
     }
 }
 
+/// The bytes and count of up to `k` whole compact records at the front of `b`.
+fn walk_front(b: &[u8], n_joints: usize, k: usize) -> (usize, usize) {
+    let (mut at, mut count) = (0, 0);
+    while count < k && at + 8 <= b.len() {
+        let kind = u32::from_le_bytes(b[at..at + 4].try_into().expect("4 bytes"));
+        let flags = u32::from_le_bytes(b[at + 4..at + 8].try_into().expect("4 bytes"));
+        at += compact_len_of(kind, flags, n_joints);
+        count += 1;
+    }
+    (at.min(b.len()), count)
+}
+
+/// Every compact record of `b`, decoded (they were validated on the way in).
+fn decode_all(b: &[u8], n_joints: usize) -> Vec<Sample> {
+    let mut out = Vec::new();
+    let mut at = 0;
+    while at < b.len() {
+        let (r, n) = decode_compact(&b[at..], n_joints).expect("stored records decode");
+        out.push(
+            r.to_sample(out.len(), n_joints)
+                .expect("stored records are valid"),
+        );
+        at += n;
+    }
+    out
+}
+
+/// A health state's byte in an accuracy point record.
+fn state_code(s: HealthState) -> u8 {
+    match s {
+        HealthState::Uncalibrated => 0,
+        HealthState::Ok => 1,
+        HealthState::Drifting => 2,
+    }
+}
+
+/// A health state as the protocol names it.
+pub fn state_name(s: HealthState) -> &'static str {
+    match s {
+        HealthState::Uncalibrated => "uncalibrated",
+        HealthState::Ok => "ok",
+        HealthState::Drifting => "drifting",
+    }
+}
+
+fn state_of(code: u8) -> Option<HealthState> {
+    match code {
+        0 => Some(HealthState::Uncalibrated),
+        1 => Some(HealthState::Ok),
+        2 => Some(HealthState::Drifting),
+        _ => None,
+    }
+}
+
 /// One model version, in memory (its report lives in the journal only).
 #[derive(Clone, Debug)]
 pub struct StoredVersion {
@@ -539,6 +657,98 @@ pub struct StoredVersion {
     pub rms_position: Option<f64>,
     /// The model, `poe-model/1` JSON.
     pub model: String,
+    /// Why it was made.
+    pub reason: Reason,
+}
+
+/// Why a version was made.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Reason {
+    /// The nominal model (version 0).
+    Nominal,
+    /// A calibrate request.
+    Requested,
+    /// An automatic recalibration after the robot turned drifting.
+    Drift,
+}
+
+impl Reason {
+    /// As the protocol names it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Reason::Nominal => "nominal",
+            Reason::Requested => "requested",
+            Reason::Drift => "drift",
+        }
+    }
+}
+
+/// A drift-watch policy with every field resolved.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RobotPolicy {
+    /// Drift threshold (position RMS); `None`: twice the current fit's RMS.
+    pub threshold: Option<f64>,
+    /// Fitting samples kept; `None`: all.
+    pub keep: Option<u64>,
+    /// Recalibrate automatically when drifting.
+    pub auto_recalibrate: bool,
+    /// Samples an automatic recalibration fits.
+    pub window: u64,
+    /// Fewest samples for an automatic recalibration.
+    pub min_samples: u64,
+}
+
+impl Default for RobotPolicy {
+    fn default() -> Self {
+        RobotPolicy {
+            threshold: None,
+            keep: None,
+            auto_recalibrate: false,
+            window: 1000,
+            min_samples: 20,
+        }
+    }
+}
+
+impl RobotPolicy {
+    /// This policy with the `Some` fields of `change` applied (a threshold or keep of 0 goes
+    /// back to the default); why not, when a value is out of range.
+    pub fn changed(&self, change: &poe_calib_proto::wire::Policy) -> Result<RobotPolicy, String> {
+        let mut p = self.clone();
+        if let Some(t) = change.threshold {
+            if !(t.is_finite() && t >= 0.0) {
+                return Err(format!("policy.threshold: {t} is not a length >= 0"));
+            }
+            p.threshold = (t > 0.0).then_some(t);
+        }
+        if let Some(k) = change.keep {
+            p.keep = (k > 0).then_some(k);
+        }
+        if let Some(a) = change.auto_recalibrate {
+            p.auto_recalibrate = a;
+        }
+        if let Some(w) = change.window {
+            if w == 0 {
+                return Err("policy.window: 0 samples; give at least 1".into());
+            }
+            p.window = w;
+        }
+        if let Some(m) = change.min_samples {
+            p.min_samples = m;
+        }
+        Ok(p)
+    }
+
+    /// As the protocol reports it.
+    pub fn to_wire(&self) -> poe_calib_proto::wire::Policy {
+        poe_calib_proto::wire::Policy {
+            threshold: self.threshold,
+            keep: self.keep,
+            auto_recalibrate: Some(self.auto_recalibrate),
+            window: Some(self.window),
+            min_samples: Some(self.min_samples),
+        }
+    }
 }
 
 #[derive(Clone, Serialize, Deserialize)]
@@ -651,6 +861,18 @@ pub struct RobotStore {
     digest_order: std::collections::VecDeque<u64>,
     /// Digests of pending batches, with their commit's generation.
     pending_digests: HashMap<u64, u64>,
+    /// The recent check batches, oldest first (at most [`MAX_CHECK_BATCHES`]).
+    pub checks: std::collections::VecDeque<Arc<Vec<Sample>>>,
+    /// Check batches stored.
+    pub check_batches: u64,
+    /// The accuracy record, oldest first (at most [`MAX_POINTS`]).
+    pub accuracy: std::collections::VecDeque<AccuracyPoint>,
+    /// The drift test's state against the current version.
+    pub detector: Detector,
+    /// Check points scored against the current version.
+    pub checks_of_current: u64,
+    /// The drift-watch policy.
+    pub policy: RobotPolicy,
 }
 
 /// Batches whose content digest a robot remembers (8 bytes each, twice): a retried push comes
@@ -672,9 +894,45 @@ pub fn batch_record(
     n_joints: usize,
     records: &[SampleRecord],
 ) -> Vec<u8> {
+    batch_record_of(KIND_BATCH, incarnation, client, sequence, n_joints, records)
+}
+
+/// The journal record of a check batch (module doc, kind 6): a batch's layout.
+pub fn check_record(
+    incarnation: u64,
+    client: u64,
+    sequence: u64,
+    n_joints: usize,
+    records: &[SampleRecord],
+) -> Vec<u8> {
+    batch_record_of(KIND_CHECK, incarnation, client, sequence, n_joints, records)
+}
+
+/// Whether a staged batch record holds checks.
+pub fn is_check_record(rec: &[u8]) -> bool {
+    rec.get(FRAME) == Some(&KIND_CHECK)
+}
+
+/// The digest a batch record is deduplicated by: [`record_digest`], salted for checks.
+pub fn dedup_digest(rec: &[u8], digest: u64) -> u64 {
+    if is_check_record(rec) {
+        digest ^ CHECK_DIGEST_SALT
+    } else {
+        digest
+    }
+}
+
+fn batch_record_of(
+    kind: u8,
+    incarnation: u64,
+    client: u64,
+    sequence: u64,
+    n_joints: usize,
+    records: &[SampleRecord],
+) -> Vec<u8> {
     let n = n_joints.min(poe_calib_proto::MAX_JOINTS);
     let body: usize = records.iter().map(|r| compact_len(r, n)).sum();
-    frame(KIND_BATCH, incarnation, BATCH_FIELDS + body, |b| {
+    frame(kind, incarnation, BATCH_FIELDS + body, |b| {
         b.extend_from_slice(&client.to_le_bytes());
         b.extend_from_slice(&sequence.to_le_bytes());
         b.extend_from_slice(&(n_joints as u32).to_le_bytes());
@@ -889,6 +1147,7 @@ impl RobotStore {
                 samples: 0,
                 rms_position: None,
                 model: e.nominal.clone(),
+                reason: Reason::Nominal,
             }],
             current: 0,
             next_version: 1,
@@ -905,6 +1164,12 @@ impl RobotStore {
             digest_order: Default::default(),
             pending_digests: HashMap::new(),
             damaged_records: 0,
+            checks: Default::default(),
+            check_batches: 0,
+            accuracy: Default::default(),
+            detector: Detector::new(false),
+            checks_of_current: 0,
+            policy: RobotPolicy::default(),
         }
     }
 
@@ -1108,10 +1373,13 @@ impl RobotStore {
     #[cfg(test)]
     /// A staged batch's record is durable: its samples join the robot's.
     pub fn commit_batch(&mut self, client: u64, sequence: u64, rec: &[u8], count: usize) {
-        self.commit_batch_digest(client, sequence, rec, count, record_digest(rec));
+        let d = dedup_digest(rec, record_digest(rec));
+        self.commit_batch_digest(client, sequence, rec, count, d);
     }
 
     /// [`RobotStore::commit_batch`] with the record's [`record_digest`] known.
+    /// The decoded samples of a check batch, to be scored; `None` for a fitting batch (or a
+    /// duplicate).
     pub fn commit_batch_digest(
         &mut self,
         client: u64,
@@ -1119,15 +1387,98 @@ impl RobotStore {
         rec: &[u8],
         count: usize,
         d: u64,
-    ) {
+    ) -> Option<Arc<Vec<Sample>>> {
         if self.pending.remove(&(client, sequence)).is_some() {
             self.pending_samples -= count;
         }
         self.pending_digests.remove(&d);
         if !self.is_duplicate(client, sequence) {
             let (_, compact) = batch_samples(rec);
+            if is_check_record(rec) {
+                return Some(self.apply_check(client, sequence, compact, d));
+            }
             self.apply_batch_digest(client, sequence, compact, count, None, d);
         }
+        None
+    }
+
+    /// A check batch's compact samples: kept among the recent checks (decoded) and its
+    /// sequence and digest remembered; the decoded samples, to be scored.
+    fn apply_check(
+        &mut self,
+        client: u64,
+        sequence: u64,
+        compact: &[u8],
+        d: u64,
+    ) -> Arc<Vec<Sample>> {
+        self.remember_digest(d);
+        let samples = Arc::new(decode_all(compact, self.nominal.dof()));
+        self.checks.push_back(samples.clone());
+        while self.checks.len() > MAX_CHECK_BATCHES {
+            self.checks.pop_front();
+        }
+        self.check_batches += 1;
+        self.note_sequence(client, sequence);
+        samples
+    }
+
+    /// The journal record that drops the robot's oldest `count` fitting samples; it takes
+    /// effect with [`RobotStore::apply_trim`] once durable.
+    pub fn trim_record(&self, count: u64) -> Vec<u8> {
+        frame(KIND_TRIM, self.incarnation, 8, |b| {
+            b.extend_from_slice(&count.to_le_bytes())
+        })
+    }
+
+    /// Drops the robot's oldest `count` fitting samples.
+    pub fn apply_trim(&mut self, count: u64) {
+        self.samples
+            .drop_front(count.min(usize::MAX as u64) as usize);
+    }
+
+    /// The models' log record of an accuracy point with the drift test's state after it.
+    pub fn point_record(&self, p: &AccuracyPoint, d: &Detector) -> Vec<u8> {
+        frame(KIND_POINT, self.incarnation, 65, |b| {
+            b.extend_from_slice(&p.unix.to_le_bytes());
+            b.extend_from_slice(&p.version.to_le_bytes());
+            b.extend_from_slice(&p.count.to_le_bytes());
+            for x in [p.rms, p.max, p.mean, p.rotation_rms.unwrap_or(f64::NAN)] {
+                b.extend_from_slice(&x.to_le_bytes());
+            }
+            b.push(state_code(d.state));
+            b.extend_from_slice(&d.up.to_le_bytes());
+            b.extend_from_slice(&d.down.to_le_bytes());
+        })
+    }
+
+    /// Adds a point to the accuracy record (the oldest dropped past [`MAX_POINTS`]) and takes
+    /// the drift test's state after it.
+    pub fn apply_point(&mut self, p: AccuracyPoint, d: Detector) {
+        if p.version == self.current {
+            self.checks_of_current += 1;
+        }
+        self.accuracy.push_back(p);
+        while self.accuracy.len() > MAX_POINTS {
+            self.accuracy.pop_front();
+        }
+        self.detector = d;
+    }
+
+    /// The models' log record of a policy.
+    pub fn policy_record(&self, p: &RobotPolicy) -> Vec<u8> {
+        let json = serde_json::to_vec(p).expect("a policy serialises");
+        frame(KIND_POLICY, self.incarnation, json.len(), |b| {
+            b.extend_from_slice(&json)
+        })
+    }
+
+    /// The check accuracy of `version`: the RMS of the latest point scored against it.
+    pub fn check_rms_of(&self, version: u32) -> Option<f64> {
+        self.accuracy
+            .iter()
+            .rev()
+            .find(|p| p.version == version)
+            .map(|p| p.rms)
     }
 
     /// A staged batch's record could not be made durable: it is dropped, and a retransmission
@@ -1168,6 +1519,11 @@ impl RobotStore {
     ) {
         self.remember_digest(d);
         self.samples.extend_from(map, compact, count);
+        self.note_sequence(client, sequence);
+    }
+
+    /// A batch (of samples or checks) of `(client, sequence)` is stored.
+    fn note_sequence(&mut self, client: u64, sequence: u64) {
         self.batches += 1;
         let seqs = self.stored_sequences.entry(client).or_default();
         seqs.insert(sequence);
@@ -1203,6 +1559,7 @@ impl RobotStore {
         report: &str,
         samples: u64,
         rms_position: Option<f64>,
+        reason: Reason,
     ) -> (StoredVersion, Vec<u8>) {
         let v = StoredVersion {
             version: self.next_version,
@@ -1210,11 +1567,12 @@ impl RobotStore {
             samples,
             rms_position,
             model: model_to_json(model),
+            reason,
         };
         let rec = frame(
             KIND_VERSION,
             self.incarnation,
-            4 + 8 + 8 + 8 + 4 + v.model.len() + 4 + report.len(),
+            4 + 8 + 8 + 8 + 4 + v.model.len() + 4 + report.len() + 1,
             |b| {
                 b.extend_from_slice(&v.version.to_le_bytes());
                 b.extend_from_slice(&v.created_unix.to_le_bytes());
@@ -1224,6 +1582,7 @@ impl RobotStore {
                 b.extend_from_slice(v.model.as_bytes());
                 b.extend_from_slice(&(report.len() as u32).to_le_bytes());
                 b.extend_from_slice(report.as_bytes());
+                b.push(u8::from(reason == Reason::Drift));
             },
         );
         self.next_version = v.version + 1;
@@ -1247,6 +1606,9 @@ impl RobotStore {
     fn apply_version(&mut self, v: StoredVersion) {
         self.next_version = self.next_version.max(v.version + 1);
         self.current = v.version;
+        // Checks are judged against the current version: a new one starts the test afresh.
+        self.detector = Detector::new(true);
+        self.checks_of_current = 0;
         self.versions.push(v);
         while self.versions.len() > self.max_versions.max(2) {
             let current = self.current;
@@ -1276,6 +1638,17 @@ impl RobotStore {
     pub fn commit_current(&mut self, version: u32) {
         if self.version(version).is_some() {
             self.current = version;
+            self.detector = Detector::new(version != 0);
+            self.checks_of_current = 0;
+        }
+    }
+
+    /// The state of the drift test as the protocol names it.
+    pub fn health_state(&self) -> HealthState {
+        if self.current == 0 {
+            HealthState::Uncalibrated
+        } else {
+            self.detector.state
         }
     }
 
@@ -1289,6 +1662,8 @@ impl RobotStore {
                 samples: v.samples,
                 rms_position: v.rms_position,
                 current: v.version == self.current,
+                reason: v.reason.name().to_string(),
+                check_rms: self.check_rms_of(v.version),
             })
             .collect()
     }
@@ -1721,6 +2096,14 @@ fn compact_journal(
                 pos += rec.len();
                 at = end;
             }
+        }
+        // The recent checks, under a client id no client has (the deduplication state that
+        // follows replaces their sequences).
+        for (i, batch) in r.checks.iter().enumerate() {
+            let recs: Vec<SampleRecord> = batch.iter().map(SampleRecord::from_sample).collect();
+            let rec = check_record(r.incarnation, u64::MAX, i as u64 + 1, n, &recs);
+            w.write_all(&rec).map_err(io(&tmp))?;
+            pos += rec.len();
         }
         let dedup = r.dedup_record();
         w.write_all(&dedup).map_err(io(&tmp))?;
@@ -2277,6 +2660,56 @@ fn replay_one(
                 }
                 ok
             }
+            KIND_CHECK if end - p >= BATCH_FIELDS => {
+                let (client, sequence) = (u64_at(p), u64_at(p + 8));
+                let (n_joints, count) = (u32_at(p + 16) as usize, u32_at(p + 20) as usize);
+                let compact = &data[p + BATCH_FIELDS..end];
+                let ok = n_joints == robot.nominal.dof()
+                    && compact_walk(compact, n_joints) == Some(count);
+                if ok && !robot.is_duplicate(client, sequence) {
+                    let d = batch_digest(n_joints, compact) ^ CHECK_DIGEST_SALT;
+                    robot.apply_check(client, sequence, compact, d);
+                }
+                ok
+            }
+            KIND_TRIM if end - p == 8 => {
+                robot.apply_trim(u64_at(p));
+                true
+            }
+            KIND_POINT if end - p == 65 => {
+                let f =
+                    |at: usize| f64::from_le_bytes(data[at..at + 8].try_into().expect("8 bytes"));
+                match state_of(data[p + 48]) {
+                    Some(state) => {
+                        let rot = f(p + 40);
+                        let point = AccuracyPoint {
+                            unix: u64_at(p),
+                            version: u32_at(p + 8),
+                            count: u32_at(p + 12),
+                            rms: f(p + 16),
+                            max: f(p + 24),
+                            mean: f(p + 32),
+                            rotation_rms: (!rot.is_nan()).then_some(rot),
+                            state: state_name(state).to_string(),
+                        };
+                        let d = Detector {
+                            state,
+                            up: f(p + 49),
+                            down: f(p + 57),
+                        };
+                        robot.apply_point(point, d);
+                        true
+                    }
+                    None => false,
+                }
+            }
+            KIND_POLICY => match serde_json::from_slice::<RobotPolicy>(&data[p..end]) {
+                Ok(policy) => {
+                    robot.policy = policy;
+                    true
+                }
+                Err(_) => false,
+            },
             KIND_SAMPLES if end - p >= SAMPLES_FIELDS => {
                 let (n_joints, count) = (u32_at(p) as usize, u32_at(p + 4) as usize);
                 let ok = n_joints == robot.nominal.dof()
@@ -2297,12 +2730,21 @@ fn replay_one(
                     Some(m) => {
                         let rms =
                             f64::from_le_bytes(data[p + 20..p + 28].try_into().expect("8 bytes"));
+                        // The reason byte follows the report (absent in older records).
+                        let report_end = data.get(p + 32 + ml..p + 36 + ml).map(|b| {
+                            p + 36 + ml + u32::from_le_bytes(b.try_into().expect("4")) as usize
+                        });
+                        let reason = match report_end.and_then(|e| (e < end).then(|| data[e])) {
+                            Some(1) => Reason::Drift,
+                            _ => Reason::Requested,
+                        };
                         robot.apply_version(StoredVersion {
                             version: u32_at(p),
                             created_unix: u64_at(p + 4),
                             samples: u64_at(p + 12),
                             rms_position: (!rms.is_nan()).then_some(rms),
                             model: m.to_string(),
+                            reason,
                         });
                         true
                     }

@@ -48,6 +48,8 @@ macro_rules! multiversion {
 mod batch;
 mod cv;
 mod diagnose;
+/// Drift watch: scores check batches and runs the CUSUM test on them.
+pub mod drift;
 mod frame;
 mod iterate;
 mod jacobian;

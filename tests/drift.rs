@@ -1,0 +1,314 @@
+//! Drift watch end to end: a real daemon process, check batches pushed through the client
+//! library, health in `status`, events received by a watcher in this process, automatic
+//! recalibration on the recent window, and retention and `clear-samples` across `kill -9`.
+//!
+//! The measurements are a laser tracker's or CMM's as a cell produces them: full poses with
+//! Gaussian noise of 0.05 mm per axis and 0.1 mrad per rotation component (the builtin Puma 560
+//! is in millimetres), far below the drift the checks must reveal.
+
+use crate::daemon::Served;
+use poe_calib_client::{simulate, Noise, Robot, SimConfig, Watcher};
+use poe_calib_proto::lie;
+use poe_calib_proto::model::Joint;
+use poe_calib_proto::wire::{CalibrateOptions, EventKind, Policy};
+use poe_calib_proto::{builtin, PoeModel, Sample};
+use std::time::{Duration, Instant};
+
+/// The instrument's noise.
+const NOISE: Noise = Noise::Gauss {
+    pos: 0.05,
+    rot: 1e-4,
+};
+
+/// The noise level a check can reach: the 3-D RMS of the position noise (sigma times root 3).
+fn noise_level() -> f64 {
+    0.05 * 3f64.sqrt()
+}
+
+fn samples(truth: &PoeModel, n: usize, seed: u64) -> Vec<Sample> {
+    simulate(
+        truth,
+        &SimConfig {
+            poses: n,
+            noise: NOISE,
+            seed,
+            ..Default::default()
+        },
+    )
+    .samples
+}
+
+/// `m` with joint `j`'s axis tilted by `angle` rad about a direction perpendicular to it,
+/// through the same point: what a bent link or a worn bearing does.
+fn tilted(m: &PoeModel, j: usize, angle: f64) -> PoeModel {
+    let mut out = m.clone();
+    let joint = &m.joints[j];
+    let (w, v) = (joint.w(), joint.v());
+    let point = w.cross(&v) / w.norm_squared();
+    let perp = w
+        .cross(&nalgebra::Vector3::z())
+        .try_normalize(1e-9)
+        .unwrap_or_else(|| w.cross(&nalgebra::Vector3::x()).normalize());
+    let w2 = lie::so3_exp(&(perp * angle)) * w;
+    let mut tilted = Joint::revolute(w2, point);
+    tilted.limits = joint.limits;
+    tilted.offset = joint.offset;
+    tilted.name = joint.name.clone();
+    out.joints[j] = tilted;
+    out
+}
+
+/// The largest tool displacement a model change makes over `qs`.
+fn max_displacement(a: &PoeModel, b: &PoeModel, qs: &[Sample]) -> f64 {
+    qs.iter()
+        .map(|s| {
+            let n = a.dof();
+            (a.forward(&s.q[..n]).trans - b.forward(&s.q[..n]).trans).norm()
+        })
+        .fold(0.0, f64::max)
+}
+
+fn health(robot: &Robot<'_>) -> poe_calib_proto::wire::Health {
+    robot.status().expect("status").health
+}
+
+/// Waits for the robot's status to satisfy `done`.
+fn wait_for(
+    robot: &Robot<'_>,
+    what: &str,
+    done: impl Fn(&poe_calib_proto::wire::RobotStatus) -> bool,
+) {
+    let t = Instant::now();
+    loop {
+        let s = robot.status().expect("status");
+        if done(&s) {
+            return;
+        }
+        assert!(t.elapsed() < Duration::from_secs(30), "{what}: still {s:?}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// A robot registered on its nominal and calibrated on 60 poses of `truth`.
+fn calibrated<'a>(client: &'a poe_calib_client::Client, name: &str, truth: &PoeModel) -> Robot<'a> {
+    let robot = client
+        .register_robot(name, &builtin::puma560_nominal())
+        .expect("register");
+    robot.push(&samples(truth, 60, 1)).expect("push");
+    let cal = robot
+        .calibrate(&CalibrateOptions::default(), |_, _| {})
+        .expect("calibrate");
+    assert_eq!(cal.version, 1);
+    robot
+}
+
+#[test]
+fn a_drifting_robot_is_caught_announced_and_recalibrated_from_its_recent_window() {
+    let srv = Served::start("drift", &[]);
+    let client = srv.client();
+    let truth = builtin::puma560_actual();
+    let robot = calibrated(&client, "cell-1", &truth);
+    assert_eq!(health(&robot).state, "ok", "calibrated, no check yet");
+    robot
+        .set_policy(&Policy {
+            auto_recalibrate: Some(true),
+            window: Some(60),
+            min_samples: Some(40),
+            ..Default::default()
+        })
+        .expect("policy");
+    let watcher = Watcher::open(&srv.ns.ns).expect("watcher");
+
+    // Checks of the calibrated truth: ok, scored against version 1, near the noise level.
+    for seed in 100..103 {
+        robot
+            .push_checks(&samples(&truth, 20, seed))
+            .expect("checks");
+    }
+    let h = health(&robot);
+    assert_eq!(h.state, "ok");
+    assert_eq!(h.checked_version, Some(1));
+    assert_eq!(h.checks, 3);
+    let rms = h.check_rms.expect("a check RMS");
+    assert!(
+        rms < 1.5 * noise_level(),
+        "check RMS {rms} against noise {}",
+        noise_level()
+    );
+    assert!(h.threshold.expect("a threshold") > rms);
+    assert!(h.last_check.expect("a time").ends_with('Z'));
+    assert_eq!(
+        robot.status().unwrap().samples,
+        60,
+        "checks are not fitting samples"
+    );
+
+    // The robot drifts: joint 2's axis tilts by 2 mrad. The cell keeps measuring.
+    let drifted = tilted(&truth, 1, 2e-3);
+    let moved = max_displacement(&truth, &drifted, &samples(&truth, 200, 5));
+    assert!(
+        (0.5..3.0).contains(&moved),
+        "the tilt moves the tool by up to {moved} mm"
+    );
+    robot
+        .push(&samples(&drifted, 60, 2))
+        .expect("recent samples");
+    let mut turned = None;
+    for k in 1..=3 {
+        robot
+            .push_checks(&samples(&drifted, 20, 200 + k))
+            .expect("checks");
+        if health(&robot).state != "ok" {
+            turned = Some(k);
+            break;
+        }
+    }
+    let k = turned.expect("drifting within three check batches of 20");
+    eprintln!("turned drifting after {k} check batch(es)");
+
+    // A subscriber heard it, and then the automatic recalibration's new version.
+    let (mut saw_drift, mut new_version) = (false, None);
+    let t = Instant::now();
+    while new_version.is_none() && t.elapsed() < Duration::from_secs(30) {
+        for e in watcher.next_events(Duration::from_millis(500)).unwrap() {
+            assert_eq!(e.robot, "cell-1");
+            match e.kind {
+                EventKind::Health { to, from, .. } if to == "drifting" => {
+                    assert_eq!(from, "ok");
+                    saw_drift = true;
+                }
+                EventKind::Version { version, reason } => {
+                    assert!(saw_drift, "the version came after the drift event");
+                    assert_eq!(reason, "drift");
+                    new_version = Some(version);
+                }
+                EventKind::RecalibrationKept { reason } => panic!("recalibration kept: {reason}"),
+                _ => {}
+            }
+        }
+    }
+    assert!(saw_drift, "a watcher received the health change");
+    let v = new_version.expect("an automatic recalibration");
+    assert_eq!(v, 2);
+    let history = robot.history().unwrap();
+    let h2 = history.iter().find(|h| h.version == 2).expect("version 2");
+    assert_eq!(h2.reason, "drift");
+    assert!(h2.current);
+    assert_eq!(h2.samples, 60, "fitted on the recent window only");
+    assert_eq!(history[1].reason, "requested");
+
+    // Checks against the new version are back near the noise level, and the robot is ok.
+    robot
+        .push_checks(&samples(&drifted, 20, 300))
+        .expect("checks");
+    let h = health(&robot);
+    assert_eq!(h.state, "ok");
+    assert_eq!(h.checked_version, Some(2));
+    let rms = h.check_rms.unwrap();
+    assert!(
+        rms < 1.5 * noise_level(),
+        "check RMS {rms} after recalibration, noise level {}",
+        noise_level()
+    );
+    // The accuracy record holds every point, with its version and state.
+    let points = robot.accuracy().unwrap();
+    assert_eq!(points.len() as u64, 3 + k + 1);
+    assert!(points.iter().any(|p| p.state == "drifting"));
+    assert_eq!(points.last().unwrap().version, 2);
+}
+
+/// The test's design: the drift test's decision boundary gives an in-control run length of
+/// more than 1e5 batches (`engine::drift`), so 200 batches alarm with probability below 0.2 %;
+/// the seeds are fixed, so this run is one draw, the same every time.
+#[test]
+fn two_hundred_check_batches_of_a_robot_that_holds_raise_no_alarm() {
+    let srv = Served::start("drift-quiet", &[]);
+    let client = srv.client();
+    let truth = builtin::puma560_actual();
+    let robot = calibrated(&client, "steady", &truth);
+    let watcher = Watcher::open(&srv.ns.ns).expect("watcher");
+    let mut worst: f64 = 0.0;
+    for seed in 0..200 {
+        robot
+            .push_checks(&samples(&truth, 20, 10_000 + seed))
+            .expect("checks");
+        let h = health(&robot);
+        assert_eq!(h.state, "ok", "a false alarm at batch {seed}: {h:?}");
+        worst = worst.max(h.check_rms.unwrap());
+    }
+    eprintln!("200 check batches: worst batch RMS {worst:.4} mm");
+    assert_eq!(health(&robot).checks, 200);
+    let events = watcher.next_events(Duration::from_millis(200)).unwrap();
+    assert!(
+        events
+            .iter()
+            .all(|e| !matches!(e.kind, EventKind::Health { .. })),
+        "no health event: {events:?}"
+    );
+}
+
+#[test]
+fn retention_clear_samples_and_checks_survive_kill_9() {
+    let mut srv = Served::start("drift-durable", &[]);
+    let truth = builtin::puma560_actual();
+    let credential;
+    {
+        let client = srv.client();
+        let robot = calibrated(&client, "kept", &truth);
+        credential = robot.credential();
+        robot.push_checks(&samples(&truth, 20, 50)).unwrap();
+        // Retention: keep the last 100; 1500 more are trimmed at housekeeping.
+        robot
+            .set_policy(&Policy {
+                keep: Some(100),
+                ..Default::default()
+            })
+            .unwrap();
+        robot.push(&samples(&truth, 1500, 3)).unwrap();
+        wait_for(&robot, "retention", |s| s.samples == 100);
+        // A fit on a window uses only the window.
+        let cal = robot
+            .calibrate(
+                &CalibrateOptions {
+                    window: Some(40),
+                    ..Default::default()
+                },
+                |_, _| {},
+            )
+            .unwrap();
+        assert_eq!(cal.version, 2);
+        // A second robot forgets its samples and keeps its model.
+        let other = calibrated(&client, "cleared", &truth);
+        other.clear_samples().unwrap();
+        assert_eq!(other.status().unwrap().samples, 0);
+        other.push(&samples(&truth, 7, 9)).unwrap();
+    }
+    srv.d.kill9();
+    srv.d.restart();
+    let client = srv.client();
+    let robot = client.robot("kept").unwrap().with_credential(credential);
+    let s = robot.status().unwrap();
+    assert_eq!(s.samples, 100, "the trim is durable");
+    assert_eq!(s.policy.keep, Some(100), "the policy is durable");
+    assert_eq!(s.model_version, 2);
+    assert_eq!(
+        robot.history().unwrap()[2].samples,
+        40,
+        "the window's version"
+    );
+    let points = robot.accuracy().unwrap();
+    assert_eq!(points.len(), 1, "the accuracy record is durable");
+    assert_eq!(points[0].version, 1);
+    assert_eq!(
+        s.health.state, "ok",
+        "a new version is current; no check against it yet"
+    );
+    assert_eq!(s.health.checks, 0);
+    let other = client.robot("cleared").unwrap();
+    let s = other.status().unwrap();
+    assert_eq!(s.samples, 7, "cleared, then 7 pushed");
+    assert_eq!(s.model_version, 1, "the model history stays");
+    // Checks kept in memory survive too: an automatic recalibration is judged on them.
+    robot.push_checks(&samples(&truth, 20, 51)).unwrap();
+    assert_eq!(robot.accuracy().unwrap().len(), 2);
+}
