@@ -7,9 +7,7 @@
 //! is in millimetres), far below the drift the checks must reveal.
 
 use crate::daemon::Served;
-use poe_calib_client::{simulate, Noise, Robot, SimConfig, Watcher};
-use poe_calib_proto::lie;
-use poe_calib_proto::model::Joint;
+use poe_calib_client::{simulate, tilt_axis, Noise, Robot, SimConfig, Watcher};
 use poe_calib_proto::wire::{CalibrateOptions, EventKind, Policy};
 use poe_calib_proto::{builtin, PoeModel, Sample};
 use std::time::{Duration, Instant};
@@ -36,26 +34,6 @@ fn samples(truth: &PoeModel, n: usize, seed: u64) -> Vec<Sample> {
         },
     )
     .samples
-}
-
-/// `m` with joint `j`'s axis tilted by `angle` rad about a direction perpendicular to it,
-/// through the same point: what a bent link or a worn bearing does.
-fn tilted(m: &PoeModel, j: usize, angle: f64) -> PoeModel {
-    let mut out = m.clone();
-    let joint = &m.joints[j];
-    let (w, v) = (joint.w(), joint.v());
-    let point = w.cross(&v) / w.norm_squared();
-    let perp = w
-        .cross(&nalgebra::Vector3::z())
-        .try_normalize(1e-9)
-        .unwrap_or_else(|| w.cross(&nalgebra::Vector3::x()).normalize());
-    let w2 = lie::so3_exp(&(perp * angle)) * w;
-    let mut tilted = Joint::revolute(w2, point);
-    tilted.limits = joint.limits;
-    tilted.offset = joint.offset;
-    tilted.name = joint.name.clone();
-    out.joints[j] = tilted;
-    out
 }
 
 /// The largest tool displacement a model change makes over `qs`.
@@ -144,7 +122,7 @@ fn a_drifting_robot_is_caught_announced_and_recalibrated_from_its_recent_window(
     );
 
     // The robot drifts: joint 2's axis tilts by 2 mrad. The cell keeps measuring.
-    let drifted = tilted(&truth, 1, 2e-3);
+    let drifted = tilt_axis(&truth, 1, 2e-3).expect("a revolute joint");
     let moved = max_displacement(&truth, &drifted, &samples(&truth, 200, 5));
     assert!(
         (0.5..3.0).contains(&moved),

@@ -310,6 +310,31 @@ pub fn paper_dataset(poses: usize, seed: u64) -> MeasurementSet {
     simulate(&poe_calib_proto::builtin::puma560_actual(), &cfg)
 }
 
+/// A copy of `model` whose revolute joint `joint` (0-based) has its axis tilted by `angle` rad
+/// through the same point, about the direction perpendicular to the axis and to the base's z
+/// (x when the axis is z): the drift a bent link, a worn bearing or a collision leaves. `None`
+/// for a prismatic joint or an index past the chain.
+pub fn tilt_axis(model: &PoeModel, joint: usize, angle: f64) -> Option<PoeModel> {
+    let j = model.joints.get(joint)?;
+    if j.kind != poe_calib_proto::JointKind::Revolute {
+        return None;
+    }
+    let (w, v) = (j.w(), j.v());
+    let point = w.cross(&v) / w.norm_squared();
+    let perp = w
+        .cross(&nalgebra::Vector3::z())
+        .try_normalize(1e-9)
+        .unwrap_or_else(|| w.cross(&nalgebra::Vector3::x()).normalize());
+    let w2 = lie::so3_exp(&(perp * angle)) * w;
+    let mut tilted = poe_calib_proto::model::Joint::revolute(w2, point);
+    tilted.limits = j.limits;
+    tilted.offset = j.offset;
+    tilted.name = j.name.clone();
+    let mut out = model.clone();
+    out.joints[joint] = tilted;
+    Some(out)
+}
+
 /// A copy of `model` with every screw and the home pose moved at random, for hidden truths:
 /// axis directions by `N(0, rot_sigma)` rad per component, axis points and the home position
 /// by `N(0, pos_sigma)` per component (length unit); a prismatic direction like an axis.

@@ -1659,7 +1659,7 @@ mod tests {
         assert_eq!(
             codec::encode(&env).unwrap(),
             [
-                5, // version
+                6, // version
                 253, 8, 7, 6, 5, 4, 3, 2, 1, // client: u64 marker + little-endian
                 7, // request
                 4, // variant GetModel
@@ -1676,8 +1676,8 @@ mod tests {
                 message: "x".into(),
             },
         };
-        assert_eq!(codec::encode(&reply).unwrap(), [5, 0, 2, 3, 5, 1, b'x']);
-        assert!(codec::decode::<ReplyEnvelope>(&[5, 0, 2, 3, 99, 1, b'x'])
+        assert_eq!(codec::encode(&reply).unwrap(), [6, 0, 2, 3, 5, 1, b'x']);
+        assert!(codec::decode::<ReplyEnvelope>(&[6, 0, 2, 3, 99, 1, b'x'])
             .unwrap_err()
             .contains("unknown error code 99"));
     }
@@ -1797,7 +1797,7 @@ mod tests {
         env.sign(&key, &session);
         let tag = "d6f4899b3e8f298adca3373687df179e";
         assert_eq!(hex(env.body.tag().unwrap()), tag);
-        let mut want = vec![5, 253, 8, 7, 6, 5, 4, 3, 2, 1, 7, 7, 2, b'r', b'1'];
+        let mut want = vec![6, 253, 8, 7, 6, 5, 4, 3, 2, 1, 7, 7, 2, b'r', b'1'];
         want.extend((0..16).map(|i| u8::from_str_radix(&tag[2 * i..2 * i + 2], 16).unwrap()));
         assert_eq!(codec::encode(&env).unwrap(), want);
         assert!(daemon
@@ -1821,7 +1821,7 @@ mod tests {
         let digest = "a80cf15218aa315a";
         assert_eq!(format!("{:016x}", batch_digest(&h, &[r])), digest);
         h.sign(&key, &session, client, &[r]);
-        assert_eq!(hex(&h.tag), "4201c26f79e137376af813097eefe6b8");
+        assert_eq!(hex(&h.tag), "b456fa1a131ed1726a38681734a2238a");
         // The digest does not depend on the tag's own bytes.
         assert_eq!(format!("{:016x}", batch_digest(&h, &[r])), digest);
         let theirs = daemon.mac_key(&cred.verifier()).unwrap();

@@ -165,6 +165,7 @@ fn request() -> impl Strategy<Value = Request> {
         (any::<String>(), any::<Option<u32>>())
             .prop_map(|(robot, version)| Request::GetModel { robot, version }),
         any::<String>().prop_map(|robot| Request::History { robot }),
+        any::<String>().prop_map(|robot| Request::Accuracy { robot }),
     ]
 }
 
@@ -200,14 +201,19 @@ fn version_info() -> impl Strategy<Value = VersionInfo> {
         any::<u64>(),
         prop::option::of(nasty_f64()),
         any::<bool>(),
+        (any::<String>(), prop::option::of(nasty_f64())),
     )
         .prop_map(
-            |(version, created_unix, samples, rms_position, current)| VersionInfo {
-                version,
-                created_unix,
-                samples,
-                rms_position,
-                current,
+            |(version, created_unix, samples, rms_position, current, (reason, check_rms))| {
+                VersionInfo {
+                    version,
+                    created_unix,
+                    samples,
+                    rms_position,
+                    current,
+                    reason,
+                    check_rms,
+                }
             },
         )
 }
@@ -218,17 +224,40 @@ fn robot_status() -> impl Strategy<Value = RobotStatus> {
         any::<[u64; 4]>(),
         any::<u32>(),
         any::<bool>(),
+        (
+            any::<String>(),
+            prop::option::of(nasty_f64()),
+            any::<Option<u64>>(),
+        ),
     )
-        .prop_map(|(name, n, model_version, solving)| RobotStatus {
-            name,
-            samples: n[0],
-            max_samples: n[1],
-            model_version,
-            solving,
-            batches: n[2],
-            rejected: n[3],
-            damaged_records: n[0] % 3,
-        })
+        .prop_map(
+            |(name, n, model_version, solving, (state, rms, keep))| RobotStatus {
+                name,
+                samples: n[0],
+                max_samples: n[1],
+                model_version,
+                solving,
+                batches: n[2],
+                rejected: n[3],
+                damaged_records: n[0] % 3,
+                health: wire::Health {
+                    state,
+                    check_rms: rms,
+                    check_max: rms,
+                    threshold: rms,
+                    checked_version: Some(model_version),
+                    last_check: keep.map(wire::iso_utc),
+                    checks: n[2],
+                },
+                policy: wire::Policy {
+                    threshold: rms,
+                    keep,
+                    auto_recalibrate: Some(solving),
+                    window: keep,
+                    min_samples: None,
+                },
+            },
+        )
 }
 
 fn reply() -> impl Strategy<Value = Reply> {
@@ -270,6 +299,33 @@ fn reply() -> impl Strategy<Value = Reply> {
             .prop_map(|(version, model)| Reply::Model { version, model }),
         prop::collection::vec(version_info(), 0..6)
             .prop_map(|versions| Reply::History { versions }),
+        prop::collection::vec(
+            (
+                any::<u64>(),
+                any::<u32>(),
+                nasty_f64(),
+                prop::option::of(nasty_f64()),
+                any::<String>()
+            ),
+            0..6
+        )
+        .prop_map(|points| Reply::Accuracy {
+            points: points
+                .into_iter()
+                .map(
+                    |(unix, version, rms, rotation_rms, state)| wire::AccuracyPoint {
+                        unix,
+                        version,
+                        count: version % 100,
+                        rms,
+                        max: rms,
+                        mean: rms,
+                        rotation_rms,
+                        state,
+                    }
+                )
+                .collect()
+        }),
         (
             any::<u32>(),
             any::<u32>(),
@@ -594,14 +650,14 @@ fn regression_string_length_prefix_0xffff_ffff_ffff() {
 #[test]
 fn regression_vector_length_prefix_0xffff_ffff_ffff() {
     // ReplyEnvelope { version 1, request 0, History { versions: [] } } with the vector claiming
-    // 0xFFFF_FFFF_FFFF elements of 40 bytes, then one real element.
+    // 0xFFFF_FFFF_FFFF elements of 80 bytes, then one real element.
     let empty = codec::encode(&ReplyEnvelope {
         version: 1,
         request: 0,
         body: Reply::History { versions: vec![] },
     })
     .unwrap();
-    let one = [1u8, 2, 3, 0, 1];
+    let one = [1u8, 2, 3, 0, 1, 0, 0];
     let bytes = with_claim(&empty, &varint(0xFFFF_FFFF_FFFF), &one);
     let (r, heap) = meter::peak(|| codec::decode::<ReplyEnvelope>(&bytes));
     assert!(r.is_err());
@@ -616,7 +672,9 @@ fn regression_vector_length_prefix_0xffff_ffff_ffff() {
                 created_unix: 2,
                 samples: 3,
                 rms_position: None,
-                current: true
+                current: true,
+                reason: String::new(),
+                check_rms: None,
             }]
         }
     );
@@ -660,7 +718,7 @@ fn messages_over_the_limit_are_refused_both_ways() {
 /// *decoded* bytes (8 for every `u64` and length, 4 for every `u32` and variant index, whatever
 /// their varint length), so without a check in `encode` a peer would refuse messages that were
 /// sent: `Reply::Model`s whose string is 9 and 27 bytes shorter than the limit, and a
-/// `Reply::History` of 200,000 versions (5 bytes each on the wire, 22 decoded). `encode` now
+/// `Reply::History` of 200,000 versions (7 bytes each on the wire, 31 decoded). `encode` now
 /// refuses those, saying so, and the daemon answers with a `Limit` error instead.
 #[test]
 fn regression_every_message_encode_accepts_decodes() {
@@ -671,6 +729,8 @@ fn regression_every_message_encode_accepts_decodes() {
             samples: 0,
             rms_position: None,
             current: false,
+            reason: String::new(),
+            check_rms: None,
         };
         200_000
     ];
@@ -711,7 +771,7 @@ fn regression_every_message_encode_accepts_decodes() {
 
 #[test]
 fn worst_case_decode_heap_stays_within_the_bound() {
-    // As many minimal `VersionInfo`s (5 bytes each on the wire, 40 in memory) as the decoder
+    // As many minimal `VersionInfo`s (7 bytes each on the wire, 80 in memory) as the decoder
     // takes: the largest in-memory expansion a control message has.
     let empty = codec::encode(&ReplyEnvelope {
         version: 1,
@@ -720,10 +780,10 @@ fn worst_case_decode_heap_stays_within_the_bound() {
     })
     .unwrap();
     let history = |n: usize| {
-        let body: Vec<u8> = std::iter::repeat_n([0u8; 5], n).flatten().collect();
+        let body: Vec<u8> = std::iter::repeat_n([0u8; 7], n).flatten().collect();
         with_claim(&empty, &varint(n as u64), &body)
     };
-    let (mut lo, mut hi) = (1usize, LIMIT / 5);
+    let (mut lo, mut hi) = (1usize, LIMIT / 7);
     while hi - lo > 1 {
         let mid = (lo + hi) / 2;
         match codec::decode::<ReplyEnvelope>(&history(mid)) {

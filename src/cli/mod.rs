@@ -10,6 +10,7 @@ mod load;
 mod plan;
 mod remote;
 mod report;
+mod report_drift;
 mod reproduce;
 mod serve;
 mod simulate;

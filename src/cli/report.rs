@@ -20,14 +20,20 @@ use std::path::PathBuf;
 #[derive(clap::Args, Debug)]
 pub struct Args {
     /// The nominal model (file or built-in name).
-    #[arg(long)]
-    model: String,
+    #[arg(long, required_unless_present = "robot")]
+    model: Option<String>,
     /// The calibrated model (file or built-in name).
-    #[arg(long)]
-    calibrated: String,
+    #[arg(long, required_unless_present = "robot")]
+    calibrated: Option<String>,
     /// The measurements the calibration used (poe-measurements/1).
-    #[arg(long)]
-    data: PathBuf,
+    #[arg(long, required_unless_present = "robot")]
+    data: Option<PathBuf>,
+    /// Instead: a robot of a running daemon, whose accuracy record over time (every check
+    /// batch, with its versions and health) the page shows.
+    #[arg(long, conflicts_with_all = ["model", "calibrated", "data", "validate"])]
+    robot: Option<String>,
+    #[command(flatten)]
+    ns: super::remote::Ns,
     /// Held-out measurements, for accuracy in ISO 9283 terms.
     #[arg(long)]
     validate: Option<PathBuf>,
@@ -103,7 +109,7 @@ fn iso9283(model: &PoeModel, data: &MeasurementSet) -> Iso9283 {
     }
 }
 
-fn esc(s: &str) -> String {
+pub(super) fn esc(s: &str) -> String {
     s.replace('&', "&amp;")
         .replace('<', "&lt;")
         .replace('>', "&gt;")
@@ -111,7 +117,7 @@ fn esc(s: &str) -> String {
 }
 
 /// An SVG chart as a string; `plotters` errors become `anyhow` ones.
-fn svg(
+pub(super) fn svg(
     size: (u32, u32),
     draw: impl FnOnce(&DrawingArea<SVGBackend, plotters::coord::Shift>) -> Result<()>,
 ) -> Result<String> {
@@ -125,7 +131,7 @@ fn svg(
     Ok(out)
 }
 
-fn pe<E: std::fmt::Display>(e: E) -> anyhow::Error {
+pub(super) fn pe<E: std::fmt::Display>(e: E) -> anyhow::Error {
     anyhow::anyhow!("drawing: {e}")
 }
 
@@ -268,9 +274,17 @@ fn stats_row(label: &str, e: &[(f64, Option<f64>)]) -> String {
 }
 
 pub fn run(a: Args) -> Result<()> {
-    let nominal = super::load_model(&a.model).context("--model")?;
-    let calibrated = super::load_model(&a.calibrated).context("--calibrated")?;
-    let (data, _) = super::solve::load_data(&a.data, &nominal, a.force)?;
+    if let Some(robot) = &a.robot {
+        return super::report_drift::run(robot, &a.ns, &a.out, a.json);
+    }
+    let (model_arg, calibrated_arg, data_arg) = (
+        a.model.as_deref().context("--model")?,
+        a.calibrated.as_deref().context("--calibrated")?,
+        a.data.as_deref().context("--data")?,
+    );
+    let nominal = super::load_model(model_arg).context("--model")?;
+    let calibrated = super::load_model(calibrated_arg).context("--calibrated")?;
+    let (data, _) = super::solve::load_data(data_arg, &nominal, a.force)?;
     let validation = a
         .validate
         .as_ref()
@@ -297,9 +311,9 @@ pub fn run(a: Args) -> Result<()> {
     let id = &rep_cal.identifiability;
     writeln!(h, "<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>poe-calib report: {name}</title>\n<style>body{{font-family:sans-serif;max-width:960px;margin:2em auto;color:#222}}table{{border-collapse:collapse;margin:1em 0}}td,th{{border:1px solid #bbb;padding:3px 8px;text-align:right}}th{{background:#eee}}td:first-child{{text-align:left}}h2{{border-bottom:1px solid #ccc;margin-top:1.6em}}.note{{color:#555;font-size:90%}}</style></head><body>\n<h1>Calibration report: {name}</h1>\n<p class=\"note\">Nominal <code>{m}</code>, calibrated <code>{c}</code>, measurements <code>{d}</code> ({n} samples){v}. Written by poe-calib {ver}.</p>",
         name = esc(&calibrated.name),
-        m = esc(&a.model),
-        c = esc(&a.calibrated),
-        d = esc(&a.data.display().to_string()),
+        m = esc(model_arg),
+        c = esc(calibrated_arg),
+        d = esc(&data_arg.display().to_string()),
         n = data.samples.len(),
         v = a.validate.as_ref().map_or(String::new(), |p| format!(", held out <code>{}</code>", esc(&p.display().to_string()))),
         ver = env!("CARGO_PKG_VERSION"),

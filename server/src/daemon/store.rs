@@ -2892,7 +2892,7 @@ mod tests {
             let mut sizes = Vec::new();
             for k in 0..5u64 {
                 let r = st.robots.get_mut("r1").unwrap();
-                let (v, rec) = r.prepare_version(&nominal, "{}", k, None);
+                let (v, rec) = r.prepare_version(&nominal, "{}", k, None, Reason::Requested);
                 versions.push(v.version);
                 r.commit_version(v);
                 log.write([&rec[..]]).unwrap();
@@ -3174,7 +3174,7 @@ mod tests {
                             spans.push((robot, at, len(&path), k));
                         } else {
                             let r = st.robots.get_mut(robot).unwrap();
-                            let (v, rec) = r.prepare_version(&actual, "{}", k as u64, None);
+                            let (v, rec) = r.prepare_version(&actual, "{}", k as u64, None, Reason::Requested);
                             r.commit_version(v);
                             let (j, p) = st.models();
                             let at = len(&path);
@@ -3214,7 +3214,7 @@ mod tests {
                         let want: Vec<u64> = kept.iter().map(|&k| k as u64).collect();
                         assert_eq!(have, want, "{case}: {robot}'s versions");
                         // Numbers run 1..=6 per robot; the next is 7, the damaged one's kept.
-                        let (v, _) = r.prepare_version(&actual, "{}", 0, None);
+                        let (v, _) = r.prepare_version(&actual, "{}", 0, None, Reason::Requested);
                         assert_eq!(v.version, 7, "{case}: {robot}: no number reused");
                     }
                 }
@@ -3249,7 +3249,7 @@ mod tests {
             let r = st.robots.get_mut("r1").unwrap();
             let mut vrecs = Vec::new();
             for _ in 0..3 {
-                let (v, rec) = r.prepare_version(&actual, "{}", 6, None);
+                let (v, rec) = r.prepare_version(&actual, "{}", 6, None, Reason::Requested);
                 r.commit_version(v);
                 vrecs.push(rec);
             }
@@ -3306,7 +3306,7 @@ mod tests {
         );
         // The next version is 4: a version number is not handed out twice.
         let r = st.robots.get_mut("r1").unwrap();
-        assert_eq!(r.prepare_version(&actual, "{}", 6, None).0.version, 4);
+        assert_eq!(r.prepare_version(&actual, "{}", 6, None, Reason::Requested).0.version, 4);
         drop(st);
         // The logs were rewritten without the damage: the next start finds none.
         let (st, rec) = Store::open(dir.path(), 10).unwrap();
@@ -3353,7 +3353,7 @@ mod tests {
             let r = st.robots.get_mut("r1").unwrap();
             let mut recs = Vec::new();
             for _ in 0..3 {
-                let (v, rec) = r.prepare_version(&actual, "{}", 6, None);
+                let (v, rec) = r.prepare_version(&actual, "{}", 6, None, Reason::Requested);
                 r.commit_version(v);
                 recs.push(rec);
             }
@@ -3375,7 +3375,7 @@ mod tests {
             r.versions.iter().map(|v| v.version).collect::<Vec<_>>(),
             vec![0, 1, 2]
         );
-        assert_eq!(r.prepare_version(&actual, "{}", 6, None).0.version, 4);
+        assert_eq!(r.prepare_version(&actual, "{}", 6, None, Reason::Requested).0.version, 4);
     }
 
     #[test]
@@ -3550,7 +3550,7 @@ mod tests {
             let mut recs = Vec::new();
             let r = st.robots.get_mut("r1").unwrap();
             for _ in 0..5 {
-                let (v, rec) = r.prepare_version(&actual, "{}", 3, Some(0.1));
+                let (v, rec) = r.prepare_version(&actual, "{}", 3, Some(0.1), Reason::Requested);
                 assert!(
                     r.version(v.version).is_none(),
                     "not in the history before durable"
@@ -3563,7 +3563,7 @@ mod tests {
             r.commit_current(4);
             assert!(r.prepare_rollback(2).is_none(), "version 2 was pruned");
             let g = st.robots.get_mut("gone").unwrap();
-            let (v, rec) = g.prepare_version(&actual, "{}", 1, None);
+            let (v, rec) = g.prepare_version(&actual, "{}", 1, None, Reason::Requested);
             g.commit_version(v);
             recs.push(rec);
             let (j, p) = st.models();

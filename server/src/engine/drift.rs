@@ -1,22 +1,15 @@
 //! Drift watch: scores small check batches of a calibrated robot against its current model and
 //! decides, by a sequential test that needs evidence rather than one noisy batch, whether the
-//! robot's accuracy still holds. Owns `CheckScore`, `DriftParams` and the `Detector`'s
-//! CUSUM; the daemon persists the detector and calls `Detector::update` once per batch.
+//! robot's accuracy still holds. Owns the scores, the test's parameters and its state; the daemon
+//! persists the `Detector` and calls `Detector::update` once per batch.
 //!
-//! The test is a one-sided Page CUSUM for an increase of the position-error variance. While the
-//! calibration holds each 3-D position error is taken as `N(0, s0^2 I3)`, `s0^2 = expected^2 / 3`;
-//! drifting, as `N(0, s1^2 I3)`, `s1^2 = threshold^2 / 3`. A batch of `n` samples with mean
-//! squared error `MS = rms^2` has the log-likelihood ratio
-//! `LLR = (3n/2) [ (MS/3)(1/s0^2 - 1/s1^2) - ln(s1^2/s0^2) ]`, and `up = max(0, up + LLR)` turns
-//! the state to drifting once `up > h` (`CUSUM_H`); `down = max(0, down - LLR)` turns it back.
-//! By Ville's inequality each start of the test crosses `h` under "ok" with probability at most
-//! `e^-h`, so the average run to a false alarm is at least `e^12 = 1.6e5` batches and the chance
-//! of any false alarm in 200 batches at most `200 e^-12 = 0.12 %` (exact for Gaussian errors,
-//! conservative for the lighter-tailed uniform noise of the simulator).
-//!
-//! A fit's own RMS underestimates what a check sees (the check adds the model's estimation error
-//! to the noise): `DriftParams::from_fit` expects checks at `FIT_INFLATION` times the fit's
-//! RMS and calls drifting `THRESHOLD_FACTOR` times it. See `docs/DRIFT.md`.
+//! The test is a one-sided Page CUSUM for an increase of the position-error variance, on each
+//! batch's log-likelihood ratio `LLR = (3n/2) [ (MS/3)(1/s0^2 - 1/s1^2) - ln(s1^2/s0^2) ]`
+//! (errors `N(0, s^2 I3)`, `s0^2 = expected^2 / 3` while ok, `s1^2 = threshold^2 / 3` drifting,
+//! `MS = rms^2`). By Ville's inequality each start of the test crosses `h = 12` under "ok" with
+//! probability at most `e^-12`: at most 0.12 % for any false alarm in 200 batches. A fit's own
+//! RMS underestimates what a check sees, which `DriftParams::from_fit` allows for. See
+//! `docs/DRIFT.md`.
 
 use super::sample_errors;
 use poe_calib_proto::{PoeModel, Sample, Target};
@@ -25,10 +18,11 @@ use poe_calib_proto::{PoeModel, Sample, Target};
 /// `e^-12 = 6.1e-6` per batch (average run length at least 1.6e5 batches), at most 0.12 % over
 /// 200 batches, while one batch at the threshold (`LLR = 18.6` for 20 samples) still suffices.
 pub const CUSUM_H: f64 = 12.0;
-/// Expected check RMS over the fit's RMS in [`DriftParams::from_fit`]: the out-of-sample error
-/// of fits with 5 or more residual rows per parameter (50 poses or 50 positions of a 6R arm)
-/// measures 1.1 to 1.4 times the in-sample one; 1.25 keeps a check of a sound calibration well
-/// below the boundary of the test in all of them.
+/// Expected check RMS over the fit's RMS in [`DriftParams::from_fit`]. A fit's RMS is biased low
+/// (mean square by about `1 - p/rows`) and a check's high (`1 + p/rows`, the model's estimation
+/// error): checks of the Puma calibrated on 60 poses measure 1.18 times the fit's RMS, on 60
+/// positions 1.29 times. With 1.25 both stay below the 1.24 x expected at which the test's
+/// log-likelihood ratio turns positive.
 pub const FIT_INFLATION: f64 = 1.25;
 /// The drifting threshold over the fit's RMS in [`DriftParams::from_fit`]: the check RMS about
 /// doubled (1.6 times the inflated expectation).
@@ -368,11 +362,20 @@ mod tests {
         let exact = Rig(truth.clone(), p, paper(1.0), false);
         let mut det = Detector::new(true);
         assert_eq!(exact.watch(&mut det, &truth, 1000..1200), None);
+        let c = score_checks(&truth, &sim(&truth, 4000, paper(1.0), 9, false)).rms;
+        println!("true model: checks {c:.3}");
         for (noise, po) in [(paper(1.0), false), (paper(1.0), true), (paper(0.1), false)] {
             let rig = Rig::calibrated(noise, po);
             let mut det = Detector::new(true);
             let changed = rig.watch(&mut det, &truth, 1000..1200);
             assert_eq!(changed, None, "{noise} {po}: {det:?} {:?}", rig.1);
+            let c = score_checks(&rig.0, &sim(&truth, 4000, noise, 9, po)).rms;
+            let f = rig.1.expected_rms / FIT_INFLATION;
+            println!(
+                "{noise} {po}: fit {f:.3}, checks {c:.3} = {:.2} fit, {:?}",
+                c / f,
+                rig.1
+            );
             assert_eq!(det.state, HealthState::Ok);
         }
     }
@@ -396,6 +399,7 @@ mod tests {
         // With small boundaries alarms are frequent enough to count: the rate stays below e^-h.
         for h in [2.0, 3.0, 4.0] {
             let rate = alarms(&p, p.expected_rms, h, 200_000, 2) as f64 / 200_000.0;
+            println!("h {h}: alarm rate {rate:.2e}, bound {:.2e}", (-h).exp());
             assert!(rate > 0.0 && rate < (-h).exp(), "h {h}: rate {rate}");
         }
     }
@@ -412,7 +416,7 @@ mod tests {
             .collect();
         let ones = delays.iter().filter(|&&d| d == 1).count();
         println!(
-            "at threshold: {ones}/1000 in 1 batch, max {:?}",
+            "at threshold: {ones}/1000 in 1, max {:?}",
             delays.iter().max()
         );
         assert!(ones > 700 && delays.iter().all(|&d| d <= 3), "{ones}");
@@ -422,9 +426,13 @@ mod tests {
     fn axis_tilt_of_2_mrad_is_detected_within_three_batches() {
         let rig = Rig::calibrated(paper(0.1), false);
         for (j, about) in [(1, Vector3::z()), (1, Vector3::x()), (2, Vector3::z())] {
-            let mut det = Detector::new(true);
-            let at = rig.watch(&mut det, &tilted(j, about, 2e-3), 2000..2003);
-            println!("tracker, joint {} tilted 2 mrad: drifting at {at:?}", j + 1);
+            let (mut det, truth) = (Detector::new(true), tilted(j, about, 2e-3));
+            let at = rig.watch(&mut det, &truth, 2000..2003);
+            let rms = score_checks(&rig.0, &sim(&truth, 4000, rig.2, 9, false)).rms;
+            println!(
+                "tracker, joint {} 2 mrad: checks {rms:.3}, at {at:?}",
+                j + 1
+            );
             assert!(at.is_some(), "joint {}: {det:?}", j + 1);
         }
         // At the paper's noise (1 mm) 2 mrad adds 10 % to the check RMS, far below the 2x
@@ -432,16 +440,15 @@ mod tests {
         // of up to 100 batches each; the slowest run's delay at most `bound` (0: no run alarms,
         // MAX: not asserted).
         let rig = Rig::calibrated(paper(1.0), false);
-        for (mrad, bound) in [(2, 0), (3, usize::MAX), (4, 50), (5, 10), (6, 5), (8, 3)] {
+        let bounds = [0, 0, usize::MAX, 50, 10, 5, 3];
+        for (mrad, bound) in [0, 2, 3, 4, 5, 6, 8].into_iter().zip(bounds) {
             let truth = tilted(1, Vector3::z(), f64::from(mrad) * 1e-3);
             let mut d: Vec<usize> = (0..20)
                 .filter_map(|r| rig.watch(&mut Detector::new(true), &truth, 100 * r..100 * r + 100))
                 .collect();
             d.sort();
-            println!(
-                "paper, joint 2 tilted {mrad} mrad: {} runs alarm: {d:?}",
-                d.len()
-            );
+            let rms = score_checks(&rig.0, &sim(&truth, 4000, paper(1.0), 9, false)).rms;
+            println!("paper, joint 2, {mrad} mrad: checks {rms:.3}, alarms {d:?}");
             let ok = match bound {
                 0 => d.is_empty(),
                 usize::MAX => true,
