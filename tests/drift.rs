@@ -290,3 +290,179 @@ fn retention_clear_samples_and_checks_survive_kill_9() {
     robot.push_checks(&samples(&truth, 20, 51)).unwrap();
     assert_eq!(robot.accuracy().unwrap().len(), 2);
 }
+
+/// The verbs a cell's scripts use, on a CMM's CSV export (rad, mm, rotation matrices with 6
+/// decimals, of the Puma as built): checks pushed from the CLI, health in `status --json`, an
+/// event seen by `watch --json` in another process, the accuracy record as a report, the policy
+/// and `clear-samples`.
+#[test]
+fn a_cmm_export_checks_from_the_command_line_and_a_watcher_process_sees_the_rollback() {
+    let srv = Served::start("drift-cli", &[]);
+    let (env, n) = (&srv.env, srv.ns.name().to_string());
+    let ns = ["--namespace", n.as_str()];
+    let data = env.path("cal.json").display().to_string();
+    env.ok(&[
+        "simulate",
+        "--truth",
+        "puma560-actual",
+        "--poses",
+        "60",
+        "--noise",
+        "gauss:0.05,0.0001",
+        "--seed",
+        "4",
+        "--out",
+        &data,
+    ]);
+    let reg: serde_json::Value = serde_json::from_str(
+        &env.ok(&[
+            &[
+                "register",
+                "--robot",
+                "arm",
+                "--model",
+                "puma560-nominal",
+                "--json",
+            ],
+            &ns[..],
+        ]
+        .concat()),
+    )
+    .unwrap();
+    let cred = reg["credential"].as_str().unwrap().to_string();
+    let with = |args: &[&str]| -> Vec<String> {
+        [args, &ns[..], &["--robot", "arm", "--credential", &cred]]
+            .concat()
+            .into_iter()
+            .map(String::from)
+            .collect()
+    };
+    let ok = |args: Vec<String>| env.ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    ok(with(&["push", "--data", &data]));
+    ok(with(&["calibrate"]));
+    let csv = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/csv/cmm_matrix.csv");
+    let checks = env.path("checks.json").display().to_string();
+    env.ok(&[
+        "import-data",
+        "--csv",
+        csv,
+        "--joints",
+        "q1,q2,q3,q4,q5,q6",
+        "--position",
+        "x,y,z",
+        "--matrix",
+        "r11,r12,r13,r21,r22,r23,r31,r32,r33",
+        "--length-unit",
+        "mm",
+        "--out",
+        &checks,
+    ]);
+    let pushed: serde_json::Value =
+        serde_json::from_str(&ok(with(&["push", "--check", "--data", &checks, "--json"]))).unwrap();
+    assert_eq!(pushed["format"], "poe-check/1");
+    assert_eq!(pushed["checked"], 5);
+    assert_eq!(pushed["health"]["state"], "ok", "{pushed}");
+    assert_eq!(pushed["health"]["checked_version"], 1);
+    // Noise-free poses of the truth against a calibration from 0.05 mm data: well under 0.1 mm.
+    let rms = pushed["health"]["check_rms"].as_f64().unwrap();
+    assert!(rms > 0.0 && rms < 0.1, "{pushed}");
+    let status: serde_json::Value =
+        serde_json::from_str(&env.ok(&[&["status", "--json"], &ns[..]].concat())).unwrap();
+    let robot = &status["robots"][0];
+    assert_eq!(robot["samples"], 60, "checks are not fitting samples");
+    assert_eq!(robot["health"]["state"], "ok");
+    assert!(robot["health"]["last_check"]
+        .as_str()
+        .unwrap()
+        .ends_with('Z'));
+
+    // A watcher in another process hears the rollback.
+    let mut watch = std::process::Command::new(env!("CARGO_BIN_EXE_poe-calib"))
+        .args(
+            [
+                &[
+                    "watch",
+                    "--robot",
+                    "arm",
+                    "--json",
+                    "--count",
+                    "1",
+                    "--seconds",
+                    "30",
+                ],
+                &ns[..],
+            ]
+            .concat(),
+        )
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    // It subscribes once started: roll back until it has heard one (each rollback is an event).
+    let t = Instant::now();
+    let mut version = 0;
+    while watch.try_wait().unwrap().is_none() {
+        assert!(
+            t.elapsed() < Duration::from_secs(20),
+            "the watcher heard nothing"
+        );
+        ok(with(&["rollback", "--version", &version.to_string()]));
+        version = 1 - version;
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let out = watch.wait_with_output().unwrap();
+    assert!(out.status.success());
+    let line: serde_json::Value =
+        serde_json::from_str(String::from_utf8(out.stdout).unwrap().trim()).unwrap();
+    assert_eq!(line["event"], "rollback", "{line}");
+    assert_eq!(line["robot"], "arm");
+    assert!(line["time"].as_str().unwrap().ends_with('Z'));
+
+    // The accuracy record as a page, and the history's reasons.
+    let page = env.path("drift.html").display().to_string();
+    let rep: serde_json::Value = serde_json::from_str(
+        &env.ok(&[
+            &["report", "--robot", "arm", "--out", &page, "--json"],
+            &ns[..],
+        ]
+        .concat()),
+    )
+    .unwrap();
+    assert_eq!(rep["points"], 1, "{rep}");
+    let html = std::fs::read_to_string(&page).unwrap();
+    assert!(
+        html.contains("<svg") && html.contains("requested"),
+        "the chart and the versions"
+    );
+    let history: serde_json::Value = serde_json::from_str(
+        &env.ok(&[&["history", "--robot", "arm", "--json"], &ns[..]].concat()),
+    )
+    .unwrap();
+    assert_eq!(history[0]["reason"], "nominal");
+    assert_eq!(history[1]["reason"], "requested");
+    assert!(history[1]["check_rms"].as_f64().is_some());
+
+    // A bad policy is refused, naming the field; a good one is in force.
+    let e = env.fails(
+        &with(&["policy", "--threshold=-1"])
+            .iter()
+            .map(String::as_str)
+            .collect::<Vec<_>>(),
+    );
+    assert!(e.contains("policy.threshold"), "{e}");
+    let p: serde_json::Value = serde_json::from_str(&ok(with(&[
+        "policy",
+        "--keep",
+        "100",
+        "--threshold",
+        "0.5",
+        "--json",
+    ])))
+    .unwrap();
+    assert_eq!(p["policy"]["keep"], 100);
+    assert_eq!(p["policy"]["threshold"], 0.5);
+    ok(with(&["clear-samples"]));
+    let status: serde_json::Value =
+        serde_json::from_str(&env.ok(&[&["status", "--json"], &ns[..]].concat())).unwrap();
+    assert_eq!(status["robots"][0]["samples"], 0);
+}
