@@ -289,6 +289,30 @@ fn retention_clear_samples_and_checks_survive_kill_9() {
     // Checks kept in memory survive too: an automatic recalibration is judged on them.
     robot.push_checks(&samples(&truth, 20, 51)).unwrap();
     assert_eq!(robot.accuracy().unwrap().len(), 2);
+    // The samples since a version: those stored after its solve started, counted across the
+    // restart (the 100 kept are older than version 2).
+    robot.push(&samples(&truth, 30, 52)).unwrap();
+    let cal = robot
+        .calibrate(
+            &CalibrateOptions {
+                since_version: Some(2),
+                ..Default::default()
+            },
+            |_, _| {},
+        )
+        .unwrap();
+    assert_eq!(cal.version, 3);
+    assert_eq!(robot.history().unwrap()[3].samples, 30);
+    let e = robot
+        .calibrate(
+            &CalibrateOptions {
+                since_version: Some(9),
+                ..Default::default()
+            },
+            |_, _| {},
+        )
+        .unwrap_err();
+    assert!(e.to_string().contains("no version 9"), "{e}");
 }
 
 /// The verbs a cell's scripts use, on a CMM's CSV export (rad, mm, rotation matrices with 6

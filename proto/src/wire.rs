@@ -1019,6 +1019,8 @@ pub struct CalibrateOptions {
     pub cv: Option<u32>,
     /// Fit only the robot's last `window` stored samples (all when `None`).
     pub window: Option<u64>,
+    /// Fit only the samples stored since this version's solve started (0: all of them).
+    pub since_version: Option<u32>,
 }
 
 /// A robot's drift-watch policy. In a [`Request::SetPolicy`] each `Some` field replaces the

@@ -267,6 +267,10 @@ pub struct CalibrateArgs {
     /// retention).
     #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
     window: Option<u64>,
+    /// Fit only the samples stored since version V's solve started (0: all); with --window,
+    /// the smaller of the two.
+    #[arg(long)]
+    since_version: Option<u32>,
     /// What is estimated, and how (as for `solve`).
     #[command(flatten)]
     steer: super::steer::SteerArgs,
@@ -294,6 +298,7 @@ pub fn calibrate(a: CalibrateArgs) -> Result<()> {
         exclude_outliers: a.steer.exclude_outliers,
         cv: a.steer.cv.map(|k| k as u32),
         window: a.window,
+        since_version: a.since_version,
     };
     let bar = super::spinner(&format!("calibrating {}", a.robot));
     let timeout = std::time::Duration::from_secs_f64(a.ns.timeout);

@@ -45,6 +45,8 @@ pub(super) struct Prepared {
     pub(super) cv: Option<usize>,
     /// Fit only the last this many samples.
     pub(super) window: Option<usize>,
+    /// Fit only the samples stored after the robot had stored this many (`--since-version`).
+    pub(super) since: Option<u64>,
     /// Why it runs (a request, or drift).
     pub(super) reason: store::Reason,
 }
@@ -138,11 +140,30 @@ impl Daemon {
             }
             w => w.map(|w| w.min(usize::MAX as u64) as usize),
         };
+        let since = match options.since_version {
+            None | Some(0) => None,
+            Some(v) => match r.version(v).map(|sv| sv.ever) {
+                Some(Some(ever)) => Some(ever),
+                Some(None) => {
+                    return Outcome::Fail(
+                        ErrorCode::InvalidArgument,
+                        format!("options.since_version: version {v} was made before the daemon counted samples per version; use options.window"),
+                    )
+                }
+                None => {
+                    return Outcome::Fail(
+                        ErrorCode::UnknownVersion,
+                        format!("options.since_version: robot {robot:?} has no version {v}"),
+                    )
+                }
+            },
+        };
         let prepared = match solve_options(&options, &r.nominal) {
             Ok((options, cv)) => Prepared {
                 options,
                 cv,
                 window,
+                since,
                 reason: store::Reason::Requested,
             },
             Err(e) => return Outcome::Fail(ErrorCode::InvalidArgument, e),
@@ -216,15 +237,24 @@ impl Daemon {
             self.fail_waiters(waiters, ErrorCode::UnknownRobot, removed(robot));
             return false;
         };
+        // The samples since a version: those stored after the robot's count then.
+        let since = prepared
+            .since
+            .map(|e| r.ever.saturating_sub(e).min(usize::MAX as u64) as usize);
+        let window = match (prepared.window, since) {
+            (Some(a), Some(b)) => Some(a.min(b)),
+            (a, b) => a.or(b),
+        };
         let job = Job {
             robot: robot.to_string(),
             nominal: r.nominal.clone(),
             samples: r.samples.clone(),
             options: prepared.options,
             cv: prepared.cv,
-            window: prepared.window,
+            window,
             policy: r.policy.clone(),
             reason: prepared.reason,
+            ever: r.ever,
         };
         let samples = r.samples.len();
         let sent = self.pool.lanes[class as usize]

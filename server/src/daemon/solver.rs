@@ -21,6 +21,8 @@ pub(super) enum WorkerMsg {
         class: Class,
         samples: u64,
         reason: store::Reason,
+        /// The robot's count of samples ever stored when the solve started.
+        ever: u64,
         result: Box<Result<crate::engine::Calibration, String>>,
     },
 }
@@ -39,6 +41,8 @@ pub(super) struct Job {
     pub(super) policy: store::RobotPolicy,
     /// Why it runs.
     pub(super) reason: store::Reason,
+    /// The robot's count of samples ever stored, as the job's copy was taken.
+    pub(super) ever: u64,
 }
 
 /// Who waits for a calibration: (client, request).
@@ -108,6 +112,7 @@ pub(super) fn worker(
             class,
             samples,
             reason: job.reason,
+            ever: job.ever,
             result: Box::new(result),
         });
         wake();
@@ -222,6 +227,7 @@ impl Daemon {
                 class,
                 samples,
                 reason,
+                ever,
                 result,
             } => {
                 let waiters = self
@@ -232,7 +238,9 @@ impl Daemon {
                 match *result {
                     Ok(cal) if reason == store::Reason::Drift => {
                         match self.adopt_drift_version(&robot, &cal.model) {
-                            Ok(()) => self.store_version(&robot, cal, samples, reason, waiters),
+                            Ok(()) => {
+                                self.store_version(&robot, cal, (samples, ever), reason, waiters)
+                            }
                             Err(why) => {
                                 tracing::info!(robot, %why, "automatic recalibration not adopted");
                                 self.publish(&robot, EventKind::RecalibrationKept { reason: why });
@@ -240,7 +248,7 @@ impl Daemon {
                         }
                     }
                     Ok(cal) if self.store.robots.contains_key(&robot) => {
-                        self.store_version(&robot, cal, samples, reason, waiters)
+                        self.store_version(&robot, cal, (samples, ever), reason, waiters)
                     }
                     Ok(_) => {
                         for (c, q) in waiters {
@@ -277,7 +285,7 @@ impl Daemon {
         &mut self,
         robot: &str,
         mut cal: crate::engine::Calibration,
-        samples: u64,
+        (samples, ever): (u64, u64),
         reason: store::Reason,
         waiters: Waiters,
     ) {
@@ -292,7 +300,7 @@ impl Daemon {
         }
         let report = serde_json::to_string(&cal.report).expect("report serialises");
         let rms = Some(cal.report.after.position_rms);
-        let (stored, rec) = r.prepare_version(&cal.model, &report, samples, rms, reason);
+        let (stored, rec) = r.prepare_version(&cal.model, &report, samples, rms, reason, ever);
         let version = stored.version;
         let change = Change {
             robot: robot.to_string(),

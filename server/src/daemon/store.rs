@@ -29,8 +29,10 @@
 //! - kind 9, a trim: `count u64`, the robot's oldest `count` fitting samples are dropped
 //!   (retention, `clear-samples`).
 //!
-//! A version record may end with one more byte, why it was made (0 requested, 1 drift); older
-//! records without it read as requested.
+//! A version record may end with why it was made (`u8`: 0 requested, 1 drift) and the robot's
+//! count of fitting samples ever stored when its solve started (`u64`, for `--since-version`);
+//! older records without them read as requested, with no count. A deduplication record may end
+//! with that count (`u64`) too.
 //!
 //! **Reading back.** Both logs are mapped read-only and replayed in place; the samples a robot
 //! holds stay in the journal's mapping ([`Samples`]), so a restart costs about one pass over the
@@ -659,6 +661,8 @@ pub struct StoredVersion {
     pub model: String,
     /// Why it was made.
     pub reason: Reason,
+    /// The robot's [`RobotStore::ever`] when its solve started (`None`: not recorded).
+    pub ever: Option<u64>,
 }
 
 /// Why a version was made.
@@ -873,6 +877,9 @@ pub struct RobotStore {
     pub checks_of_current: u64,
     /// The drift-watch policy.
     pub policy: RobotPolicy,
+    /// Fitting samples ever stored (trims do not lower it): where each version's samples
+    /// began, for fits of the samples since a version.
+    pub ever: u64,
 }
 
 /// Batches whose content digest a robot remembers (8 bytes each, twice): a retried push comes
@@ -1148,6 +1155,7 @@ impl RobotStore {
                 rms_position: None,
                 model: e.nominal.clone(),
                 reason: Reason::Nominal,
+                ever: Some(0),
             }],
             current: 0,
             next_version: 1,
@@ -1170,6 +1178,7 @@ impl RobotStore {
             detector: Detector::new(false),
             checks_of_current: 0,
             policy: RobotPolicy::default(),
+            ever: 0,
         }
     }
 
@@ -1184,7 +1193,8 @@ impl RobotStore {
                 .map(|(_, q)| 36 + 8 * q.above.len())
                 .sum::<usize>()
             + 8
-            + 8 * self.digest_order.len();
+            + 8 * self.digest_order.len()
+            + 8;
         frame(KIND_DEDUP, self.incarnation, len, |b| {
             b.extend_from_slice(&self.batches.to_le_bytes());
             b.extend_from_slice(&(clients.len() as u32).to_le_bytes());
@@ -1202,6 +1212,7 @@ impl RobotStore {
             for d in &self.digest_order {
                 b.extend_from_slice(&d.to_le_bytes());
             }
+            b.extend_from_slice(&self.ever.to_le_bytes());
         })
     }
 
@@ -1241,8 +1252,16 @@ impl RobotStore {
         for _ in 0..n_digests {
             order.push_back(u64_at(&mut at)?);
         }
+        let ever = if b.len() == at + 8 {
+            u64_at(&mut at)
+        } else {
+            None
+        };
         if at != b.len() {
             return None;
+        }
+        if let Some(e) = ever {
+            self.ever = e;
         }
         self.batches = batches;
         self.stored_sequences = seqs;
@@ -1519,6 +1538,7 @@ impl RobotStore {
     ) {
         self.remember_digest(d);
         self.samples.extend_from(map, compact, count);
+        self.ever += count as u64;
         self.note_sequence(client, sequence);
     }
 
@@ -1560,6 +1580,7 @@ impl RobotStore {
         samples: u64,
         rms_position: Option<f64>,
         reason: Reason,
+        ever: u64,
     ) -> (StoredVersion, Vec<u8>) {
         let v = StoredVersion {
             version: self.next_version,
@@ -1568,11 +1589,12 @@ impl RobotStore {
             rms_position,
             model: model_to_json(model),
             reason,
+            ever: Some(ever),
         };
         let rec = frame(
             KIND_VERSION,
             self.incarnation,
-            4 + 8 + 8 + 8 + 4 + v.model.len() + 4 + report.len() + 1,
+            4 + 8 + 8 + 8 + 4 + v.model.len() + 4 + report.len() + 1 + 8,
             |b| {
                 b.extend_from_slice(&v.version.to_le_bytes());
                 b.extend_from_slice(&v.created_unix.to_le_bytes());
@@ -1583,6 +1605,7 @@ impl RobotStore {
                 b.extend_from_slice(&(report.len() as u32).to_le_bytes());
                 b.extend_from_slice(report.as_bytes());
                 b.push(u8::from(reason == Reason::Drift));
+                b.extend_from_slice(&ever.to_le_bytes());
             },
         );
         self.next_version = v.version + 1;
@@ -2717,6 +2740,7 @@ fn replay_one(
                 if ok {
                     let compact = &data[p + SAMPLES_FIELDS..end];
                     robot.samples.extend_from(map, compact, count);
+                    robot.ever += count as u64;
                 }
                 ok
             }
@@ -2738,6 +2762,7 @@ fn replay_one(
                             Some(1) => Reason::Drift,
                             _ => Reason::Requested,
                         };
+                        let ever = report_end.filter(|e| e + 9 <= end).map(|e| u64_at(e + 1));
                         robot.apply_version(StoredVersion {
                             version: u32_at(p),
                             created_unix: u64_at(p + 4),
@@ -2745,6 +2770,7 @@ fn replay_one(
                             rms_position: (!rms.is_nan()).then_some(rms),
                             model: m.to_string(),
                             reason,
+                            ever,
                         });
                         true
                     }
@@ -2892,7 +2918,7 @@ mod tests {
             let mut sizes = Vec::new();
             for k in 0..5u64 {
                 let r = st.robots.get_mut("r1").unwrap();
-                let (v, rec) = r.prepare_version(&nominal, "{}", k, None, Reason::Requested);
+                let (v, rec) = r.prepare_version(&nominal, "{}", k, None, Reason::Requested, 0);
                 versions.push(v.version);
                 r.commit_version(v);
                 log.write([&rec[..]]).unwrap();
@@ -3055,6 +3081,97 @@ mod tests {
         assert!(st.robots["r2"].is_duplicate(7, 4));
     }
 
+    /// Check batches, accuracy points, a policy, a trim and a version's reason and sample
+    /// count replay as they were, and compaction keeps what replay would give.
+    #[test]
+    fn drift_records_replay_and_survive_compaction() {
+        let dir = tempfile::tempdir().unwrap();
+        let nominal = builtin::puma560_nominal();
+        let recs = records(30);
+        let point = |version: u32, rms: f64, state: &str| AccuracyPoint {
+            unix: 1_800_000_000,
+            version,
+            count: 5,
+            rms,
+            max: 2.0 * rms,
+            mean: 0.9 * rms,
+            rotation_rms: (version > 0).then_some(1e-3),
+            state: state.into(),
+        };
+        let drifting = Detector {
+            state: HealthState::Drifting,
+            up: 3.5,
+            down: 0.25,
+        };
+        {
+            let (mut st, _) = Store::open(dir.path(), 10).unwrap();
+            st.register("r", &nominal, Credential::random()).unwrap();
+            assert!(push(&mut st, "r", 1, 1, &recs[..20]));
+            let (j, jp) = st.journal();
+            let (m, mp) = st.models();
+            let r = st.robots.get_mut("r").unwrap();
+            // A check batch: its samples are checks, not fitting samples.
+            let rec = check_record(r.incarnation, 1, 2, 6, &recs[20..25]);
+            append(&j, &jp, [&rec[..]]).unwrap();
+            r.commit_batch(1, 2, &rec, 5);
+            assert_eq!(r.samples.len(), 20);
+            assert_eq!(r.checks.len(), 1);
+            // A version from a drift, with the count of samples stored when it started.
+            let (v, vrec) = r.prepare_version(&nominal, "{}", 20, Some(0.5), Reason::Drift, 20);
+            append(&m, &mp, [&vrec[..]]).unwrap();
+            r.commit_version(v);
+            let prec = r.point_record(&point(1, 0.7, "drifting"), &drifting);
+            append(&m, &mp, [&prec[..]]).unwrap();
+            r.apply_point(point(1, 0.7, "drifting"), drifting);
+            let policy = RobotPolicy {
+                keep: Some(12),
+                ..Default::default()
+            };
+            let pol = r.policy_record(&policy);
+            append(&m, &mp, [&pol[..]]).unwrap();
+            r.policy = policy;
+            // The oldest 8 samples are trimmed; 5 more arrive after.
+            let trim = r.trim_record(8);
+            append(&j, &jp, [&trim[..]]).unwrap();
+            r.apply_trim(8);
+            assert!(push(&mut st, "r", 1, 3, &recs[25..30]));
+            st.sync().unwrap();
+        }
+        let expect = |st: &Store, what: &str| {
+            let r = &st.robots["r"];
+            let mut want = decoded(&recs[8..20]);
+            want.extend(decoded(&recs[25..30]));
+            assert_eq!(
+                r.samples.decode(),
+                want,
+                "{what}: the samples after the trim"
+            );
+            assert_eq!(r.ever, 25, "{what}: samples ever stored");
+            assert_eq!(r.checks.len(), 1, "{what}");
+            assert_eq!(*r.checks[0], decoded(&recs[20..25]), "{what}: the checks");
+            assert_eq!(r.current, 1, "{what}");
+            let v = r.version(1).unwrap();
+            assert_eq!((v.reason, v.ever), (Reason::Drift, Some(20)), "{what}");
+            assert_eq!(r.history()[1].reason, "drift", "{what}");
+            assert_eq!(r.history()[1].check_rms, Some(0.7), "{what}");
+            assert_eq!(r.accuracy.len(), 1, "{what}");
+            assert_eq!(r.accuracy[0], point(1, 0.7, "drifting"), "{what}");
+            assert_eq!(r.detector, drifting, "{what}: the test's state");
+            assert_eq!(r.health_state(), HealthState::Drifting, "{what}");
+            assert_eq!(r.policy.keep, Some(12), "{what}");
+            assert!(r.is_duplicate(1, 2), "{what}: the check batch's sequence");
+        };
+        let (st, _) = Store::open(dir.path(), 10).unwrap();
+        expect(&st, "replayed");
+        drop(st);
+        let (st, rec) = Store::open_with(dir.path(), 10, compact_now()).unwrap();
+        assert!(rec.compacted.is_some());
+        expect(&st, "compacted");
+        drop(st);
+        let (st, _) = Store::open(dir.path(), 10).unwrap();
+        expect(&st, "replayed after the compaction");
+    }
+
     #[test]
     fn a_robot_the_registry_lost_keeps_its_records_and_stops_compaction() {
         let dir = tempfile::tempdir().unwrap();
@@ -3174,7 +3291,14 @@ mod tests {
                             spans.push((robot, at, len(&path), k));
                         } else {
                             let r = st.robots.get_mut(robot).unwrap();
-                            let (v, rec) = r.prepare_version(&actual, "{}", k as u64, None, Reason::Requested);
+                            let (v, rec) = r.prepare_version(
+                                &actual,
+                                "{}",
+                                k as u64,
+                                None,
+                                Reason::Requested,
+                                0,
+                            );
                             r.commit_version(v);
                             let (j, p) = st.models();
                             let at = len(&path);
@@ -3214,7 +3338,8 @@ mod tests {
                         let want: Vec<u64> = kept.iter().map(|&k| k as u64).collect();
                         assert_eq!(have, want, "{case}: {robot}'s versions");
                         // Numbers run 1..=6 per robot; the next is 7, the damaged one's kept.
-                        let (v, _) = r.prepare_version(&actual, "{}", 0, None, Reason::Requested);
+                        let (v, _) =
+                            r.prepare_version(&actual, "{}", 0, None, Reason::Requested, 0);
                         assert_eq!(v.version, 7, "{case}: {robot}: no number reused");
                     }
                 }
@@ -3249,7 +3374,7 @@ mod tests {
             let r = st.robots.get_mut("r1").unwrap();
             let mut vrecs = Vec::new();
             for _ in 0..3 {
-                let (v, rec) = r.prepare_version(&actual, "{}", 6, None, Reason::Requested);
+                let (v, rec) = r.prepare_version(&actual, "{}", 6, None, Reason::Requested, 0);
                 r.commit_version(v);
                 vrecs.push(rec);
             }
@@ -3306,7 +3431,12 @@ mod tests {
         );
         // The next version is 4: a version number is not handed out twice.
         let r = st.robots.get_mut("r1").unwrap();
-        assert_eq!(r.prepare_version(&actual, "{}", 6, None, Reason::Requested).0.version, 4);
+        assert_eq!(
+            r.prepare_version(&actual, "{}", 6, None, Reason::Requested, 0)
+                .0
+                .version,
+            4
+        );
         drop(st);
         // The logs were rewritten without the damage: the next start finds none.
         let (st, rec) = Store::open(dir.path(), 10).unwrap();
@@ -3353,7 +3483,7 @@ mod tests {
             let r = st.robots.get_mut("r1").unwrap();
             let mut recs = Vec::new();
             for _ in 0..3 {
-                let (v, rec) = r.prepare_version(&actual, "{}", 6, None, Reason::Requested);
+                let (v, rec) = r.prepare_version(&actual, "{}", 6, None, Reason::Requested, 0);
                 r.commit_version(v);
                 recs.push(rec);
             }
@@ -3375,7 +3505,12 @@ mod tests {
             r.versions.iter().map(|v| v.version).collect::<Vec<_>>(),
             vec![0, 1, 2]
         );
-        assert_eq!(r.prepare_version(&actual, "{}", 6, None, Reason::Requested).0.version, 4);
+        assert_eq!(
+            r.prepare_version(&actual, "{}", 6, None, Reason::Requested, 0)
+                .0
+                .version,
+            4
+        );
     }
 
     #[test]
@@ -3550,7 +3685,7 @@ mod tests {
             let mut recs = Vec::new();
             let r = st.robots.get_mut("r1").unwrap();
             for _ in 0..5 {
-                let (v, rec) = r.prepare_version(&actual, "{}", 3, Some(0.1), Reason::Requested);
+                let (v, rec) = r.prepare_version(&actual, "{}", 3, Some(0.1), Reason::Requested, 0);
                 assert!(
                     r.version(v.version).is_none(),
                     "not in the history before durable"
@@ -3563,7 +3698,7 @@ mod tests {
             r.commit_current(4);
             assert!(r.prepare_rollback(2).is_none(), "version 2 was pruned");
             let g = st.robots.get_mut("gone").unwrap();
-            let (v, rec) = g.prepare_version(&actual, "{}", 1, None, Reason::Requested);
+            let (v, rec) = g.prepare_version(&actual, "{}", 1, None, Reason::Requested, 0);
             g.commit_version(v);
             recs.push(rec);
             let (j, p) = st.models();

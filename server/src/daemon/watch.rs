@@ -245,6 +245,7 @@ impl Daemon {
                 options,
                 cv,
                 window: Some(policy.window as usize),
+                since: None,
                 reason: Reason::Drift,
             },
             Err(e) => {
