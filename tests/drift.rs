@@ -346,6 +346,8 @@ fn a_cmm_export_checks_from_the_command_line_and_a_watcher_process_sees_the_roll
                 "arm",
                 "--model",
                 "puma560-nominal",
+                "--threshold",
+                "0.4",
                 "--json",
             ],
             &ns[..],
@@ -395,6 +397,8 @@ fn a_cmm_export_checks_from_the_command_line_and_a_watcher_process_sees_the_roll
     let robot = &status["robots"][0];
     assert_eq!(robot["samples"], 60, "checks are not fitting samples");
     assert_eq!(robot["health"]["state"], "ok");
+    assert_eq!(robot["policy"]["threshold"], 0.4, "set at register");
+    assert_eq!(robot["health"]["threshold"], 0.4, "and in force");
     assert!(robot["health"]["last_check"]
         .as_str()
         .unwrap()

@@ -77,6 +77,10 @@ pub struct RegisterArgs {
     /// random one. Registering again with the same model and credential succeeds.
     #[arg(long, env = "POE_CALIB_CREDENTIAL", hide_env_values = true)]
     credential: Option<Credential>,
+    /// Drift threshold: the position RMS of a check batch (model's unit) beyond which the robot
+    /// is drifting (default: twice the calibrated fit's RMS; `policy` changes it later).
+    #[arg(long)]
+    threshold: Option<f64>,
     /// Print the robot, its joint count and its credential as JSON.
     #[arg(long)]
     json: bool,
@@ -87,7 +91,18 @@ pub fn register(a: RegisterArgs) -> Result<()> {
     let model = super::load_model(&a.model)?;
     let c = connect(&a.ns)?;
     let credential = a.credential.unwrap_or_else(Credential::random);
-    c.register_robot_with(&a.robot, &model, credential)?;
+    if let Some(t) = a.threshold {
+        if !(t.is_finite() && t > 0.0) {
+            bail!("--threshold: {t} is not a length > 0");
+        }
+    }
+    let robot = c.register_robot_with(&a.robot, &model, credential)?;
+    if let Some(t) = a.threshold {
+        robot.set_policy(&poe_calib_proto::wire::Policy {
+            threshold: Some(t),
+            ..Default::default()
+        })?;
+    }
     if a.json {
         println!(
             "{}",
