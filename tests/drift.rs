@@ -494,3 +494,65 @@ fn a_cmm_export_checks_from_the_command_line_and_a_watcher_process_sees_the_roll
         serde_json::from_str(&env.ok(&[&["status", "--json"], &ns[..]].concat())).unwrap();
     assert_eq!(status["robots"][0]["samples"], 0);
 }
+
+/// Events until `want` returns true for one (or 30 s pass).
+fn events_until(w: &Watcher, want: impl Fn(&EventKind) -> bool) -> Vec<EventKind> {
+    let (mut seen, t) = (Vec::new(), Instant::now());
+    while t.elapsed() < Duration::from_secs(30) {
+        for e in w.next_events(Duration::from_millis(300)).unwrap() {
+            let done = want(&e.kind);
+            seen.push(e.kind);
+            if done {
+                return seen;
+            }
+        }
+    }
+    panic!("not seen; events: {seen:?}")
+}
+
+#[test]
+fn a_drifting_robot_with_too_few_samples_is_told_why_then_recalibrated_once_it_has_them() {
+    let srv = Served::start("drift-later", &[]);
+    let client = srv.client();
+    let truth = builtin::puma560_actual();
+    let robot = calibrated(&client, "short", &truth);
+    robot
+        .set_policy(&Policy {
+            auto_recalibrate: Some(true),
+            window: Some(50),
+            min_samples: Some(100),
+            ..Default::default()
+        })
+        .unwrap();
+    let watcher = Watcher::open(&srv.ns.ns).expect("watcher");
+    let drifted = tilt_axis(&truth, 1, 2e-3).unwrap();
+    robot.push_checks(&samples(&drifted, 20, 400)).unwrap();
+    let seen = events_until(&watcher, |k| {
+        matches!(k, EventKind::RecalibrationKept { .. })
+    });
+    let Some(EventKind::RecalibrationKept { reason }) = seen.last() else {
+        unreachable!()
+    };
+    assert!(
+        reason.contains("60 samples stored, the policy needs 100"),
+        "{reason}"
+    );
+    assert_eq!(health(&robot).state, "drifting");
+    assert_eq!(robot.status().unwrap().model_version, 1, "nothing changed");
+    // The cell measures the robot again; the next check tries again, on the fresh window.
+    robot.push(&samples(&drifted, 50, 401)).unwrap();
+    robot.push_checks(&samples(&drifted, 20, 402)).unwrap();
+    let seen = events_until(&watcher, |k| matches!(k, EventKind::Version { .. }));
+    assert_eq!(
+        seen.last(),
+        Some(&EventKind::Version {
+            version: 2,
+            reason: "drift".into()
+        })
+    );
+    assert_eq!(robot.history().unwrap()[2].samples, 50);
+    robot.push_checks(&samples(&drifted, 20, 403)).unwrap();
+    let h = health(&robot);
+    assert_eq!((h.state.as_str(), h.checked_version), ("ok", Some(2)));
+    assert!(h.check_rms.unwrap() < 1.5 * noise_level(), "{h:?}");
+}

@@ -264,6 +264,7 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
         wake: listener,
         woken: false,
         events: None,
+        auto_tried: HashMap::new(),
     };
     d.events = Events::open(&d.node);
     tracing::info!(namespace = d.cfg.namespace.name(), "serving");

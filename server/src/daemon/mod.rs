@@ -247,6 +247,9 @@ struct Daemon {
     woken: bool,
     /// The event publisher (drift watch), if iceoryx2 gave it.
     events: Option<Events>,
+    /// Per robot, its count of samples ever stored at the last automatic recalibration
+    /// attempt (not kept across restarts: a restarted daemon may try once more).
+    auto_tried: HashMap<String, u64>,
 }
 
 /// Raises the calling thread's scheduling priority (nice -10) and asks for a short slice

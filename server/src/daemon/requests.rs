@@ -409,6 +409,7 @@ impl Daemon {
                     &format!("robot {robot:?} was removed"),
                 );
                 self.keys.forget(robot);
+                self.auto_tried.remove(robot);
                 Outcome::Answer(Reply::Done)
             }
             Ok(false) => unknown_robot(robot),

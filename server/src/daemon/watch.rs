@@ -210,9 +210,16 @@ impl Daemon {
                     threshold,
                 },
             );
-            if to == HealthState::Drifting {
-                self.drifted(robot);
-            }
+        }
+        // A drifting robot is recalibrated when it turns drifting, and again at a later check
+        // once it has stored new samples since the last attempt (an attempt that found too few
+        // samples, or whose result was kept back, is retried on fresh data, not on the same).
+        let ever = self.store.robots.get(robot).map_or(0, |r| r.ever);
+        let tried = self.auto_tried.get(robot).copied();
+        if detector.state == HealthState::Drifting
+            && (change == Some(HealthState::Drifting) || tried.is_some_and(|t| ever > t))
+        {
+            self.drifted(robot);
         }
     }
 
@@ -226,6 +233,7 @@ impl Daemon {
         if !policy.auto_recalibrate {
             return;
         }
+        self.auto_tried.insert(robot.to_string(), r.ever);
         let have = r.samples.len() as u64;
         if have < policy.min_samples {
             let reason = format!(
