@@ -34,6 +34,19 @@ pub struct LoadConfig {
     pub window: usize,
     /// Seed of the hidden truth and the noise.
     pub seed: u64,
+    /// The robot's credential (hex), so that whoever ran the load can remove the robot; a
+    /// fresh one when absent.
+    #[serde(default)]
+    pub credential: Option<String>,
+}
+
+/// Set by [`stop_all`]: every robot of this process stops streaming, drains what it sent and
+/// reports, as at the end of its duration.
+static STOP: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Ends every running [`run_robot`] of this process early (Ctrl-C on a load).
+pub fn stop_all() {
+    STOP.store(true, std::sync::atomic::Ordering::Relaxed);
 }
 
 /// What one robot did, in the units its names say.
@@ -87,8 +100,14 @@ pub fn run_robot(
     let nominal = builtin::puma560_nominal();
     // A pool of distinct measurements, cycled: the generator's cost stays out of the figures.
     // Cycled batches repeat on purpose, so they are pushed as repeats (stored every time).
+    let credential = match &cfg.credential {
+        Some(hex) => hex
+            .parse::<Credential>()
+            .map_err(|e| ClientError::Invalid(format!("credential: {e}")))?,
+        None => Credential::random(),
+    };
     let robot = client
-        .register_robot(&cfg.robot, &nominal)?
+        .register_robot_with(&cfg.robot, &nominal, credential)?
         .with_repeats(true);
     let truth = perturb(&builtin::puma560_actual(), 2e-3, 0.5, cfg.seed);
     let batch = cfg.batch.clamp(1, poe_calib_proto::wire::MAX_BATCH_SAMPLES);
@@ -141,7 +160,7 @@ pub fn run_robot(
         }
         Ok(())
     };
-    while Instant::now() < end {
+    while Instant::now() < end && !STOP.load(std::sync::atomic::Ordering::Relaxed) {
         settle(&mut st, &mut sent_at)?;
         let due = cfg.rate <= 0.0 || (st.batches as f64) < cfg.rate * start.elapsed().as_secs_f64();
         if due && client.in_flight() < window {

@@ -275,7 +275,7 @@ pub fn run(a: Args) -> Result<()> {
     );
     println!(
         "{:<8} {:>7} {:>7} {:>5}  {:>21}  {:>25}",
-        "robot", "samples", "version", "iters", "zero-pose dist (4.2)", "RMS position, 200 poses"
+        "robot", "samples", "version", "iters", "zero-pose distance", "RMS position, 200 poses"
     );
     println!(
         "{:<8} {:>7} {:>7} {:>5}  {:>10} {:>10}  {:>12} {:>12}",
@@ -294,6 +294,9 @@ pub fn run(a: Args) -> Result<()> {
             r.after_rms
         );
     }
+    println!(
+        "(zero-pose distance: the paper's eq. 4.2 between the home poses, sqrt(|dp|^2 + |dR|^2) in mm and rad)"
+    );
     println!(
         "\nDrift watch: {} check batches of 20 per robot, automatic recalibration on; {}:",
         a.checks,

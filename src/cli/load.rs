@@ -2,6 +2,10 @@
 //! (`--threads` for threads), stream batches into a daemon, calibrate now and then, and at the
 //! end compare what was acknowledged with the daemon's own counts (also for a robot whose run
 //! failed, so that a daemon that lost a robot's samples cannot hide the loss behind the failure).
+//!
+//! The robots it registered are removed at the end (with their samples) unless `--keep`: a load
+//! test should leave the daemon it tested as it found it. Ctrl-C ends the streaming early: every
+//! robot drains what it sent, and the summary is printed as at the end of the duration.
 
 use super::serve::namespace;
 use anyhow::{bail, Context, Result};
@@ -47,6 +51,9 @@ pub struct Args {
     /// Robot names are PREFIX-1..N (default: load-<pid>).
     #[arg(long)]
     prefix: Option<String>,
+    /// Keep the robots the load registered, with their samples (default: removed at the end).
+    #[arg(long)]
+    keep: bool,
     /// Print the summary as JSON.
     #[arg(long)]
     json: bool,
@@ -66,6 +73,7 @@ impl Args {
             duration,
             window: 8,
             prefix: Some(format!("{prefix}-{}", std::process::id())),
+            keep: true,
             json: false,
         }
     }
@@ -89,6 +97,21 @@ pub fn robot(a: RobotArgs) -> Result<()> {
     iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
     let ns = Namespace::new(&a.namespace).map_err(anyhow::Error::msg)?;
     let cfg: LoadConfig = serde_json::from_str(&a.config).context("--config")?;
+    // Ctrl-C reaches the whole process group: the parent tells its robots to stop (a `stop`
+    // line on their stdin), so that each drains and reports instead of dying mid-batch.
+    #[cfg(unix)]
+    // SAFETY: ignoring a signal has no preconditions; no handler runs.
+    unsafe {
+        libc::signal(libc::SIGINT, libc::SIG_IGN);
+    }
+    std::thread::spawn(|| {
+        for line in std::io::stdin().lock().lines() {
+            if line.is_ok_and(|l| l.trim() == "stop") {
+                poe_calib_client::load::stop_all();
+                return;
+            }
+        }
+    });
     let out = std::io::stdout();
     let stats = run_robot(&ns, &cfg, |s| {
         let mut o = out.lock();
@@ -131,15 +154,24 @@ impl Board {
     }
 }
 
-fn run_process(ns: &Namespace, k: usize, cfg: &LoadConfig, board: &Board) -> Result<RobotStats> {
+fn run_process(
+    ns: &Namespace,
+    k: usize,
+    cfg: &LoadConfig,
+    board: &Board,
+    stdins: &std::sync::Mutex<Vec<std::process::ChildStdin>>,
+) -> Result<RobotStats> {
     let mut child = Command::new(std::env::current_exe()?)
         .args(["load-robot", "--namespace", ns.name(), "--config"])
         .arg(serde_json::to_string(cfg)?)
-        .stdin(Stdio::null())
+        .stdin(Stdio::piped())
         .stdout(Stdio::piped())
         .stderr(Stdio::inherit())
         .spawn()
         .context("spawning a load-robot process")?;
+    if let (Some(stdin), Ok(mut all)) = (child.stdin.take(), stdins.lock()) {
+        all.push(stdin);
+    }
     let mut result = None;
     let reader = std::io::BufReader::new(child.stdout.take().expect("piped"));
     for line in reader.lines() {
@@ -230,12 +262,13 @@ fn daemon_counts(ns: &Namespace, robots: &[LoadConfig]) -> Option<Vec<u64>> {
 /// Runs a load and returns its summary with the robots' failures. A failed robot's process
 /// never made its final count, so its loss is counted here: the samples it reported
 /// acknowledged less those the daemon gained for it (nothing when the daemon does not answer).
-fn account(a: &Args, ns: &Namespace, show: bool) -> Result<(Summary, Vec<anyhow::Error>)> {
+/// The robots of a load, each with a fresh credential of its own.
+fn configs(a: &Args) -> Vec<LoadConfig> {
     let prefix = a
         .prefix
         .clone()
         .unwrap_or_else(|| format!("load-{}", std::process::id()));
-    let cfgs: Vec<LoadConfig> = (0..a.robots)
+    (0..a.robots)
         .map(|k| LoadConfig {
             robot: format!("{prefix}-{}", k + 1),
             batch: a.batch,
@@ -244,8 +277,31 @@ fn account(a: &Args, ns: &Namespace, show: bool) -> Result<(Summary, Vec<anyhow:
             duration_s: a.duration,
             window: a.window,
             seed: k as u64 + 1,
+            credential: Some(poe_calib_client::Credential::random().to_string()),
         })
-        .collect();
+        .collect()
+}
+
+/// Set on SIGINT while `load` runs.
+static INTERRUPTED: AtomicBool = AtomicBool::new(false);
+
+#[cfg(unix)]
+extern "C" fn on_sigint(_: libc::c_int) {
+    INTERRUPTED.store(true, Ordering::Relaxed);
+}
+
+fn account(a: &Args, ns: &Namespace, show: bool) -> Result<(Summary, Vec<anyhow::Error>)> {
+    account_of(a, &configs(a), ns, show)
+}
+
+fn account_of(
+    a: &Args,
+    cfgs: &[LoadConfig],
+    ns: &Namespace,
+    show: bool,
+) -> Result<(Summary, Vec<anyhow::Error>)> {
+    let cfgs = cfgs.to_vec();
+    let stdins = std::sync::Mutex::new(Vec::<std::process::ChildStdin>::new());
     let board = Board {
         per_robot: (0..a.robots).map(|_| Live::default()).collect(),
     };
@@ -253,6 +309,24 @@ fn account(a: &Args, ns: &Namespace, show: bool) -> Result<(Summary, Vec<anyhow:
     let done = AtomicBool::new(false);
     let started = Instant::now();
     let results: Vec<Result<RobotStats>> = std::thread::scope(|s| {
+        // Ctrl-C: the robots stop streaming, drain and report.
+        s.spawn(|| {
+            while !done.load(Ordering::Relaxed) {
+                if INTERRUPTED.load(Ordering::Relaxed) {
+                    poe_calib_client::load::stop_all();
+                    if let Ok(mut all) = stdins.lock() {
+                        for stdin in all.iter_mut() {
+                            let _ = writeln!(stdin, "stop");
+                        }
+                    }
+                    if show {
+                        eprintln!("interrupted: the robots drain what they sent, then the summary");
+                    }
+                    return;
+                }
+                std::thread::sleep(Duration::from_millis(50));
+            }
+        });
         let display = s.spawn(|| {
             if !show {
                 return;
@@ -279,7 +353,7 @@ fn account(a: &Args, ns: &Namespace, show: bool) -> Result<(Summary, Vec<anyhow:
             .iter()
             .enumerate()
             .map(|(k, cfg)| {
-                let board = &board;
+                let (board, stdins) = (&board, &stdins);
                 let threads = a.threads;
                 s.spawn(move || -> Result<RobotStats> {
                     if threads {
@@ -287,7 +361,7 @@ fn account(a: &Args, ns: &Namespace, show: bool) -> Result<(Summary, Vec<anyhow:
                             board.set(k, st.samples_sent, st.samples_acked, st.errors)
                         })?)
                     } else {
-                        run_process(ns, k, cfg, board)
+                        run_process(ns, k, cfg, board, stdins)
                     }
                 })
             })
@@ -377,6 +451,27 @@ fn account(a: &Args, ns: &Namespace, show: bool) -> Result<(Summary, Vec<anyhow:
     Ok((summary, failures))
 }
 
+/// Removes the load's robots (those it registered: each with its credential); how many.
+fn remove_robots(ns: &Namespace, cfgs: &[LoadConfig]) -> Result<usize> {
+    let client = Client::connect(ns)?;
+    let mut n = 0;
+    for cfg in cfgs {
+        let Some(credential) = cfg.credential.as_deref().and_then(|c| c.parse().ok()) else {
+            continue;
+        };
+        match client.robot(&cfg.robot) {
+            Ok(r) => {
+                r.with_credential(credential).remove()?;
+                n += 1;
+            }
+            // Never registered (its process failed first).
+            Err(poe_calib_client::ClientError::Daemon { .. }) => {}
+            Err(e) => return Err(e.into()),
+        }
+    }
+    Ok(n)
+}
+
 /// Runs `load`.
 pub fn run(a: Args) -> Result<()> {
     let embedded = if a.embedded {
@@ -389,7 +484,18 @@ pub fn run(a: Args) -> Result<()> {
         None => namespace(&a.namespace)?,
     };
     let show = std::io::stderr().is_terminal();
-    let (summary, failures) = account(&a, &ns, show)?;
+    #[cfg(unix)]
+    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+    unsafe {
+        libc::signal(libc::SIGINT, on_sigint as *const () as libc::sighandler_t);
+    }
+    let cfgs = configs(&a);
+    let (summary, failures) = account_of(&a, &cfgs, &ns, show)?;
+    let removed = if a.keep || embedded.is_some() {
+        None
+    } else {
+        Some(remove_robots(&ns, &cfgs))
+    };
     if let Some(e) = embedded {
         e.finish()?;
     }
@@ -422,6 +528,11 @@ pub fn run(a: Args) -> Result<()> {
         }
         if let Some(e) = &s.last_error {
             println!("  last error: {e}");
+        }
+        match &removed {
+            Some(Ok(n)) => println!("  removed the {n} robots it registered (--keep keeps them)"),
+            Some(Err(e)) => println!("  could not remove the robots it registered: {e:#}"),
+            None => {}
         }
     }
     if let Some(e) = failures.into_iter().next() {

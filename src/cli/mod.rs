@@ -28,7 +28,9 @@ use std::path::Path;
 ///
 /// MODEL arguments take a poe-model/1 JSON file or a built-in name (see `poe-calib builtin`).
 #[derive(Parser, Debug)]
-#[command(name = "poe-calib", version, about, long_about = None, propagate_version = true)]
+// `--version` is the program's only at the top level: on `model`, `rollback` and `export` it
+// names a model version, and one flag name has one meaning.
+#[command(name = "poe-calib", version, about, long_about = None)]
 pub struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -57,12 +59,10 @@ enum Command {
     /// Calibrate a robot from its stored samples (shows progress) and store the new version.
     Calibrate(remote::CalibrateArgs),
     /// Print or write a robot's model (current, or a version).
-    #[command(disable_version_flag = true)]
     Model(remote::ModelArgs),
     /// List a robot's model versions.
     History(remote::HistoryArgs),
     /// Make an earlier model version current.
-    #[command(disable_version_flag = true)]
     Rollback(remote::RollbackArgs),
     /// Remove a robot with its models and samples.
     Remove(remote::RemoveArgs),
@@ -81,7 +81,6 @@ enum Command {
     ImportData(import_data::Args),
     /// Write a (calibrated) model as URDF: corrected joint origins in the nominal URDF, plus an
     /// overlay of the joint gains and offsets URDF cannot hold.
-    #[command(disable_version_flag = true)]
     Export(urdf::ExportArgs),
     /// Write a self-contained HTML report of a calibration (residuals, parameters, correlations,
     /// rank, held-out ISO 9283 accuracy).

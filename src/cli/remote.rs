@@ -28,7 +28,19 @@ pub struct Cred {
     /// The robot's credential (32 hex digits, printed by `register`); default
     /// $POE_CALIB_CREDENTIAL.
     #[arg(long, env = "POE_CALIB_CREDENTIAL", hide_env_values = true)]
-    credential: Credential,
+    credential: Option<Credential>,
+}
+
+impl Cred {
+    /// The credential, or an error that says where it comes from.
+    fn get(&self, robot: &str) -> Result<Credential> {
+        self.credential.with_context(|| {
+            format!(
+                "changing robot {robot:?} needs its credential (the 32 hex digits `register` printed): \
+                 give --credential HEX, or set POE_CALIB_CREDENTIAL"
+            )
+        })
+    }
 }
 
 pub(super) fn connect(ns: &Ns) -> Result<Client> {
@@ -73,9 +85,11 @@ pub struct RegisterArgs {
     /// Nominal model: poe-model/1 file or built-in name.
     #[arg(long)]
     model: String,
-    /// The robot's credential (32 hex digits); default $POE_CALIB_CREDENTIAL, else a fresh
-    /// random one. Registering again with the same model and credential succeeds.
-    #[arg(long, env = "POE_CALIB_CREDENTIAL", hide_env_values = true)]
+    /// The robot's credential (32 hex digits); default a fresh random one. Registering again
+    /// with the same model and credential succeeds. $POE_CALIB_CREDENTIAL is not used here:
+    /// it is the default of the verbs that change a robot, and a second robot registered with
+    /// it set would silently share the first one's credential.
+    #[arg(long)]
     credential: Option<Credential>,
     /// Drift threshold: the position RMS of a check batch (model's unit) beyond which the robot
     /// is drifting (default: twice the calibrated fit's RMS; `policy` changes it later).
@@ -91,6 +105,13 @@ pub fn register(a: RegisterArgs) -> Result<()> {
     let model = super::load_model(&a.model)?;
     let c = connect(&a.ns)?;
     let credential = a.credential.unwrap_or_else(Credential::random);
+    if a.credential.is_none() && std::env::var_os("POE_CALIB_CREDENTIAL").is_some() {
+        eprintln!(
+            "note: {} gets a fresh credential; POE_CALIB_CREDENTIAL (set here) is only the default \
+             for changing a robot (give --credential to register with a chosen one)",
+            a.robot
+        );
+    }
     if let Some(t) = a.threshold {
         if !(t.is_finite() && t > 0.0) {
             bail!("--threshold: {t} is not a length > 0");
@@ -153,10 +174,11 @@ pub struct PushArgs {
 
 /// Runs `push`: exits 0 only when every sample is acknowledged durable.
 pub fn push(a: PushArgs) -> Result<()> {
+    let cred = a.cred.get(&a.robot)?;
     let c = connect(&a.ns)?;
     let robot = c
         .robot(&a.robot)?
-        .with_credential(a.cred.credential)
+        .with_credential(cred)
         .with_repeats(a.allow_repeat);
     // Checked here against the robot's model, so errors name the file, sample and field; the
     // daemon stores samples in the model's unit.
@@ -291,10 +313,26 @@ pub struct CalibrateArgs {
     steer: super::steer::SteerArgs,
 }
 
+/// What Ctrl-C during `calibrate` prints.
+static CALIBRATE_NOTE: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+
+#[cfg(unix)]
+extern "C" fn on_sigint_calibrate(_: libc::c_int) {
+    if let Some(m) = CALIBRATE_NOTE.get() {
+        // SAFETY: write(2) and _exit(2) are async-signal-safe; `m` outlives the process.
+        unsafe {
+            libc::write(2, m.as_ptr().cast(), m.len());
+        }
+    }
+    // SAFETY: as above.
+    unsafe { libc::_exit(130) }
+}
+
 /// Runs `calibrate`, with a progress line on a terminal.
 pub fn calibrate(a: CalibrateArgs) -> Result<()> {
+    let cred = a.cred.get(&a.robot)?;
     let c = connect(&a.ns)?;
-    let robot = c.robot(&a.robot)?.with_credential(a.cred.credential);
+    let robot = c.robot(&a.robot)?.with_credential(cred);
     let options = CalibrateOptions {
         method: a.method.map(|m| m.wire().to_string()),
         residual: a.residual.map(|r| r.wire().to_string()),
@@ -315,6 +353,21 @@ pub fn calibrate(a: CalibrateArgs) -> Result<()> {
         window: a.window,
         since_version: a.since_version,
     };
+    // Ctrl-C ends the wait, not the solve: say so, and where the version will be.
+    let _ = CALIBRATE_NOTE.set(format!(
+        "\ninterrupted: the daemon still finishes this calibration of {r} and makes its result the \
+         current version; `poe-calib history --robot {r}` shows it, and `poe-calib rollback \
+         --robot {r} --version V` returns to an earlier one\n",
+        r = a.robot
+    ));
+    #[cfg(unix)]
+    // SAFETY: the handler only writes a prepared message and exits (async-signal-safe calls).
+    unsafe {
+        libc::signal(
+            libc::SIGINT,
+            on_sigint_calibrate as *const () as libc::sighandler_t,
+        );
+    }
     let bar = super::spinner(&format!("calibrating {}", a.robot));
     let timeout = std::time::Duration::from_secs_f64(a.ns.timeout);
     let result = robot.calibrate_watching(&options, timeout, |p| {
@@ -486,9 +539,10 @@ pub struct RollbackArgs {
 
 /// Runs `rollback`.
 pub fn rollback(a: RollbackArgs) -> Result<()> {
+    let cred = a.cred.get(&a.robot)?;
     let c = connect(&a.ns)?;
     c.robot(&a.robot)?
-        .with_credential(a.cred.credential)
+        .with_credential(cred)
         .rollback(a.version)?;
     println!("{}: version {} is current", a.robot, a.version);
     Ok(())
@@ -508,9 +562,10 @@ pub struct RemoveArgs {
 
 /// Runs `remove`.
 pub fn remove(a: RemoveArgs) -> Result<()> {
+    let cred = a.cred.get(&a.robot)?;
     let c = connect(&a.ns)?;
     c.robot(&a.robot)?
-        .with_credential(a.cred.credential)
+        .with_credential(cred)
         .remove()?;
     println!("{}: removed", a.robot);
     Ok(())
@@ -628,8 +683,9 @@ pub struct PolicyArgs {
 
 /// Runs `policy`: changes what is given, then prints the policy in force.
 pub fn policy(a: PolicyArgs) -> Result<()> {
+    let cred = a.cred.get(&a.robot)?;
     let c = connect(&a.ns)?;
-    let robot = c.robot(&a.robot)?.with_credential(a.cred.credential);
+    let robot = c.robot(&a.robot)?.with_credential(cred);
     let change = poe_calib_proto::wire::Policy {
         threshold: a.threshold,
         keep: a.keep,
@@ -690,8 +746,9 @@ pub struct ClearSamplesArgs {
 
 /// Runs `clear-samples`.
 pub fn clear_samples(a: ClearSamplesArgs) -> Result<()> {
+    let cred = a.cred.get(&a.robot)?;
     let c = connect(&a.ns)?;
-    let robot = c.robot(&a.robot)?.with_credential(a.cred.credential);
+    let robot = c.robot(&a.robot)?.with_credential(cred);
     let before = robot.status()?.samples;
     robot.clear_samples()?;
     println!(
