@@ -71,7 +71,8 @@ fn builtin_lists_and_writes_models() {
         assert!(list.contains(name), "{list}");
     }
     let json: serde_json::Value = serde_json::from_str(&env.ok(&["builtin", "--json"])).unwrap();
-    assert_eq!(json.as_array().unwrap().len(), 6);
+    assert_eq!(json["format"], "poe-calib-builtins/1");
+    assert_eq!(json["models"].as_array().unwrap().len(), 6);
     let out = env.path("puma.json");
     env.ok(&["builtin", "puma560-actual", "--out", out.to_str().unwrap()]);
     let m = read_json(&out);

@@ -1398,9 +1398,12 @@ fn a_small_load_runs_end_to_end_and_loses_nothing() {
         "50",
         "--calibrate-every",
         "20",
+        "--keep",
         "--json",
     ]);
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["format"], "poe-calib-load/1");
+    assert_eq!(v["removed_robots"], serde_json::Value::Null, "kept");
     assert_eq!(v["robots"], 4);
     assert_eq!(v["lost"], 0, "{v}");
     assert_eq!(v["errors"], 0, "{v}");
@@ -1421,6 +1424,31 @@ fn a_small_load_runs_end_to_end_and_loses_nothing() {
         .map(|r| r["samples"].as_u64().unwrap())
         .sum();
     assert_eq!(stored, v["samples_acked"].as_u64().unwrap());
+    // Without --keep, a load leaves the daemon as it found it: its robots are removed.
+    let out = srv.env.ok(&[
+        "load",
+        "--namespace",
+        srv.ns.name(),
+        "--robots",
+        "2",
+        "--threads",
+        "--duration",
+        "0.5",
+        "--json",
+    ]);
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["removed_robots"], 2, "{v}");
+    let status: serde_json::Value =
+        serde_json::from_str(
+            &srv.env
+                .ok(&["status", "--namespace", srv.ns.name(), "--json"]),
+        )
+        .unwrap();
+    assert_eq!(
+        status["robots"].as_array().unwrap().len(),
+        4,
+        "the kept ones"
+    );
 }
 
 /// A tracker's CSV export (metres, degrees, the instrument's frame), imported as the README's

@@ -385,7 +385,7 @@ fn a_cmm_export_checks_from_the_command_line_and_a_watcher_process_sees_the_roll
     ]);
     let pushed: serde_json::Value =
         serde_json::from_str(&ok(with(&["push", "--check", "--data", &checks, "--json"]))).unwrap();
-    assert_eq!(pushed["format"], "poe-check/1");
+    assert_eq!(pushed["format"], "poe-calib-check/1");
     assert_eq!(pushed["checked"], 5);
     assert_eq!(pushed["health"]["state"], "ok", "{pushed}");
     assert_eq!(pushed["health"]["checked_version"], 1);
@@ -466,9 +466,10 @@ fn a_cmm_export_checks_from_the_command_line_and_a_watcher_process_sees_the_roll
         &env.ok(&[&["history", "--robot", "arm", "--json"], &ns[..]].concat()),
     )
     .unwrap();
-    assert_eq!(history[0]["reason"], "nominal");
-    assert_eq!(history[1]["reason"], "requested");
-    assert!(history[1]["check_rms"].as_f64().is_some());
+    let versions = &history["versions"];
+    assert_eq!(versions[0]["reason"], "nominal");
+    assert_eq!(versions[1]["reason"], "requested");
+    assert!(versions[1]["check_rms"].as_f64().is_some());
 
     // A bad policy is refused, naming the field; a good one is in force.
     let e = env.fails(

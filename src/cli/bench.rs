@@ -200,7 +200,7 @@ pub fn run(a: Args) -> Result<()> {
         "restart": restart, "scaling": scaling, "link": link,
     });
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&all)?);
+        super::print_json("poe-calib-bench/1", &all)?;
         return Ok(());
     }
     if !rows.is_empty() {

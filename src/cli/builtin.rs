@@ -24,7 +24,7 @@ pub fn run(a: Args) -> Result<()> {
                 .iter()
                 .map(|(n, d)| serde_json::json!({"name": n, "description": d}))
                 .collect();
-            println!("{}", serde_json::to_string_pretty(&list)?);
+            super::print_json("poe-calib-builtins/1", &serde_json::json!({"models": list}))?;
         } else {
             for (n, d) in models::BUILTINS {
                 println!("{n:<18} {d}");

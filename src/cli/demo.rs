@@ -262,12 +262,10 @@ pub fn run(a: Args) -> Result<()> {
                 })
             })
             .collect();
-        println!(
-            "{}",
-            serde_json::to_string_pretty(
-                &serde_json::json!({"format": "poe-demo/1", "robots": v, "seconds": elapsed.as_secs_f64()})
-            )?
-        );
+        super::print_json(
+            "poe-calib-demo/1",
+            &serde_json::json!({"robots": v, "seconds": elapsed.as_secs_f64()}),
+        )?;
         return Ok(());
     }
     println!(

@@ -396,7 +396,7 @@ pub fn run(a: Args) -> Result<()> {
         with_model: model.is_some(),
     };
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&summary.json())?);
+        super::print_json(SUMMARY_FORMAT, &summary.json())?;
     } else {
         eprintln!("{}", summary.text());
     }

@@ -500,7 +500,12 @@ pub fn run(a: Args) -> Result<()> {
         e.finish()?;
     }
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&summary)?);
+        let mut v = serde_json::to_value(&summary)?;
+        v["removed_robots"] = match &removed {
+            Some(Ok(n)) => (*n).into(),
+            _ => serde_json::Value::Null,
+        };
+        super::print_json("poe-calib-load/1", &v)?;
     } else {
         let s = &summary;
         println!(

@@ -205,3 +205,75 @@ pub fn spinner(msg: &str) -> indicatif::ProgressBar {
 pub fn write_file(path: &Path, text: &str) -> Result<()> {
     formats::write_atomic(path, text).with_context(|| format!("writing {}", path.display()))
 }
+
+/// Prints a `--json` output: `{"format": FORMAT, ...}` with the fields of `v` (an object) in
+/// the order they were written. `docs/OUTPUTS.md` documents every format and its units.
+pub fn print_json(format: &str, v: &impl serde::Serialize) -> Result<()> {
+    println!("{}", serde_json::to_string_pretty(&with_format(format, v)?)?);
+    Ok(())
+}
+
+/// [`print_json`]'s object, for outputs printed one per line.
+pub fn with_format(format: &str, v: &impl serde::Serialize) -> Result<serde_json::Value> {
+    let mut out = serde_json::Map::new();
+    out.insert("format".into(), format.into());
+    match serde_json::to_value(v)? {
+        serde_json::Value::Object(o) => {
+            out.extend(o.into_iter().filter(|(k, _)| k != "format"));
+        }
+        other => bail!("a --json output is an object, not {other}"),
+    }
+    Ok(serde_json::Value::Object(out))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Cli;
+    use clap::CommandFactory;
+
+    /// Every option of every verb has help of its own: present, and not another option's (a
+    /// doc comment that slid onto the next field gives two options one text, or one none).
+    #[test]
+    fn every_option_of_every_verb_has_its_own_help() {
+        let cli = Cli::command();
+        let mut checked = 0;
+        for verb in cli.get_subcommands().filter(|v| !v.is_hide_set()) {
+            assert!(verb.get_about().is_some(), "{} has no about", verb.get_name());
+            let mut seen: Vec<(String, String)> = Vec::new();
+            for arg in verb.get_arguments().filter(|a| !a.is_hide_set()) {
+                let name = arg.get_id().to_string();
+                if name == "help" {
+                    continue;
+                }
+                let help = arg
+                    .get_help()
+                    .map(|h| h.to_string())
+                    .unwrap_or_default();
+                assert!(
+                    !help.trim().is_empty(),
+                    "{} --{name} has no help",
+                    verb.get_name()
+                );
+                if let Some((other, _)) = seen.iter().find(|(_, h)| *h == help) {
+                    panic!(
+                        "{} --{name} has the help of --{other}: {help:?}",
+                        verb.get_name()
+                    );
+                }
+                // A text that speaks of another option as its subject belongs to that option
+                // ("--out writes ..." under --limits).
+                for other in verb.get_arguments().filter_map(|a| a.get_long()) {
+                    let flag = format!("--{other}");
+                    assert!(
+                        arg.get_long() == Some(other) || !help.starts_with(&flag),
+                        "{} --{name}'s help starts with {flag}: {help:?}",
+                        verb.get_name()
+                    );
+                }
+                seen.push((name, help));
+                checked += 1;
+            }
+        }
+        assert!(checked > 150, "only {checked} options checked");
+    }
+}

@@ -306,17 +306,17 @@ pub fn run(a: Args) -> Result<()> {
         super::write_file(out, &serde_json::to_string_pretty(&doc)?)?;
     }
     if a.json {
-        println!(
-            "{}",
-            serde_json::to_string_pretty(&serde_json::json!({
+        super::print_json(
+            "poe-calib-plan/1",
+            &serde_json::json!({
                 "chosen": p.chosen,
                 "existing_samples": opts.existing.len(),
                 "log_det_before": p.initial_log_det,
                 "log_det_after": log_det_after,
                 "planned": planned,
                 "random": random,
-            }))?
-        );
+            }),
+        )?;
         return Ok(());
     }
     let f = |x: Option<f64>| x.map_or("unidentifiable".to_string(), |v| format!("{v:.4}"));

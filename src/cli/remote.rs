@@ -125,10 +125,10 @@ pub fn register(a: RegisterArgs) -> Result<()> {
         })?;
     }
     if a.json {
-        println!(
-            "{}",
-            serde_json::json!({"robot": a.robot, "joints": model.dof(), "credential": credential.to_string()})
-        );
+        super::print_json(
+            "poe-calib-register/1",
+            &serde_json::json!({"robot": a.robot, "joints": model.dof(), "credential": credential.to_string()}),
+        )?;
     } else {
         println!("registered {} ({} joints)", a.robot, model.dof());
         println!("credential {credential}");
@@ -215,10 +215,10 @@ pub fn push(a: PushArgs) -> Result<()> {
         .map(|a| a.stored as u64)
         .sum();
     if a.json {
-        println!(
-            "{}",
-            serde_json::json!({"robot": a.robot, "pushed": samples.len(), "batches": acks.len(), "already_stored": held, "total": total})
-        );
+        super::print_json(
+            "poe-calib-push/1",
+            &serde_json::json!({"robot": a.robot, "pushed": samples.len(), "batches": acks.len(), "already_stored": held, "total": total}),
+        )?;
     } else {
         println!(
             "{}: {} samples acknowledged in {} batch(es); {} stored",
@@ -246,10 +246,10 @@ fn print_check(
 ) -> Result<()> {
     let h = robot.status()?.health;
     if a.json {
-        println!(
-            "{}",
-            serde_json::json!({"format": "poe-check/1", "robot": a.robot, "checked": pushed, "batches": batches, "health": h})
-        );
+        super::print_json(
+            "poe-calib-check/1",
+            &serde_json::json!({"robot": a.robot, "checked": pushed, "batches": batches, "health": h}),
+        )?;
         return Ok(());
     }
     let f = |x: Option<f64>| x.map_or("-".into(), |x| format!("{x:.4}"));
@@ -390,9 +390,11 @@ pub fn calibrate(a: CalibrateArgs) -> Result<()> {
         super::write_file(out, &model_to_json(&result.model))?;
     }
     if a.json {
-        let mut v = result.report.clone();
-        v["version"] = serde_json::json!(result.version);
-        println!("{}", serde_json::to_string_pretty(&v)?);
+        let mut v = serde_json::json!({"robot": a.robot, "version": result.version});
+        if let (Some(o), Some(r)) = (v.as_object_mut(), result.report.as_object()) {
+            o.extend(r.iter().map(|(k, x)| (k.clone(), x.clone())));
+        }
+        super::print_json("poe-calib-calibrate/1", &v)?;
     } else {
         let r = &result.report;
         let len = |v: &serde_json::Value| {
@@ -499,8 +501,10 @@ pub fn history(a: HistoryArgs) -> Result<()> {
     let c = connect(&a.ns)?;
     let h = c.robot(&a.robot)?.history()?;
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&h)?);
-        return Ok(());
+        return super::print_json(
+            "poe-calib-history/1",
+            &serde_json::json!({"robot": a.robot, "versions": h}),
+        );
     }
     println!(
         "{:>7}  {:>7}  {:>9}  {:>10}  {:>10}  {:<9}  created (UTC)",
@@ -586,8 +590,7 @@ pub fn status(a: StatusArgs) -> Result<()> {
     let c = connect(&a.ns)?;
     let s = c.status()?;
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&s)?);
-        return Ok(());
+        return super::print_json("poe-calib-status/1", &s);
     }
     println!("protocol {}, {} client(s) connected", s.protocol, s.clients);
     if s.storage.corrupt_records > 0 {
@@ -705,10 +708,10 @@ pub fn policy(a: PolicyArgs) -> Result<()> {
     let st = robot.status()?;
     let p = &st.policy;
     if a.json {
-        println!(
-            "{}",
-            serde_json::json!({"format": "poe-policy/1", "robot": a.robot, "policy": p, "threshold_in_force": st.health.threshold})
-        );
+        super::print_json(
+            "poe-calib-policy/1",
+            &serde_json::json!({"robot": a.robot, "policy": p, "threshold_in_force": st.health.threshold}),
+        )?;
         return Ok(());
     }
     println!(
@@ -832,11 +835,13 @@ pub fn watch(a: WatchArgs) -> Result<()> {
                 ),
             };
             if a.json {
-                json["robot"] = e.robot.clone().into();
-                json["time"] = time.into();
-                json["unix"] = e.unix.into();
-                json["event"] = kind.into();
-                println!("{json}");
+                let mut line = serde_json::json!({
+                    "robot": e.robot, "time": time, "unix": e.unix, "event": kind,
+                });
+                if let (Some(l), Some(f)) = (line.as_object_mut(), json.as_object_mut()) {
+                    l.append(f);
+                }
+                println!("{}", super::with_format("poe-calib-event/1", &line)?);
             } else {
                 println!("{time}  {:<20} {kind:<19} {text}", e.robot);
             }

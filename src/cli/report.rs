@@ -409,17 +409,17 @@ pub fn run(a: Args) -> Result<()> {
     writeln!(h, "</body></html>")?;
     super::write_file(&a.out, &h)?;
     if a.json {
-        println!(
-            "{}",
-            serde_json::to_string_pretty(&serde_json::json!({
+        super::print_json(
+            "poe-calib-report/1",
+            &serde_json::json!({
                 "out": a.out,
                 "rank": rep_cal.problem.rank, "free": rep_cal.problem.free,
                 "condition_number": id.condition_number,
                 "position_rms": {"nominal": rep_nom.after.position_rms, "calibrated": rep_cal.after.position_rms},
                 "correlated_pairs": rep_cal.correlations.len(),
                 "held_out": iso.as_ref().map(|(n, c)| serde_json::json!({"nominal": n, "calibrated": c})),
-            }))?
-        );
+            }),
+        )?;
     } else {
         println!(
             "wrote {} ({} samples; position RMS {:.4} -> {:.4} {unit}; rank {} of {}; {} correlated pairs{})",

@@ -147,14 +147,13 @@ pub fn run(robot: &str, ns: &super::remote::Ns, out: &Path, json: bool) -> Resul
     super::write_file(out, &page(robot, &points, &history, &status.health, &unit)?)?;
     let drifting = points.iter().filter(|p| p.state == "drifting").count();
     if json {
-        println!(
-            "{}",
-            serde_json::to_string_pretty(&serde_json::json!({
-                "format": "poe-drift-report/1", "out": out, "robot": robot,
-                "health": status.health, "points": points.len(), "drifting_points": drifting,
-                "versions": history.len(),
-            }))?
-        );
+        super::print_json(
+            "poe-calib-accuracy-report/1",
+            &serde_json::json!({
+                "out": out, "robot": robot, "health": status.health, "points": points.len(),
+                "drifting_points": drifting, "versions": history.len(),
+            }),
+        )?;
     } else {
         println!(
             "wrote {} ({} check batches, {drifting} while drifting, {} versions; health {})",

@@ -137,9 +137,9 @@ pub fn run(a: Args) -> Result<()> {
         })
         .collect();
     if a.json {
-        println!(
-            "{}",
-            serde_json::to_string_pretty(&serde_json::json!({
+        super::print_json(
+            "poe-calib-fig4/1",
+            &serde_json::json!({
                 "experiment": "fig4",
                 "seeds": a.seeds,
                 "rows": rows,
@@ -149,8 +149,8 @@ pub fn run(a: Args) -> Result<()> {
                     "tool_weighted": unconverged[2],
                 },
                 "solves_per_column": a.seeds as usize * ms.len(),
-            }))?
-        );
+            }),
+        )?;
     } else {
         println!(
             "Fig. 4: median zero-pose distance (eq. 4.2) over {} seeds, Puma 560, paper noise",

@@ -8,6 +8,9 @@ use poe_calib_server::engine::{
 };
 use std::path::{Path, PathBuf};
 
+
+/// The format of `solve --json` and of the `--report` file: the solve report.
+pub const REPORT_FORMAT: &str = "poe-calib-solve/1";
 /// Where the measurements were taken, on the command line.
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
 pub enum BaseArg {
@@ -238,9 +241,9 @@ pub fn run(a: Args) -> Result<()> {
         cal.model.name = format!("{}-calibrated", initial.name);
     }
     super::write_file(&a.out, &formats::model_to_json(&cal.model))?;
-    let report_json = serde_json::to_string_pretty(&cal.report)?;
     if let Some(p) = &a.report {
-        super::write_file(p, &(report_json.clone() + "\n"))?;
+        let report = super::with_format(REPORT_FORMAT, &cal.report)?;
+        super::write_file(p, &(serde_json::to_string_pretty(&report)? + "\n"))?;
     }
     let distances = truth.as_ref().map(|t| {
         (
@@ -249,15 +252,11 @@ pub fn run(a: Args) -> Result<()> {
         )
     });
     if a.json {
-        match distances {
-            Some((before, after)) => {
-                let mut v = serde_json::to_value(&cal.report)?;
-                v["zero_pose_distance"] =
-                    serde_json::json!({"initial": before, "calibrated": after});
-                println!("{}", serde_json::to_string_pretty(&v)?);
-            }
-            None => println!("{report_json}"),
+        let mut v = serde_json::to_value(&cal.report)?;
+        if let Some((before, after)) = distances {
+            v["zero_pose_distance"] = serde_json::json!({"initial": before, "calibrated": after});
         }
+        super::print_json(REPORT_FORMAT, &v)?;
     } else {
         println!("data        {}: {unit_note}", a.data.display());
         print!("{}", summary(&cal.report, &initial.length_unit, distances));

@@ -80,6 +80,7 @@ pub fn import(a: ImportArgs) -> Result<()> {
         .collect();
     if a.json {
         let summary = serde_json::json!({
+            "format": "poe-calib-import/1",
             "source": source, "out": a.out, "name": model.name, "length_unit": model.length_unit,
             "base": chain.as_ref().map(|c| c.base.clone()), "tip": chain.as_ref().map(|c| c.tip.clone()),
             "fixed_joints_folded": chain.as_ref().map(|c| c.joints.iter().filter(|j| j.kind == "fixed").count()),
@@ -173,7 +174,10 @@ pub fn export(a: ExportArgs) -> Result<()> {
         let text = urdf::model_to_urdf(&model)?;
         super::write_file(&a.out, &text)?;
         if a.json {
-            println!("{}", serde_json::json!({"out": a.out, "generated": true}));
+            super::print_json(
+                "poe-calib-export/1",
+                &serde_json::json!({"out": a.out, "generated": true}),
+            )?;
         } else {
             println!(
                 "wrote {} (generated from the model; gains and offsets are not in a plain URDF: export into it again with --urdf to get the overlay)",
@@ -229,6 +233,7 @@ pub fn export(a: ExportArgs) -> Result<()> {
         println!(
             "{}",
             serde_json::to_string_pretty(&serde_json::json!({
+                "format": "poe-calib-export/1", "generated": false,
                 "out": a.out, "overlay": overlay_path, "tool_link": out.overlay.tool_link,
                 "joints": out.overlay.joints, "base": out.overlay.base,
                 "error_without_overlay": out.error_without_overlay, "length_unit": unit,

@@ -21,9 +21,8 @@ pub fn run(a: Args) -> Result<()> {
     let v = poe_calib_server::daemon::verify(&a.data_dir)?;
     if a.json {
         let mut j = serde_json::to_value(&v)?;
-        j["format"] = serde_json::json!("poe-calib-verify/1");
         j["damaged"] = serde_json::json!(v.damaged());
-        println!("{}", serde_json::to_string_pretty(&j)?);
+        super::print_json("poe-calib-verify/1", &j)?;
     } else {
         println!(
             "{}: registry {}{}",
