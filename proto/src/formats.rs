@@ -91,8 +91,30 @@ pub(crate) fn check_format(
     let Ok(probe) = serde_json::from_str::<FormatProbe>(text) else {
         return Ok(());
     };
+    // What each of poe-calib's JSON documents is, for an error that says which one was given.
+    let what = |format: &str| match format.split('/').next().unwrap_or("") {
+        "poe-model" => Some("a robot model"),
+        "poe-measurements" => Some("a measurement set"),
+        "poe-poses" => Some("a list of joint configurations (from `plan`)"),
+        "poe-dh" => Some("a DH table"),
+        "poe-calib-solve" => Some("a solve report"),
+        _ => None,
+    };
     match probe.format {
         Some(serde_json::Value::String(s)) if s == expected => Ok(()),
+        Some(serde_json::Value::String(s))
+            if what(&s).is_some() && s.split('/').next() != expected.split('/').next() =>
+        {
+            Err(LoadError::invalid(
+                file,
+                "format",
+                &format!(
+                    "the file holds {} ({s}), and {} ({expected}) is expected here",
+                    what(&s).unwrap_or_default(),
+                    what(expected).unwrap_or(expected),
+                ),
+            ))
+        }
         Some(other) => Err(LoadError::Format {
             file: file.into(),
             found: match other {
@@ -955,6 +977,15 @@ mod tests {
             "m.json",
         ));
         assert!(t.contains("joints[0]") && t.contains("limits"), "{t}");
+        // Another of poe-calib's documents is named, not taken for a version problem.
+        let t = err_text(parse_model(
+            r#"{"format": "poe-measurements/1", "samples": []}"#,
+            "d.json",
+        ));
+        assert_eq!(
+            t,
+            "d.json: format: the file holds a measurement set (poe-measurements/1), and a robot model (poe-model/1) is expected here"
+        );
         let t = err_text(parse_model(r#"{"format": "poe-model/2"}"#, "m.json"));
         assert!(
             t.contains("unsupported format") && t.contains("poe-model/2"),

@@ -200,11 +200,30 @@ pub fn push(a: PushArgs) -> Result<()> {
             s.sigma = Some(sg);
         }
     }
-    let acks = if a.check {
-        robot.push_checks(&samples)?
+    // In slices of a window of batches, so that a terminal shows how far it is.
+    let bar = if std::io::IsTerminal::is_terminal(&std::io::stderr()) && samples.len() > 4096 {
+        let b = indicatif::ProgressBar::new(samples.len() as u64);
+        b.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{bar:30} {pos}/{len} samples acknowledged ({per_sec})",
+            )
+            .expect("template"),
+        );
+        b
     } else {
-        robot.push(&samples)?
+        indicatif::ProgressBar::hidden()
     };
+    let mut acks = Vec::new();
+    let slice = poe_calib_proto::wire::MAX_BATCH_SAMPLES * poe_calib_proto::wire::BATCH_BUFFER;
+    for part in samples.chunks(slice) {
+        acks.extend(if a.check {
+            robot.push_checks(part)?
+        } else {
+            robot.push(part)?
+        });
+        bar.inc(part.len() as u64);
+    }
+    bar.finish_and_clear();
     if a.check {
         return print_check(&robot, &a, samples.len(), acks.len());
     }
@@ -506,14 +525,20 @@ pub fn history(a: HistoryArgs) -> Result<()> {
             &serde_json::json!({"robot": a.robot, "versions": h}),
         );
     }
+    let unit = c.robot(&a.robot)?.model(Some(0))?.1.length_unit;
     println!(
-        "{:>7}  {:>7}  {:>9}  {:>10}  {:>10}  {:<9}  created (UTC)",
-        "version", "current", "samples", "fit_rms", "check_rms", "reason"
+        "{:>7}  {:>7}  {:>9}  {:>12}  {:>14}  {:<9}  created (UTC)",
+        "version",
+        "current",
+        "samples",
+        format!("fit RMS ({unit})"),
+        format!("check RMS ({unit})"),
+        "reason"
     );
     let f = |x: Option<f64>| x.map_or("-".into(), |x| format!("{x:.4}"));
     for v in h {
         println!(
-            "{:>7}  {:>7}  {:>9}  {:>10}  {:>10}  {:<9}  {}",
+            "{:>7}  {:>7}  {:>9}  {:>12}  {:>14}  {:<9}  {}",
             v.version,
             if v.current { "*" } else { "" },
             v.samples,
@@ -568,9 +593,7 @@ pub struct RemoveArgs {
 pub fn remove(a: RemoveArgs) -> Result<()> {
     let cred = a.cred.get(&a.robot)?;
     let c = connect(&a.ns)?;
-    c.robot(&a.robot)?
-        .with_credential(cred)
-        .remove()?;
+    c.robot(&a.robot)?.with_credential(cred).remove()?;
     println!("{}: removed", a.robot);
     Ok(())
 }
