@@ -8,7 +8,6 @@ use poe_calib_server::engine::{
 };
 use std::path::{Path, PathBuf};
 
-
 /// The format of `solve --json` and of the `--report` file: the solve report.
 pub const REPORT_FORMAT: &str = "poe-calib-solve/1";
 /// Where the measurements were taken, on the command line.
@@ -207,6 +206,11 @@ pub fn run(a: Args) -> Result<()> {
     };
     a.steer.apply(&mut opts, &initial)?;
     let truth = a.truth.as_deref().map(super::load_model).transpose()?;
+    // A spinner that shows the iterations once a solve has taken a second (a terminal only).
+    let bar = super::spinner(&format!("solving: {} samples", data.samples.len()));
+    let started = std::time::Instant::now();
+    bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    let mut shown = false;
     let mut cal = calibrate_with_progress(&initial, &data, &opts, &mut |r| {
         tracing::info!(
             iteration = r.iteration,
@@ -214,8 +218,21 @@ pub fn run(a: Args) -> Result<()> {
             accepted = r.accepted,
             "solver iteration"
         );
+        if !shown && started.elapsed().as_secs_f64() > 1.0 {
+            shown = true;
+            if std::io::IsTerminal::is_terminal(&std::io::stderr()) {
+                bar.set_draw_target(indicatif::ProgressDrawTarget::stderr());
+            }
+        }
+        bar.set_message(format!(
+            "solving: {} samples, iteration {}, cost {:.4e}",
+            data.samples.len(),
+            r.iteration,
+            r.cost
+        ));
     })
     .map_err(|e| anyhow::anyhow!("{}: {e}", a.data.display()))?;
+    bar.finish_and_clear();
     if let Some(h) = &held_out {
         // "Before" is the nominal as the data saw it: registered into the instrument's frame
         // with --base estimate, and with the named targets' seeds.
