@@ -1536,3 +1536,58 @@ fn a_tracker_export_pushed_twice_is_stored_once() {
     );
     assert_eq!(samples(), stored, "nothing stored twice");
 }
+
+/// Ctrl-C on `calibrate` ends the wait, not the solve, and says so: the daemon finishes the
+/// calibration and makes it current.
+#[test]
+fn ctrl_c_on_calibrate_says_the_daemon_finishes_and_stores_the_version() {
+    let srv = Served::start("calib-sigint", &[]);
+    let client = srv.client();
+    let robot = client
+        .register_robot("big", &builtin::puma560_nominal())
+        .unwrap();
+    // Enough samples that the solve takes a while.
+    let data = paper_dataset(100_000, 3);
+    robot.push(&data.samples).unwrap();
+    let cred = robot.credential().to_string();
+    let mut cli = std::process::Command::new(env!("CARGO_BIN_EXE_poe-calib"))
+        .args(["calibrate", "--namespace", srv.ns.name(), "--robot", "big"])
+        .args(["--credential", &cred])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Once the daemon solves, the command is waiting (its handler is in place by then).
+    let t = Instant::now();
+    while !robot.status().unwrap().solving {
+        assert!(
+            t.elapsed() < Duration::from_secs(20),
+            "the solve never started"
+        );
+        assert!(
+            cli.try_wait().unwrap().is_none(),
+            "calibrate ended before the solve"
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    // SAFETY: kill(2) on a child's pid.
+    unsafe {
+        libc::kill(cli.id() as i32, libc::SIGINT);
+    }
+    let out = cli.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(130), "{err}");
+    assert!(
+        err.contains("the daemon still finishes this calibration of big")
+            && err.contains("poe-calib rollback"),
+        "{err}"
+    );
+    let t = Instant::now();
+    while robot.status().unwrap().model_version != 1 {
+        assert!(
+            t.elapsed() < Duration::from_secs(60),
+            "no version was stored"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}

@@ -136,7 +136,10 @@ fn a_drifting_robot_is_caught_announced_and_recalibrated_from_its_recent_window(
         robot
             .push_checks(&samples(&drifted, 20, 200 + k))
             .expect("checks");
-        if health(&robot).state != "ok" {
+        // The point's state, not the robot's now: the automatic recalibration may already
+        // have made a new version current (and started its test afresh, `ok`).
+        let last = robot.accuracy().unwrap().pop().expect("a point");
+        if last.state == "drifting" {
             turned = Some(k);
             break;
         }
