@@ -505,7 +505,7 @@ fn helper_waiting_client() {
     }
 }
 
-/// README: "Clients whose process is gone are dropped within a second and their iceoryx2
+/// docs/RELIABILITY.md: "Clients whose process is gone are dropped within a second and their iceoryx2
 /// resources cleaned." The daemon checks its clients' processes once a sweep interval (1 s by
 /// default), so a client killed with SIGKILL is gone from `status`, and its batch service from
 /// the namespace, within that second; the bound allows 2 s more for a loaded 2-core machine.
@@ -568,7 +568,7 @@ fn a_dead_clients_process_is_dropped_within_a_second() {
     eprintln!("a killed client dropped in {:?}", t.elapsed());
 }
 
-/// README: export rewrites only the chain's joint `<origin>` elements; "links, meshes,
+/// docs/FORMATS.md: export rewrites only the chain's joint `<origin>` elements; "links, meshes,
 /// transmissions, comments and formatting are kept byte for byte". With every joint origin
 /// blanked out, the corrected URDF equals the nominal byte for byte, and every origin outside a
 /// joint (visuals, collisions, inertials) is the nominal's. Catches: any reformatting,

@@ -9,5 +9,5 @@ mod watch;
 
 pub use client::{BatchAck, Calibrated, Client, ClientError, ClientOptions, Robot, SolveProgress};
 pub use poe_calib_proto::wire::Credential;
-pub use watch::Watcher;
 pub use sim::{paper_dataset, perturb, simulate, tilt_axis, Noise, SimConfig, Simulator};
+pub use watch::Watcher;

@@ -2,7 +2,7 @@
 //! prismatic joint, each as a nominal and an "actual" (as-built) model.
 //!
 //! The Puma's actual row for joint 3 is printed `v3 = (0.01, 0.00206185, -106)` and breaks
-//! `w3 . v3 = 0`; the one-digit correction `v3x = 0.1` restores it (see the README, How the estimate is made).
+//! `w3 . v3 = 0`; the one-digit correction `v3x = 0.1` restores it (see docs/METHOD.md).
 //! Every solved-for digit of the table (`v1z = -0.002 / 0.96`, ...) is computed here exactly, so that
 //! each actual screw satisfies its constraint to rounding.
 

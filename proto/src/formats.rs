@@ -108,7 +108,7 @@ pub(crate) fn check_format(
             Err(LoadError::invalid(
                 file,
                 "format",
-                &format!(
+                format!(
                     "the file holds {} ({s}), and {} ({expected}) is expected here",
                     what(&s).unwrap_or_default(),
                     what(expected).unwrap_or(expected),

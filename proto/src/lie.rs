@@ -1,7 +1,7 @@
 //! Closed-form Lie-group maths for SO(3) and SE(3): hat/vee, exp, log, adjoint and left Jacobians.
 //! Owns every formula the kinematics and the identification Jacobian are built from.
 //!
-//! Conventions (see the README, How the estimate is made): a twist is the 6-vector `(w, v)`, angular part
+//! Conventions (see docs/METHOD.md): a twist is the 6-vector `(w, v)`, angular part
 //! first, and `[xi] = [[ [w], v ], [0, 0]]`. Poses are named `a_from_b`: composition reads right to
 //! left. All coefficient functions switch to their Taylor series below [`SERIES_THRESHOLD`] so that
 //! nothing divides 0 by 0; above it the closed forms lose at most a few ulps in absolute terms.

@@ -209,7 +209,10 @@ pub fn write_file(path: &Path, text: &str) -> Result<()> {
 /// Prints a `--json` output: `{"format": FORMAT, ...}` with the fields of `v` (an object) in
 /// the order they were written. `docs/OUTPUTS.md` documents every format and its units.
 pub fn print_json(format: &str, v: &impl serde::Serialize) -> Result<()> {
-    println!("{}", serde_json::to_string_pretty(&with_format(format, v)?)?);
+    println!(
+        "{}",
+        serde_json::to_string_pretty(&with_format(format, v)?)?
+    );
     Ok(())
 }
 
@@ -238,17 +241,18 @@ mod tests {
         let cli = Cli::command();
         let mut checked = 0;
         for verb in cli.get_subcommands().filter(|v| !v.is_hide_set()) {
-            assert!(verb.get_about().is_some(), "{} has no about", verb.get_name());
+            assert!(
+                verb.get_about().is_some(),
+                "{} has no about",
+                verb.get_name()
+            );
             let mut seen: Vec<(String, String)> = Vec::new();
             for arg in verb.get_arguments().filter(|a| !a.is_hide_set()) {
                 let name = arg.get_id().to_string();
                 if name == "help" {
                     continue;
                 }
-                let help = arg
-                    .get_help()
-                    .map(|h| h.to_string())
-                    .unwrap_or_default();
+                let help = arg.get_help().map(|h| h.to_string()).unwrap_or_default();
                 assert!(
                     !help.trim().is_empty(),
                     "{} --{name} has no help",

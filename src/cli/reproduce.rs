@@ -1,7 +1,7 @@
 //! `poe-calib reproduce fig4`: the paper's Fig. 4 learning curve, for its own residual and for the
 //! tool-frame residual, as a table and an SVG.
 //!
-//! Protocol (paper section 4, details in the README, How the estimate is made): the Puma's actual
+//! Protocol (paper section 4, details in docs/METHOD.md): the Puma's actual
 //! model (Fig. 3, v3x corrected) generates 1000 poses per seed, joints uniform in [-pi, pi], noise
 //! uniform +-1 mm per position component and +-0.01 rad per component of log R. The nominal model
 //! is calibrated from the first m of them, and the error is the zero-pose distance (eq. 4.2).

@@ -116,8 +116,8 @@ use poe_calib_proto::services::{
     open_request_service, open_wake, BatchService, BytesService,
 };
 use poe_calib_proto::wire::{
-    self, codec, BatchHeader, CalibrateOptions, Credential, Envelope, ErrorCode, Namespace, Reply,
-    EventKind, ReplyEnvelope, Request, RobotStatus, SampleRecord, Status, PROTOCOL_VERSION,
+    self, codec, BatchHeader, CalibrateOptions, Credential, Envelope, ErrorCode, EventKind,
+    Namespace, Reply, ReplyEnvelope, Request, RobotStatus, SampleRecord, Status, PROTOCOL_VERSION,
 };
 use poe_calib_proto::{MeasurementSet, PoeModel};
 use std::collections::{HashMap, VecDeque};
