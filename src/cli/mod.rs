@@ -206,6 +206,16 @@ pub fn write_file(path: &Path, text: &str) -> Result<()> {
     formats::write_atomic(path, text).with_context(|| format!("writing {}", path.display()))
 }
 
+/// A number with four significant digits (`0.001000`, `0.01235`, `1.235`, `123.5`): a length in
+/// metres keeps its precision where a fixed four decimals would print `0.0010`.
+pub fn sig4(x: f64) -> String {
+    if x == 0.0 || !x.is_finite() {
+        return format!("{x}");
+    }
+    let decimals = (3 - x.abs().log10().floor() as i32).clamp(0, 12) as usize;
+    format!("{x:.decimals$}")
+}
+
 /// Prints a `--json` output: `{"format": FORMAT, ...}` with the fields of `v` (an object) in
 /// the order they were written. `docs/OUTPUTS.md` documents every format and its units.
 pub fn print_json(format: &str, v: &impl serde::Serialize) -> Result<()> {
@@ -233,6 +243,17 @@ pub fn with_format(format: &str, v: &impl serde::Serialize) -> Result<serde_json
 mod tests {
     use super::Cli;
     use clap::CommandFactory;
+
+    #[test]
+    fn numbers_keep_four_significant_digits() {
+        assert_eq!(super::sig4(0.001), "0.001000");
+        assert_eq!(super::sig4(0.0123456), "0.01235");
+        assert_eq!(super::sig4(1.23456), "1.235");
+        assert_eq!(super::sig4(123.456), "123.5");
+        assert_eq!(super::sig4(98765.4), "98765");
+        assert_eq!(super::sig4(-0.5), "-0.5000");
+        assert_eq!(super::sig4(0.0), "0");
+    }
 
     /// Every option of every verb has help of its own: present, and not another option's (a
     /// doc comment that slid onto the next field gives two options one text, or one none).

@@ -271,7 +271,7 @@ fn print_check(
         )?;
         return Ok(());
     }
-    let f = |x: Option<f64>| x.map_or("-".into(), |x| format!("{x:.4}"));
+    let f = |x: Option<f64>| x.map_or("-".into(), super::sig4);
     println!(
         "{}: {pushed} check samples acknowledged in {batches} batch(es); health {} (latest check RMS {}, max {}, threshold {})",
         a.robot,
@@ -535,7 +535,7 @@ pub fn history(a: HistoryArgs) -> Result<()> {
         format!("check RMS ({unit})"),
         "reason"
     );
-    let f = |x: Option<f64>| x.map_or("-".into(), |x| format!("{x:.4}"));
+    let f = |x: Option<f64>| x.map_or("-".into(), super::sig4);
     for v in h {
         println!(
             "{:>7}  {:>7}  {:>9}  {:>12}  {:>14}  {:<9}  {}",
@@ -658,9 +658,11 @@ pub fn status(a: StatusArgs) -> Result<()> {
         let h = &r.health;
         if let (Some(rms), Some(t)) = (h.check_rms, h.threshold) {
             println!(
-                "  {:<24} health {}: latest check RMS {rms:.4} (threshold {t:.4}), {} check batch(es) on this version, last {}",
+                "  {:<24} health {}: latest check RMS {} (threshold {}), {} check batch(es) on this version, last {}",
                 "",
                 h.state,
+                super::sig4(rms),
+                super::sig4(t),
                 h.checks,
                 h.last_check.as_deref().unwrap_or("-")
             );
@@ -741,8 +743,8 @@ pub fn policy(a: PolicyArgs) -> Result<()> {
         "{}: threshold {}, keep {}, auto-recalibrate {} (window {}, at least {} samples)",
         a.robot,
         match (p.threshold, st.health.threshold) {
-            (Some(t), _) => format!("{t:.4}"),
-            (None, Some(t)) => format!("default ({t:.4})"),
+            (Some(t), _) => super::sig4(t),
+            (None, Some(t)) => format!("default ({})", super::sig4(t)),
             (None, None) => "default (twice the fit's RMS, once calibrated)".into(),
         },
         p.keep
@@ -838,7 +840,11 @@ pub fn watch(a: WatchArgs) -> Result<()> {
                     threshold,
                 } => (
                     "health",
-                    format!("{from} -> {to} (check RMS {check_rms:.4}, threshold {threshold:.4})"),
+                    format!(
+                        "{from} -> {to} (check RMS {}, threshold {})",
+                        super::sig4(*check_rms),
+                        super::sig4(*threshold)
+                    ),
                     serde_json::json!({"from": from, "to": to, "check_rms": check_rms, "threshold": threshold}),
                 ),
                 EventKind::Version { version, reason } => (

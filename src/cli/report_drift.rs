@@ -102,7 +102,7 @@ fn page(
         writeln!(h, "{}", chart(points, health.threshold, unit)?)?;
     }
     writeln!(h, "<h2>Versions</h2>\n<table><tr><th>version</th><th>reason</th><th>created (UTC)</th><th>samples</th><th>fit RMS</th><th>latest check RMS</th><th>current</th></tr>")?;
-    let f = |x: Option<f64>| x.map_or("-".into(), |x| format!("{x:.4}"));
+    let f = |x: Option<f64>| x.map_or("-".into(), super::sig4);
     for v in history {
         writeln!(
             h,

@@ -363,8 +363,8 @@ pub fn summary(r: &SolveReport, unit: &str, distances: Option<(f64, f64)>) -> St
         row(
             &mut s,
             "zero-pose distance",
-            format!("{b:.4} {unit}"),
-            format!("{a:.4} {unit}"),
+            format!("{} {unit}", super::sig4(b)),
+            format!("{} {unit}", super::sig4(a)),
         );
     }
     if let Some(v) = &r.validation {
