@@ -658,7 +658,7 @@ pub fn status(a: StatusArgs) -> Result<()> {
         let h = &r.health;
         if let (Some(rms), Some(t)) = (h.check_rms, h.threshold) {
             println!(
-                "  {:<24} health {}: latest check RMS {} (threshold {}), {} check batch(es) on this version, last {}",
+                "  {:<24} health {}: latest check RMS {} (threshold {}; the model's length unit), {} check batch(es) on this version, last {}",
                 "",
                 h.state,
                 super::sig4(rms),
