@@ -33,7 +33,7 @@ start_daemon
 "$BIN" status --namespace "$NS" >/dev/null          # waits until the daemon answers
 echo "load-crash: $ROBOTS robots for $SECONDS_ s in namespace $NS"
 "$BIN" load --namespace "$NS" --robots "$ROBOTS" --duration "$SECONDS_" --batch 200 \
-  --calibrate-every 25 --json >"$DIR/load.json" &
+  --calibrate-every 25 --keep --json >"$DIR/load.json" &
 LOAD=$!
 sleep "$(awk "BEGIN { print $SECONDS_ / 2 }")"
 echo "load-crash: kill -9 the daemon (pid $DAEMON)"
