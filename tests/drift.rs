@@ -369,23 +369,8 @@ fn a_cmm_export_checks_from_the_command_line_and_a_watcher_process_sees_the_roll
     let ok = |args: Vec<String>| env.ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
     ok(with(&["push", "--data", &data]));
     ok(with(&["calibrate"]));
-    let csv = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/csv/cmm_matrix.csv");
     let checks = env.path("checks.json").display().to_string();
-    env.ok(&[
-        "import-data",
-        "--csv",
-        csv,
-        "--joints",
-        "q1,q2,q3,q4,q5,q6",
-        "--position",
-        "x,y,z",
-        "--matrix",
-        "r11,r12,r13,r21,r22,r23,r31,r32,r33",
-        "--length-unit",
-        "mm",
-        "--out",
-        &checks,
-    ]);
+    ok(crate::util::cmm_import_args(&checks));
     let pushed: serde_json::Value =
         serde_json::from_str(&ok(with(&["push", "--check", "--data", &checks, "--json"]))).unwrap();
     assert_eq!(pushed["format"], "poe-calib-check/1");

@@ -278,15 +278,7 @@ fn the_readme_tracker_walkthrough_runs_as_written() {
         .nth(1)
         .and_then(|s| s.split("```").next())
         .expect("a sh block");
-    for d in ["examples", "tests"] {
-        std::os::unix::fs::symlink(root.join(d), env.path(d)).unwrap();
-    }
-    let bin = Path::new(env!("CARGO_BIN_EXE_poe-calib")).parent().unwrap();
-    let path = format!(
-        "{}:{}",
-        bin.display(),
-        std::env::var("PATH").unwrap_or_default()
-    );
+    let path = env.for_scripts();
     let out = std::process::Command::new("bash")
         .args(["-euo", "pipefail", "-c", script])
         .current_dir(env.path(""))

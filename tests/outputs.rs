@@ -158,26 +158,9 @@ fn every_json_output_names_its_documented_format_first() {
         ],
         "poe-calib-export/1",
     );
-    let csv = format!("{root}/tests/data/csv/cmm_matrix.csv");
-    json(
-        &[
-            "import-data",
-            "--csv",
-            &csv,
-            "--joints",
-            "q1,q2,q3,q4,q5,q6",
-            "--position",
-            "x,y,z",
-            "--matrix",
-            "r11,r12,r13,r21,r22,r23,r31,r32,r33",
-            "--length-unit",
-            "mm",
-            "--out",
-            &p("cmm.json"),
-            "--json",
-        ],
-        "poe-calib-import-data/1",
-    );
+    let mut import = crate::util::cmm_import_args(&p("cmm.json"));
+    import.push("--json".into());
+    json(&sv(&import), "poe-calib-import-data/1");
     json(
         &[
             "bench",

@@ -80,15 +80,7 @@ fn the_readme_commands_run_in_order_on_a_fresh_data_directory() {
     let ns = TestNs::new();
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let readme = std::fs::read_to_string(root.join("README.md")).unwrap();
-    for d in ["examples", "tests"] {
-        std::os::unix::fs::symlink(root.join(d), env.path(d)).unwrap();
-    }
-    let bin = Path::new(env!("CARGO_BIN_EXE_poe-calib")).parent().unwrap();
-    let path = format!(
-        "{}:{}",
-        bin.display(),
-        std::env::var("PATH").unwrap_or_default()
-    );
+    let path = env.for_scripts();
     // What one block exports, the next one sees: `export -p` at its end, sourced by the next.
     let exported = env.path("exported.sh");
     let mut daemon: Option<Daemon> = None;

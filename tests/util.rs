@@ -54,6 +54,22 @@ impl TestEnv {
         String::from_utf8(out.stderr).expect("utf-8 stderr")
     }
 
+    /// Prepares the environment for a shell script of the repository's documentation: links
+    /// the repository's `examples/` and `tests/` into it, and returns a `PATH` whose first
+    /// entry holds the `poe-calib` under test.
+    pub fn for_scripts(&self) -> String {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+        for d in ["examples", "tests"] {
+            std::os::unix::fs::symlink(root.join(d), self.path(d)).unwrap();
+        }
+        let bin = Path::new(env!("CARGO_BIN_EXE_poe-calib")).parent().unwrap();
+        format!(
+            "{}:{}",
+            bin.display(),
+            std::env::var("PATH").unwrap_or_default()
+        )
+    }
+
     /// Writes a file into the environment and returns its path as a string.
     pub fn write(&self, file: &str, text: &str) -> String {
         let p = self.path(file);
@@ -526,4 +542,27 @@ impl RawClient {
     pub fn reply(&self) -> Reply {
         self.reply_envelope().body
     }
+}
+
+/// The `import-data` arguments that read the CMM export `tests/data/csv/cmm_matrix.csv` (joint
+/// values in rad, positions in mm, rotation matrices with 6 decimals) into `out`.
+pub fn cmm_import_args(out: &str) -> Vec<String> {
+    let csv = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/csv/cmm_matrix.csv");
+    [
+        "import-data",
+        "--csv",
+        csv,
+        "--joints",
+        "q1,q2,q3,q4,q5,q6",
+        "--position",
+        "x,y,z",
+        "--matrix",
+        "r11,r12,r13,r21,r22,r23,r31,r32,r33",
+        "--length-unit",
+        "mm",
+        "--out",
+        out,
+    ]
+    .map(String::from)
+    .to_vec()
 }

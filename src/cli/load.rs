@@ -234,7 +234,7 @@ impl Summary {
 
 /// Runs a load and returns its summary (also used by `bench`); fails if a robot's run failed.
 pub fn measure(a: &Args, ns: &Namespace, show: bool) -> Result<Summary> {
-    let (summary, failures) = account(a, ns, show)?;
+    let (summary, failures) = account(a, &configs(a), ns, show)?;
     match failures.into_iter().next() {
         Some(e) => Err(e),
         None => Ok(summary),
@@ -290,22 +290,17 @@ extern "C" fn on_sigint(_: libc::c_int) {
     INTERRUPTED.store(true, Ordering::Relaxed);
 }
 
-fn account(a: &Args, ns: &Namespace, show: bool) -> Result<(Summary, Vec<anyhow::Error>)> {
-    account_of(a, &configs(a), ns, show)
-}
-
-fn account_of(
+fn account(
     a: &Args,
     cfgs: &[LoadConfig],
     ns: &Namespace,
     show: bool,
 ) -> Result<(Summary, Vec<anyhow::Error>)> {
-    let cfgs = cfgs.to_vec();
     let stdins = std::sync::Mutex::new(Vec::<std::process::ChildStdin>::new());
     let board = Board {
         per_robot: (0..a.robots).map(|_| Live::default()).collect(),
     };
-    let before = daemon_counts(ns, &cfgs);
+    let before = daemon_counts(ns, cfgs);
     let done = AtomicBool::new(false);
     let started = Instant::now();
     let results: Vec<Result<RobotStats>> = std::thread::scope(|s| {
@@ -400,7 +395,7 @@ fn account_of(
         }
     }
     if !failed.is_empty() {
-        let after = daemon_counts(ns, &cfgs);
+        let after = daemon_counts(ns, cfgs);
         for k in failed {
             let counted = match (&before, &after) {
                 (Some(start), Some(end)) => end[k].saturating_sub(start[k]),
@@ -490,7 +485,7 @@ pub fn run(a: Args) -> Result<()> {
         libc::signal(libc::SIGINT, on_sigint as *const () as libc::sighandler_t);
     }
     let cfgs = configs(&a);
-    let (summary, failures) = account_of(&a, &cfgs, &ns, show)?;
+    let (summary, failures) = account(&a, &cfgs, &ns, show)?;
     let removed = if a.keep || embedded.is_some() {
         None
     } else {

@@ -191,18 +191,7 @@ impl Daemon {
         // Its content digest is that of the journal record the batch would be stored as, made
         // here once and used again for deduplication and the commit.
         let check = h.flags & wire::FLAG_CHECK != 0;
-        let make = if check {
-            store::check_record
-        } else {
-            store::batch_record
-        };
-        let record = make(
-            r.incarnation(),
-            client,
-            sequence,
-            h.n_joints as usize,
-            records,
-        );
+        let record = journal_record(r.incarnation(), client, h, records);
         let digest = store::record_digest(&record);
         let authentic = self.clients.get(&client).is_some_and(|c| {
             self.keys
@@ -325,6 +314,27 @@ impl Daemon {
             None,
         )
     }
+}
+
+/// The journal record a batch would be stored as: a check record for a batch of checks.
+fn journal_record(
+    incarnation: u64,
+    client: u64,
+    h: &BatchHeader,
+    records: &[SampleRecord],
+) -> Vec<u8> {
+    let make = if h.flags & wire::FLAG_CHECK != 0 {
+        store::check_record
+    } else {
+        store::batch_record
+    };
+    make(
+        incarnation,
+        client,
+        h.sequence,
+        h.n_joints as usize,
+        records,
+    )
 }
 
 /// What one pass over the clients' batches took: the answers, and the changes to commit.

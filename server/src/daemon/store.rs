@@ -577,16 +577,7 @@ impl Samples {
     pub fn decode(&self) -> Vec<Sample> {
         let mut out = Vec::with_capacity(self.len);
         for chunk in self.chunks() {
-            let mut at = 0;
-            while at < chunk.len() {
-                let (r, n) =
-                    decode_compact(&chunk[at..], self.n_joints).expect("stored records decode");
-                out.push(
-                    r.to_sample(out.len(), self.n_joints)
-                        .expect("stored records are valid"),
-                );
-                at += n;
-            }
+            decode_into(chunk, self.n_joints, &mut out);
         }
         out
     }
@@ -604,9 +595,8 @@ fn walk_front(b: &[u8], n_joints: usize, k: usize) -> (usize, usize) {
     (at.min(b.len()), count)
 }
 
-/// Every compact record of `b`, decoded (they were validated on the way in).
-fn decode_all(b: &[u8], n_joints: usize) -> Vec<Sample> {
-    let mut out = Vec::new();
+/// Appends every compact record of `b`, decoded (they were validated on the way in), to `out`.
+fn decode_into(b: &[u8], n_joints: usize, out: &mut Vec<Sample>) {
     let mut at = 0;
     while at < b.len() {
         let (r, n) = decode_compact(&b[at..], n_joints).expect("stored records decode");
@@ -616,7 +606,6 @@ fn decode_all(b: &[u8], n_joints: usize) -> Vec<Sample> {
         );
         at += n;
     }
-    out
 }
 
 /// A health state's byte in an accuracy point record.
@@ -625,6 +614,15 @@ fn state_code(s: HealthState) -> u8 {
         HealthState::Uncalibrated => 0,
         HealthState::Ok => 1,
         HealthState::Drifting => 2,
+    }
+}
+
+/// The health state of a robot whose current version is `current`, its test in `detector`.
+pub fn health_state(current: u32, detector: &Detector) -> HealthState {
+    if current == 0 {
+        HealthState::Uncalibrated
+    } else {
+        detector.state
     }
 }
 
@@ -1132,7 +1130,8 @@ fn decode_compact(b: &[u8], n_joints: usize) -> Option<(SampleRecord, usize)> {
     Some((r, len))
 }
 
-fn now_unix() -> u64 {
+/// Unix time now, seconds.
+pub(super) fn now_unix() -> u64 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_secs())
@@ -1431,7 +1430,9 @@ impl RobotStore {
         d: u64,
     ) -> Arc<Vec<Sample>> {
         self.remember_digest(d);
-        let samples = Arc::new(decode_all(compact, self.nominal.dof()));
+        let mut decoded = Vec::new();
+        decode_into(compact, self.nominal.dof(), &mut decoded);
+        let samples = Arc::new(decoded);
         self.checks.push_back(samples.clone());
         while self.checks.len() > MAX_CHECK_BATCHES {
             self.checks.pop_front();
@@ -1666,13 +1667,9 @@ impl RobotStore {
         }
     }
 
-    /// The state of the drift test as the protocol names it.
+    /// The robot's health state: its drift test's, `uncalibrated` while the nominal is current.
     pub fn health_state(&self) -> HealthState {
-        if self.current == 0 {
-            HealthState::Uncalibrated
-        } else {
-            self.detector.state
-        }
+        health_state(self.current, &self.detector)
     }
 
     /// The history as the protocol reports it.

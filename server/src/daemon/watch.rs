@@ -23,7 +23,7 @@ use super::*;
 use crate::engine::drift::{score_checks, DriftParams, HealthState};
 use poe_calib_proto::wire::{AccuracyPoint, Event, EventKind, Health};
 use poe_calib_proto::Sample;
-use store::{state_name, Reason, RobotPolicy};
+use store::{health_state, now_unix, state_name, Reason, RobotPolicy};
 
 /// Most check batches an automatic recalibration is judged on: the most recent ones since the
 /// robot turned drifting.
@@ -114,13 +114,6 @@ fn current_model(r: &store::RobotStore) -> Option<PoeModel> {
     parse_model(&v.model, "stored model").ok()
 }
 
-/// Unix time now, seconds.
-fn now_unix() -> u64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0, |d| d.as_secs())
-}
-
 /// A robot's health, as `status` reports it.
 pub(super) fn health(r: &store::RobotStore) -> Health {
     let last = r.accuracy.back().filter(|p| p.version == r.current);
@@ -159,10 +152,9 @@ impl Daemon {
         let score = score_checks(&model, samples);
         let before = r.health_state();
         let mut detector = r.detector;
-        let change = match params(r) {
-            Some(p) => detector.update(&p, &score),
-            None => None,
-        };
+        let params = params(r);
+        let change = params.and_then(|p| detector.update(&p, &score));
+        let threshold = params.map_or(f64::NAN, |p| p.threshold);
         let point = AccuracyPoint {
             unix: now_unix(),
             version: r.current,
@@ -171,17 +163,11 @@ impl Daemon {
             max: score.max,
             mean: score.mean,
             rotation_rms: score.rotation_rms,
-            state: state_name(if r.current == 0 {
-                HealthState::Uncalibrated
-            } else {
-                detector.state
-            })
-            .to_string(),
+            state: state_name(health_state(r.current, &detector)).to_string(),
         };
         let record = r.point_record(&point, &detector);
         let incarnation = r.incarnation();
         r.apply_point(point, detector);
-        let threshold = params(r).map_or(f64::NAN, |p| p.threshold);
         self.commit(
             Lane::Models,
             vec![Change {
