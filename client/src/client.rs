@@ -15,6 +15,7 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use poe_calib_proto::formats::{model_to_json, parse_model};
 use poe_calib_proto::services::{self, BatchService, BytesService, EventService};
+use poe_calib_proto::wait::Waiter;
 use poe_calib_proto::wire::{
     self, codec, BatchHeader, CalibrateOptions, Credential, Envelope, ErrorCode, MacKey, Namespace,
     PublicKey, Reply, ReplyEnvelope, Request, SampleRecord, SessionId, Status, VersionInfo,
@@ -150,6 +151,9 @@ struct Inner {
     batch: Publisher<ipc::Service, [SampleRecord], BatchHeader>,
     replies: Subscriber<ipc::Service, [u8], ()>,
     listener: Listener<ipc::Service>,
+    /// The idle wait on `listener`, which looks again shortly after a wake-up (a link may
+    /// deliver a reply's notification ahead of the reply).
+    waiter: Waiter,
     _services: (
         BytesService,
         EventService,
@@ -345,6 +349,7 @@ impl Client {
                 next_request: 1,
                 next_sequence: 1,
                 last_hello: Instant::now(),
+                waiter: Waiter::new(),
                 unacked: BTreeMap::new(),
                 resolved: HashMap::new(),
                 answers: HashMap::new(),
@@ -667,18 +672,22 @@ impl Client {
     }
 
     fn wait_a_little(&self, deadline: Instant) {
-        let inner = self.inner.borrow();
+        let inner = &mut *self.inner.borrow_mut();
         let left = deadline.saturating_duration_since(Instant::now());
-        let _ = inner
-            .listener
-            .timed_wait(|_| {}, left.min(Duration::from_millis(50)));
+        inner
+            .waiter
+            .idle(&inner.listener, left.min(Duration::from_millis(50)));
     }
 
     /// Takes every reply that arrived, files acknowledgements and answers, and retransmits
     /// batches that waited too long.
     fn pump(&self) -> Result<(), ClientError> {
         let mut inner = self.inner.borrow_mut();
-        let _ = inner.listener.try_wait(|_| {});
+        let mut notified = false;
+        let _ = inner.listener.try_wait(|_| notified = true);
+        if notified {
+            inner.waiter.woken();
+        }
         loop {
             let env: ReplyEnvelope = match inner.replies.receive() {
                 Ok(Some(s)) => match codec::decode(s.payload()) {

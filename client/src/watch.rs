@@ -19,6 +19,7 @@ use iceoryx2::port::listener::Listener;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use poe_calib_proto::services;
+use poe_calib_proto::wait::Waiter;
 use poe_calib_proto::wire::{codec, Event, Namespace};
 use std::time::{Duration, Instant};
 
@@ -61,6 +62,7 @@ impl Watcher {
     /// The events that arrived, waiting up to `timeout` for the first one (empty if none came).
     pub fn next_events(&self, timeout: Duration) -> Result<Vec<Event>, ClientError> {
         let deadline = Instant::now() + timeout;
+        let mut waiter = Waiter::new();
         loop {
             let mut out = Vec::new();
             while let Some(s) = self
@@ -77,9 +79,10 @@ impl Watcher {
             if !out.is_empty() || now >= deadline {
                 return Ok(out);
             }
-            let _ = self
-                .listener
-                .timed_wait(|_| {}, (deadline - now).min(Duration::from_millis(100)));
+            waiter.idle(
+                &self.listener,
+                (deadline - now).min(Duration::from_millis(100)),
+            );
         }
     }
 }

@@ -14,6 +14,7 @@ pub mod model;
 pub mod sched;
 pub mod services;
 pub mod urdf;
+pub mod wait;
 pub mod wire;
 
 pub use lie::{Se3, Twist};

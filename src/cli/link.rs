@@ -16,13 +16,11 @@ use iceoryx2::prelude::*;
 use iceoryx2_integrations_zenoh_link_carrier::ZenohCarrier;
 use iceoryx2_link::Link;
 use iceoryx2_link_tunnel::Tunnel;
+use poe_calib_proto::wait;
 use poe_calib_proto::wire::{self, Namespace};
 use serde::Deserialize;
 use std::path::PathBuf;
-use std::time::Duration;
-
-/// How often the link lists the local namespace for services to bridge.
-const DISCOVERY_PERIOD: Duration = Duration::from_millis(20);
+use std::time::{Duration, Instant};
 
 /// Arguments of `link`.
 #[derive(clap::Args, Debug)]
@@ -211,32 +209,143 @@ pub fn run(a: Args) -> Result<()> {
         s.services
     );
     let mut bridging = false;
-    let mut last_discovery = std::time::Instant::now() - DISCOVERY_PERIOD;
+    let mut scans = Scans::new(&ns.root_path());
+    let mut stats = Stats::new();
     loop {
-        // Woken by the carrier (offers, data from the other side); local samples wake nothing,
-        // so the link also polls every millisecond, and looks for new local services every
-        // DISCOVERY_PERIOD (a listing of the namespace is far dearer than a propagation).
-        listener
-            .timed_wait(|_| {}, Duration::from_millis(1))
-            .map_err(|e| anyhow::anyhow!("link wait: {e:?}"))?;
-        if last_discovery.elapsed() >= DISCOVERY_PERIOD {
-            last_discovery = std::time::Instant::now();
+        // Forward first: what arrived meanwhile must not wait behind a listing.
+        stats.propagate(&mut link);
+        if scans.due() {
+            let t = Instant::now();
             if let Err(e) = link.discover() {
                 tracing::warn!("link discovery: {e:?}");
             }
+            stats.scanned(t.elapsed());
+            // And again, for the samples of services that were just bridged.
+            stats.propagate(&mut link);
+            let now = !link.bridges().empty();
+            if now != bridging {
+                tracing::info!(bridging = now, "services bridged with the other side");
+                bridging = now;
+            }
         }
-        if let Err(e) = link.propagate() {
-            tracing::warn!("link propagation: {e:?}");
-        }
-        let now = !link.bridges().empty();
-        if now != bridging {
-            tracing::info!(bridging = now, "services bridged with the other side");
-            bridging = now;
-        }
+        // Woken at once by the carrier (offers, data from the other side); local samples wake
+        // nothing, so the link looks every millisecond (poll(2): a socket timeout would round it
+        // up to the kernel's tick). A signal interrupting the wait is only a wake-up.
+        wait::wait(&listener, POLL);
+        stats.report();
         if link.node().wait(Duration::ZERO).is_err() {
             tracing::info!("link stopping (signal)");
             return Ok(());
         }
+    }
+}
+
+/// How long the link waits for the carrier before it looks at the local services again.
+const POLL: Duration = Duration::from_millis(1);
+
+/// When the link lists the namespace for services to bridge. A listing parses every node's
+/// file (milliseconds with a few dozen clients), far dearer than a propagation, so the link
+/// lists when the namespace changed and otherwise only every [`SCAN_PERIOD`]. A local change
+/// (a client's node or services come or go) changes the modification time of the namespace's
+/// `nodes` or `services` directory, which a `stat` sees at once. The other side's offers come
+/// through the carrier and are picked up by the periodic listing.
+struct Scans {
+    dirs: [PathBuf; 2],
+    stamp: [Option<std::time::SystemTime>; 2],
+    last: Option<Instant>,
+}
+
+/// The longest time between two listings.
+const SCAN_PERIOD: Duration = Duration::from_millis(100);
+/// The shortest: a burst of changes (many clients starting) is listed in steps of this.
+const SCAN_MIN: Duration = Duration::from_millis(5);
+
+impl Scans {
+    fn new(root: &std::path::Path) -> Self {
+        Scans {
+            dirs: [root.join("nodes"), root.join("services")],
+            stamp: [None, None],
+            last: None,
+        }
+    }
+
+    fn stamps(&self) -> [Option<std::time::SystemTime>; 2] {
+        self.dirs
+            .each_ref()
+            .map(|d| std::fs::metadata(d).and_then(|m| m.modified()).ok())
+    }
+
+    /// Whether a listing is due; if so, notes the namespace's state it will see.
+    fn due(&mut self) -> bool {
+        let Some(last) = self.last else {
+            self.last = Some(Instant::now());
+            self.stamp = self.stamps();
+            return true;
+        };
+        let since = last.elapsed();
+        if since < SCAN_MIN {
+            return false;
+        }
+        let now = self.stamps();
+        if since >= SCAN_PERIOD || now != self.stamp {
+            self.stamp = now;
+            self.last = Some(Instant::now());
+            return true;
+        }
+        false
+    }
+}
+
+/// What the link's loop spent its time on, logged at debug level every ten seconds.
+struct Stats {
+    since: Instant,
+    passes: u64,
+    propagate: Duration,
+    scans: u64,
+    scan: Duration,
+}
+
+impl Stats {
+    fn new() -> Self {
+        Stats {
+            since: Instant::now(),
+            passes: 0,
+            propagate: Duration::ZERO,
+            scans: 0,
+            scan: Duration::ZERO,
+        }
+    }
+
+    fn propagate(&mut self, link: &mut Link<ipc::Service, Tunnel<ZenohCarrier>>) {
+        let t = Instant::now();
+        if let Err(e) = link.propagate() {
+            tracing::warn!("link propagation: {e:?}");
+        }
+        self.propagate += t.elapsed();
+        self.passes += 1;
+    }
+
+    fn scanned(&mut self, took: Duration) {
+        self.scans += 1;
+        self.scan += took;
+    }
+
+    fn report(&mut self) {
+        let span = self.since.elapsed();
+        if span < Duration::from_secs(10) {
+            return;
+        }
+        let us = |d: Duration, n: u64| d.as_micros() as u64 / n.max(1);
+        tracing::debug!(
+            passes_per_s = (self.passes as f64 / span.as_secs_f64()) as u64,
+            propagate_us = us(self.propagate, self.passes),
+            scans_per_s = (self.scans as f64 / span.as_secs_f64()) as u64,
+            scan_us = us(self.scan, self.scans),
+            busy_percent =
+                ((self.propagate + self.scan).as_secs_f64() / span.as_secs_f64() * 100.0) as u64,
+            "link loop"
+        );
+        *self = Stats::new();
     }
 }
 

@@ -161,6 +161,26 @@ pub(super) fn of_hello_node(
     same
 }
 
+/// How long the daemon keeps trying to open the services of a client whose `Hello` came first.
+/// Through a link the `Hello` crosses on the shared control service at once, while the client's
+/// own services appear only after both links' discovery (tens of milliseconds); locally they
+/// exist before the `Hello` is sent, and a failure is final.
+pub(super) const HELLO_PATIENCE: Duration = Duration::from_secs(2);
+
+/// Most `Hello`s waiting for their client's services (one per client id; more are dropped, and
+/// the client says `Hello` again).
+pub(super) const MAX_PENDING_HELLOS: usize = 64;
+
+/// A `Hello` whose client's services did not open yet.
+#[derive(Debug)]
+pub(super) struct PendingHello {
+    client: u64,
+    request: u64,
+    pid: u32,
+    sender: iceoryx2::identifiers::UniquePublisherId,
+    since: Instant,
+}
+
 impl Daemon {
     pub(super) fn hello(
         &mut self,
@@ -180,16 +200,10 @@ impl Daemon {
                 );
                 return;
             }
-            match self.open_client(client, pid, sender) {
-                Ok(ports) => {
-                    self.clients.insert(client, ports);
-                    self.order.push_back(client);
-                    tracing::info!(client = %ClientId(client), pid, "client connected");
-                }
-                Err(e) => {
-                    tracing::warn!(client = %ClientId(client), error = %e, "client's services do not open");
-                    return;
-                }
+            if let Err(e) = self.connect_client(client, pid, sender) {
+                tracing::debug!(client = %ClientId(client), error = %e, "client's services do not open yet");
+                self.hello_later(client, request, pid, sender);
+                return;
             }
         }
         // Request 0 is a client re-attaching before a retransmission: nobody waits for an
@@ -197,17 +211,85 @@ impl Daemon {
         // client this daemon did not know (it restarted) gets its new session that way: its
         // tags must bind it.
         if request != 0 || fresh {
-            let session = self.clients[&client].session;
-            self.reply(
-                client,
-                request,
-                Reply::Welcome {
-                    pid: std::process::id(),
-                    key: self.keys.public(),
-                    session,
-                },
-            );
+            self.welcome(client, request);
         }
+    }
+
+    fn welcome(&mut self, client: u64, request: u64) {
+        let session = self.clients[&client].session;
+        self.reply(
+            client,
+            request,
+            Reply::Welcome {
+                pid: std::process::id(),
+                key: self.keys.public(),
+                session,
+            },
+        );
+    }
+
+    fn connect_client(
+        &mut self,
+        client: u64,
+        pid: u32,
+        sender: iceoryx2::identifiers::UniquePublisherId,
+    ) -> Result<(), DaemonError> {
+        let ports = self.open_client(client, pid, sender)?;
+        self.clients.insert(client, ports);
+        self.order.push_back(client);
+        tracing::info!(client = %ClientId(client), pid, "client connected");
+        Ok(())
+    }
+
+    /// Keeps a `Hello` whose client's services did not open, to try again (its latest request
+    /// is the one answered).
+    fn hello_later(
+        &mut self,
+        client: u64,
+        request: u64,
+        pid: u32,
+        sender: iceoryx2::identifiers::UniquePublisherId,
+    ) {
+        if let Some(p) = self.pending_hellos.iter_mut().find(|p| p.client == client) {
+            (p.request, p.pid, p.sender) = (request, pid, sender);
+            return;
+        }
+        if self.pending_hellos.len() >= MAX_PENDING_HELLOS {
+            tracing::warn!(client = %ClientId(client), "client's Hello dropped: too many clients connecting");
+            return;
+        }
+        self.pending_hellos.push_back(PendingHello {
+            client,
+            request,
+            pid,
+            sender,
+            since: Instant::now(),
+        });
+    }
+
+    /// Tries the waiting `Hello`s again: a client whose services now open is welcomed, one that
+    /// waited [`HELLO_PATIENCE`] is given up with a warning (it says `Hello` again later).
+    /// Returns whether any are still waiting.
+    pub(super) fn retry_hellos(&mut self) -> bool {
+        for _ in 0..self.pending_hellos.len() {
+            let Some(p) = self.pending_hellos.pop_front() else {
+                break;
+            };
+            if self.clients.contains_key(&p.client) {
+                continue;
+            }
+            match self.connect_client(p.client, p.pid, p.sender) {
+                Ok(()) => {
+                    tracing::debug!(client = %ClientId(p.client), waited_ms = p.since.elapsed().as_millis() as u64, "client's services opened after its Hello");
+                    self.welcome(p.client, p.request);
+                }
+                Err(e) if p.since.elapsed() >= HELLO_PATIENCE => {
+                    tracing::warn!(client = %ClientId(p.client), error = %e, "client's services do not open");
+                }
+                Err(_) => self.pending_hellos.push_back(p),
+            }
+        }
+        !self.pending_hellos.is_empty()
     }
 
     pub(super) fn open_client(

@@ -6,6 +6,10 @@
 //! May call: every other part; it owns the [`super::Daemon`] and runs on one thread.
 
 use super::*;
+use poe_calib_proto::wait::Waiter;
+
+/// How often a `Hello` waiting for its client's services is tried again.
+const HELLO_RETRY: Duration = Duration::from_millis(5);
 
 /// Takes the namespace's `daemon.lock` (an exclusive `flock` in its runtime directory, released
 /// by the kernel however the holder ends), writing this daemon's pid and data directory into it:
@@ -263,6 +267,7 @@ pub fn run(cfg: DaemonConfig, shutdown: Arc<AtomicBool>) -> Result<(), DaemonErr
         keys,
         wake: listener,
         woken: false,
+        pending_hellos: VecDeque::new(),
         events: None,
         auto_tried: HashMap::new(),
     };
@@ -295,11 +300,16 @@ impl Daemon {
         raise_priority("loop");
         let mut last_sweep = Instant::now();
         let mut last_full_sweep = Instant::now();
+        let mut waiter = Waiter::new();
         loop {
             if shutdown.load(Ordering::Relaxed) || self.node.wait(Duration::ZERO).is_err() {
                 break;
             }
-            let _ = self.wake.try_wait(|_| {});
+            let mut notified = false;
+            let _ = self.wake.try_wait(|_| notified = true);
+            if notified {
+                waiter.woken();
+            }
             self.woken = false;
             let mut busy = self.drain_control(control_sub);
             busy |= self.drain_requests();
@@ -319,9 +329,13 @@ impl Daemon {
                 }
                 last_sweep = Instant::now();
             }
+            // A Hello whose client's services are not there yet is tried again every few ms.
+            let hellos = !self.pending_hellos.is_empty() && self.retry_hellos();
             if !busy {
-                // Idle: sleep until a wake-up, or until housekeeping is due.
-                let _ = self.wake.timed_wait(|_| {}, interval);
+                // Idle: sleep until a wake-up, or until housekeeping is due (looking again
+                // shortly after a wake-up that found nothing: `Waiter`).
+                let limit = if hellos { HELLO_RETRY } else { interval };
+                waiter.idle(&self.wake, limit);
             }
         }
     }

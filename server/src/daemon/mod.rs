@@ -250,6 +250,9 @@ struct Daemon {
     /// Per robot, its count of samples ever stored at the last automatic recalibration
     /// attempt (not kept across restarts: a restarted daemon may try once more).
     auto_tried: HashMap<String, u64>,
+    /// Clients whose `Hello` came before their services could be opened (a link still creating
+    /// their mirrors): tried again each pass until [`clients::HELLO_PATIENCE`] passes.
+    pending_hellos: VecDeque<clients::PendingHello>,
 }
 
 /// Raises the calling thread's scheduling priority (nice -10) and asks for a short slice

@@ -1,0 +1,163 @@
+//! Waiting on an iceoryx2 listener with the precision the caller asked for, and without
+//! stalling when a notification arrives ahead of the sample it announces.
+//!
+//! - **Precision.** iceoryx2's `Listener::timed_wait` sets a socket receive timeout, which the
+//!   kernel rounds up to its tick: on a kernel with HZ=250 a 1 ms wait sleeps about 8 ms.
+//!   [`wait`] polls the listener's descriptor with `poll(2)`, whose timeout is a high-resolution
+//!   timer (a 1 ms wait takes about 1.07 ms), then takes what arrived without blocking.
+//! - **Signals.** A wait that a signal interrupts (`EINTR`) is a spurious wake-up: the caller
+//!   looks for work and waits again, as after any wake-up.
+//! - **Order.** Locally a notification is sent after its sample, so a wake-up always finds the
+//!   sample. Through the iceoryx2 Zenoh link it need not: the link moves a cycle's samples, then
+//!   its notifications, so a notification that reached it after the samples were moved is
+//!   delivered one cycle ahead of its sample. A loop that then sleeps its long interval stalls
+//!   for it. A [`Waiter`] looks again a few times, 1 ms apart, after every wake-up before it
+//!   sleeps long, which costs a few empty passes per wake-up and no latency (a notification
+//!   still ends each short wait at once).
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::prelude::FileDescriptorBased;
+use iceoryx2::service::Service;
+use std::time::Duration;
+
+/// How long a [`Waiter`] waits at most while it looks again after a wake-up.
+pub const RECHECK: Duration = Duration::from_millis(1);
+
+/// How many times a [`Waiter`] looks again after a wake-up before it sleeps its long interval:
+/// the sample a notification overtook is one link cycle (about a millisecond) behind it.
+pub const RECHECKS: u8 = 8;
+
+/// Waits until `listener` is notified or `timeout` passes, then takes every notification that
+/// arrived (without blocking). Returns whether one did; a signal ends the wait as a spurious
+/// wake-up (`false`).
+pub fn wait<S: Service>(listener: &Listener<S>, timeout: Duration) -> bool
+where
+    Listener<S>: FileDescriptorBased,
+{
+    // SAFETY: the descriptor is only read for this call, while `listener` keeps it open.
+    let fd = unsafe { listener.file_descriptor().native_handle() };
+    let mut p = libc::pollfd {
+        fd,
+        events: libc::POLLIN,
+        revents: 0,
+    };
+    // poll(2) takes whole milliseconds: round up, so that a wait never ends early.
+    let ms = timeout
+        .as_micros()
+        .div_ceil(1000)
+        .min(libc::c_int::MAX as u128) as libc::c_int;
+    // SAFETY: `p` is one valid pollfd for the duration of the call.
+    let ready = unsafe { libc::poll(&mut p, 1, ms) };
+    let mut any = false;
+    if ready > 0 {
+        let _ = listener.try_wait(|_| any = true);
+    }
+    any
+}
+
+/// A loop's idle wait that looks again shortly after a wake-up (see the module doc).
+#[derive(Debug, Default)]
+pub struct Waiter {
+    /// Short waits left before the next long one.
+    rechecks: u8,
+}
+
+impl Waiter {
+    /// A waiter that sleeps long on its first idle wait.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// The loop found nothing to do: waits for a notification, at most `timeout`, or at most
+    /// [`RECHECK`] while it is still looking again after a wake-up. Returns whether a
+    /// notification arrived.
+    pub fn idle<S: Service>(&mut self, listener: &Listener<S>, timeout: Duration) -> bool
+    where
+        Listener<S>: FileDescriptorBased,
+    {
+        let limit = if self.rechecks > 0 {
+            self.rechecks -= 1;
+            timeout.min(RECHECK)
+        } else {
+            timeout
+        };
+        let woken = wait(listener, limit);
+        if woken {
+            self.woken();
+        }
+        woken
+    }
+
+    /// A notification was taken elsewhere (a loop's non-blocking `try_wait`): look again
+    /// shortly if the pass it started finds nothing.
+    pub fn woken(&mut self) {
+        self.rechecks = RECHECKS;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::wire::Namespace;
+    use iceoryx2::prelude::*;
+    use std::time::Instant;
+
+    #[test]
+    fn short_waits_are_short_notifications_end_them_and_rechecks_follow_a_wake_up() {
+        let ns = Namespace::new(&format!("wait-test-{}", std::process::id())).unwrap();
+        ns.remove_leftovers();
+        let node = NodeBuilder::new()
+            .config(&ns.config().unwrap())
+            .create::<ipc_threadsafe::Service>()
+            .unwrap();
+        let ev = node
+            .service_builder(&"poe-wait-test".try_into().unwrap())
+            .event()
+            .create()
+            .unwrap();
+        let listener = ev.listener_builder().create().unwrap();
+        let notifier = ev.notifier_builder().create().unwrap();
+
+        // A 2 ms wait with nothing sent lasts at least 2 ms (bounded loosely above: this
+        // machine may be loaded; the precision is measured in the link's benchmark).
+        let t = Instant::now();
+        assert!(!wait(&listener, Duration::from_millis(2)));
+        let e = t.elapsed();
+        assert!(e >= Duration::from_millis(2), "{e:?}");
+        assert!(e < Duration::from_millis(500), "{e:?}");
+
+        // A notification sent before the wait ends it at once, and is taken.
+        notifier.notify().unwrap();
+        assert!(wait(&listener, Duration::from_secs(5)));
+        assert!(
+            !wait(&listener, Duration::ZERO),
+            "the notification was not taken"
+        );
+
+        // After a wake-up the waiter looks again RECHECKS times with short waits, then long.
+        let mut w = Waiter::new();
+        notifier.notify().unwrap();
+        assert!(w.idle(&listener, Duration::from_secs(60)));
+        let t = Instant::now();
+        for _ in 0..RECHECKS {
+            assert!(!w.idle(&listener, Duration::from_secs(60)));
+        }
+        assert!(t.elapsed() < Duration::from_secs(30), "{:?}", t.elapsed());
+        assert_eq!(w.rechecks, 0);
+        // The next wait is long, and a notification from another thread ends it.
+        let t = Instant::now();
+        let sender = std::thread::spawn(move || {
+            std::thread::sleep(Duration::from_millis(50));
+            notifier.notify().unwrap();
+            notifier
+        });
+        assert!(w.idle(&listener, Duration::from_secs(60)));
+        let e = t.elapsed();
+        assert!(e >= Duration::from_millis(50), "{e:?}");
+        assert!(e < Duration::from_secs(30), "{e:?}");
+        assert_eq!(w.rechecks, RECHECKS);
+        drop(sender.join().unwrap());
+        drop((listener, ev, node));
+        ns.remove_leftovers();
+    }
+}
