@@ -3,7 +3,7 @@
 //!
 //! - **Precision.** iceoryx2's `Listener::timed_wait` sets a socket receive timeout, which the
 //!   kernel rounds up to its tick: on a kernel with HZ=250 a 1 ms wait sleeps about 8 ms.
-//!   [`wait`] polls the listener's descriptor with `poll(2)`, whose timeout is a high-resolution
+//!   [`wait`] polls the listener's descriptor with `ppoll(2)`, whose timeout is a high-resolution
 //!   timer (a 1 ms wait takes about 1.07 ms), then takes what arrived without blocking.
 //! - **Signals.** A wait that a signal interrupts (`EINTR`) is a spurious wake-up: the caller
 //!   looks for work and waits again, as after any wake-up.
@@ -34,6 +34,16 @@ pub fn wait<S: Service>(listener: &Listener<S>, timeout: Duration) -> bool
 where
     Listener<S>: FileDescriptorBased,
 {
+    // Take what is pending first. Besides the early return, this resets the listener's
+    // coalescing state: a notifier that finds the listener already "notified" writes nothing to
+    // its socket, and a drain racing with a notifier can leave that state set with the socket
+    // empty. Polling the descriptor then would sleep through every later notification, where
+    // iceoryx2's own waits look at the state first.
+    let mut any = false;
+    let _ = listener.try_wait(|_| any = true);
+    if any {
+        return true;
+    }
     // SAFETY: the descriptor is only read for this call, while `listener` keeps it open.
     let fd = unsafe { listener.file_descriptor().native_handle() };
     let mut p = libc::pollfd {
@@ -41,14 +51,13 @@ where
         events: libc::POLLIN,
         revents: 0,
     };
-    // poll(2) takes whole milliseconds: round up, so that a wait never ends early.
-    let ms = timeout
-        .as_micros()
-        .div_ceil(1000)
-        .min(libc::c_int::MAX as u128) as libc::c_int;
-    // SAFETY: `p` is one valid pollfd for the duration of the call.
-    let ready = unsafe { libc::poll(&mut p, 1, ms) };
-    let mut any = false;
+    let ts = libc::timespec {
+        tv_sec: timeout.as_secs().min(libc::time_t::MAX as u64) as libc::time_t,
+        tv_nsec: timeout.subsec_nanos() as libc::c_long,
+    };
+    // SAFETY: `p` is one valid pollfd and `ts` a valid timespec for the duration of the call;
+    // a null signal mask leaves the thread's mask as it is.
+    let ready = unsafe { libc::ppoll(&mut p, 1, &ts, std::ptr::null()) };
     if ready > 0 {
         let _ = listener.try_wait(|_| any = true);
     }

@@ -191,7 +191,7 @@ pub fn run(a: Args) -> Result<()> {
     };
     let link = if on("link") {
         eprintln!("bench: through poe-calib link (Zenoh over loopback TCP) beside local");
-        Some(bench_ipc::link(2000, 20_000)?)
+        Some(bench_ipc::link(2000, 100_000)?)
     } else {
         None
     };

@@ -211,6 +211,7 @@ pub fn run(a: Args) -> Result<()> {
     let mut bridging = false;
     let mut scans = Scans::new(&ns.root_path());
     let mut stats = Stats::new();
+    let mut last_wake = Instant::now();
     loop {
         // Forward first: what arrived meanwhile must not wait behind a listing.
         stats.propagate(&mut link);
@@ -228,20 +229,33 @@ pub fn run(a: Args) -> Result<()> {
                 bridging = now;
             }
         }
-        // Woken at once by the carrier (offers, data from the other side); local samples wake
-        // nothing, so the link looks every millisecond (poll(2): a socket timeout would round it
-        // up to the kernel's tick). A signal interrupting the wait is only a wake-up.
-        wait::wait(&listener, POLL);
+        // Woken at once by the carrier (offers, data from the other side). Local samples wake
+        // nothing, so the link looks for them every POLL_IDLE, and every POLL_ACTIVE for a while
+        // after the other side sent something: an answer, or the next request, usually follows
+        // within milliseconds. ppoll(2), as a socket timeout would round these up to the
+        // kernel's tick; a signal interrupting the wait is only a wake-up.
+        let active = last_wake.elapsed() < ACTIVE;
+        if wait::wait(&listener, if active { POLL_ACTIVE } else { POLL_IDLE }) {
+            last_wake = Instant::now();
+            stats.wakes += 1;
+        }
         stats.report();
-        if link.node().wait(Duration::ZERO).is_err() {
+        // A termination request ends the link; any other signal only woke it.
+        if let Err(iceoryx2::node::NodeWaitFailure::TerminationRequest) =
+            link.node().wait(Duration::ZERO)
+        {
             tracing::info!("link stopping (signal)");
             return Ok(());
         }
     }
 }
 
-/// How long the link waits for the carrier before it looks at the local services again.
-const POLL: Duration = Duration::from_millis(1);
+/// How long the link waits for the carrier before it looks at the local services again, while
+/// nothing came from the other side for [`ACTIVE`] (about 4 % of a core per link here)...
+const POLL_IDLE: Duration = Duration::from_millis(1);
+/// ... and for [`ACTIVE`] after something came (about 14 % of a core while it lasts).
+const POLL_ACTIVE: Duration = Duration::from_micros(200);
+const ACTIVE: Duration = Duration::from_millis(100);
 
 /// When the link lists the namespace for services to bridge. A listing parses every node's
 /// file (milliseconds with a few dozen clients), far dearer than a propagation, so the link
@@ -300,6 +314,7 @@ impl Scans {
 struct Stats {
     since: Instant,
     passes: u64,
+    wakes: u64,
     propagate: Duration,
     scans: u64,
     scan: Duration,
@@ -310,6 +325,7 @@ impl Stats {
         Stats {
             since: Instant::now(),
             passes: 0,
+            wakes: 0,
             propagate: Duration::ZERO,
             scans: 0,
             scan: Duration::ZERO,
@@ -338,6 +354,7 @@ impl Stats {
         let us = |d: Duration, n: u64| d.as_micros() as u64 / n.max(1);
         tracing::debug!(
             passes_per_s = (self.passes as f64 / span.as_secs_f64()) as u64,
+            wakes_per_s = (self.wakes as f64 / span.as_secs_f64()) as u64,
             propagate_us = us(self.propagate, self.passes),
             scans_per_s = (self.scans as f64 / span.as_secs_f64()) as u64,
             scan_us = us(self.scan, self.scans),
