@@ -324,8 +324,8 @@ fn a_link_that_drops_during_a_push_loses_nothing_acknowledged() {
                         "--json",
                     ],
                 );
-                // Zenoh takes about 13 s to restore the session: leave room on a loaded machine.
-                c.env("POE_CALIB_TIMEOUT", "90")
+                // Room for a loaded machine: the timing asserted is the one below.
+                c.env("POE_CALIB_TIMEOUT", "60")
                     .stdout(Stdio::piped())
                     .stderr(Stdio::piped());
                 c
@@ -345,9 +345,10 @@ fn a_link_that_drops_during_a_push_loses_nothing_acknowledged() {
     assert!(ip(&["-n", &lab.b, "link", "set", &lab.veth_b, "up"]));
     let back_up = Instant::now();
     let outs = pusher.join().unwrap();
+    let recovered = back_up.elapsed();
     eprintln!(
         "pushes completed {:.1} s after the link came back",
-        back_up.elapsed().as_secs_f64()
+        recovered.as_secs_f64()
     );
     let mut acknowledged = 0u64;
     for o in &outs {
@@ -361,7 +362,79 @@ fn a_link_that_drops_during_a_push_loses_nothing_acknowledged() {
         acknowledged += v["pushed"].as_u64().unwrap();
     }
     assert_eq!(acknowledged, 6_000);
+    // The session outlives a 2 s outage (Zenoh's lease is 10 s), the pushes' retransmissions go
+    // out within a second of it, and each later push's new client is welcomed at once.
+    assert!(
+        recovered < Duration::from_secs(3),
+        "the pushes took {recovered:?} after the link came back\n{}",
+        lab.logs()
+    );
     // Every acknowledged sample is stored exactly once (retransmissions deduplicated).
     let st = lab.status_a();
     assert_eq!(st["robots"][0]["samples"], 6_000, "{st}");
+}
+
+/// The ids of the clients whose per-client services namespace `ns` holds, read from the
+/// services' static files (which name the service).
+fn client_ids(lab: &Lab, ns: &str) -> std::collections::BTreeSet<String> {
+    let prefix = b"poe-calib/v1/client/";
+    let mut ids = std::collections::BTreeSet::new();
+    let Ok(dir) = std::fs::read_dir(lab.env.path("runtime").join(ns).join("services")) else {
+        return ids;
+    };
+    for e in dir.flatten() {
+        let bytes = std::fs::read(e.path()).unwrap_or_default();
+        if let Some(at) = bytes.windows(prefix.len()).position(|w| w == prefix) {
+            let id = &bytes[at + prefix.len()..(at + prefix.len() + 16).min(bytes.len())];
+            ids.insert(String::from_utf8_lossy(id).into_owned());
+        }
+    }
+    ids
+}
+
+#[test]
+fn only_remote_clients_services_cross_the_link() {
+    let Some(lab) = Lab::start("l") else { return };
+    lab.wait_linked();
+    // Robots streaming to the daemon on its own host: their clients' services stay there.
+    let before_b = client_ids(&lab, &lab.ns_b);
+    let before_a = client_ids(&lab, &lab.ns_a);
+    let mut load = lab
+        .cmd(
+            &lab.a,
+            &[
+                "load",
+                "--namespace",
+                &lab.ns_a,
+                "--robots",
+                "2",
+                "--duration",
+                "3",
+            ],
+        )
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut local = std::collections::BTreeSet::new();
+    while load.try_wait().unwrap().is_none() {
+        local.extend(client_ids(&lab, &lab.ns_a).difference(&before_a).cloned());
+        let copied: Vec<_> = client_ids(&lab, &lab.ns_b)
+            .difference(&before_b)
+            .cloned()
+            .collect();
+        assert!(
+            copied.is_empty(),
+            "local clients' services were copied to the robot's host: {copied:?}\n{}",
+            lab.logs()
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    assert!(load.wait().unwrap().success());
+    assert!(
+        local.len() >= 2,
+        "the load's clients never appeared: {local:?}"
+    );
+    // A client on the robot's host is carried to the daemon, and answered.
+    lab.register_arm();
 }

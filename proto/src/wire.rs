@@ -53,6 +53,10 @@ pub const EVENTS_BUFFER: usize = 256;
 /// Most processes watching [`EVENTS_SERVICE`] at once.
 pub const MAX_WATCHERS: usize = 64;
 
+/// The prefix of every per-client service's name ([`request_service`], [`batch_service`],
+/// [`reply_service`]).
+pub const CLIENT_SERVICES: &str = "poe-calib/v1/client/";
+
 /// The per-client request service (client -> daemon, `[u8]`, encoded [`Envelope`]s): every
 /// request but `Hello`, so that a client that floods the daemon fills only its own queue.
 pub fn request_service(client: u64) -> String {

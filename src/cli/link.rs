@@ -186,9 +186,12 @@ pub fn run(a: Args) -> Result<()> {
     let carrier = ZenohCarrier::create(zenoh_config(&s)?)
         .map_err(|e| anyhow::anyhow!("zenoh session: {e:?}"))?;
     let tunnel = Tunnel::new(carrier, &config);
-    let prefixes = s.services.clone();
-    let mut link = Link::new(node, tunnel)
-        .with_filter(move |n: &ServiceName| prefixes.iter().any(|p| n.as_str().starts_with(p)));
+    let carried = Carried {
+        prefixes: s.services.clone(),
+        ns: ns.clone(),
+        config: config.clone(),
+    };
+    let mut link = Link::new(node, tunnel).with_filter(move |n: &ServiceName| carried.admits(n));
     let listener = link
         .listener()
         .map_err(|e| anyhow::anyhow!("link wake listener: {e:?}"))?;
@@ -247,6 +250,58 @@ pub fn run(a: Args) -> Result<()> {
             tracing::info!("link stopping (signal)");
             return Ok(());
         }
+    }
+}
+
+/// Which services the link carries: those whose names start with one of `prefixes`, except,
+/// on the daemon's host, the per-client services of local clients. Those are read by the daemon
+/// next to them; copied across, each of their batches would cross the network for nobody.
+///
+/// A per-client service is a local client's when a process other than the link and the daemon
+/// holds a port on it. A remote client's services appear here only as the link's mirrors, which
+/// the link and the daemon hold (the filter sees them before the mirror exists, too). Without a
+/// daemon in the namespace (a robot's host) every local client's services are carried: the
+/// daemon is on the other side.
+struct Carried {
+    prefixes: Vec<String>,
+    ns: Namespace,
+    config: iceoryx2::config::Config,
+}
+
+impl Carried {
+    fn admits(&self, name: &ServiceName) -> bool {
+        let n = name.as_str();
+        if !self.prefixes.iter().any(|p| n.starts_with(p.as_str())) {
+            return false;
+        }
+        if !n.starts_with(wire::CLIENT_SERVICES) {
+            return true;
+        }
+        let Some(daemon) = self.ns.holder("daemon.lock") else {
+            return true;
+        };
+        !self.held_by_others(name, [std::process::id(), daemon])
+    }
+
+    /// Whether a process not in `ours` holds a port on the service `name` (of either pattern).
+    fn held_by_others(&self, name: &ServiceName, ours: [u32; 2]) -> bool {
+        use iceoryx2::node::{NodeState, NodeView};
+        use iceoryx2::service::messaging_pattern::MessagingPattern;
+        [MessagingPattern::PublishSubscribe, MessagingPattern::Event]
+            .into_iter()
+            .filter_map(|p| ipc::Service::details(name, &self.config, p).ok().flatten())
+            .filter_map(|d| d.dynamic_details)
+            .any(|dynamic| {
+                dynamic.nodes.iter().any(|node| {
+                    let id = match node {
+                        NodeState::Alive(view) => view.id(),
+                        NodeState::Inaccessible(id) | NodeState::Undefined(id) => id,
+                        NodeState::Dead(_) => return false,
+                    };
+                    id.pid::<ipc::Service>()
+                        .is_ok_and(|pid| !ours.contains(&(pid.value() as u32)))
+                })
+            })
     }
 }
 
