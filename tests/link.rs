@@ -47,6 +47,11 @@ struct Lab {
 impl Lab {
     /// `None` (and a note on stderr) where network namespaces cannot be made here.
     fn start(tag: &str) -> Option<Lab> {
+        Self::start_with(tag, &[])
+    }
+
+    /// As [`Lab::start`], with `link_args` added to both links' command lines.
+    fn start_with(tag: &str, link_args: &[&str]) -> Option<Lab> {
         let id = std::process::id() % 100_000;
         let (a, b) = (format!("poe{tag}{id}a"), format!("poe{tag}{id}b"));
         if !ip(&["netns", "add", &a]) {
@@ -110,16 +115,18 @@ impl Lab {
             "serve.log",
         );
         let listen = format!("tcp/{}:7447", lab.addr_a);
-        lab.spawn(
-            &ha,
-            &["link", "--namespace", &na, "--listen", &listen],
-            "link-a.log",
-        );
-        lab.spawn(
-            &hb,
-            &["link", "--namespace", &nb, "--connect", &listen],
-            "link-b.log",
-        );
+        let link_a = [
+            &["link", "--namespace", &na, "--listen", &listen][..],
+            link_args,
+        ]
+        .concat();
+        lab.spawn(&ha, &link_a, "link-a.log");
+        let link_b = [
+            &["link", "--namespace", &nb, "--connect", &listen][..],
+            link_args,
+        ]
+        .concat();
+        lab.spawn(&hb, &link_b, "link-b.log");
         Some(lab)
     }
 
@@ -289,7 +296,11 @@ fn a_robot_on_another_host_registers_pushes_calibrates_and_reads_back() {
 
 #[test]
 fn a_link_that_drops_during_a_push_loses_nothing_acknowledged() {
-    let Some(lab) = Lab::start("d") else { return };
+    // With the settings docs/LINK.md gives for flaky networks.
+    let zenoh = concat!(env!("CARGO_MANIFEST_DIR"), "/docs/link-flaky-network.json5");
+    let Some(lab) = Lab::start_with("d", &["--zenoh-config", zenoh]) else {
+        return;
+    };
     lab.wait_linked();
     let cred = lab.register_arm();
     // Four files pushed back to back while the veth goes down for 2 s and comes back.

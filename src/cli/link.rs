@@ -28,10 +28,15 @@ pub struct Args {
     /// The local namespace to link (default $POE_CALIB_NAMESPACE, else "default").
     #[arg(long)]
     namespace: Option<String>,
-    /// A TOML file with any of: mode, listen, connect, multicast_scouting, services (the
-    /// command-line options override it).
+    /// A TOML file with any of: mode, listen, connect, multicast_scouting, services,
+    /// zenoh_config (the command-line options override it).
     #[arg(long)]
     config: Option<PathBuf>,
+    /// A Zenoh configuration file (JSON5, as every Zenoh tool reads it): lease, keep-alive,
+    /// reconnection, timeouts, endpoints... The link's own options, where given, replace its
+    /// mode, endpoints and multicast scouting. docs/LINK.md has settings for flaky networks.
+    #[arg(long)]
+    zenoh_config: Option<PathBuf>,
     /// Zenoh mode: peer (default), client or router.
     #[arg(long)]
     mode: Option<String>,
@@ -61,15 +66,19 @@ struct LinkFile {
     multicast_scouting: Option<bool>,
     #[serde(default)]
     services: Vec<String>,
+    /// Relative to the TOML file's directory.
+    zenoh_config: Option<PathBuf>,
 }
 
-/// The link's settings after the file and the command line.
+/// The link's settings after the file and the command line. `None` and empty lists leave the
+/// Zenoh file's value, else poe-calib's default (peer, no endpoints, no multicast scouting).
 #[derive(Debug, PartialEq)]
 struct Settings {
-    mode: String,
+    zenoh_file: Option<PathBuf>,
+    mode: Option<String>,
     listen: Vec<String>,
     connect: Vec<String>,
-    multicast_scouting: bool,
+    multicast_scouting: Option<bool>,
     services: Vec<String>,
 }
 
@@ -78,7 +87,11 @@ fn settings(a: &Args) -> Result<Settings> {
         Some(p) => {
             let text =
                 std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
-            toml::from_str::<LinkFile>(&text).with_context(|| format!("{}", p.display()))?
+            let mut f =
+                toml::from_str::<LinkFile>(&text).with_context(|| format!("{}", p.display()))?;
+            let dir = p.parent().unwrap_or(std::path::Path::new(""));
+            f.zenoh_config = f.zenoh_config.map(|z| dir.join(z));
+            f
         }
         None => LinkFile::default(),
     };
@@ -90,14 +103,15 @@ fn settings(a: &Args) -> Result<Settings> {
         }
     };
     let s = Settings {
-        mode: a
-            .mode
-            .clone()
-            .or(file.mode)
-            .unwrap_or_else(|| "peer".into()),
+        zenoh_file: a.zenoh_config.clone().or(file.zenoh_config),
+        mode: a.mode.clone().or(file.mode),
         listen: pick(&a.listen, &file.listen),
         connect: pick(&a.connect, &file.connect),
-        multicast_scouting: a.multicast_scouting || file.multicast_scouting.unwrap_or(false),
+        multicast_scouting: if a.multicast_scouting {
+            Some(true)
+        } else {
+            file.multicast_scouting
+        },
         services: {
             let s = pick(&a.services, &file.services);
             if s.is_empty() {
@@ -107,31 +121,98 @@ fn settings(a: &Args) -> Result<Settings> {
             }
         },
     };
-    if !["peer", "client", "router"].contains(&s.mode.as_str()) {
-        bail!("mode {:?}: use peer, client or router", s.mode);
-    }
-    if s.listen.is_empty() && s.connect.is_empty() && !s.multicast_scouting {
-        bail!("the link reaches nobody: give --listen, --connect or --multicast-scouting");
+    if let Some(m) = &s.mode {
+        if !["peer", "client", "router"].contains(&m.as_str()) {
+            bail!("mode {m:?}: use peer, client or router");
+        }
     }
     Ok(s)
 }
 
-fn zenoh_config(s: &Settings) -> Result<zenoh::Config> {
-    let mut zc = zenoh::Config::default();
+/// Where the link listens and connects, and how it scouts, as Zenoh will run it.
+#[derive(Debug, PartialEq)]
+struct Reach {
+    mode: String,
+    listen: Vec<String>,
+    connect: Vec<String>,
+    multicast_scouting: bool,
+}
+
+/// The Zenoh configuration: the `--zenoh-config` file (or Zenoh's defaults), then the link's
+/// own settings where given, then poe-calib's defaults for what neither set.
+fn zenoh_config(s: &Settings) -> Result<(zenoh::Config, Reach)> {
+    let (mut zc, given) = match &s.zenoh_file {
+        Some(p) => {
+            let text =
+                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            let zc = zenoh::Config::from_json5(&text)
+                .map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
+            let v: serde_json::Value =
+                json5::from_str(&text).with_context(|| format!("{}", p.display()))?;
+            (zc, v)
+        }
+        None => (zenoh::Config::default(), serde_json::Value::Null),
+    };
+    let in_file = |path: &[&str]| path.iter().try_fold(&given, |v, k| v.get(k)).is_some();
     let json = |v: &Vec<String>| serde_json::to_string(v).unwrap();
     let set = |zc: &mut zenoh::Config, key: &str, value: String| {
         zc.insert_json5(key, &value)
             .map_err(|e| anyhow::anyhow!("zenoh configuration {key} = {value}: {e}"))
     };
-    set(&mut zc, "mode", format!("{:?}", s.mode))?;
-    set(&mut zc, "listen/endpoints", json(&s.listen))?;
-    set(&mut zc, "connect/endpoints", json(&s.connect))?;
-    set(
-        &mut zc,
-        "scouting/multicast/enabled",
-        s.multicast_scouting.to_string(),
-    )?;
-    Ok(zc)
+    match &s.mode {
+        Some(m) => set(&mut zc, "mode", format!("{m:?}"))?,
+        None if !in_file(&["mode"]) => set(&mut zc, "mode", "\"peer\"".into())?,
+        None => {}
+    }
+    for (key, path, given) in [
+        ("listen/endpoints", ["listen", "endpoints"], &s.listen),
+        ("connect/endpoints", ["connect", "endpoints"], &s.connect),
+    ] {
+        if !given.is_empty() || !in_file(&path) {
+            set(&mut zc, key, json(given))?;
+        }
+    }
+    match s.multicast_scouting {
+        Some(on) => set(&mut zc, "scouting/multicast/enabled", on.to_string())?,
+        None if !in_file(&["scouting", "multicast", "enabled"]) => {
+            set(&mut zc, "scouting/multicast/enabled", "false".into())?
+        }
+        None => {}
+    }
+    let read = |key: &str| -> serde_json::Value {
+        zc.get_json(key)
+            .ok()
+            .and_then(|j| serde_json::from_str(&j).ok())
+            .unwrap_or(serde_json::Value::Null)
+    };
+    let mode = read("mode").as_str().unwrap_or("peer").to_string();
+    // Endpoints may be given per mode ({ router: [...], peer: [...] }).
+    let endpoints = |key: &str| -> Vec<String> {
+        let v = read(key);
+        let v = if v.is_object() { v[&mode].clone() } else { v };
+        v.as_array()
+            .map(|a| {
+                a.iter()
+                    .filter_map(|e| e.as_str().map(String::from))
+                    .collect()
+            })
+            .unwrap_or_default()
+    };
+    let reach = Reach {
+        listen: endpoints("listen/endpoints"),
+        connect: endpoints("connect/endpoints"),
+        multicast_scouting: read("scouting/multicast/enabled")
+            .as_bool()
+            .unwrap_or(false),
+        mode,
+    };
+    if reach.listen.is_empty() && reach.connect.is_empty() && !reach.multicast_scouting {
+        bail!(
+            "the link reaches nobody: give --listen, --connect or --multicast-scouting (or \
+             endpoints in the Zenoh configuration)"
+        );
+    }
+    Ok((zc, reach))
 }
 
 /// The namespace's iceoryx2 configuration with defaults that admit every poe-calib service, so
@@ -157,6 +238,7 @@ fn link_config(ns: &Namespace) -> Result<iceoryx2::config::Config> {
 /// Runs the link until SIGINT/SIGTERM.
 pub fn run(a: Args) -> Result<()> {
     let s = settings(&a)?;
+    let (zc, reach) = zenoh_config(&s)?;
     let ns = Namespace::resolve(a.namespace.as_deref()).map_err(anyhow::Error::msg)?;
     let config = link_config(&ns)?;
     // Tells the local client verbs that a daemon may be reached through this link
@@ -183,8 +265,7 @@ pub fn run(a: Args) -> Result<()> {
         .create::<ipc::Service>()
         .map_err(|e| anyhow::anyhow!("iceoryx2 node: {e:?}"))?;
     ns.close_segments();
-    let carrier = ZenohCarrier::create(zenoh_config(&s)?)
-        .map_err(|e| anyhow::anyhow!("zenoh session: {e:?}"))?;
+    let carrier = ZenohCarrier::create(zc).map_err(|e| anyhow::anyhow!("zenoh session: {e:?}"))?;
     let tunnel = Tunnel::new(carrier, &config);
     let carried = Carried {
         prefixes: s.services.clone(),
@@ -197,18 +278,20 @@ pub fn run(a: Args) -> Result<()> {
         .map_err(|e| anyhow::anyhow!("link wake listener: {e:?}"))?;
     tracing::info!(
         namespace = ns.name(),
-        mode = %s.mode,
-        listen = ?s.listen,
-        connect = ?s.connect,
+        mode = %reach.mode,
+        listen = ?reach.listen,
+        connect = ?reach.connect,
+        multicast_scouting = reach.multicast_scouting,
         services = ?s.services,
+        zenoh_config = ?s.zenoh_file,
         "link up"
     );
     eprintln!(
         "poe-calib link: namespace {} ({}), listening on {:?}, connecting to {:?}, carrying {:?}",
         ns.name(),
-        s.mode,
-        s.listen,
-        s.connect,
+        reach.mode,
+        reach.listen,
+        reach.connect,
         s.services
     );
     let mut bridging = false;
@@ -429,12 +512,17 @@ mod tests {
         Args {
             namespace: None,
             config,
+            zenoh_config: None,
             mode: None,
             listen: listen.iter().map(|s| s.to_string()).collect(),
             connect: vec![],
             multicast_scouting: false,
             services: vec![],
         }
+    }
+
+    fn reach(s: &Settings) -> Result<Reach> {
+        zenoh_config(s).map(|(_, r)| r)
     }
 
     #[test]
@@ -447,15 +535,71 @@ mod tests {
         )
         .unwrap();
         let s = settings(&args(Some(p.clone()), &[])).unwrap();
-        assert_eq!(s.mode, "client");
+        assert_eq!(s.mode.as_deref(), Some("client"));
         assert_eq!(s.connect, vec!["tcp/10.0.0.1:7447"]);
         assert_eq!(s.services, vec!["poe-calib/v1/"]);
+        let r = reach(&s).unwrap();
+        assert_eq!((r.mode.as_str(), r.multicast_scouting), ("client", false));
         let s = settings(&args(Some(p.clone()), &["tcp/0.0.0.0:1"])).unwrap();
         assert_eq!(s.listen, vec!["tcp/0.0.0.0:1"]);
         std::fs::write(&p, "mode = \"peer\"\nlistn = []\n").unwrap();
         let e = format!("{:#}", settings(&args(Some(p), &[])).unwrap_err());
         assert!(e.contains("unknown field `listn`"), "{e}");
-        let e = settings(&args(None, &[])).unwrap_err().to_string();
+        let e = reach(&settings(&args(None, &[])).unwrap())
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("reaches nobody"), "{e}");
+    }
+
+    #[test]
+    fn a_zenoh_file_is_the_base_and_the_links_own_options_replace_its_endpoints() {
+        let dir = tempfile::tempdir().unwrap();
+        let z = dir.path().join("zenoh.json5");
+        std::fs::write(
+            &z,
+            "{ mode: 'client', connect: { endpoints: ['tcp/10.0.0.9:7447'] },\n\
+             transport: { link: { tx: { lease: 30000 } } } }",
+        )
+        .unwrap();
+        // Named from the link's TOML, relative to it.
+        let t = dir.path().join("link.toml");
+        std::fs::write(&t, "zenoh_config = \"zenoh.json5\"\n").unwrap();
+        let s = settings(&args(Some(t), &[])).unwrap();
+        assert_eq!(s.zenoh_file.as_deref(), Some(z.as_path()));
+        let (zc, r) = zenoh_config(&s).unwrap();
+        assert_eq!(r.mode, "client");
+        assert_eq!(r.connect, vec!["tcp/10.0.0.9:7447"]);
+        assert!(r.listen.is_empty());
+        // What the file does not set takes poe-calib's default, not Zenoh's (multicast on).
+        assert!(!r.multicast_scouting);
+        assert_eq!(zc.get_json("transport/link/tx/lease").unwrap(), "30000");
+        // The command line replaces the file's endpoints and mode.
+        let mut a = args(None, &[]);
+        a.zenoh_config = Some(z.clone());
+        a.connect = vec!["tcp/10.0.0.1:7447".into()];
+        a.mode = Some("peer".into());
+        let r = reach(&settings(&a).unwrap()).unwrap();
+        assert_eq!(r.connect, vec!["tcp/10.0.0.1:7447"]);
+        assert_eq!(r.mode, "peer");
+        // A mistake in the Zenoh file is named with the file.
+        std::fs::write(&z, "{ transport: { link: { tx: { lease: 'soon' } } } }").unwrap();
+        let e = format!("{:#}", reach(&settings(&a).unwrap()).unwrap_err());
+        assert!(e.contains("zenoh.json5"), "{e}");
+    }
+
+    #[test]
+    fn the_documented_flaky_network_settings_load() {
+        let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("docs/link-flaky-network.json5");
+        let mut a = args(None, &["tcp/0.0.0.0:7447"]);
+        a.zenoh_config = Some(p);
+        let (zc, r) = zenoh_config(&settings(&a).unwrap()).unwrap();
+        assert_eq!(r.listen, vec!["tcp/0.0.0.0:7447"]);
+        assert_eq!(zc.get_json("transport/link/tx/lease").unwrap(), "30000");
+        let retry = zc.get_json("connect/retry").unwrap();
+        assert!(retry.contains("\"period_init_ms\":250"), "{retry}");
+        assert_eq!(
+            zc.get_json("transport/unicast/open_timeout").unwrap(),
+            "5000"
+        );
     }
 }
