@@ -1045,7 +1045,14 @@ pub struct LinkBench {
     pub samples: usize,
     pub local_ingest_samples_per_s: f64,
     pub link_ingest_samples_per_s: f64,
+    /// A `poe-calib register`, then a `push` of 100 samples, each a new process on the far side
+    /// of the link (as a robot's script runs them), wall time of each (us), over `CLI_RUNS`.
+    pub remote_register_us: Percentiles,
+    pub remote_push_100_us: Percentiles,
 }
+
+/// Runs of each remote command in section `link`.
+const CLI_RUNS: usize = 5;
 
 /// Child processes killed on drop.
 struct Children(Vec<Child>);
@@ -1111,6 +1118,7 @@ pub fn link(n: usize, samples: usize) -> Result<LinkBench> {
     };
     let local_rate = ingest(&local, "bench-link-local")?;
     let link_rate = ingest(&remote, "bench-link-remote")?;
+    let (register, push) = remote_cli(&remote_ns)?;
     drop(remote);
     remote_ns.remove_leftovers();
     Ok(LinkBench {
@@ -1119,5 +1127,49 @@ pub fn link(n: usize, samples: usize) -> Result<LinkBench> {
         samples,
         local_ingest_samples_per_s: local_rate,
         link_ingest_samples_per_s: link_rate,
+        remote_register_us: register,
+        remote_push_100_us: push,
     })
+}
+
+/// Times `register` and `push` (100 samples) as new processes in namespace `ns`, the far side of
+/// a link: each connects, waits to be welcomed, does its work and exits.
+fn remote_cli(ns: &Namespace) -> Result<(Percentiles, Percentiles)> {
+    let dir = tempfile::tempdir()?;
+    let data = dir.path().join("100.json");
+    std::fs::write(
+        &data,
+        poe_calib_proto::formats::measurements_to_json(&paper_dataset(100, 5)),
+    )?;
+    let run = |args: &[&str]| -> Result<(u32, String)> {
+        let t = Instant::now();
+        let out = Command::new(std::env::current_exe()?)
+            .args(args)
+            .args(["--namespace", ns.name(), "--json"])
+            .stdin(Stdio::null())
+            .output()?;
+        let us = t.elapsed().as_micros() as u32;
+        if !out.status.success() {
+            bail!(
+                "remote {args:?}: {}",
+                String::from_utf8_lossy(&out.stderr).trim()
+            );
+        }
+        Ok((us, String::from_utf8_lossy(&out.stdout).into_owned()))
+    };
+    let (mut reg, mut push) = (Vec::new(), Vec::new());
+    for k in 0..CLI_RUNS {
+        let robot = format!("bench-link-cli-{k}");
+        let (us, out) = run(&["register", "--robot", &robot, "--model", "puma560-nominal"])?;
+        reg.push(us);
+        let v: serde_json::Value = serde_json::from_str(&out)?;
+        let cred = v["credential"]
+            .as_str()
+            .context("register --json gave no credential")?
+            .to_string();
+        let data = data.display().to_string();
+        let (us, _) = run(&["push", "--robot", &robot, "--credential", &cred, "--data", &data])?;
+        push.push(us);
+    }
+    Ok((Percentiles::of(&mut reg), Percentiles::of(&mut push)))
 }
