@@ -72,6 +72,10 @@ pub struct ClientOptions {
     pub retransmit_after: Duration,
 }
 
+/// How long a client waits for its first `Welcome` before it says `Hello` again (then twice as
+/// long each time, up to the usual resend interval).
+const HELLO_RESEND: Duration = Duration::from_millis(100);
+
 impl Default for ClientOptions {
     fn default() -> Self {
         ClientOptions {
@@ -607,6 +611,12 @@ impl Client {
             .retransmit_after
             .max(Duration::from_millis(100))
             * 5;
+        // A `Hello` is said again soon and then less often: through a link, the first one or
+        // its `Welcome` can be lost while the links are still connecting the client's own
+        // services (each side must learn of the other's subscription before it forwards), and
+        // saying it again costs the daemon nothing but another `Welcome`.
+        let hello = matches!(body, Request::Hello { .. });
+        let mut resend_after = if hello { HELLO_RESEND } else { retry };
         let deadline = Instant::now() + timeout;
         let mut delivered = {
             let mut inner = self.inner.borrow_mut();
@@ -660,12 +670,15 @@ impl Client {
             }
             // Not delivered (no daemon, or its queue was full), or silence for long: the daemon
             // may have restarted. Say hello again and resend.
-            if delivered == 0 || last_heard.elapsed() > retry {
+            if delivered == 0 || last_heard.elapsed() > resend_after {
                 let mut inner = self.inner.borrow_mut();
-                inner.hello()?;
+                if !hello {
+                    inner.hello()?;
+                }
                 let e = env(&mut inner);
                 delivered = inner.send_control(&e)?;
                 last_heard = Instant::now();
+                resend_after = (resend_after * 2).min(retry);
             }
             self.wait_a_little(deadline);
         }

@@ -1168,7 +1168,15 @@ fn remote_cli(ns: &Namespace) -> Result<(Percentiles, Percentiles)> {
             .context("register --json gave no credential")?
             .to_string();
         let data = data.display().to_string();
-        let (us, _) = run(&["push", "--robot", &robot, "--credential", &cred, "--data", &data])?;
+        let (us, _) = run(&[
+            "push",
+            "--robot",
+            &robot,
+            "--credential",
+            &cred,
+            "--data",
+            &data,
+        ])?;
         push.push(us);
     }
     Ok((Percentiles::of(&mut reg), Percentiles::of(&mut push)))

@@ -179,6 +179,21 @@ fn zenoh_config(s: &Settings) -> Result<(zenoh::Config, Reach)> {
         }
         None => {}
     }
+    // Zenoh drops a "droppable" message (every put, by default) when its transmit queue stays
+    // full for a moment (50 ms for a fragmented one): a burst of batches (4096 samples each,
+    // some 800 kB) then loses one, which the client resends only after a second. The link's
+    // data is not droppable: it waits for the queue instead (bounded by the client's window of
+    // unacknowledged batches), and the queue holds 16 batches of 64 kB rather than 2.
+    if !in_file(&["qos", "publication"]) {
+        set(
+            &mut zc,
+            "qos/publication",
+            r#"[{ key_exprs: ["iox2/**"], config: { congestion_control: "block" } }]"#.into(),
+        )?;
+    }
+    if !in_file(&["transport", "link", "tx", "queue", "size", "data"]) {
+        set(&mut zc, "transport/link/tx/queue/size/data", "16".into())?;
+    }
     let read = |key: &str| -> serde_json::Value {
         zc.get_json(key)
             .ok()
@@ -573,6 +588,13 @@ mod tests {
         // What the file does not set takes poe-calib's default, not Zenoh's (multicast on).
         assert!(!r.multicast_scouting);
         assert_eq!(zc.get_json("transport/link/tx/lease").unwrap(), "30000");
+        // The link's data waits for Zenoh's queue rather than being dropped from it.
+        let qos = zc.get_json("qos/publication").unwrap();
+        assert!(qos.contains("iox2/**") && qos.contains("block"), "{qos}");
+        assert_eq!(
+            zc.get_json("transport/link/tx/queue/size/data").unwrap(),
+            "16"
+        );
         // The command line replaces the file's endpoints and mode.
         let mut a = args(None, &[]);
         a.zenoh_config = Some(z.clone());
