@@ -195,6 +195,24 @@ impl Lab {
         }
     }
 
+    /// Sends SIGINT to `child` and requires it to exit 0 within 10 s.
+    fn stop(&self, mut child: Child) {
+        // SAFETY: kill only reads its arguments; the pid is our own child's, not yet reaped.
+        assert_eq!(unsafe { libc::kill(child.id() as i32, libc::SIGINT) }, 0);
+        let deadline = Instant::now() + Duration::from_secs(10);
+        loop {
+            if let Some(st) = child.try_wait().unwrap() {
+                assert!(st.success(), "stopped with {st}\n{}", self.logs());
+                return;
+            }
+            if Instant::now() > deadline {
+                let _ = child.kill();
+                panic!("did not stop on SIGINT\n{}", self.logs());
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+
     fn logs(&self) -> String {
         ["serve.log", "link-a.log", "link-b.log"]
             .iter()
@@ -251,7 +269,16 @@ fn a_robot_on_another_host_registers_pushes_calibrates_and_reads_back() {
     let data = lab
         .env
         .simulate("d.json", "puma560-actual", 40, &["--seed", "7"]);
+    // A new client on the robot's host is welcomed without waiting for the client's 5 s resend
+    // (its first Hello can come before the links have mirrored its services).
+    let t = Instant::now();
     let cred = lab.register_arm();
+    assert!(
+        t.elapsed() < Duration::from_millis(2500),
+        "a remote register took {:?}\n{}",
+        t.elapsed(),
+        lab.logs()
+    );
     let pushed: serde_json::Value = serde_json::from_str(&lab.on_b(&[
         "push",
         "--robot",
@@ -292,6 +319,10 @@ fn a_robot_on_another_host_registers_pushes_calibrates_and_reads_back() {
     let st = lab.status_a();
     assert_eq!(st["robots"][0]["samples"], 40, "{st}");
     assert_eq!(st["robots"][0]["model_version"], 1, "{st}");
+    // SIGINT stops a link cleanly (an interrupted wait is no error).
+    let mut lab = lab;
+    let link_b = lab.children.pop().unwrap();
+    lab.stop(link_b);
 }
 
 #[test]
