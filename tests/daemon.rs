@@ -1,7 +1,7 @@
 //! The daemon end to end: a real `poe-calib serve` process, real shared memory, clients in this
 //! process (the client library) and in child processes (the CLI).
 
-use crate::util::{Daemon, TestEnv, TestNs};
+use crate::util::{Daemon, RawClient, TestEnv, TestNs};
 use poe_calib_client::{
     paper_dataset, perturb, simulate, Client, ClientError, ClientOptions, Credential, Noise,
     SimConfig, SolveProgress,
@@ -1590,4 +1590,67 @@ fn ctrl_c_on_calibrate_says_the_daemon_finishes_and_stores_the_version() {
         );
         std::thread::sleep(Duration::from_millis(50));
     }
+}
+
+#[test]
+fn a_hello_that_comes_before_the_clients_services_is_answered_once_they_exist() {
+    // Through a link a remote client's Hello crosses on the shared control service before the
+    // link has mirrored the client's own services: the daemon keeps it and answers it then.
+    use iceoryx2::prelude::*;
+    use poe_calib_proto::services;
+    use poe_calib_proto::wire::{self, codec, Envelope, Reply, ReplyEnvelope, Request};
+    let srv = Served::start("early-hello", &[]);
+    let other = srv.client();
+    assert_eq!(other.status().unwrap().clients, 1, "the daemon serves");
+    let node = NodeBuilder::new()
+        .config(&srv.ns.ns.config().unwrap())
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .unwrap();
+    let id = 0x4e11_0000_0000_0001u64;
+    let control_name = services::name(wire::CONTROL_SERVICE).unwrap();
+    let control = services::open_control(&node, &control_name).unwrap();
+    let publ = control
+        .publisher_builder()
+        .initial_max_slice_len(256)
+        .allocation_strategy(AllocationStrategy::PowerOfTwo)
+        .create()
+        .unwrap();
+    let wake = services::open_wake(&node, &control_name).unwrap();
+    let notifier = wake.notifier_builder().create().unwrap();
+    let hello = codec::encode(&Envelope {
+        version: wire::PROTOCOL_VERSION,
+        client: id,
+        request: 7,
+        body: Request::Hello {
+            pid: std::process::id(),
+        },
+    })
+    .unwrap();
+    publ.loan_slice_uninit(hello.len())
+        .unwrap()
+        .write_from_slice(&hello)
+        .send()
+        .unwrap();
+    notifier.notify().unwrap();
+    // The services appear 300 ms later; the Hello is not said again.
+    std::thread::sleep(Duration::from_millis(300));
+    let raw = RawClient::ports(&node, id);
+    let deadline = std::time::Instant::now() + Duration::from_secs(5);
+    let welcome = loop {
+        if let Some(s) = raw.replies.receive().unwrap() {
+            break codec::decode::<ReplyEnvelope>(s.payload()).unwrap();
+        }
+        assert!(
+            std::time::Instant::now() < deadline,
+            "no Welcome for an early Hello\n{}",
+            srv.d.log()
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    };
+    assert_eq!(welcome.request, 7);
+    assert!(matches!(welcome.body, Reply::Welcome { .. }), "{welcome:?}");
+    // And the client is known: it is counted among the connected.
+    assert_eq!(other.status().unwrap().clients, 2);
+    drop((raw, publ, notifier, wake, control, node));
 }

@@ -341,7 +341,8 @@ impl RawClient {
         raw
     }
 
-    fn ports(node: &iceoryx2::prelude::Node<ipc::Service>, id: u64) -> RawClient {
+    /// The control service's ports and this client's own services on `node`, saying nothing.
+    pub fn ports(node: &iceoryx2::prelude::Node<ipc::Service>, id: u64) -> RawClient {
         use iceoryx2::prelude::*;
         let name = |s: &str| services::name(s).unwrap();
         let control_svc = services::open_control(node, &name(wire::CONTROL_SERVICE)).unwrap();

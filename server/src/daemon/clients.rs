@@ -167,6 +167,9 @@ pub(super) fn of_hello_node(
 /// exist before the `Hello` is sent, and a failure is final.
 pub(super) const HELLO_PATIENCE: Duration = Duration::from_secs(2);
 
+/// How often a waiting `Hello` is tried again (opening a client's services reads files).
+pub(super) const HELLO_RETRY: Duration = Duration::from_millis(5);
+
 /// Most `Hello`s waiting for their client's services (one per client id; more are dropped, and
 /// the client says `Hello` again).
 pub(super) const MAX_PENDING_HELLOS: usize = 64;
@@ -179,6 +182,7 @@ pub(super) struct PendingHello {
     pid: u32,
     sender: iceoryx2::identifiers::UniquePublisherId,
     since: Instant,
+    tried: Instant,
 }
 
 impl Daemon {
@@ -264,10 +268,11 @@ impl Daemon {
             pid,
             sender,
             since: Instant::now(),
+            tried: Instant::now(),
         });
     }
 
-    /// Tries the waiting `Hello`s again: a client whose services now open is welcomed, one that
+    /// Tries the waiting `Hello`s again, each at most every [`HELLO_RETRY`]: a client whose services now open is welcomed, one that
     /// waited [`HELLO_PATIENCE`] is given up with a warning (it says `Hello` again later).
     /// Returns whether any are still waiting.
     pub(super) fn retry_hellos(&mut self) -> bool {
@@ -278,6 +283,12 @@ impl Daemon {
             if self.clients.contains_key(&p.client) {
                 continue;
             }
+            if p.tried.elapsed() < HELLO_RETRY {
+                self.pending_hellos.push_back(p);
+                continue;
+            }
+            let mut p = p;
+            p.tried = Instant::now();
             match self.connect_client(p.client, p.pid, p.sender) {
                 Ok(()) => {
                     tracing::debug!(client = %ClientId(p.client), waited_ms = p.since.elapsed().as_millis() as u64, "client's services opened after its Hello");
@@ -317,6 +328,14 @@ impl Daemon {
             .create()
             .map_err(ipc("batch subscriber"))?;
         let reply_svc = open_reply_service(&self.node, &reply_name, services::Opener::Daemon)?;
+        // A client subscribes to its replies before it says Hello; a mirror of a remote
+        // client's services has the link's subscriber once the link's bridge is open. Until
+        // then a Welcome would be lost: the Hello waits ([`Daemon::retry_hellos`]).
+        if reply_svc.dynamic_config().number_of_subscribers() == 0 {
+            return Err(DaemonError::Ipc(
+                "the client's reply service has no subscriber yet".into(),
+            ));
+        }
         let reply = reply_svc
             .publisher_builder()
             .initial_max_slice_len(4096)

@@ -5,11 +5,9 @@
 //!
 //! May call: every other part; it owns the [`super::Daemon`] and runs on one thread.
 
+use super::clients::HELLO_RETRY;
 use super::*;
 use poe_calib_proto::wait::Waiter;
-
-/// How often a `Hello` waiting for its client's services is tried again.
-const HELLO_RETRY: Duration = Duration::from_millis(5);
 
 /// Takes the namespace's `daemon.lock` (an exclusive `flock` in its runtime directory, released
 /// by the kernel however the holder ends), writing this daemon's pid and data directory into it:
