@@ -441,8 +441,16 @@ fn only_remote_clients_services_cross_the_link() {
     // Robots streaming to the daemon on its own host: their clients' services stay there.
     let before_b = client_ids(&lab, &lab.ns_b);
     let before_a = client_ids(&lab, &lab.ns_a);
-    let mut load = lab
-        .cmd(
+    // Killed if the test fails first, so that it leaves nothing behind in /dev/shm.
+    struct KillOnDrop(Child);
+    impl Drop for KillOnDrop {
+        fn drop(&mut self) {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+    let mut load = KillOnDrop(
+        lab.cmd(
             &lab.a,
             &[
                 "load",
@@ -457,9 +465,10 @@ fn only_remote_clients_services_cross_the_link() {
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()
-        .unwrap();
+        .unwrap(),
+    );
     let mut local = std::collections::BTreeSet::new();
-    while load.try_wait().unwrap().is_none() {
+    while load.0.try_wait().unwrap().is_none() {
         local.extend(client_ids(&lab, &lab.ns_a).difference(&before_a).cloned());
         let copied: Vec<_> = client_ids(&lab, &lab.ns_b)
             .difference(&before_b)
@@ -472,7 +481,7 @@ fn only_remote_clients_services_cross_the_link() {
         );
         std::thread::sleep(Duration::from_millis(50));
     }
-    assert!(load.wait().unwrap().success());
+    assert!(load.0.wait().unwrap().success());
     assert!(
         local.len() >= 2,
         "the load's clients never appeared: {local:?}"

@@ -1083,7 +1083,7 @@ pub fn link(n: usize, samples: usize) -> Result<LinkBench> {
             .stderr(Stdio::null())
             .spawn()?)
     };
-    let _links = Children(vec![
+    let links = Children(vec![
         spawn(d.ns.name(), "--listen")?,
         spawn(remote_ns.name(), "--connect")?,
     ]);
@@ -1120,6 +1120,8 @@ pub fn link(n: usize, samples: usize) -> Result<LinkBench> {
     let link_rate = ingest(&remote, "bench-link-remote")?;
     let (register, push) = remote_cli(&remote_ns)?;
     drop(remote);
+    // The links first: a live link keeps its namespace's segments.
+    drop(links);
     remote_ns.remove_leftovers();
     Ok(LinkBench {
         local_status_us: Percentiles::of(&mut l),

@@ -9,7 +9,10 @@
 //!
 //! Mirrors of another host's services take the local iceoryx2 defaults, so the link sets those
 //! to what every poe-calib service asks for (the control service's 516 publishers among them).
-//! Only services whose names start with one of `services` (default `poe-calib/`) are carried.
+//! Only services whose names start with one of `services` (default `poe-calib/`) are carried,
+//! and of the per-client services only remote clients' ([`Carried`]). The loop ([`forward`])
+//! and the settings are described for users in `docs/LINK.md`; what it works around upstream
+//! in `docs/UPSTREAM.md`.
 
 use anyhow::{bail, Context, Result};
 use iceoryx2::prelude::*;
@@ -309,8 +312,18 @@ pub fn run(a: Args) -> Result<()> {
         reach.connect,
         s.services
     );
+    forward(link, &listener, &ns.root_path())
+}
+
+/// The link's loop, until a termination request: forward, list the namespace when due, forward
+/// again, wait.
+fn forward(
+    mut link: Link<ipc::Service, Tunnel<ZenohCarrier>>,
+    listener: &iceoryx2::port::listener::Listener<local_threadsafe::Service>,
+    root: &std::path::Path,
+) -> Result<()> {
     let mut bridging = false;
-    let mut scans = Scans::new(&ns.root_path());
+    let mut scans = Scans::new(root);
     let mut stats = Stats::new();
     let mut last_wake = Instant::now();
     loop {
@@ -336,7 +349,7 @@ pub fn run(a: Args) -> Result<()> {
         // within milliseconds. ppoll(2), as a socket timeout would round these up to the
         // kernel's tick; a signal interrupting the wait is only a wake-up.
         let active = last_wake.elapsed() < ACTIVE;
-        if wait::wait(&listener, if active { POLL_ACTIVE } else { POLL_IDLE }) {
+        if wait::wait(listener, if active { POLL_ACTIVE } else { POLL_IDLE }) {
             last_wake = Instant::now();
             stats.wakes += 1;
         }
@@ -404,9 +417,11 @@ impl Carried {
 }
 
 /// How long the link waits for the carrier before it looks at the local services again, while
-/// nothing came from the other side for [`ACTIVE`] (about 4 % of a core per link here)...
+/// nothing came from the other side for [`ACTIVE`] (an idle link costs about 5 % of a core
+/// here)...
 const POLL_IDLE: Duration = Duration::from_millis(1);
-/// ... and for [`ACTIVE`] after something came (about 14 % of a core while it lasts).
+/// ... and for [`ACTIVE`] after something came (a link answering a stream of requests, about
+/// 20 %).
 const POLL_ACTIVE: Duration = Duration::from_micros(200);
 const ACTIVE: Duration = Duration::from_millis(100);
 
