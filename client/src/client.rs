@@ -353,7 +353,8 @@ impl Client {
                 next_request: 1,
                 next_sequence: 1,
                 last_hello: Instant::now(),
-                waiter: Waiter::new(),
+                // Through a link (one runs here), a reply's notification can come first.
+                waiter: Waiter::new(namespace.link_running()),
                 unacked: BTreeMap::new(),
                 resolved: HashMap::new(),
                 answers: HashMap::new(),

@@ -27,6 +27,8 @@ use std::time::{Duration, Instant};
 pub struct Watcher {
     sub: Subscriber<ipc::Service, [u8], ()>,
     listener: Listener<ipc::Service>,
+    /// A link runs in the namespace: look again shortly after a wake-up ([`Waiter`]).
+    linked: bool,
     _services: (services::BytesService, services::EventService),
     _node: Node<ipc::Service>,
 }
@@ -54,6 +56,7 @@ impl Watcher {
         Ok(Watcher {
             sub,
             listener,
+            linked: namespace.link_running(),
             _services: (service, event),
             _node: node,
         })
@@ -62,7 +65,7 @@ impl Watcher {
     /// The events that arrived, waiting up to `timeout` for the first one (empty if none came).
     pub fn next_events(&self, timeout: Duration) -> Result<Vec<Event>, ClientError> {
         let deadline = Instant::now() + timeout;
-        let mut waiter = Waiter::new();
+        let mut waiter = Waiter::new(self.linked);
         loop {
             let mut out = Vec::new();
             while let Some(s) = self

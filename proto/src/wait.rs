@@ -4,7 +4,8 @@
 //! - **Precision.** iceoryx2's `Listener::timed_wait` sets a socket receive timeout, which the
 //!   kernel rounds up to its tick: on a kernel with HZ=250 a 1 ms wait sleeps about 8 ms.
 //!   [`wait`] polls the listener's descriptor with `ppoll(2)`, whose timeout is a high-resolution
-//!   timer (a 1 ms wait takes about 1.07 ms), then takes what arrived without blocking.
+//!   timer (a 1 ms wait takes about 1.07 ms), then takes what arrived without blocking; waits of
+//!   [`LONG_WAIT`] or more, where the rounding does not matter, are iceoryx2's own.
 //! - **Signals.** A wait that a signal interrupts (`EINTR`) is a spurious wake-up: the caller
 //!   looks for work and waits again, as after any wake-up.
 //! - **Order.** Locally a notification is sent after its sample, so a wake-up always finds the
@@ -13,12 +14,18 @@
 //!   delivered one cycle ahead of its sample. A loop that then sleeps its long interval stalls
 //!   for it. A [`Waiter`] looks again a few times, 1 ms apart, after every wake-up before it
 //!   sleeps long, which costs a few empty passes per wake-up and no latency (a notification
-//!   still ends each short wait at once).
+//!   still ends each short wait at once). It does so only where a link runs in the namespace
+//!   ([`Waiter::new`]): on a machine whose cores are busy, 32 robot processes that each wake a
+//!   few more times per acknowledgement slow everyone's local round trips.
 
 use iceoryx2::port::listener::Listener;
 use iceoryx2::prelude::FileDescriptorBased;
 use iceoryx2::service::Service;
 use std::time::Duration;
+
+/// Waits at least this long use iceoryx2's own `timed_wait` (one system call, where the
+/// precise wait takes three).
+pub const LONG_WAIT: Duration = Duration::from_millis(50);
 
 /// How long a [`Waiter`] waits at most while it looks again after a wake-up.
 pub const RECHECK: Duration = Duration::from_millis(1);
@@ -27,13 +34,19 @@ pub const RECHECK: Duration = Duration::from_millis(1);
 /// the sample a notification overtook is one link cycle (about a millisecond) behind it.
 pub const RECHECKS: u8 = 8;
 
-/// Waits until `listener` is notified or `timeout` passes, then takes every notification that
-/// arrived (without blocking). Returns whether one did; a signal ends the wait as a spurious
-/// wake-up (`false`).
+/// Waits until `listener` is notified or `timeout` passes, and takes every notification that
+/// arrived. Returns whether one did; a signal ends the wait as a spurious wake-up (`false`).
+/// A wait shorter than [`LONG_WAIT`] is as precise as the kernel's high-resolution timers.
 pub fn wait<S: Service>(listener: &Listener<S>, timeout: Duration) -> bool
 where
     Listener<S>: FileDescriptorBased,
 {
+    if timeout >= LONG_WAIT {
+        // One blocking receive: the tick's rounding (under 8 ms) matters little here.
+        let mut any = false;
+        let _ = listener.timed_wait(|_| any = true, timeout);
+        return any;
+    }
     // Take what is pending first. Besides the early return, this resets the listener's
     // coalescing state: a notifier that finds the listener already "notified" writes nothing to
     // its socket, and a drain racing with a notifier can leave that state set with the socket
@@ -67,14 +80,28 @@ where
 /// A loop's idle wait that looks again shortly after a wake-up (see the module doc).
 #[derive(Debug, Default)]
 pub struct Waiter {
+    /// Whether it looks again after a wake-up at all.
+    recheck: bool,
     /// Short waits left before the next long one.
     rechecks: u8,
 }
 
 impl Waiter {
-    /// A waiter that sleeps long on its first idle wait.
-    pub fn new() -> Self {
-        Self::default()
+    /// A waiter that looks again after a wake-up if `recheck` (a link runs in the namespace:
+    /// [`crate::wire::Namespace::link_running`]), and sleeps long on its first idle wait.
+    pub fn new(recheck: bool) -> Self {
+        Waiter {
+            recheck,
+            rechecks: 0,
+        }
+    }
+
+    /// Turns looking again after a wake-up on or off (a link started or stopped).
+    pub fn set_recheck(&mut self, recheck: bool) {
+        self.recheck = recheck;
+        if !recheck {
+            self.rechecks = 0;
+        }
     }
 
     /// The loop found nothing to do: waits for a notification, at most `timeout`, or at most
@@ -100,7 +127,9 @@ impl Waiter {
     /// A notification was taken elsewhere (a loop's non-blocking `try_wait`): look again
     /// shortly if the pass it started finds nothing.
     pub fn woken(&mut self) {
-        self.rechecks = RECHECKS;
+        if self.recheck {
+            self.rechecks = RECHECKS;
+        }
     }
 }
 
@@ -144,7 +173,12 @@ mod tests {
         );
 
         // After a wake-up the waiter looks again RECHECKS times with short waits, then long.
-        let mut w = Waiter::new();
+        // Without a link, it sleeps long after a wake-up too.
+        let mut w = Waiter::new(false);
+        notifier.notify().unwrap();
+        assert!(w.idle(&listener, Duration::from_secs(60)));
+        assert_eq!(w.rechecks, 0);
+        let mut w = Waiter::new(true);
         notifier.notify().unwrap();
         assert!(w.idle(&listener, Duration::from_secs(60)));
         let t = Instant::now();

@@ -298,7 +298,9 @@ impl Daemon {
         raise_priority("loop");
         let mut last_sweep = Instant::now();
         let mut last_full_sweep = Instant::now();
-        let mut waiter = Waiter::new();
+        // Looks again after a wake-up only while a link runs in the namespace (checked at each
+        // housekeeping): only through a link can a notification come before its sample.
+        let mut waiter = Waiter::new(self.cfg.namespace.link_running());
         loop {
             if shutdown.load(Ordering::Relaxed) || self.node.wait(Duration::ZERO).is_err() {
                 break;
@@ -319,6 +321,7 @@ impl Daemon {
             if last_sweep.elapsed() >= interval {
                 let full = last_full_sweep.elapsed() >= 10 * interval;
                 self.sweep(if full { Sweep::Full } else { Sweep::Quick });
+                waiter.set_recheck(self.cfg.namespace.link_running());
                 self.retain();
                 // Calibrations waiting for a thread are told their place once a second.
                 self.tell_places(None);
