@@ -404,7 +404,7 @@ fn a_link_that_drops_during_a_push_loses_nothing_acknowledged() {
         acknowledged += v["pushed"].as_u64().unwrap();
     }
     assert_eq!(acknowledged, 6_000);
-    // The session outlives a 2 s outage (Zenoh's lease is 10 s), the pushes' retransmissions go
+    // The session outlives a 2 s outage (the file's lease is 30 s), the pushes' resends go
     // out within a second of it, and each later push's new client is welcomed at once.
     assert!(
         recovered < Duration::from_secs(3),

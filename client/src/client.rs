@@ -353,8 +353,9 @@ impl Client {
                 next_request: 1,
                 next_sequence: 1,
                 last_hello: Instant::now(),
-                // Through a link (one runs here), a reply's notification can come first.
-                waiter: Waiter::new(namespace.link_running()),
+                // Through a link (one runs here, the daemon does not), a reply's notification
+                // can come before the reply.
+                waiter: Waiter::new(namespace.link_running() && namespace.daemon_pid().is_none()),
                 unacked: BTreeMap::new(),
                 resolved: HashMap::new(),
                 answers: HashMap::new(),

@@ -177,6 +177,34 @@ impl Namespace {
         (!proc.exists() || proc.join(pid.to_string()).exists()).then_some(pid)
     }
 
+    /// The pid of the daemon serving this namespace on this machine: the `daemon.lock` holder
+    /// ([`Namespace::holder`]), and where `/proc/locks` can tell, only while that process holds
+    /// the file's lock (a daemon holds it for its whole life), so that a pid reused by another
+    /// process after a daemon died is not taken for a daemon.
+    pub fn daemon_pid(&self) -> Option<u32> {
+        let pid = self.holder("daemon.lock")?;
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::MetadataExt;
+            let ino = std::fs::metadata(self.root_path().join("daemon.lock"))
+                .ok()?
+                .ino();
+            if let Ok(locks) = std::fs::read_to_string("/proc/locks") {
+                // "1: FLOCK  ADVISORY  WRITE 1234 fe:00:567890 0 EOF"
+                let held = locks.lines().any(|l| {
+                    let f: Vec<&str> = l.split_whitespace().collect();
+                    f.len() >= 6
+                        && f[1] == "FLOCK"
+                        && f[3] == "WRITE"
+                        && f[4].parse() == Ok(pid)
+                        && f[5].rsplit(':').next().and_then(|i| i.parse().ok()) == Some(ino)
+                });
+                return held.then_some(pid);
+            }
+        }
+        Some(pid)
+    }
+
     /// Whether a `poe-calib link` runs for this namespace on this machine: it holds a shared
     /// lock on `link.lock` while it runs (the probe takes the lock exclusively for an instant,
     /// which a starting link waits out).
@@ -1597,6 +1625,25 @@ pub mod codec {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[cfg(target_os = "linux")]
+    #[test]
+    fn a_daemon_pid_counts_only_while_its_lock_is_held() {
+        let ns = Namespace::new(&format!("pid-test-{}", std::process::id())).unwrap();
+        std::fs::create_dir_all(ns.root_path()).unwrap();
+        let path = ns.root_path().join("daemon.lock");
+        let f = std::fs::File::create(&path).unwrap();
+        std::fs::write(&path, format!("process {}\n", std::process::id())).unwrap();
+        // The pid lives (it is this process), but nothing holds the lock: a daemon that died,
+        // its pid since reused.
+        assert_eq!(ns.holder("daemon.lock"), Some(std::process::id()));
+        assert_eq!(ns.daemon_pid(), None);
+        f.lock().unwrap();
+        assert_eq!(ns.daemon_pid(), Some(std::process::id()));
+        drop(f);
+        assert_eq!(ns.daemon_pid(), None);
+        let _ = std::fs::remove_dir_all(ns.root_path());
+    }
 
     #[test]
     fn unix_times_format_as_utc_iso_dates() {

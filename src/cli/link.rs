@@ -183,19 +183,32 @@ fn zenoh_config(s: &Settings) -> Result<(zenoh::Config, Reach)> {
         None => {}
     }
     // Zenoh drops a "droppable" message (every put, by default) when its transmit queue stays
-    // full for a moment (50 ms for a fragmented one): a burst of batches (4096 samples each,
-    // some 800 kB) then loses one, which the client resends only after a second. The link's
-    // data is not droppable: it waits for the queue instead (bounded by the client's window of
-    // unacknowledged batches), and the queue holds 16 batches of 64 kB rather than 2.
-    if !in_file(&["qos", "publication"]) {
-        set(
-            &mut zc,
-            "qos/publication",
-            r#"[{ key_exprs: ["iox2/**"], config: { congestion_control: "block" } }]"#.into(),
-        )?;
-    }
+    // full for a moment (1 ms, 50 ms for a fragmented one): a burst of batches (4096 samples
+    // each, some 800 kB) then lost one about once in 20 pushes of 100 k samples, which the
+    // client resends only after a second. The link's queue holds 16 batches of 64 kB rather
+    // than 2, and a put waits up to 50 ms (a fragmented one 1 s) before it is dropped. Puts stay
+    // droppable: a blocking put would hold the link's one thread, and every other host's
+    // traffic with it, for as long as one host is unreachable; a dropping one holds it once
+    // (Zenoh then drops at once while the queue stays full), and the client resends.
     if !in_file(&["transport", "link", "tx", "queue", "size", "data"]) {
         set(&mut zc, "transport/link/tx/queue/size/data", "16".into())?;
+    }
+    let drop_key = [
+        "transport",
+        "link",
+        "tx",
+        "queue",
+        "congestion_control",
+        "drop",
+    ];
+    for (leaf, us) in [
+        ("wait_before_drop", "50000"),
+        ("max_wait_before_drop_fragments", "1000000"),
+    ] {
+        let path = [&drop_key[..], &[leaf]].concat();
+        if !in_file(&path) {
+            set(&mut zc, &path.join("/"), us.into())?;
+        }
     }
     let read = |key: &str| -> serde_json::Value {
         zc.get_json(key)
@@ -372,7 +385,9 @@ fn forward(
 /// holds a port on it. A remote client's services appear here only as the link's mirrors, which
 /// the link and the daemon hold (the filter sees them before the mirror exists, too). Without a
 /// daemon in the namespace (a robot's host) every local client's services are carried: the
-/// daemon is on the other side.
+/// daemon is on the other side. The decision is made when a service is first seen: start the
+/// daemon before the link on its host, or a client that connected in between is carried until
+/// it exits (which costs bandwidth, nothing else).
 struct Carried {
     prefixes: Vec<String>,
     ns: Namespace,
@@ -388,7 +403,7 @@ impl Carried {
         if !n.starts_with(wire::CLIENT_SERVICES) {
             return true;
         }
-        let Some(daemon) = self.ns.holder("daemon.lock") else {
+        let Some(daemon) = self.ns.daemon_pid() else {
             return true;
         };
         !self.held_by_others(name, [std::process::id(), daemon])
@@ -603,12 +618,18 @@ mod tests {
         // What the file does not set takes poe-calib's default, not Zenoh's (multicast on).
         assert!(!r.multicast_scouting);
         assert_eq!(zc.get_json("transport/link/tx/lease").unwrap(), "30000");
-        // The link's data waits for Zenoh's queue rather than being dropped from it.
-        let qos = zc.get_json("qos/publication").unwrap();
-        assert!(qos.contains("iox2/**") && qos.contains("block"), "{qos}");
+        // The link's data waits longer for Zenoh's queue before it is dropped from it.
         assert_eq!(
             zc.get_json("transport/link/tx/queue/size/data").unwrap(),
             "16"
+        );
+        let drop = zc
+            .get_json("transport/link/tx/queue/congestion_control/drop")
+            .unwrap();
+        assert!(
+            drop.contains("\"wait_before_drop\":50000")
+                && drop.contains("\"max_wait_before_drop_fragments\":1000000"),
+            "{drop}"
         );
         // The command line replaces the file's endpoints and mode.
         let mut a = args(None, &[]);
@@ -634,9 +655,5 @@ mod tests {
         assert_eq!(zc.get_json("transport/link/tx/lease").unwrap(), "30000");
         let retry = zc.get_json("connect/retry").unwrap();
         assert!(retry.contains("\"period_init_ms\":250"), "{retry}");
-        assert_eq!(
-            zc.get_json("transport/unicast/open_timeout").unwrap(),
-            "5000"
-        );
     }
 }

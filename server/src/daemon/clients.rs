@@ -164,14 +164,16 @@ pub(super) fn of_hello_node(
 /// How long the daemon keeps trying to open the services of a client whose `Hello` came first.
 /// Through a link the `Hello` crosses on the shared control service at once, while the client's
 /// own services appear only after both links' discovery (tens of milliseconds); locally they
-/// exist before the `Hello` is sent, and a failure is final.
+/// exist before the `Hello` is sent, and a client whose services never open is given up (with
+/// a warning) after this long.
 pub(super) const HELLO_PATIENCE: Duration = Duration::from_secs(2);
 
 /// How often a waiting `Hello` is tried again (opening a client's services reads files).
 pub(super) const HELLO_RETRY: Duration = Duration::from_millis(5);
 
-/// Most `Hello`s waiting for their client's services (one per client id; more are dropped, and
-/// the client says `Hello` again).
+/// Most `Hello`s waiting for their client's services (one per client id and per control
+/// publisher, since a publisher speaks for one client; more are dropped, and the client says
+/// `Hello` again).
 pub(super) const MAX_PENDING_HELLOS: usize = 64;
 
 /// A `Hello` whose client's services did not open yet.
@@ -254,8 +256,18 @@ impl Daemon {
         pid: u32,
         sender: iceoryx2::identifiers::UniquePublisherId,
     ) {
-        if let Some(p) = self.pending_hellos.iter_mut().find(|p| p.client == client) {
-            (p.request, p.pid, p.sender) = (request, pid, sender);
+        if let Some(p) = self
+            .pending_hellos
+            .iter_mut()
+            .find(|p| p.client == client || p.sender == sender)
+        {
+            // The latest Hello of this client, or of this publisher (which speaks for one client
+            // only), replaces the one waiting; a re-attaching Hello (request 0) keeps the request
+            // that waits for its Welcome.
+            if request != 0 || p.client != client {
+                p.request = request;
+            }
+            (p.client, p.pid, p.sender) = (client, pid, sender);
             return;
         }
         if self.pending_hellos.len() >= MAX_PENDING_HELLOS {
@@ -287,6 +299,10 @@ impl Daemon {
                 self.pending_hellos.push_back(p);
                 continue;
             }
+            if self.clients.len() >= wire::MAX_CLIENTS {
+                tracing::warn!(client = %ClientId(p.client), "client refused: at MAX_CLIENTS");
+                continue;
+            }
             let mut p = p;
             p.tried = Instant::now();
             match self.connect_client(p.client, p.pid, p.sender) {
@@ -312,6 +328,16 @@ impl Daemon {
         let batch_name = services::name(&wire::batch_service(client))?;
         let reply_name = services::name(&wire::reply_service(client))?;
         let request_name = services::name(&wire::request_service(client))?;
+        // A client subscribes to its replies before it says Hello; a mirror of a remote
+        // client's services has the link's subscriber once the link's bridge is open. Until
+        // then a Welcome would be lost: the Hello waits ([`Daemon::retry_hellos`]). Checked
+        // first, as it creates no port.
+        let reply_svc = open_reply_service(&self.node, &reply_name, services::Opener::Daemon)?;
+        if reply_svc.dynamic_config().number_of_subscribers() == 0 {
+            return Err(DaemonError::Ipc(
+                "the client's reply service has no subscriber yet".into(),
+            ));
+        }
         let request_svc =
             open_request_service(&self.node, &request_name, services::Opener::Daemon)?;
         let requests = request_svc
@@ -327,15 +353,6 @@ impl Daemon {
             .buffer_size(wire::BATCH_BUFFER)
             .create()
             .map_err(ipc("batch subscriber"))?;
-        let reply_svc = open_reply_service(&self.node, &reply_name, services::Opener::Daemon)?;
-        // A client subscribes to its replies before it says Hello; a mirror of a remote
-        // client's services has the link's subscriber once the link's bridge is open. Until
-        // then a Welcome would be lost: the Hello waits ([`Daemon::retry_hellos`]).
-        if reply_svc.dynamic_config().number_of_subscribers() == 0 {
-            return Err(DaemonError::Ipc(
-                "the client's reply service has no subscriber yet".into(),
-            ));
-        }
         let reply = reply_svc
             .publisher_builder()
             .initial_max_slice_len(4096)
