@@ -36,13 +36,8 @@ struct ReplyTap {
 
 impl ReplyTap {
     fn new(ns: &TestNs, client: u64) -> ReplyTap {
-        use iceoryx2::prelude::*;
         use poe_calib_proto::{services, wire};
-        let node = NodeBuilder::new()
-            .config(&ns.ns.config().unwrap())
-            .signal_handling_mode(SignalHandlingMode::Disabled)
-            .create::<ipc::Service>()
-            .unwrap();
+        let node = ns.node();
         let name = services::name(&wire::reply_service(client)).unwrap();
         let service = services::open_reply_service(&node, &name, services::Opener::Daemon).unwrap();
         let sub = service

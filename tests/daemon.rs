@@ -1122,12 +1122,7 @@ fn stuck_client(ns: &TestNs) -> impl Drop {
     use iceoryx2::prelude::*;
     use poe_calib_proto::services;
     use poe_calib_proto::wire::{self, codec, Envelope, Request, PROTOCOL_VERSION};
-    let cfg = ns.ns.config().unwrap();
-    let node = NodeBuilder::new()
-        .config(&cfg)
-        .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<ipc::Service>()
-        .unwrap();
+    let node = ns.node();
     let id = 0x5757_0000_0000_0001u64;
     let reply = services::name(&wire::reply_service(id)).unwrap();
     let batch = services::name(&wire::batch_service(id)).unwrap();
@@ -1602,11 +1597,7 @@ fn a_hello_that_comes_before_the_clients_services_is_answered_once_they_exist() 
     let srv = Served::start("early-hello", &[]);
     let other = srv.client();
     assert_eq!(other.status().unwrap().clients, 1, "the daemon serves");
-    let node = NodeBuilder::new()
-        .config(&srv.ns.ns.config().unwrap())
-        .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<ipc::Service>()
-        .unwrap();
+    let node = srv.ns.node();
     let id = 0x4e11_0000_0000_0001u64;
     let control_name = services::name(wire::CONTROL_SERVICE).unwrap();
     let control = services::open_control(&node, &control_name).unwrap();

@@ -346,29 +346,15 @@ fn a_tracker_tsv_of_three_named_smrs_gives_named_targets() {
 #[test]
 fn cmm_rotation_matrices_with_6_decimals_are_repaired_and_counted_but_bad_ones_refused() {
     let env = TestEnv::new("import-matrix");
-    let matrix = "r11,r12,r13,r21,r22,r23,r31,r32,r33";
     let args = |csv: &str| {
-        [
-            "import-data",
-            "--csv",
-            csv,
-            "--joints",
-            "q1,q2,q3,q4,q5,q6",
-            "--position",
-            "x,y,z",
-            "--matrix",
-            matrix,
-            "--length-unit",
-            "mm",
-            "--out",
-            "cmm.json",
-            "--json",
-        ]
-        .map(String::from)
+        let mut a = crate::util::matrix_import_args(csv, "cmm.json");
+        a.push("--json".into());
+        a
     };
     let path = fixture("cmm_matrix.csv").display().to_string();
     let s: serde_json::Value =
-        serde_json::from_str(&env.ok(&args(&path).each_ref().map(String::as_str))).unwrap();
+        serde_json::from_str(&env.ok(&args(&path).iter().map(String::as_str).collect::<Vec<_>>()))
+            .unwrap();
     assert_eq!(s["samples"], 5);
     assert_eq!(s["pose_samples"], 5);
     assert_eq!(s["reorthonormalised"], 5, "{s}");
@@ -384,7 +370,7 @@ fn cmm_rotation_matrices_with_6_decimals_are_repaired_and_counted_but_bad_ones_r
         assert!((p.trans - want.trans).amax() < 1e-4, "sample {i}");
     }
     // The text summary reports the count too.
-    let run = env.run(&args(&path).each_ref().map(String::as_str)[..13]);
+    let run = env.run(&args(&path).iter().map(String::as_str).collect::<Vec<_>>()[..13]);
     let err = String::from_utf8(run.stderr).unwrap();
     assert!(err.contains("5 rotations re-orthonormalised"), "{err}");
 
@@ -392,7 +378,12 @@ fn cmm_rotation_matrices_with_6_decimals_are_repaired_and_counted_but_bad_ones_r
     let text = std::fs::read_to_string(fixture("cmm_matrix.csv")).unwrap();
     assert_eq!(text.matches(",0.236806,").count(), 1);
     env.write("bad.csv", &text.replace(",0.236806,", ",0.237806,"));
-    let e = env.fails(&args("bad.csv").each_ref().map(String::as_str));
+    let e = env.fails(
+        &args("bad.csv")
+            .iter()
+            .map(String::as_str)
+            .collect::<Vec<_>>(),
+    );
     assert!(
         e.contains("bad.csv: row 6, columns \"r11\", ")
             && e.contains("\"r22\"")
@@ -405,7 +396,12 @@ fn cmm_rotation_matrices_with_6_decimals_are_repaired_and_counted_but_bad_ones_r
         "-0.999015,0.043231,-0.010029,",
     );
     env.write("mirror.csv", &mirrored);
-    let e = env.fails(&args("mirror.csv").each_ref().map(String::as_str));
+    let e = env.fails(
+        &args("mirror.csv")
+            .iter()
+            .map(String::as_str)
+            .collect::<Vec<_>>(),
+    );
     assert!(
         e.contains("mirror.csv: row 4, columns") && e.contains("reflection"),
         "{e}"

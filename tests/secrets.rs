@@ -25,11 +25,7 @@ type Bytes = [u8];
 
 /// A node of the namespace, as another process of the same user would make.
 fn node(srv: &Served) -> Node<ipc::Service> {
-    NodeBuilder::new()
-        .config(&srv.ns.ns.config().unwrap())
-        .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<ipc::Service>()
-        .unwrap()
+    srv.ns.node()
 }
 
 /// The bytes of plain-old-data values as they lie in shared memory (`BatchHeader` and

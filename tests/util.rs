@@ -135,6 +135,17 @@ impl TestNs {
     pub fn name(&self) -> &str {
         self.ns.name()
     }
+
+    /// A node of the namespace, as another process of the same user would make (without its
+    /// own signal handling, as the client library's).
+    pub fn node(&self) -> iceoryx2::prelude::Node<ipc::Service> {
+        use iceoryx2::prelude::*;
+        NodeBuilder::new()
+            .config(&self.ns.config().unwrap())
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<ipc::Service>()
+            .unwrap()
+    }
 }
 
 impl Drop for TestNs {
@@ -329,12 +340,7 @@ impl RawClient {
     /// [`RawClient::new`] without waiting for a `Welcome`: for a port that speaks for another
     /// process's client id, which gets none.
     pub fn impostor(ns: &TestNs, id: u64) -> RawClient {
-        use iceoryx2::prelude::*;
-        let node = NodeBuilder::new()
-            .config(&ns.ns.config().unwrap())
-            .signal_handling_mode(SignalHandlingMode::Disabled)
-            .create::<ipc::Service>()
-            .unwrap();
+        let node = ns.node();
         let mut raw = RawClient::ports(&node, id);
         raw.node = Some(node);
         raw.hello();
@@ -549,6 +555,11 @@ impl RawClient {
 /// values in rad, positions in mm, rotation matrices with 6 decimals) into `out`.
 pub fn cmm_import_args(out: &str) -> Vec<String> {
     let csv = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/csv/cmm_matrix.csv");
+    matrix_import_args(csv, out)
+}
+
+/// The `import-data` arguments that read `csv`, shaped as `cmm_matrix.csv` is, into `out`.
+pub fn matrix_import_args(csv: &str, out: &str) -> Vec<String> {
     [
         "import-data",
         "--csv",
