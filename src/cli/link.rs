@@ -656,4 +656,26 @@ mod tests {
         let retry = zc.get_json("connect/retry").unwrap();
         assert!(retry.contains("\"period_init_ms\":250"), "{retry}");
     }
+
+    #[test]
+    fn zenohs_own_documented_configuration_file_is_read_as_zenoh_reads_it() {
+        // The file shipped with zenoh 1.9.0, which users copy and edit (tests/data/zenoh).
+        let p =
+            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/data/zenoh/DEFAULT_CONFIG.json5");
+        let mut a = args(None, &[]);
+        a.zenoh_config = Some(p);
+        a.connect = vec!["tcp/10.0.0.1:7447".into()];
+        let (zc, r) = zenoh_config(&settings(&a).unwrap()).unwrap();
+        // Its mode and its per-mode listen endpoints stand; the command line's connect replaces
+        // its empty list; its multicast scouting (on) stands, as the file sets it.
+        assert_eq!(r.mode, "peer");
+        assert_eq!(r.listen, vec!["tcp/[::]:0"]);
+        assert_eq!(r.connect, vec!["tcp/10.0.0.1:7447"]);
+        assert!(r.multicast_scouting);
+        // It sets the transmit queue's sizes, so poe-calib's deeper queue does not apply.
+        assert_eq!(
+            zc.get_json("transport/link/tx/queue/size/data").unwrap(),
+            "2"
+        );
+    }
 }
